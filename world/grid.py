@@ -73,3 +73,23 @@ class OccupancyGrid:
         if not self.geometry.inside(np.array([ix, iy])) or labels[iy, ix] == 0:
             raise MapError(f"point {from_m} is not in free space")
         return labels == labels[iy, ix]
+
+
+def with_default_start(grid: OccupancyGrid) -> OccupancyGrid:
+    """The grid with a start point: its own, or the most open free cell of its largest free region.
+
+    "Most open" is the cell farthest from any non-free cell (Euclidean
+    distance transform), lowest flat index on ties, so the choice is
+    deterministic. ROS maps carry no start point; this gives them one.
+    """
+    if grid.start_m is not None:
+        return grid
+    labels, n = ndimage.label(grid.free)
+    if n == 0:
+        raise MapError(f"map {grid.name or '(unnamed)'} has no free cells")
+    sizes = np.bincount(labels.ravel())[1:]
+    biggest = labels == (1 + int(np.argmax(sizes)))
+    clearance = ndimage.distance_transform_edt(biggest)
+    iy, ix = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
+    start = grid.geometry.cell_to_world(np.array([ix, iy]))
+    return OccupancyGrid(grid.geometry, grid.cells, start_m=(float(start[0]), float(start[1])), name=grid.name)

@@ -1,0 +1,95 @@
+"""Robots and targets never pass through walls; speeds are respected."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.errors import ConfigError
+from protocol.grid import GridGeometry
+from world.motion import clear_fraction, step_towards
+from world.targets import TargetModel, Targets
+
+
+def _walled(n=20):
+    g = GridGeometry(1.0, (0.0, 0.0), (n, n))
+    blocked = np.zeros(g.shape, bool)
+    blocked[[0, -1], :] = blocked[:, [0, -1]] = True
+    blocked[:, 10] = True
+    blocked[9:11, 10] = False  # a 2 m door at y in [9, 11)
+    return g, blocked
+
+
+def test_robot_moves_at_most_max_speed_and_reaches_near_goals():
+    g, blocked = _walled()
+    p = step_towards(blocked, g, np.array([[3.0, 3.0]]), np.array([[8.0, 3.0]]), 2.0)
+    np.testing.assert_allclose(p, [[5.0, 3.0]])
+    p = step_towards(blocked, g, np.array([[3.0, 3.0]]), np.array([[3.5, 3.2]]), 2.0)
+    np.testing.assert_allclose(p, [[3.5, 3.2]])
+
+
+def test_robot_stops_before_wall_and_passes_door():
+    g, blocked = _walled()
+    p = step_towards(blocked, g, np.array([[8.5, 4.0]]), np.array([[12.0, 4.0]]), 5.0)
+    assert 9.99 < p[0, 0] < 10.0  # stopped just short of the wall at x = 10
+    p = step_towards(blocked, g, np.array([[8.5, 10.0]]), np.array([[12.0, 10.0]]), 5.0)
+    np.testing.assert_allclose(p, [[12.0, 10.0]])  # through the door
+
+
+def test_clear_fraction_on_random_segments_never_ends_inside_blocked():
+    g, blocked = _walled()
+    rng = np.random.default_rng(0)
+    a = rng.uniform(1, 19, size=(500, 2))
+    a = a[~blocked[a[:, 1].astype(int), a[:, 0].astype(int)]]
+    b = rng.uniform(-2, 22, size=a.shape)
+    t = clear_fraction(blocked, g, a, b)
+    ends = a + (b - a) * t[:, None]
+    # Sample each travelled piece densely: no sample may lie in a blocked cell.
+    for s in np.linspace(0, 1, 200):
+        pts = a + (ends - a) * s
+        ix, iy = np.floor(pts).astype(int).T
+        assert not blocked[iy, ix].any()
+
+
+def test_targets_stay_in_free_space_and_below_max_speed():
+    g, blocked = _walled()
+    rng = np.random.default_rng(3)
+    free = np.flatnonzero(~blocked.ravel())
+    model = TargetModel(count=30, max_speed_mps=1.5, turn_rate_per_s=0.3)
+    t = Targets.spawn(rng, model, g, blocked, free)
+    crossed = 0
+    for _ in range(300):
+        before = t.positions_m.copy()
+        t.step(rng, 1.0)
+        step = np.linalg.norm(t.positions_m - before, axis=1)
+        assert np.all(step < 1.5 + 1e-9)
+        ix, iy = np.floor(t.positions_m).astype(int).T
+        assert not blocked[iy, ix].any()
+        crossed += np.sum((before[:, 0] < 10) != (t.positions_m[:, 0] < 10))
+    assert crossed > 0  # targets do find the door
+
+
+def test_static_targets_birth_and_death():
+    g, blocked = _walled()
+    free = np.flatnonzero(~blocked.ravel())
+    rng = np.random.default_rng(4)
+    t = Targets.spawn(rng, TargetModel(count=5, static=True), g, blocked, free)
+    p0 = t.positions_m.copy()
+    for _ in range(10):
+        t.step(rng, 1.0)
+    np.testing.assert_array_equal(t.positions_m, p0)
+    t = Targets.spawn(rng, TargetModel(count=10, birth_rate_per_s=0.5, death_prob_per_s=0.05), g, blocked, free)
+    counts = []
+    for _ in range(400):
+        t.step(rng, 1.0)
+        counts.append(len(t.ids))
+        assert len(set(t.ids.tolist())) == len(t.ids)
+    # Equilibrium count is birth / death = 10.
+    assert 6 < np.mean(counts[100:]) < 14
+    assert t.next_id > 100
+
+
+@pytest.mark.parametrize("kw", [dict(count=-1), dict(max_speed_mps=-1.0), dict(death_prob_per_s=2.0)])
+def test_target_model_rejects_impossible_values(kw):
+    with pytest.raises(ConfigError):
+        TargetModel(**kw)
