@@ -1,0 +1,78 @@
+"""Benchmarks that print figures (never asserted in tests; the machines are noisy).
+
+- ``scout bench visibility``: median time of one robot's field of view on
+  the paper map (12 m lidar), over poses spread through the building.
+- ``scout bench world``: world steps per second with N scripted robots as
+  separate processes over Zenoh, next to the pure world's own step time.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+from deploy.launch import scout_command, spawn, stop, wait_all
+from deploy.maps import fleet_starts, load_map
+from protocol.transport import ZenohSettings, unix_endpoint
+
+
+def bench_visibility(repeats: int) -> None:
+    from world.sensing import field_of_view
+
+    grid = load_map("paper")
+    rng = np.random.default_rng(0)
+    free = np.flatnonzero(grid.reachable_free().ravel())
+    poses = grid.geometry.cell_to_world(grid.geometry.unflat(free[rng.integers(0, len(free), 50)]))
+    times, sizes = [], []
+    for k in range(repeats):
+        q = poses[k % len(poses)]
+        t = time.perf_counter()
+        fov = field_of_view(grid.occupied, grid.geometry, q, 12.0)
+        times.append(time.perf_counter() - t)
+        sizes.append(len(fov))
+    print(f"visibility, paper map at {grid.resolution_m} m, 12 m range, {repeats} calls: "
+          f"median {statistics.median(times) * 1e3:.3f} ms, p90 {np.percentile(times, 90) * 1e3:.3f} ms, "
+          f"mean cells seen {np.mean(sizes):.0f}")
+
+
+def bench_world(robots: int, steps: int) -> None:
+    from world.sim import World
+
+    grid = load_map("paper")
+    w = World(grid, fleet_starts(grid, robots), seed=0)
+    t = time.perf_counter()
+    for _ in range(20):
+        w.advance({i: w.poses_m[i] + [0.0, 1.0] for i in w.robots})
+    pure_ms = (time.perf_counter() - t) / 20 * 1e3
+    print(f"pure world step (targets, motion, {robots} fields of view, detections): {pure_ms:.2f} ms")
+
+    out = tempfile.mkdtemp(prefix="scout-bench-")
+    ep = unix_endpoint("world", out)
+    wz = ZenohSettings(mode="router", listen=(ep,)).as_args()
+    cz = ZenohSettings(mode="client", connect=(ep,)).as_args()
+    world = spawn(scout_command("world", "--robots", str(robots), "--steps", str(steps), *wz), os.path.join(out, "world.log"))
+    procs = [world] + [spawn(scout_command("fake-robot", "--id", str(i), *cz)) for i in range(robots)]
+    try:
+        codes = wait_all(procs[:1], 600)
+    finally:
+        stop(procs)
+    text = open(os.path.join(out, "world.log")).read()
+    m = re.search(r"world: (\d+) steps in ([\d.]+) s \(([\d.]+) steps/s\)", text)
+    if codes[0] != 0 or not m:
+        print(f"world run failed (code {codes[0]}); log: {out}/world.log")
+        return
+    print(f"world over Zenoh, {robots} scripted robots as separate processes, {m.group(1)} steps: "
+          f"{m.group(3)} steps/s ({float(m.group(2)) / int(m.group(1)) * 1e3:.1f} ms per step)")
+
+
+def main(args) -> int:
+    if args.which == "visibility":
+        bench_visibility(args.repeats)
+    else:
+        bench_world(args.robots, args.steps)
+    return 0

@@ -1,0 +1,57 @@
+"""Start and stop scout processes (spawned, never forked), and never leave one behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+
+
+def scout_command(*args: str) -> list[str]:
+    """The command line that runs ``scout ARGS`` with this interpreter."""
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+def spawn(args: Sequence[str], log_path: str | None = None, env: dict | None = None) -> subprocess.Popen:
+    """Start a child in its own process group (so the whole group can be stopped)."""
+    out = open(log_path, "ab") if log_path else None
+    try:
+        return subprocess.Popen(list(args), stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None,
+                                stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+    finally:
+        if out:
+            out.close()
+
+
+def stop(procs: Sequence[subprocess.Popen], grace_s: float = 3.0) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL each child's process group until all are gone."""
+    for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        live = [p for p in procs if p.poll() is None]
+        if not live:
+            return
+        for p in live:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait_s
+        for p in live:
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def wait_all(procs: Sequence[subprocess.Popen], timeout_s: float) -> list[int | None]:
+    """Wait for every child to exit (up to ``timeout_s`` overall); their return codes (None = still running)."""
+    deadline = time.monotonic() + timeout_s
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(max(0.0, deadline - time.monotonic())))
+        except subprocess.TimeoutExpired:
+            codes.append(None)
+    return codes

@@ -1,0 +1,531 @@
+"""Binary encoding of messages (msgpack), with full validation both ways.
+
+Wire format: a msgpack map ``{"v": PROTOCOL_VERSION, "k": KIND, "f": {name:
+value}}``. Scalars are plain msgpack ints, floats, strings and booleans.
+Numpy arrays are a msgpack ExtType of code :data:`EXT_NDARRAY` whose payload
+is the msgpack array ``[dtype.str, shape, raw bytes]``, always little-endian
+(``"<f8"``, ``"<i4"``, ``"|i1"`` ...) and C-ordered, so arrays cost their raw
+size plus a few bytes.
+
+:func:`decode` accepts arbitrary, possibly hostile bytes: it raises
+:class:`~protocol.errors.ProtocolError` (naming the field where there is one)
+and nothing else, never allocates more than the declared bounds allow, and
+returns only messages that satisfy every field spec of
+:mod:`protocol.messages` and the kind's ``validate`` hook. Decoded arrays
+are read-only views of the received bytes with exactly the spec's dtype.
+
+:func:`encode` validates the same way before packing, so nothing invalid
+goes on the wire. It is slightly lenient on input types: numpy scalars are
+accepted for scalar fields, ints for float fields, and array-likes or arrays
+of another dtype are cast to the spec's dtype when that is safe (integers
+that fit, integers or floats to float, any empty array); the decoded message
+then carries the spec's dtypes.
+
+The per-kind field validators are compiled once, at import time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.messages import (
+    ALLOWED_DTYPES,
+    MESSAGE_TYPES,
+    SPEC_KEY,
+    Arr,
+    Bool,
+    Float,
+    Int,
+    Message,
+    MessageBase,
+    Str,
+)
+
+#: Version carried in every message as ``"v"``; bump on incompatible changes.
+PROTOCOL_VERSION = 1
+
+#: msgpack ExtType code of a numpy array.
+EXT_NDARRAY = 1
+
+#: Most elements one array may declare (checked before anything is allocated).
+MAX_ARRAY_ELEMENTS = 4_000_000
+
+#: Most dimensions an array may have on the wire.
+MAX_NDIM = 8
+
+#: Largest itemsize among ALLOWED_DTYPES, hence the largest array payload.
+_MAX_ITEMSIZE = max(np.dtype(d).itemsize for d in ALLOWED_DTYPES)
+MAX_ARRAY_BYTES = MAX_ARRAY_ELEMENTS * _MAX_ITEMSIZE
+
+#: Largest encoded message, either way.
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+# Bounds handed to msgpack for the outer map and for an array payload.
+_OUTER_LIMITS = dict(
+    max_str_len=64 * 1024,
+    max_bin_len=1024,
+    max_array_len=256,
+    max_map_len=256,
+    max_ext_len=MAX_ARRAY_BYTES + 64,
+)
+_ARRAY_LIMITS = dict(
+    max_str_len=16,
+    max_bin_len=MAX_ARRAY_BYTES,
+    max_array_len=MAX_NDIM,
+    max_map_len=16,
+    max_ext_len=16,
+)
+
+_TOP_KEYS = ("v", "k", "f")
+_MISSING = object()
+
+Decoder = Callable[[Any], Any]
+Encoder = Callable[[Any], Any]
+
+
+def _describe(value: Any) -> str:
+    """A short description of a received value for error messages (never huge)."""
+    if value is None or isinstance(value, (bool, int, float)):
+        text = repr(value)
+        return text if len(text) <= 40 else text[:37] + "..."
+    if isinstance(value, str):
+        return repr(value[:32]) + ("..." if len(value) > 32 else "")
+    if isinstance(value, msgpack.ExtType):
+        return f"ExtType(code={value.code})"
+    return type(value).__name__
+
+
+def _field_name(key: Any) -> str:
+    """A map key as a field name for an error (keys may be str or bytes)."""
+    return key if isinstance(key, str) else repr(key)[:64]
+
+
+# --------------------------------------------------------------------------
+# Scalar validators
+# --------------------------------------------------------------------------
+
+
+def _int_codec(spec: Int, name: str) -> tuple[Decoder, Encoder]:
+    lo, hi = spec.min, spec.max
+
+    def check(v: int) -> int:
+        if not lo <= v <= hi:
+            raise ProtocolError(f"must be in [{lo}, {hi}], got {_describe(v)}", name)
+        return v
+
+    def dec(v: Any) -> int:
+        if type(v) is not int:
+            raise ProtocolError(f"must be an integer, got {_describe(v)}", name)
+        return check(v)
+
+    def enc(v: Any) -> int:
+        if type(v) is not int:
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ProtocolError(f"must be an integer, got {_describe(v)}", name)
+            v = int(v)
+        return check(v)
+
+    return dec, enc
+
+
+def _float_codec(spec: Float, name: str) -> tuple[Decoder, Encoder]:
+    lo, hi, finite, excl = spec.min, spec.max, spec.finite, spec.exclusive_min
+    if lo is None:
+        bounds = ""
+    else:
+        bounds = f"> {lo}" if excl else f">= {lo}"
+    if hi is not None:
+        bounds = f"{bounds} and <= {hi}" if bounds else f"<= {hi}"
+
+    def check(v: float) -> float:
+        if v != v:
+            raise ProtocolError("must not be NaN", name)
+        if finite and not math.isfinite(v):
+            raise ProtocolError(f"must be finite, got {v!r}", name)
+        if lo is not None and not (v > lo if excl else v >= lo):
+            raise ProtocolError(f"must be {bounds}, got {v!r}", name)
+        if hi is not None and not v <= hi:
+            raise ProtocolError(f"must be {bounds}, got {v!r}", name)
+        return v
+
+    def dec(v: Any) -> float:
+        t = type(v)
+        if t is int:
+            v = float(v)  # msgpack ints fit in 64 bits, so this cannot overflow
+        elif t is not float:
+            raise ProtocolError(f"must be a number, got {_describe(v)}", name)
+        return check(v)
+
+    def enc(v: Any) -> float:
+        if type(v) is not float:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ProtocolError(f"must be a number, got {_describe(v)}", name)
+            try:
+                v = float(v)
+            except (OverflowError, ValueError) as exc:
+                raise ProtocolError(f"is not representable as a float ({exc})", name) from None
+        return check(v)
+
+    return dec, enc
+
+
+def _str_codec(spec: Str, name: str) -> tuple[Decoder, Encoder]:
+    lo, hi = spec.min_len, spec.max_len
+
+    def check(v: str) -> str:
+        if not lo <= len(v) <= hi:
+            raise ProtocolError(f"must have {lo} to {hi} characters, got {len(v)}", name)
+        return v
+
+    def dec(v: Any) -> str:
+        if type(v) is not str:
+            raise ProtocolError(f"must be a string, got {_describe(v)}", name)
+        return check(v)
+
+    def enc(v: Any) -> str:
+        if not isinstance(v, str):
+            raise ProtocolError(f"must be a string, got {_describe(v)}", name)
+        v = check(str(v))
+        try:
+            v.encode("utf-8")
+        except UnicodeEncodeError:
+            raise ProtocolError("is not valid unicode (lone surrogate?)", name) from None
+        return v
+
+    return dec, enc
+
+
+def _bool_codec(spec: Bool, name: str) -> tuple[Decoder, Encoder]:
+    def dec(v: Any) -> bool:
+        if type(v) is not bool:
+            raise ProtocolError(f"must be a boolean, got {_describe(v)}", name)
+        return v
+
+    def enc(v: Any) -> bool:
+        if type(v) is not bool:
+            if not isinstance(v, np.bool_):
+                raise ProtocolError(f"must be a boolean, got {_describe(v)}", name)
+            v = bool(v)
+        return v
+
+    return dec, enc
+
+
+# --------------------------------------------------------------------------
+# Array validator
+# --------------------------------------------------------------------------
+
+
+def _shape_text(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("*" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.ndarray], msgpack.ExtType]]:
+    dt = spec.np_dtype
+    dt_str = dt.str
+    itemsize = dt.itemsize
+    want_shape = spec.shape
+    ndim = len(want_shape)
+    shape_text = _shape_text(want_shape)
+    finite, lo, hi, excl = spec.finite, spec.min, spec.max, spec.exclusive_min
+    is_bool = dt.kind == "b"
+    iinfo = np.iinfo(dt) if dt.kind in "iu" else None
+
+    def check_shape(shape: tuple[int, ...]) -> None:
+        if len(shape) != ndim or any(w is not None and d != w for d, w in zip(shape, want_shape)):
+            raise ProtocolError(f"must have shape {shape_text}, got {tuple(shape)}", name)
+
+    def check_values(arr: np.ndarray) -> np.ndarray:
+        if arr.size == 0:
+            return arr
+        if finite and not np.isfinite(arr).all():
+            raise ProtocolError("must contain only finite values", name)
+        if lo is not None:
+            m = arr.min()
+            if not (m > lo if excl else m >= lo):
+                raise ProtocolError(f"values must be {'>' if excl else '>='} {lo}, found {m!r}", name)
+        if hi is not None:
+            m = arr.max()
+            if not m <= hi:
+                raise ProtocolError(f"values must be <= {hi}, found {m!r}", name)
+        return arr
+
+    def dec(v: Any) -> np.ndarray:
+        if type(v) is not msgpack.ExtType or v.code != EXT_NDARRAY:
+            raise ProtocolError(f"must be an array (msgpack ext type {EXT_NDARRAY}), got {_describe(v)}", name)
+        try:
+            payload = msgpack.unpackb(v.data, raw=False, strict_map_key=True, use_list=True, **_ARRAY_LIMITS)
+        except Exception as exc:
+            raise ProtocolError(f"array payload is not valid msgpack ({type(exc).__name__})", name) from None
+        if type(payload) is not list or len(payload) != 3:
+            raise ProtocolError("array payload must be [dtype, shape, bytes]", name)
+        got_dtype, shape, raw = payload
+        if type(got_dtype) is not str or got_dtype not in ALLOWED_DTYPES:
+            raise ProtocolError(f"array dtype {_describe(got_dtype)} is not allowed", name)
+        if got_dtype != dt_str:
+            raise ProtocolError(f"must have dtype {dt_str}, got {got_dtype}", name)
+        if type(shape) is not list:
+            raise ProtocolError(f"array shape must be a list, got {_describe(shape)}", name)
+        count = 1
+        for d in shape:
+            if type(d) is not int or d < 0:
+                raise ProtocolError(f"array shape entries must be integers >= 0, got {_describe(d)}", name)
+            if d > MAX_ARRAY_ELEMENTS:
+                raise ProtocolError(f"array dimension {d} exceeds {MAX_ARRAY_ELEMENTS}", name)
+            count *= d
+        shape_t = tuple(shape)
+        check_shape(shape_t)
+        if count > MAX_ARRAY_ELEMENTS:
+            raise ProtocolError(f"array of {count} elements exceeds {MAX_ARRAY_ELEMENTS}", name)
+        if type(raw) is not bytes:
+            raise ProtocolError(f"array data must be bytes, got {_describe(raw)}", name)
+        if len(raw) != count * itemsize:
+            raise ProtocolError(f"array data has {len(raw)} bytes, shape {shape_t} needs {count * itemsize}", name)
+        if is_bool and count and np.frombuffer(raw, dtype=np.uint8).max() > 1:
+            raise ProtocolError("boolean array bytes must be 0 or 1", name)
+        arr = np.frombuffer(raw, dtype=dt).reshape(shape_t)  # read-only view of `raw`
+        return check_values(arr)
+
+    def cast(arr: np.ndarray) -> np.ndarray:
+        kind = arr.dtype.kind
+        if arr.size == 0 and kind in "biuf":
+            return arr.astype(dt)
+        if iinfo is not None and kind in "iu":
+            if arr.min() < iinfo.min or arr.max() > iinfo.max:
+                raise ProtocolError(f"values do not fit in {dt_str}", name)
+            return arr.astype(dt)
+        if dt.kind == "f" and kind in "iuf":
+            return arr.astype(dt)
+        if is_bool and kind == "b":
+            return arr.astype(dt)
+        raise ProtocolError(f"must have dtype {dt_str}, got {arr.dtype.str}", name)
+
+    def enc(v: Any) -> np.ndarray:
+        if isinstance(v, np.ndarray):
+            arr = v
+        else:
+            if isinstance(v, (str, bytes, dict)) or v is None:
+                raise ProtocolError(f"must be an array, got {_describe(v)}", name)
+            try:
+                arr = np.asarray(v)
+            except Exception as exc:
+                raise ProtocolError(f"is not convertible to an array ({type(exc).__name__})", name) from None
+        if arr.dtype != dt:
+            arr = cast(arr)
+        check_shape(arr.shape)
+        if arr.size > MAX_ARRAY_ELEMENTS:
+            raise ProtocolError(f"array of {arr.size} elements exceeds {MAX_ARRAY_ELEMENTS}", name)
+        return check_values(arr)
+
+    def to_wire(arr: np.ndarray) -> msgpack.ExtType:
+        payload = msgpack.packb([dt_str, list(arr.shape), arr.tobytes(order="C")], use_bin_type=True)
+        return msgpack.ExtType(EXT_NDARRAY, payload)
+
+    return dec, enc, to_wire
+
+
+# --------------------------------------------------------------------------
+# Per-kind compiled codecs
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _KindCodec:
+    cls: type
+    kind: str
+    names: tuple[str, ...]
+    name_set: frozenset[str]
+    decoders: tuple[tuple[str, Decoder], ...]
+    encoders: tuple[tuple[str, Encoder, Callable[[Any], Any] | None], ...]
+    has_hook: bool
+
+
+def _compile(cls: type) -> _KindCodec:
+    decoders = []
+    encoders = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata[SPEC_KEY]
+        to_wire = None
+        if isinstance(spec, Int):
+            dec, enc = _int_codec(spec, f.name)
+        elif isinstance(spec, Float):
+            dec, enc = _float_codec(spec, f.name)
+        elif isinstance(spec, Str):
+            dec, enc = _str_codec(spec, f.name)
+        elif isinstance(spec, Bool):
+            dec, enc = _bool_codec(spec, f.name)
+        elif isinstance(spec, Arr):
+            dec, enc, to_wire = _array_codec(spec, f.name)
+        else:  # pragma: no cover - register() rejects this
+            raise TypeError(f"{cls.__name__}.{f.name}: unknown spec {spec!r}")
+        decoders.append((f.name, dec))
+        encoders.append((f.name, enc, to_wire))
+    names = tuple(n for n, _ in decoders)
+    return _KindCodec(
+        cls=cls,
+        kind=cls.KIND,
+        names=names,
+        name_set=frozenset(names),
+        decoders=tuple(decoders),
+        encoders=tuple(encoders),
+        has_hook=cls.validate is not MessageBase.validate,
+    )
+
+
+_BY_KIND: dict[str, _KindCodec] = {}
+_BY_TYPE: dict[type, _KindCodec] = {}
+
+
+def _codec_for_type(cls: type) -> _KindCodec | None:
+    codec = _BY_TYPE.get(cls)
+    if codec is None and MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is cls:
+        # A kind registered after this module was imported.
+        codec = _compile(cls)
+        _BY_TYPE[cls] = _BY_KIND[codec.kind] = codec
+    return codec
+
+
+def _codec_for_kind(kind: str) -> _KindCodec | None:
+    codec = _BY_KIND.get(kind)
+    if codec is None and kind in MESSAGE_TYPES:
+        codec = _codec_for_type(MESSAGE_TYPES[kind])
+    return codec
+
+
+for _cls in MESSAGE_TYPES.values():
+    _codec_for_type(_cls)
+
+
+# --------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------
+
+
+def _normalise(msg: Any) -> tuple[_KindCodec, dict[str, Any]]:
+    """Validate ``msg`` the way decode would; return its codec and normalised field values."""
+    codec = _codec_for_type(type(msg))
+    if codec is None:
+        raise ProtocolError(f"not a registered message kind: {type(msg).__name__}")
+    values: dict[str, Any] = {}
+    changed = False
+    for name, enc, _ in codec.encoders:
+        raw = getattr(msg, name, _MISSING)
+        if raw is _MISSING:
+            raise ProtocolError("missing field", name)
+        value = enc(raw)
+        changed = changed or value is not raw
+        values[name] = value
+    if codec.has_hook:
+        (codec.cls(**values) if changed else msg).validate()
+    return codec, values
+
+
+def check_message(msg: Any) -> None:
+    """Raise ProtocolError (naming the field) unless ``msg`` would encode."""
+    _normalise(msg)
+
+
+def encode(msg: Message) -> bytes:
+    """The wire bytes of ``msg``; raises ProtocolError if ``msg`` is invalid."""
+    codec, values = _normalise(msg)
+    fields = {}
+    for name, _, to_wire in codec.encoders:
+        value = values[name]
+        fields[name] = value if to_wire is None else to_wire(value)
+    try:
+        data = msgpack.packb({"v": PROTOCOL_VERSION, "k": codec.kind, "f": fields}, use_bin_type=True)
+    except Exception as exc:  # pragma: no cover - every value was validated
+        raise ProtocolError(f"cannot pack message ({type(exc).__name__}: {exc})") from None
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"encoded message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Message:
+    """The message in ``data``, fully validated.
+
+    ``expected`` restricts the accepted kinds (a message class or a tuple of
+    them). Raises :class:`ProtocolError` and nothing else, whatever ``data``
+    holds (a bad ``expected`` argument is a programming error: TypeError).
+    ``field`` is ``"v"`` for a version problem, ``"k"`` for an
+    unknown or unexpected kind, ``"f"`` for a missing field map, the field's
+    name for a field problem and ``""`` for bytes that are not a msgpack map.
+    """
+    if expected is not None and not (
+        isinstance(expected, type) or (isinstance(expected, tuple) and all(isinstance(t, type) for t in expected))
+    ):
+        raise TypeError(f"expected must be a message class or a tuple of them, got {expected!r}")
+    if isinstance(data, (bytearray, memoryview)):
+        data = bytes(data)
+    elif not isinstance(data, bytes):
+        raise ProtocolError(f"payload must be bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **_OUTER_LIMITS)
+    except Exception as exc:
+        raise ProtocolError(f"not a valid msgpack payload ({type(exc).__name__})") from None
+    try:
+        return _decode_obj(obj, expected)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # a validator bug must not leak other exception types
+        raise ProtocolError(f"internal error while validating ({type(exc).__name__}: {exc})") from exc
+
+
+def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None) -> Any:
+    if type(obj) is not dict:
+        raise ProtocolError(f"payload must be a msgpack map, got {_describe(obj)}")
+    version = obj.get("v", _MISSING)
+    if version is _MISSING:
+        raise ProtocolError("missing protocol version", "v")
+    if type(version) is not int or version != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {_describe(version)}, expected {PROTOCOL_VERSION}", "v")
+    kind = obj.get("k", _MISSING)
+    if type(kind) is not str:
+        raise ProtocolError("missing message kind" if kind is _MISSING else f"kind must be a string, got {_describe(kind)}", "k")
+    codec = _codec_for_kind(kind)
+    if codec is None:
+        raise ProtocolError(f"unknown message kind {_describe(kind)}", "k")
+    if expected is not None and not issubclass(codec.cls, expected):
+        names = expected if isinstance(expected, tuple) else (expected,)
+        wanted = ", ".join(getattr(t, "KIND", getattr(t, "__name__", "?")) for t in names)
+        raise ProtocolError(f"expected {wanted}, got {kind}", "k")
+    if len(obj) != len(_TOP_KEYS):
+        for key in obj:
+            if key not in _TOP_KEYS:
+                raise ProtocolError("unexpected top-level key", _field_name(key))
+    fields = obj.get("f", _MISSING)
+    if type(fields) is not dict:
+        raise ProtocolError("missing field map" if fields is _MISSING else f"field map must be a map, got {_describe(fields)}", "f")
+    for name in codec.names:
+        if name not in fields:
+            raise ProtocolError("missing field", name)
+    if len(fields) != len(codec.names):
+        for key in fields:
+            if key not in codec.name_set:
+                raise ProtocolError(f"unexpected field for {kind}", _field_name(key))
+    values = {name: dec(fields[name]) for name, dec in codec.decoders}
+    msg = codec.cls(**values)
+    if codec.has_hook:
+        msg.validate()
+    return msg
+
+
+__all__ = [
+    "EXT_NDARRAY",
+    "MAX_ARRAY_BYTES",
+    "MAX_ARRAY_ELEMENTS",
+    "MAX_MESSAGE_BYTES",
+    "MAX_NDIM",
+    "PROTOCOL_VERSION",
+    "check_message",
+    "decode",
+    "encode",
+]

@@ -1,0 +1,618 @@
+"""Message kinds exchanged by the world, the robots and the monitors.
+
+The system follows Chen, Ma and Dames, *Distributed multi-robot search and
+tracking in unknown, non-convex spaces*: every robot runs one piece of a
+distributed grid PHD (probability hypothesis density) filter over the cells
+of its power cell (geodesic power diagram weighted by the NUSC, normalised
+unused sensing capacity, ``U``), talks only to its cell neighbours, and
+switches between three strategies: *explore* (the frontier-density peak,
+Eqs. 9-10), *cover* (the cell's geodesic centre, Eq. 11) and *track* (the
+PHD-weighted centroid, Eq. 12).
+
+Every message kind is a frozen dataclass with:
+
+- ``KIND``: the snake_case name that goes on the wire and in key expressions;
+- typed fields, each declaring its *wire spec* in the dataclass field
+  metadata (``wire(Int(min=0))``, ``wire(Arr("<f8", (None, 2), finite=True))``
+  ...) so that :mod:`protocol.codec` validates every kind generically;
+- an optional ``validate(self)`` hook for cross-field checks (equal lengths,
+  ...) that the codec runs after the per-field checks, raising
+  :class:`~protocol.errors.ProtocolError` that names the field.
+
+Conventions: robot ids are ints ``>= 0``, steps are ints ``>= 0``, positions
+and poses are float64 ``(2,)`` arrays ``(x, y)`` in metres in the world frame,
+cells are referenced by their flat index ``iy * nx + ix`` (int32, see
+:mod:`protocol.grid`) and cell states are int8 (``0`` free, ``1`` occupied,
+``-1`` unknown where allowed).
+
+Messages are *not* validated at construction (that would slow the hot path
+and make invalid messages impossible to test); :func:`protocol.codec.encode`
+validates before anything goes on the wire and :func:`protocol.codec.decode`
+validates everything it returns.
+
+Messages carry numpy arrays, so the dataclasses use identity equality
+(``eq=False``); compare contents with :func:`messages_equal`.
+
+Adding a kind: write a frozen dataclass deriving from :class:`MessageBase`
+with a unique ``KIND``, declare every field with :func:`wire`, decorate it
+with :func:`register` and add it to the :data:`Message` union.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar, Union
+
+import numpy as np
+
+from protocol.errors import ProtocolError
+
+# --------------------------------------------------------------------------
+# Wire specs
+# --------------------------------------------------------------------------
+
+#: Metadata key under which a dataclass field stores its wire spec.
+SPEC_KEY = "spec"
+
+#: Bounds of a 64-bit signed integer (what every integer on the wire must fit).
+INT64_MIN = -(2**63)
+INT64_MAX = 2**63 - 1
+
+#: Largest robot id: robot ids also travel in int32 arrays.
+MAX_ROBOT_ID = 2**31 - 1
+
+#: Array dtypes that may appear on the wire at all (``numpy.dtype.str`` form).
+ALLOWED_DTYPES: frozenset[str] = frozenset(
+    {"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "|u1", "|b1"}
+)
+
+
+@dataclass(frozen=True)
+class Int:
+    """An integer scalar (``bool`` is not an integer here), ``min <= v <= max``."""
+
+    min: int = INT64_MIN
+    max: int = INT64_MAX
+
+    def __post_init__(self) -> None:
+        if not (INT64_MIN <= self.min <= self.max <= INT64_MAX):
+            raise ValueError(f"bad Int bounds [{self.min}, {self.max}]")
+
+
+@dataclass(frozen=True)
+class Float:
+    """A float scalar; ints are accepted and converted to float.
+
+    NaN is never accepted. ``finite=False`` allows infinities (subject to
+    ``min``/``max``). ``min`` is exclusive when ``exclusive_min`` is set
+    (``Float(min=0, exclusive_min=True)`` means ``> 0``).
+    """
+
+    min: float | None = None
+    max: float | None = None
+    finite: bool = True
+    exclusive_min: bool = False
+
+
+@dataclass(frozen=True)
+class Str:
+    """A text string of at most ``max_len`` characters."""
+
+    max_len: int = 4096
+    min_len: int = 0
+
+
+@dataclass(frozen=True)
+class Bool:
+    """A boolean (integers are not booleans)."""
+
+
+@dataclass(frozen=True)
+class Arr:
+    """A numpy array of exactly ``dtype`` and ``shape``.
+
+    ``shape`` entries are fixed sizes or ``None`` (any size, including 0).
+    ``min``/``max`` bound every element (inclusive; ``exclusive_min`` makes
+    the lower bound strict); ``finite`` rejects NaN and infinities in float
+    arrays. Float arrays without ``finite`` or bounds accept NaN.
+    """
+
+    dtype: str
+    shape: tuple[int | None, ...]
+    finite: bool = False
+    min: float | None = None
+    max: float | None = None
+    exclusive_min: bool = False
+
+    def __post_init__(self) -> None:
+        dt = np.dtype(self.dtype)
+        if dt.str not in ALLOWED_DTYPES:
+            raise ValueError(f"dtype {self.dtype!r} is not allowed on the wire")
+        object.__setattr__(self, "dtype", dt.str)  # canonical form, e.g. "<i1" -> "|i1"
+        object.__setattr__(self, "shape", tuple(self.shape))
+        if any(d is not None and (not isinstance(d, int) or d < 0) for d in self.shape):
+            raise ValueError(f"bad shape {self.shape!r}")
+        if self.finite and dt.kind != "f":
+            raise ValueError("finite only applies to float arrays")
+
+    @property
+    def np_dtype(self) -> np.dtype:
+        return np.dtype(self.dtype)
+
+
+Spec = Union[Int, Float, Str, Bool, Arr]
+
+
+def wire(spec: Spec, *, default: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field whose wire spec is ``spec``.
+
+    ``default`` (immutable scalars only) only eases construction: on the
+    wire every field is always present.
+    """
+    return field(default=default, metadata={SPEC_KEY: spec})
+
+
+# Specs shared by many kinds.
+STEP = Int(min=0)
+ROBOT_ID = Int(min=0, max=MAX_ROBOT_ID)
+POSITION_M = Arr("<f8", (2,), finite=True)
+RANGE_M = Float(min=0.0, exclusive_min=True)
+CELLS = Arr("<i4", (None,), min=0)
+CELL_STATES = Arr("|i1", (None,), min=0, max=1)
+WEIGHTS = Arr("<f8", (None,), finite=True, min=0.0)
+POINTS_M = Arr("<f8", (None, 2), finite=True)
+ROBOT_IDS = Arr("<i4", (None,), min=0)
+
+# Strategy codes carried by RobotState.strategy.
+STRATEGY_NONE = 0
+STRATEGY_EXPLORE = 1
+STRATEGY_COVER = 2
+STRATEGY_TRACK = 3
+
+
+def _same_length(msg: Any, first: str, *others: str) -> None:
+    """Raise ProtocolError (naming the field) unless all arrays have equal ``len``."""
+    n = len(getattr(msg, first))
+    for name in others:
+        m = len(getattr(msg, name))
+        if m != n:
+            raise ProtocolError(f"has length {m} but {first} has length {n}", name)
+
+
+# --------------------------------------------------------------------------
+# Base class and registry
+# --------------------------------------------------------------------------
+
+
+class MessageBase:
+    """Common base of every message kind (no fields of its own)."""
+
+    KIND: ClassVar[str]
+    __slots__ = ()
+
+    def validate(self) -> None:
+        """Cross-field checks; raise ProtocolError naming the field. Default: none."""
+
+
+#: Every message kind by its wire name.
+MESSAGE_TYPES: dict[str, type] = {}
+
+_KIND_RE = re.compile(r"[a-z][a-z0-9]*(?:_[a-z0-9]+)*")
+_M = TypeVar("_M", bound=type)
+
+
+def register(cls: _M) -> _M:
+    """Class decorator: check a message dataclass and add it to :data:`MESSAGE_TYPES`."""
+    kind = cls.__dict__.get("KIND")
+    if not isinstance(kind, str) or not _KIND_RE.fullmatch(kind):
+        raise TypeError(f"{cls.__name__}.KIND must be a snake_case string, got {kind!r}")
+    if kind in MESSAGE_TYPES:
+        raise TypeError(f"duplicate message kind {kind!r}")
+    if not (dataclasses.is_dataclass(cls) and issubclass(cls, MessageBase)):
+        raise TypeError(f"{cls.__name__} must be a dataclass deriving from MessageBase")
+    for f in dataclasses.fields(cls):
+        if not isinstance(f.metadata.get(SPEC_KEY), (Int, Float, Str, Bool, Arr)):
+            raise TypeError(f"{cls.__name__}.{f.name} has no wire spec (use wire(...))")
+    MESSAGE_TYPES[kind] = cls
+    return cls
+
+
+# --------------------------------------------------------------------------
+# World clock and sensing
+# --------------------------------------------------------------------------
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ClockTick(MessageBase):
+    """The world announces that simulation step ``step`` began at ``time_s``.
+
+    Robots sense, exchange with their neighbours and move once per step; the
+    tick is the common time base of the otherwise asynchronous fleet.
+    ``final`` marks the last tick of a run (robots stop after it).
+    """
+
+    KIND: ClassVar[str] = "clock_tick"
+    step: int = wire(STEP)
+    time_s: float = wire(Float(min=0.0))
+    final: bool = wire(Bool(), default=False)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class SensorQuery(MessageBase):
+    """Robot ``robot`` asks the world for its sensor reading of step ``step``."""
+
+    KIND: ClassVar[str] = "sensor_query"
+    robot: int = wire(ROBOT_ID)
+    step: int = wire(STEP)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class SensorReading(MessageBase):
+    """What robot ``robot`` perceives at step ``step`` (the world's answer to a SensorQuery).
+
+    - ``pose_m``: the robot's position ``(x, y)`` [m].
+    - ``seen_cells``/``seen_states``: the cells inside its sensor footprint
+      (range-limited, occluded by walls) with their observed state, 0 free
+      or 1 occupied; this grows the robot's map of the unknown environment.
+    - ``detections_m``: noisy target detections ``(M, 2)`` [m] (may include
+      clutter, may miss targets), the measurement set of the PHD update.
+    - ``radio_neighbours``: ids of the robots within communication range.
+    - ``sensor_range_m``: the sensing radius [m].
+    """
+
+    KIND: ClassVar[str] = "sensor_reading"
+    step: int = wire(STEP)
+    robot: int = wire(ROBOT_ID)
+    pose_m: np.ndarray = wire(POSITION_M)
+    seen_cells: np.ndarray = wire(CELLS)
+    seen_states: np.ndarray = wire(CELL_STATES)
+    detections_m: np.ndarray = wire(POINTS_M)
+    radio_neighbours: np.ndarray = wire(ROBOT_IDS)
+    sensor_range_m: float = wire(RANGE_M)
+
+    def validate(self) -> None:
+        _same_length(self, "seen_cells", "seen_states")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ErrorReply(MessageBase):
+    """What a queryable (e.g. the world's sensor) answers to a query it rejects."""
+
+    KIND: ClassVar[str] = "error_reply"
+    reason: str = wire(Str(max_len=4096))
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class MotionCommand(MessageBase):
+    """Robot ``robot`` asks the world to move it towards ``waypoint_m`` [m] during ``step``.
+
+    The world enforces the motion model (maximum speed, walls); the
+    waypoint is the goal chosen by the robot's current strategy.
+    """
+
+    KIND: ClassVar[str] = "motion_command"
+    step: int = wire(STEP)
+    robot: int = wire(ROBOT_ID)
+    waypoint_m: np.ndarray = wire(POSITION_M)
+
+
+# --------------------------------------------------------------------------
+# Robot-to-robot coordination
+# --------------------------------------------------------------------------
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class RobotState(MessageBase):
+    """A robot's periodic state broadcast to its radio neighbours.
+
+    Neighbours use it to build their power cells (positions and NUSC
+    weights) and to agree on a strategy:
+
+    - ``pose_m``: sender position [m].
+    - ``nusc_U``: the sender's NUSC value ``U`` (any sign), the weight of its
+      power cell and the quantity the fleet balances.
+    - ``beta_m``: distance [m] from the sender to its nearest frontier,
+      ``+inf`` while no frontier is known (NaN is never allowed).
+    - ``strategy``: 0 none yet, 1 explore, 2 cover, 3 track.
+    - ``sensor_range_m``: sender's sensing radius [m].
+    - ``neighbour_ids``/``neighbour_poses_m``/``neighbour_U``: the sender's
+      own current view of its neighbours (equal lengths), which lets
+      receivers reason about two-hop neighbourhoods.
+    """
+
+    KIND: ClassVar[str] = "robot_state"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    pose_m: np.ndarray = wire(POSITION_M)
+    nusc_U: float = wire(Float())
+    beta_m: float = wire(Float(min=0.0, finite=False))
+    strategy: int = wire(Int(min=STRATEGY_NONE, max=STRATEGY_TRACK))
+    sensor_range_m: float = wire(RANGE_M)
+    neighbour_ids: np.ndarray = wire(ROBOT_IDS)
+    neighbour_poses_m: np.ndarray = wire(POINTS_M)
+    neighbour_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
+
+    def validate(self) -> None:
+        _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class MapDelta(MessageBase):
+    """Cells whose state the sender newly learned (0 free, 1 occupied), shared to merge maps."""
+
+    KIND: ClassVar[str] = "map_delta"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    cells: np.ndarray = wire(CELLS)
+    states: np.ndarray = wire(CELL_STATES)
+
+    def validate(self) -> None:
+        _same_length(self, "cells", "states")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class PhdHandoff(MessageBase):
+    """PHD mass of cells that left the sender's power cell, handed to their new owner ``receiver``.
+
+    ``weights[i]`` is the expected number of targets in ``cells[i]``; the
+    receiver adds it to its own PHD so that no mass is lost when power
+    cells move.
+    """
+
+    KIND: ClassVar[str] = "phd_handoff"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    receiver: int = wire(ROBOT_ID)
+    cells: np.ndarray = wire(CELLS)
+    weights: np.ndarray = wire(WEIGHTS)
+
+    def validate(self) -> None:
+        _same_length(self, "cells", "weights")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class HaloRequest(MessageBase):
+    """The sender asks a neighbour for the PHD weights of cells it owns (the sender's halo).
+
+    Used where the sender's sensor footprint reaches into the neighbour's
+    power cell.
+    """
+
+    KIND: ClassVar[str] = "halo_request"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    cells: np.ndarray = wire(CELLS)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class HaloReply(MessageBase):
+    """The PHD weights (expected target counts) of the cells asked for in a HaloRequest."""
+
+    KIND: ClassVar[str] = "halo_reply"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    cells: np.ndarray = wire(CELLS)
+    weights: np.ndarray = wire(WEIGHTS)
+
+    def validate(self) -> None:
+        _same_length(self, "cells", "weights")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class MeasurementSet(MessageBase):
+    """The sender's detections of this step, for neighbours whose cells its sensor covers.
+
+    The distributed PHD update needs, for each measurement, the normaliser
+    summed over every robot owning cells inside the sensor's field of view
+    (``fov_cells``); the owners compute their share (PartialNormaliser).
+    """
+
+    KIND: ClassVar[str] = "measurement_set"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    sensor_pose_m: np.ndarray = wire(POSITION_M)
+    sensor_range_m: float = wire(RANGE_M)
+    fov_cells: np.ndarray = wire(CELLS)
+    measurements_m: np.ndarray = wire(POINTS_M)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class PartialNormaliser(MessageBase):
+    """The sender's share of the PHD update normaliser for the measurements of robot ``sensor``.
+
+    ``eta_partial[j]`` sums detection-likelihood times PHD weight over the
+    sender's cells for measurement ``j`` of the sensing robot.
+    """
+
+    KIND: ClassVar[str] = "partial_normaliser"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    sensor: int = wire(ROBOT_ID)
+    eta_partial: np.ndarray = wire(WEIGHTS)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class TotalNormaliser(MessageBase):
+    """The sensing robot's total normaliser per measurement, sent back to the cell owners.
+
+    With it each owner completes the PHD update of its cells. ``eta[j]``
+    includes the clutter term, so it is normally ``> 0``; ``>= 0`` is
+    accepted.
+    """
+
+    KIND: ClassVar[str] = "total_normaliser"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    eta: np.ndarray = wire(WEIGHTS)
+
+
+# --------------------------------------------------------------------------
+# Evaluation and monitoring
+# --------------------------------------------------------------------------
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class TargetEstimates(MessageBase):
+    """The sender's target estimates (PHD peaks) ``positions_m`` [m] with their weights.
+
+    Published for evaluation (e.g. OSPA against GroundTruth) and monitors.
+    """
+
+    KIND: ClassVar[str] = "target_estimates"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    positions_m: np.ndarray = wire(POINTS_M)
+    weights: np.ndarray = wire(WEIGHTS)
+
+    def validate(self) -> None:
+        _same_length(self, "positions_m", "weights")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class GroundTruth(MessageBase):
+    """The world's true state at a step, for evaluation and monitors only (never for robots).
+
+    Target ids and positions [m], robot ids and poses [m], and the fraction
+    of the free space explored so far by the fleet.
+    """
+
+    KIND: ClassVar[str] = "ground_truth"
+    step: int = wire(STEP)
+    time_s: float = wire(Float(min=0.0))
+    target_ids: np.ndarray = wire(Arr("<i8", (None,), min=0))
+    target_positions_m: np.ndarray = wire(POINTS_M)
+    robot_ids: np.ndarray = wire(ROBOT_IDS)
+    robot_poses_m: np.ndarray = wire(POINTS_M)
+    explored_fraction: float = wire(Float(min=0.0, max=1.0))
+
+    def validate(self) -> None:
+        _same_length(self, "target_ids", "target_positions_m")
+        _same_length(self, "robot_ids", "robot_poses_m")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class WorldMap(MessageBase):
+    """The ground-truth occupancy map, for monitors and evaluation (robots must map for themselves).
+
+    ``cells[iy, ix]`` is -1 unknown, 0 free or 1 occupied; the grid's
+    lower-left corner is ``origin_m`` and its cells are ``resolution_m``
+    wide (see :class:`protocol.grid.GridGeometry`). ``start_m`` is where the
+    fleet starts, ``(nan, nan)`` when the map defines no start.
+    """
+
+    KIND: ClassVar[str] = "world_map"
+    resolution_m: float = wire(RANGE_M)
+    origin_m: np.ndarray = wire(POSITION_M)
+    cells: np.ndarray = wire(Arr("|i1", (None, None), min=-1, max=1))
+    start_m: np.ndarray = wire(Arr("<f8", (2,)))
+
+    def validate(self) -> None:
+        if min(self.cells.shape) < 1:
+            raise ProtocolError(f"must have at least one row and column, got shape {self.cells.shape}", "cells")
+
+
+#: Any message kind.
+Message = Union[
+    ClockTick,
+    SensorQuery,
+    SensorReading,
+    ErrorReply,
+    MotionCommand,
+    RobotState,
+    MapDelta,
+    PhdHandoff,
+    HaloRequest,
+    HaloReply,
+    MeasurementSet,
+    PartialNormaliser,
+    TotalNormaliser,
+    TargetEstimates,
+    GroundTruth,
+    WorldMap,
+]
+
+
+# --------------------------------------------------------------------------
+# Comparison
+# --------------------------------------------------------------------------
+
+
+def _values_equal(x: Any, y: Any) -> bool:
+    if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+        if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray)):
+            return False
+        if x.dtype != y.dtype or x.shape != y.shape:
+            return False
+        return bool(np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"))
+    if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
+        return True
+    return bool(x == y)
+
+
+def messages_equal(a: Any, b: Any) -> bool:
+    """True when ``a`` and ``b`` are the same kind with equal fields.
+
+    Arrays must have the same dtype and shape and equal elements (NaNs
+    compare equal); scalars compare with ``==`` (so ``5 == 5.0``).
+    """
+    if type(a) is not type(b) or type(a) not in MESSAGE_TYPES.values():
+        return False
+    return all(_values_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+
+
+__all__ = [
+    "ALLOWED_DTYPES",
+    "Arr",
+    "Bool",
+    "ClockTick",
+    "ErrorReply",
+    "Float",
+    "GroundTruth",
+    "HaloReply",
+    "HaloRequest",
+    "Int",
+    "MESSAGE_TYPES",
+    "MAX_ROBOT_ID",
+    "MapDelta",
+    "MeasurementSet",
+    "Message",
+    "MessageBase",
+    "MotionCommand",
+    "PartialNormaliser",
+    "PhdHandoff",
+    "RobotState",
+    "SPEC_KEY",
+    "STRATEGY_COVER",
+    "STRATEGY_EXPLORE",
+    "STRATEGY_NONE",
+    "STRATEGY_TRACK",
+    "SensorQuery",
+    "SensorReading",
+    "Spec",
+    "Str",
+    "TargetEstimates",
+    "TotalNormaliser",
+    "WorldMap",
+    "messages_equal",
+    "register",
+    "wire",
+]

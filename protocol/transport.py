@@ -1,0 +1,190 @@
+"""Zenoh sessions for scout processes: loopback-safe configuration and an asyncio bridge.
+
+Zenoh 1.10's Python API has no asyncio interface: subscriber and reply
+callbacks run on zenoh threads. :class:`Bus` copies each payload to
+``bytes`` in the callback and hands it to the event loop with
+``call_soon_threadsafe`` (REFERENCE.md section 6), never blocking a zenoh
+thread.
+
+Defaults stay on this machine: explicit endpoints only, multicast
+scouting off. ``open_session`` must always be used as a context manager:
+a process that exits without closing a session with callback subscribers
+hangs at interpreter exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol.errors import ConfigError
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process joins the Zenoh network.
+
+    ``mode``: ``router`` (hub other processes connect to), ``client``
+    (connects to a router) or ``peer``. ``listen`` / ``connect``: Zenoh
+    endpoints such as ``tcp/127.0.0.1:7447`` or ``unixsock-stream//tmp/x.sock``.
+    ``lease_ms``: how long a frozen peer keeps its liveliness tokens.
+    """
+
+    mode: str = "client"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    lease_ms: int = 3000
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"must be one of {MODES}, got {self.mode!r}", "zenoh.mode")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("a client needs at least one connect endpoint", "zenoh.connect")
+        for ep in (*self.listen, *self.connect):
+            if not isinstance(ep, str) or "/" not in ep:
+                raise ConfigError(f"not a Zenoh endpoint: {ep!r}", "zenoh.endpoint")
+        if not (isinstance(self.lease_ms, int) and self.lease_ms >= 100):
+            raise ConfigError(f"must be an integer >= 100, got {self.lease_ms!r}", "zenoh.lease_ms")
+
+    def to_config(self) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        c.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+        c.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+        return c
+
+    def as_args(self) -> list[str]:
+        """Command-line arguments that recreate these settings (see ``add_zenoh_args``)."""
+        args = ["--zenoh-mode", self.mode, "--lease-ms", str(self.lease_ms)]
+        for ep in self.listen:
+            args += ["--listen", ep]
+        for ep in self.connect:
+            args += ["--connect", ep]
+        return args
+
+
+def unix_endpoint(name: str = "scout", directory: str | None = None) -> str:
+    """A fresh ``unixsock-stream`` endpoint in a private temporary folder."""
+    d = directory or tempfile.mkdtemp(prefix="scout-")
+    return f"unixsock-stream/{os.path.join(d, name + '.sock')}"
+
+
+def add_zenoh_args(parser, default_mode: str = "client") -> None:
+    """Add ``--zenoh-mode``, ``--listen``, ``--connect``, ``--lease-ms`` to an argparse parser."""
+    parser.add_argument("--zenoh-mode", default=default_mode, choices=MODES)
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--lease-ms", type=int, default=3000)
+
+
+def settings_from_args(args) -> ZenohSettings:
+    return ZenohSettings(mode=args.zenoh_mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                         lease_ms=args.lease_ms)
+
+
+@contextmanager
+def open_session(settings: ZenohSettings) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session that is always closed, whatever happens."""
+    session = zenoh.open(settings.to_config())
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+@dataclass
+class Bus:
+    """An asyncio view of a Zenoh session.
+
+    Received samples arrive in ``asyncio.Queue`` objects as ``(key, payload)``
+    pairs (liveliness changes as ``(key, "put" | "delete")``).
+    """
+
+    session: zenoh.Session
+    loop: asyncio.AbstractEventLoop
+    _keep: list = field(default_factory=list)
+    _publishers: dict = field(default_factory=dict)
+
+    def subscribe(self, key: str) -> asyncio.Queue:
+        queue: asyncio.Queue = asyncio.Queue()
+        loop = self.loop
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            loop.call_soon_threadsafe(queue.put_nowait, item)
+
+        self._keep.append(self.session.declare_subscriber(key, on_sample))
+        return queue
+
+    def watch_liveliness(self, key: str) -> asyncio.Queue:
+        """Liveliness tokens under ``key``: present ones first (history), then changes."""
+        queue: asyncio.Queue = asyncio.Queue()
+        loop = self.loop
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
+            loop.call_soon_threadsafe(queue.put_nowait, (str(sample.key_expr), kind))
+
+        self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+        return queue
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token that lives as long as this bus's session."""
+        self._keep.append(self.session.liveliness().declare_token(key))
+
+    def serve(self, key: str, answer: Callable[[str, bytes], tuple[bool, bytes]]) -> None:
+        """Declare a queryable; ``answer(key, payload)`` runs on a zenoh thread and must not block.
+
+        It returns ``(ok, payload)``: ``ok`` False sends an error reply.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            ok, data = answer(str(query.key_expr), payload)
+            if ok:
+                query.reply(query.key_expr, data)
+            else:
+                query.reply_err(data)
+
+        self._keep.append(self.session.declare_queryable(key, on_query))
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish reliably: congestion control BLOCK (the default DROP loses messages)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    async def get(self, key: str, payload: bytes, timeout_s: float = 5.0) -> list[tuple[bool, bytes]]:
+        """Query ``key``; the replies as ``(ok, payload)`` once the query completes."""
+        loop = self.loop
+        done: asyncio.Future = loop.create_future()
+        replies: list[tuple[bool, bytes]] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                replies.append((True, reply.ok.payload.to_bytes()))
+            else:
+                replies.append((False, reply.err.payload.to_bytes()))
+
+        def on_done() -> None:
+            loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+
+        self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout_s)
+        await done
+        return replies
+

@@ -1,0 +1,47 @@
+"""Shared fixtures: real scout processes on a private unix socket, always torn down."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.launch import scout_command, spawn, stop
+from protocol.transport import ZenohSettings, unix_endpoint
+
+
+class Procs:
+    """Starts scout subprocesses that share one Zenoh router endpoint."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.endpoint = unix_endpoint("router", str(tmp))
+        self.router = ZenohSettings(mode="router", listen=(self.endpoint,))
+        self.client = ZenohSettings(mode="client", connect=(self.endpoint,))
+        self.started: list[subprocess.Popen] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        p = spawn(scout_command(*args), str(self.tmp / f"{name}.log"))
+        self.started.append(p)
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def wait_for_endpoint(self, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+        path = self.endpoint.split("/", 1)[1]
+        deadline = time.monotonic() + timeout_s
+        while not os.path.exists(path):
+            assert proc.poll() is None, f"process exited early: {proc.args}"
+            assert time.monotonic() < deadline, "router endpoint never appeared"
+            time.sleep(0.02)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    stop(p.started, grace_s=2.0)

@@ -1,0 +1,770 @@
+"""Message kinds and the msgpack codec: round trips, fuzzing, error fields, compactness.
+
+The wire format is rebuilt here independently of the codec (see
+:func:`ext_array` and :func:`raw_payload`) so that the tests also pin it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import typing
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from protocol import codec
+from protocol.codec import MAX_ARRAY_ELEMENTS, PROTOCOL_VERSION, check_message, decode, encode
+from protocol.errors import ProtocolError
+from protocol.messages import (
+    MAX_ROBOT_ID,
+    MESSAGE_TYPES,
+    SPEC_KEY,
+    Arr,
+    Bool,
+    ClockTick,
+    ErrorReply,
+    Float,
+    GroundTruth,
+    HaloReply,
+    HaloRequest,
+    Int,
+    MapDelta,
+    MeasurementSet,
+    Message,
+    MessageBase,
+    MotionCommand,
+    PartialNormaliser,
+    PhdHandoff,
+    RobotState,
+    SensorQuery,
+    SensorReading,
+    Str,
+    TargetEstimates,
+    TotalNormaliser,
+    WorldMap,
+    messages_equal,
+    register,
+)
+
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+# --------------------------------------------------------------------------
+# Strategies: valid instances of every kind
+# --------------------------------------------------------------------------
+
+MAX_N = 12  # array lengths drawn in [0, MAX_N]
+
+robot_ids = st.integers(0, MAX_ROBOT_ID)
+steps = st.integers(0, 2**63 - 1)
+lengths = st.integers(0, MAX_N)
+metres = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+nonneg = st.floats(0.0, 1e6, allow_nan=False, allow_infinity=False)
+positive = st.floats(1e-6, 1e3, allow_nan=False, allow_infinity=False)
+any_finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+def f8(shape, elements=metres):
+    return hnp.arrays(np.dtype("<f8"), shape, elements=elements)
+
+
+def i4(n, lo=0, hi=2**31 - 1):
+    return hnp.arrays(np.dtype("<i4"), n, elements=st.integers(lo, hi))
+
+
+def i1(shape, lo=0, hi=1):
+    return hnp.arrays(np.dtype("|i1"), shape, elements=st.integers(lo, hi))
+
+
+pose = f8(2)
+
+
+@st.composite
+def sensor_readings(draw):
+    n, m, k = draw(lengths), draw(lengths), draw(lengths)
+    return SensorReading(
+        step=draw(steps),
+        robot=draw(robot_ids),
+        pose_m=draw(pose),
+        seen_cells=draw(i4(n)),
+        seen_states=draw(i1(n)),
+        detections_m=draw(f8((m, 2))),
+        radio_neighbours=draw(i4(k)),
+        sensor_range_m=draw(positive),
+    )
+
+
+@st.composite
+def robot_states(draw):
+    k = draw(lengths)
+    return RobotState(
+        step=draw(steps),
+        sender=draw(robot_ids),
+        pose_m=draw(pose),
+        nusc_U=draw(any_finite),
+        beta_m=draw(st.one_of(nonneg, st.just(math.inf))),
+        strategy=draw(st.integers(0, 3)),
+        sensor_range_m=draw(positive),
+        neighbour_ids=draw(i4(k)),
+        neighbour_poses_m=draw(f8((k, 2))),
+        neighbour_U=draw(f8(k, any_finite)),
+    )
+
+
+@st.composite
+def map_deltas(draw):
+    n = draw(lengths)
+    return MapDelta(step=draw(steps), sender=draw(robot_ids), cells=draw(i4(n)), states=draw(i1(n)))
+
+
+@st.composite
+def phd_handoffs(draw):
+    n = draw(lengths)
+    return PhdHandoff(
+        step=draw(steps),
+        sender=draw(robot_ids),
+        receiver=draw(robot_ids),
+        cells=draw(i4(n)),
+        weights=draw(f8(n, nonneg)),
+    )
+
+
+@st.composite
+def halo_replies(draw):
+    n = draw(lengths)
+    return HaloReply(step=draw(steps), sender=draw(robot_ids), cells=draw(i4(n)), weights=draw(f8(n, nonneg)))
+
+
+@st.composite
+def target_estimates(draw):
+    k = draw(lengths)
+    return TargetEstimates(
+        step=draw(steps), sender=draw(robot_ids), positions_m=draw(f8((k, 2))), weights=draw(f8(k, nonneg))
+    )
+
+
+@st.composite
+def ground_truths(draw):
+    t, r = draw(lengths), draw(lengths)
+    return GroundTruth(
+        step=draw(steps),
+        time_s=draw(nonneg),
+        target_ids=draw(hnp.arrays(np.dtype("<i8"), t, elements=st.integers(0, 2**63 - 1))),
+        target_positions_m=draw(f8((t, 2))),
+        robot_ids=draw(i4(r)),
+        robot_poses_m=draw(f8((r, 2))),
+        explored_fraction=draw(st.floats(0.0, 1.0)),
+    )
+
+
+@st.composite
+def world_maps(draw):
+    shape = (draw(st.integers(1, 8)), draw(st.integers(1, 8)))
+    return WorldMap(
+        resolution_m=draw(positive),
+        origin_m=draw(pose),
+        cells=draw(i1(shape, -1, 1)),
+        start_m=draw(st.one_of(pose, st.just(np.full(2, np.nan)))),
+    )
+
+
+STRATEGIES: dict[type, st.SearchStrategy] = {
+    ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
+    SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
+    SensorReading: sensor_readings(),
+    ErrorReply: st.builds(ErrorReply, reason=st.text(max_size=50)),
+    MotionCommand: st.builds(MotionCommand, step=steps, robot=robot_ids, waypoint_m=pose),
+    RobotState: robot_states(),
+    MapDelta: map_deltas(),
+    PhdHandoff: phd_handoffs(),
+    HaloRequest: st.builds(HaloRequest, step=steps, sender=robot_ids, cells=lengths.flatmap(i4)),
+    HaloReply: halo_replies(),
+    MeasurementSet: st.builds(
+        MeasurementSet,
+        step=steps,
+        sender=robot_ids,
+        sensor_pose_m=pose,
+        sensor_range_m=positive,
+        fov_cells=lengths.flatmap(i4),
+        measurements_m=lengths.flatmap(lambda m: f8((m, 2))),
+    ),
+    PartialNormaliser: st.builds(
+        PartialNormaliser,
+        step=steps,
+        sender=robot_ids,
+        sensor=robot_ids,
+        eta_partial=lengths.flatmap(lambda m: f8(m, nonneg)),
+    ),
+    TotalNormaliser: st.builds(
+        TotalNormaliser, step=steps, sender=robot_ids, eta=lengths.flatmap(lambda m: f8(m, nonneg))
+    ),
+    TargetEstimates: target_estimates(),
+    GroundTruth: ground_truths(),
+    WorldMap: world_maps(),
+}
+
+KINDS = sorted(MESSAGE_TYPES.values(), key=lambda c: c.KIND)
+any_message = st.sampled_from(KINDS).flatmap(lambda cls: STRATEGIES[cls])
+
+
+def spec_of(cls: type, name: str):
+    return next(f.metadata[SPEC_KEY] for f in dataclasses.fields(cls) if f.name == name)
+
+
+# --------------------------------------------------------------------------
+# Wire format helpers, independent of the codec
+# --------------------------------------------------------------------------
+
+
+def ext_array(arr: np.ndarray) -> msgpack.ExtType:
+    """An array as the protocol puts it on the wire."""
+    return msgpack.ExtType(1, msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()]))
+
+
+def ext_raw(dtype, shape, data: bytes) -> msgpack.ExtType:
+    return msgpack.ExtType(1, msgpack.packb([dtype, shape, data]))
+
+
+def raw_payload(kind: str, fields: dict, v=PROTOCOL_VERSION) -> bytes:
+    """Pack a wire map by hand (arrays given as numpy arrays become ext arrays)."""
+    wire_fields = {k: ext_array(x) if isinstance(x, np.ndarray) else x for k, x in fields.items()}
+    return msgpack.packb({"v": v, "k": kind, "f": wire_fields})
+
+
+def unpack(data: bytes) -> dict:
+    return msgpack.unpackb(data, raw=False)
+
+
+def repack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def error_field(data, **kw) -> str:
+    """Decode ``data``, which must fail; return the ProtocolError's field."""
+    with pytest.raises(ProtocolError) as info:
+        decode(data, **kw)
+    return info.value.field
+
+
+def decode_or_reject(data):
+    """Decode must return a valid message or raise ProtocolError, nothing else."""
+    try:
+        msg = decode(data)
+    except ProtocolError as exc:
+        assert "internal error" not in str(exc), exc
+        return exc
+    assert type(msg) in MESSAGE_TYPES.values()
+    assert messages_equal(decode(encode(msg)), msg)
+    return msg
+
+
+def good_robot_state(k: int = 3) -> RobotState:
+    return RobotState(
+        step=7,
+        sender=2,
+        pose_m=np.array([1.0, 2.0]),
+        nusc_U=-0.25,
+        beta_m=math.inf,
+        strategy=1,
+        sensor_range_m=5.0,
+        neighbour_ids=np.arange(k, dtype=np.int32),
+        neighbour_poses_m=np.zeros((k, 2)),
+        neighbour_U=np.ones(k),
+    )
+
+
+def good_sensor_reading(n: int = 4) -> SensorReading:
+    return SensorReading(
+        step=1,
+        robot=0,
+        pose_m=np.array([0.5, 0.5]),
+        seen_cells=np.arange(n, dtype=np.int32),
+        seen_states=np.zeros(n, dtype=np.int8),
+        detections_m=np.zeros((2, 2)),
+        radio_neighbours=np.array([1, 2], dtype=np.int32),
+        sensor_range_m=3.0,
+    )
+
+
+# --------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------
+
+
+def test_every_kind_has_a_strategy_and_is_in_the_union():
+    assert set(STRATEGIES) == set(MESSAGE_TYPES.values())
+    assert set(typing.get_args(Message)) == set(MESSAGE_TYPES.values())
+    for kind, cls in MESSAGE_TYPES.items():
+        assert cls.KIND == kind
+        assert cls.__doc__ and len(cls.__doc__) > 20
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen
+
+
+def test_register_rejects_duplicates_and_missing_specs():
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class Dup(MessageBase):
+        KIND: typing.ClassVar[str] = "clock_tick"
+        step: int = dataclasses.field(metadata={SPEC_KEY: Int(min=0)})
+
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class NoSpec(MessageBase):
+        KIND: typing.ClassVar[str] = "no_spec_test_kind"
+        step: int
+
+    before = dict(MESSAGE_TYPES)
+    with pytest.raises(TypeError):
+        register(Dup)
+    with pytest.raises(TypeError):
+        register(NoSpec)
+    assert MESSAGE_TYPES == before
+
+
+def test_clock_tick_final_defaults_to_false():
+    assert ClockTick(step=1, time_s=0.5).final is False
+    assert decode(encode(ClockTick(step=1, time_s=0.5, final=True))).final is True
+
+
+def test_messages_are_frozen():
+    msg = ClockTick(step=1, time_s=0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        msg.step = 2  # type: ignore[misc]
+
+
+# --------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.KIND)
+@FAST
+@given(data=st.data())
+def test_round_trip(cls, data):
+    msg = data.draw(STRATEGIES[cls])
+    wire = encode(msg)
+    back = decode(wire)
+    assert type(back) is cls
+    assert messages_equal(back, msg)
+    assert decode(wire, expected=cls) is not None
+    assert encode(back) == wire  # canonical bytes
+    for f in dataclasses.fields(cls):
+        value = getattr(back, f.name)
+        if isinstance(value, np.ndarray):
+            assert value.dtype.str == f.metadata[SPEC_KEY].dtype
+            assert not value.flags.writeable
+
+
+def test_wire_format_is_as_documented():
+    msg = good_robot_state(2)
+    obj = unpack(encode(msg))
+    assert set(obj) == {"v", "k", "f"}
+    assert obj["v"] == PROTOCOL_VERSION == 1
+    assert obj["k"] == "robot_state"
+    assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
+    ext = obj["f"]["neighbour_poses_m"]
+    assert isinstance(ext, msgpack.ExtType) and ext.code == 1
+    dtype, shape, raw = msgpack.unpackb(ext.data, raw=False)
+    assert (dtype, shape) == ("<f8", [2, 2])
+    assert raw == np.zeros((2, 2), "<f8").tobytes()
+    # And a hand-built payload decodes.
+    assert messages_equal(decode(repack(obj)), msg)
+
+
+def test_arrays_are_compact():
+    msg = MeasurementSet(
+        step=1,
+        sender=0,
+        sensor_pose_m=np.zeros(2),
+        sensor_range_m=5.0,
+        fov_cells=np.zeros(0, np.int32),
+        measurements_m=np.random.default_rng(0).normal(size=(1000, 2)),
+    )
+    assert len(encode(msg)) < 1000 * 16 + 200
+
+
+def test_encode_normalises_layout_and_byte_order():
+    pts = np.asfortranarray(np.arange(8.0).reshape(4, 2))
+    msg = TargetEstimates(step=0, sender=1, positions_m=pts.astype(">f8"), weights=np.ones(4)[::-1])
+    back = decode(encode(msg))
+    assert back.positions_m.dtype.str == "<f8"
+    np.testing.assert_array_equal(back.positions_m, pts)
+
+
+def test_encode_casts_safely_and_only_safely():
+    msg = MapDelta(step=0, sender=1, cells=[3, 4, 5], states=np.array([0, 1, 0], dtype=np.int64))
+    back = decode(encode(msg))
+    assert back.cells.dtype.str == "<i4" and back.states.dtype.str == "|i1"
+    assert back.cells.tolist() == [3, 4, 5]
+    empty = decode(encode(MapDelta(step=0, sender=1, cells=[], states=[])))
+    assert empty.cells.shape == (0,) and empty.cells.dtype.str == "<i4"
+    with pytest.raises(ProtocolError) as info:
+        encode(MapDelta(step=0, sender=1, cells=np.array([2**40]), states=np.array([0])))
+    assert info.value.field == "cells"
+    with pytest.raises(ProtocolError) as info:
+        encode(MapDelta(step=0, sender=1, cells=np.array([1.0]), states=np.array([0])))
+    assert info.value.field == "cells"
+    with pytest.raises(ProtocolError) as info:
+        encode(MapDelta(step=0, sender=1, cells=["a"], states=np.array([0])))
+    assert info.value.field == "cells"
+    # numpy scalars are fine for scalar fields
+    tick = decode(encode(ClockTick(step=np.int64(3), time_s=np.float32(0.5))))
+    assert tick.step == 3 and type(tick.step) is int and tick.time_s == 0.5
+
+
+def test_ints_are_accepted_for_float_fields():
+    back = decode(raw_payload("clock_tick", {"step": 1, "time_s": 3, "final": True}))
+    assert back.time_s == 3.0 and type(back.time_s) is float
+
+
+def test_beta_may_be_infinite_but_not_nan():
+    assert decode(encode(good_robot_state())).beta_m == math.inf
+    for bad in (math.nan, -math.inf, -1.0):
+        with pytest.raises(ProtocolError) as info:
+            encode(dataclasses.replace(good_robot_state(), beta_m=bad))
+        assert info.value.field == "beta_m"
+
+
+def test_messages_equal():
+    a = good_robot_state()
+    assert messages_equal(a, decode(encode(a)))
+    assert not messages_equal(a, dataclasses.replace(a, step=8))
+    assert not messages_equal(a, dataclasses.replace(a, neighbour_U=np.ones(3, np.float32)))
+    assert not messages_equal(a, dataclasses.replace(a, neighbour_U=np.ones(4)))
+    assert not messages_equal(ClockTick(1, 0.0), SensorQuery(1, 1))
+    assert not messages_equal(a, "robot_state")
+
+
+# --------------------------------------------------------------------------
+# Decode errors name the field
+# --------------------------------------------------------------------------
+
+
+def test_not_bytes_or_not_msgpack():
+    for bad in (None, "text", 3, [b"x"], {}):
+        assert error_field(bad) == ""
+    assert error_field(b"") == ""
+    assert error_field(b"\xc1") == ""  # never-used msgpack byte
+    assert error_field(msgpack.packb([1, 2, 3])) == ""
+    assert error_field(encode(ClockTick(1, 1.0)) + b"\x00") == ""  # trailing bytes
+    # bytearray and memoryview are accepted
+    wire = encode(ClockTick(1, 1.0))
+    assert decode(bytearray(wire)).step == 1
+    assert decode(memoryview(wire)).step == 1
+
+
+def test_version_errors():
+    obj = unpack(encode(ClockTick(1, 1.0)))
+    for bad in (0, 2, -1, "1", 1.0, True, None):
+        assert error_field(repack({**obj, "v": bad})) == "v"
+    del obj["v"]
+    assert error_field(repack(obj)) == "v"
+
+
+def test_kind_and_top_level_errors():
+    obj = unpack(encode(ClockTick(1, 1.0)))
+    assert error_field(repack({**obj, "k": "no_such_kind"})) == "k"
+    assert error_field(repack({**obj, "k": 3})) == "k"
+    assert error_field(repack({"v": 1, "f": obj["f"]})) == "k"
+    assert error_field(repack({"v": 1, "k": "clock_tick"})) == "f"
+    assert error_field(repack({**obj, "f": [1, 2]})) == "f"
+    assert error_field(repack({**obj, "extra": 1})) == "extra"
+
+
+def test_expected_rejects_other_kinds():
+    wire = encode(ClockTick(1, 1.0))
+    assert error_field(wire, expected=SensorQuery) == "k"
+    assert error_field(wire, expected=(SensorQuery, MotionCommand)) == "k"
+    assert decode(wire, expected=ClockTick).step == 1
+    assert decode(wire, expected=(SensorQuery, ClockTick)).step == 1
+    assert decode(wire, expected=MessageBase).step == 1
+    with pytest.raises(TypeError):
+        decode(wire, expected="clock_tick")
+
+
+def test_missing_and_extra_fields_are_named():
+    obj = unpack(encode(good_sensor_reading()))
+    f = dict(obj["f"])
+    del f["detections_m"]
+    assert error_field(repack({**obj, "f": f})) == "detections_m"
+    assert error_field(repack({**obj, "f": {**obj["f"], "colour": "red"}})) == "colour"
+
+
+def test_scalar_errors_are_named():
+    base = {"step": 1, "time_s": 1.0, "final": False}
+    assert error_field(raw_payload("clock_tick", {**base, "step": True})) == "step"
+    assert error_field(raw_payload("clock_tick", {**base, "step": 1.0})) == "step"
+    assert error_field(raw_payload("clock_tick", {**base, "step": -1})) == "step"
+    assert error_field(raw_payload("clock_tick", {**base, "time_s": math.nan})) == "time_s"
+    assert error_field(raw_payload("clock_tick", {**base, "time_s": math.inf})) == "time_s"
+    assert error_field(raw_payload("clock_tick", {**base, "time_s": "1"})) == "time_s"
+    assert error_field(raw_payload("clock_tick", {**base, "final": 1})) == "final"
+    assert error_field(raw_payload("clock_tick", {"step": 1, "time_s": 1.0})) == "final"  # always on the wire
+    assert error_field(raw_payload("sensor_query", {"robot": 2**31, "step": 0})) == "robot"
+    assert error_field(raw_payload("error_reply", {"reason": b"bytes"})) == "reason"
+    assert error_field(raw_payload("error_reply", {"reason": "x" * 5000})) == "reason"
+
+
+def test_array_errors_are_named():
+    good = {f.name: getattr(good_sensor_reading(), f.name) for f in dataclasses.fields(SensorReading)}
+
+    def field_for(**changes) -> str:
+        return error_field(raw_payload("sensor_reading", {**good, **changes}))
+
+    assert field_for(pose_m=[0.5, 0.5]) == "pose_m"  # a list is not an array
+    assert field_for(pose_m=np.zeros(2, np.float32)) == "pose_m"  # wrong dtype
+    assert field_for(pose_m=np.zeros(2, np.int64)) == "pose_m"  # wrong dtype, same itemsize
+    assert field_for(seen_cells=np.zeros(4, np.float32)) == "seen_cells"
+    assert field_for(seen_states=np.zeros(4, np.uint8)) == "seen_states"
+    assert field_for(pose_m=np.zeros(3)) == "pose_m"  # wrong shape
+    assert field_for(pose_m=np.array([0.0, math.nan])) == "pose_m"
+    assert field_for(detections_m=np.zeros((2, 3))) == "detections_m"
+    assert field_for(detections_m=np.zeros(4)) == "detections_m"
+    assert field_for(seen_cells=np.array([0, -1, 2, 3], np.int32)) == "seen_cells"
+    assert field_for(seen_states=np.array([0, 1, 2, 0], np.int8)) == "seen_states"
+    assert field_for(seen_states=np.array([0, 1, 0], np.int8)) == "seen_states"  # cross-field length
+    assert field_for(seen_states=np.zeros(4, np.dtype(">i4"))) == "seen_states"
+    assert field_for(radio_neighbours=msgpack.ExtType(2, b"x")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<i4", [-1], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<i4", [1.5], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<i4", ["3"], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<i4", [True], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<i4", [2], b"\x00" * 7)) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("O", [1], b"\x00" * 8)) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("<U4", [1], b"\x00" * 16)) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw("not a dtype", [1], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=ext_raw(4, [1], b"")) == "radio_neighbours"
+    assert field_for(radio_neighbours=msgpack.ExtType(1, b"\xc1")) == "radio_neighbours"
+    assert field_for(radio_neighbours=msgpack.ExtType(1, msgpack.packb({"a": 1}))) == "radio_neighbours"
+
+
+def test_huge_declared_shapes_are_rejected_before_allocation():
+    good = {f.name: getattr(good_sensor_reading(), f.name) for f in dataclasses.fields(SensorReading)}
+    start = time.perf_counter()
+    for shape in ([10**12, 2], [2**64 - 1, 2], [3_000_000, 2], [MAX_ARRAY_ELEMENTS + 1, 2], [0, 10**9]):
+        wire = raw_payload("sensor_reading", {**good, "detections_m": ext_raw("<f8", shape, b"")})
+        assert error_field(wire) == "detections_m"
+    assert time.perf_counter() - start < 1.0
+
+
+def test_cross_field_checks_are_named():
+    rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
+    assert error_field(raw_payload("robot_state", {**rs, "neighbour_U": np.ones(2)})) == "neighbour_U"
+    assert error_field(raw_payload("robot_state", {**rs, "neighbour_poses_m": np.ones((4, 2))})) == "neighbour_poses_m"
+    gt = GroundTruth(
+        step=0,
+        time_s=0.0,
+        target_ids=np.arange(2),
+        target_positions_m=np.zeros((2, 2)),
+        robot_ids=np.arange(1, dtype=np.int32),
+        robot_poses_m=np.zeros((1, 2)),
+        explored_fraction=0.5,
+    )
+    fields = {f.name: getattr(gt, f.name) for f in dataclasses.fields(GroundTruth)}
+    assert error_field(raw_payload("ground_truth", {**fields, "robot_poses_m": np.zeros((3, 2))})) == "robot_poses_m"
+    assert error_field(raw_payload("ground_truth", {**fields, "explored_fraction": 1.5})) == "explored_fraction"
+    wm = {"resolution_m": 0.1, "origin_m": np.zeros(2), "cells": np.zeros((0, 3), np.int8), "start_m": np.zeros(2)}
+    assert error_field(raw_payload("world_map", wm)) == "cells"
+    assert error_field(raw_payload("world_map", {**wm, "cells": np.full((2, 2), 2, np.int8)})) == "cells"
+    assert error_field(raw_payload("world_map", {**wm, "cells": np.zeros((2, 2), np.int8), "resolution_m": 0})) == "resolution_m"
+
+
+# --------------------------------------------------------------------------
+# Encode validates
+# --------------------------------------------------------------------------
+
+INVALID_MESSAGES = [
+    ("step", ClockTick(step=-1, time_s=0.0)),
+    ("step", ClockTick(step=True, time_s=0.0)),
+    ("step", ClockTick(step=2**64, time_s=0.0)),
+    ("time_s", ClockTick(step=0, time_s=math.nan)),
+    ("time_s", ClockTick(step=0, time_s="0")),
+    ("reason", ErrorReply(reason=None)),
+    ("reason", ErrorReply(reason="\ud800")),
+    ("waypoint_m", MotionCommand(step=0, robot=0, waypoint_m=np.array([0.0, math.inf]))),
+    ("waypoint_m", MotionCommand(step=0, robot=0, waypoint_m=np.zeros(3))),
+    ("waypoint_m", MotionCommand(step=0, robot=0, waypoint_m=None)),
+    ("robot", MotionCommand(step=0, robot=-2, waypoint_m=np.zeros(2))),
+    ("seen_states", dataclasses.replace(good_sensor_reading(), seen_states=np.zeros(3, np.int8))),
+    ("seen_states", dataclasses.replace(good_sensor_reading(), seen_states=np.full(4, -1, np.int8))),
+    ("sensor_range_m", dataclasses.replace(good_sensor_reading(), sensor_range_m=0.0)),
+    ("neighbour_U", dataclasses.replace(good_robot_state(), neighbour_U=np.ones(5))),
+    ("strategy", dataclasses.replace(good_robot_state(), strategy=4)),
+    ("nusc_U", dataclasses.replace(good_robot_state(), nusc_U=math.inf)),
+    ("weights", HaloReply(step=0, sender=0, cells=np.zeros(1, np.int32), weights=np.array([-1.0]))),
+    ("weights", PhdHandoff(step=0, sender=0, receiver=1, cells=np.zeros(2, np.int32), weights=np.ones(1))),
+    ("eta", TotalNormaliser(step=0, sender=0, eta=np.array([math.nan]))),
+    ("cells", WorldMap(resolution_m=1.0, origin_m=np.zeros(2), cells=np.zeros(4, np.int8), start_m=np.zeros(2))),
+]
+
+
+@pytest.mark.parametrize(("field", "msg"), INVALID_MESSAGES, ids=lambda x: x if isinstance(x, str) else None)
+def test_encode_rejects_invalid_messages(field, msg):
+    with pytest.raises(ProtocolError) as info:
+        encode(msg)
+    assert info.value.field == field
+    with pytest.raises(ProtocolError):
+        check_message(msg)
+
+
+def test_encode_rejects_non_messages():
+    for bad in (None, {"k": "clock_tick"}, 3, ClockTick):
+        with pytest.raises(ProtocolError):
+            encode(bad)
+
+
+def test_bool_specs():
+    """Bool scalars and |b1 arrays (no current kind uses them) are checked like the rest."""
+    dec, enc = codec._bool_codec(Bool(), "flag")
+    assert dec(True) is True and enc(np.bool_(False)) is False
+    for bad in (1, 0, None):
+        with pytest.raises(ProtocolError):
+            dec(bad)
+    dec, enc, to_wire = codec._array_codec(Arr("|b1", (None,)), "mask")
+    mask = np.array([True, False, True])
+    np.testing.assert_array_equal(dec(to_wire(enc(mask))), mask)
+    with pytest.raises(ProtocolError):
+        dec(ext_raw("|b1", [2], b"\x01\x02"))
+    with pytest.raises(ProtocolError):
+        enc(np.array([1, 0]))
+    with pytest.raises(ValueError):
+        Arr("<c16", (None,))
+    with pytest.raises(ValueError):
+        Arr("<i4", (None,), finite=True)
+    assert Arr("<i1", (2,)).dtype == "|i1"
+    assert isinstance(spec_of(RobotState, "beta_m"), Float)
+    assert isinstance(spec_of(ErrorReply, "reason"), Str)
+
+
+# --------------------------------------------------------------------------
+# Fuzzing: decode raises ProtocolError or returns a valid message
+# --------------------------------------------------------------------------
+
+
+@FUZZ
+@given(st.binary(max_size=400))
+def test_fuzz_random_bytes(data):
+    decode_or_reject(data)
+
+
+@FUZZ
+@given(st.sampled_from([b"\x83", b"\x83\xa1v\x01", b"\x83\xa1v\x01\xa1k\xaaclock_tick\xa1f"]), st.binary(max_size=200))
+def test_fuzz_random_bytes_after_a_plausible_prefix(prefix, tail):
+    decode_or_reject(prefix + tail)
+
+
+@st.composite
+def byte_mutations(draw):
+    data = bytearray(encode(draw(any_message)))
+    for _ in range(draw(st.integers(1, 4))):
+        op = draw(st.sampled_from(["flip", "set", "insert", "delete", "truncate"]))
+        i = draw(st.integers(0, max(len(data) - 1, 0)))
+        if op == "flip" and data:
+            data[i] ^= 1 << draw(st.integers(0, 7))
+        elif op == "set" and data:
+            data[i] = draw(st.integers(0, 255))
+        elif op == "insert":
+            data[i:i] = draw(st.binary(min_size=1, max_size=8))
+        elif op == "delete" and data:
+            del data[i : i + draw(st.integers(1, 8))]
+        elif op == "truncate":
+            del data[i:]
+    return bytes(data)
+
+
+@FUZZ
+@given(byte_mutations())
+def test_fuzz_mutated_bytes(data):
+    decode_or_reject(data)
+
+
+NOT_ANY_VALUE = [None, {}, {"a": 1}, msgpack.ExtType(7, b"x"), [1, 2], b"bytes"]
+
+
+@st.composite
+def structured_mutations(draw):
+    """A valid message's wire map with one mutation, and the field the error must name."""
+    msg = draw(any_message)
+    cls = type(msg)
+    obj = unpack(encode(msg))
+    fields = obj["f"]
+    names = [f.name for f in dataclasses.fields(cls)]
+    arrays = [n for n in names if isinstance(spec_of(cls, n), Arr)]
+    floats = [n for n in names if isinstance(spec_of(cls, n), Float)]
+    finite_arrays = [n for n in arrays if spec_of(cls, n).finite]
+    ops = ["version", "drop", "add", "swap_type"]
+    ops += ["array_dtype", "array_ndim", "array_huge", "array_bytes"] if arrays else []
+    ops += ["float_nan"] if floats else []
+    ops += ["array_nan"] if finite_arrays else []
+    op = draw(st.sampled_from(ops))
+    if op == "version":
+        obj["v"] = draw(st.sampled_from([0, 2, 255, -1, "1", 1.5, True, None]))
+        return repack(obj), "v"
+    if op == "drop":
+        name = draw(st.sampled_from(names))
+        del fields[name]
+        return repack(obj), name
+    if op == "add":
+        name = draw(st.text(min_size=1, max_size=10).filter(lambda s: s not in names))
+        fields[name] = draw(st.sampled_from([0, "x", None, 1.5]))
+        return repack(obj), name
+    if op == "swap_type":
+        name = draw(st.sampled_from(names))
+        fields[name] = draw(st.sampled_from(NOT_ANY_VALUE))
+        return repack(obj), name
+    if op == "float_nan":
+        name = draw(st.sampled_from(floats))
+        fields[name] = math.nan
+        return repack(obj), name
+    name = draw(st.sampled_from(finite_arrays if op == "array_nan" else arrays))
+    spec = spec_of(cls, name)
+    shape = [1 if d is None else d for d in spec.shape]
+    if op == "array_nan":
+        arr = np.zeros(shape, spec.dtype)
+        arr.flat[draw(st.integers(0, arr.size - 1))] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+        fields[name] = ext_array(arr)
+    elif op == "array_dtype":
+        other = draw(st.sampled_from(sorted({"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "|u1", ">f8", "<U1"} - {spec.dtype})))
+        fields[name] = ext_array(np.zeros(shape, other))
+    elif op == "array_ndim":
+        extra = draw(st.sampled_from([[], [1], [1, 1]]))
+        bad_shape = shape[:-1] if not extra else shape + extra
+        fields[name] = ext_array(np.zeros(bad_shape, spec.dtype))
+    elif op == "array_huge":
+        huge = draw(st.sampled_from([10**9, 2**31, 2**63, MAX_ARRAY_ELEMENTS + 1]))
+        fields[name] = ext_raw(spec.dtype, [huge] + shape[1:], b"")
+    else:  # array_bytes
+        arr = np.zeros(shape, spec.dtype)
+        delta = draw(st.sampled_from([-1, 1, 8]))
+        fields[name] = ext_raw(spec.dtype, shape, arr.tobytes()[: max(arr.nbytes + delta, 0)] + b"\x00" * max(delta, 0))
+    return repack(obj), name
+
+
+@FUZZ
+@given(structured_mutations())
+def test_fuzz_structured_mutations_name_the_field(case):
+    data, field = case
+    exc = decode_or_reject(data)
+    assert isinstance(exc, ProtocolError), "mutation was accepted"
+    assert exc.field == field, str(exc)
+
+
+@FAST
+@given(any_message, st.binary(min_size=1, max_size=4))
+def test_appended_bytes_are_rejected(msg, tail):
+    assert error_field(encode(msg) + tail) == ""
+
+
+def test_hot_path_speed():
+    """A RobotState with 10 neighbours encodes and decodes in well under a millisecond."""
+    msg = good_robot_state(10)
+    wire = encode(msg)
+    start = time.perf_counter()
+    for _ in range(200):
+        decode(encode(msg))
+    per_round_trip_s = (time.perf_counter() - start) / 200
+    assert per_round_trip_s < 1e-3
+    assert len(wire) < 600

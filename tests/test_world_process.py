@@ -1,0 +1,94 @@
+"""The world process and the scripted fleet as real, separate processes over Zenoh."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from deploy.cli import build_world, make_parser
+from protocol import codec, keys
+from protocol.messages import ErrorReply, GroundTruth, SensorQuery, messages_equal
+from protocol.transport import Bus, open_session
+from world.scripted_fleet import read_record
+
+pytestmark = pytest.mark.process
+
+RUN = "t1"
+
+
+def world_args(robots: int, steps: int, seed: int = 5, game_map: str = "procedural:1") -> list[str]:
+    return ["world", "--run", RUN, "--map", game_map, "--robots", str(robots), "--steps", str(steps),
+            "--seed", str(seed), "--targets", "8", "--clutter-rate", "0.5", "--start-timeout", "30",
+            "--step-timeout", "20"]
+
+
+def test_world_and_fleet_readings_match_the_pure_world(procs):
+    n, steps = 3, 25
+    wargs = world_args(n, steps)
+    world = procs.start("world", *wargs, *procs.router.as_args())
+    procs.wait_for_endpoint(world)
+    robots = [procs.start(f"robot-{i}", "fake-robot", "--run", RUN, "--id", str(i), "--record",
+                          str(procs.tmp / f"rec-{i}.bin"), *procs.client.as_args()) for i in range(n)]
+    assert world.wait(90) == 0, procs.log("world")
+    for r in robots:
+        assert r.wait(30) == 0, procs.log("world")
+    assert f"world: {steps} steps" in procs.log("world")
+
+    # Replay the recorded commands into the pure world built from the same arguments.
+    pure = build_world(make_parser().parse_args(wargs))
+    records = {i: read_record(str(procs.tmp / f"rec-{i}.bin")) for i in range(n)}
+    assert all(len(r) == steps for r in records.values())
+    for k in range(steps):
+        for i in range(n):
+            reading, _cmd = records[i][k]
+            assert reading.step == k
+            assert messages_equal(reading, pure.reading(i)), f"robot {i} step {k}"
+        pure.advance({i: records[i][k][1].waypoint_m for i in range(n)})
+    assert len(records[0][3][0].seen_cells) > 0
+
+
+async def _follow_truth_and_poke(procs, until_step: int, kill=None, timeout_s=60.0):
+    """Watch ground truth; send garbage to the world; optionally kill a process at a step."""
+    with open_session(procs.client) as session:
+        bus = Bus(session, asyncio.get_running_loop())
+        truth = bus.subscribe(keys.truth_key(RUN))
+        last, killed_at, poked = None, None, []
+        deadline = time.monotonic() + timeout_s
+        while last is None or last.step < until_step:
+            _k, data = await asyncio.wait_for(truth.get(), max(0.1, deadline - time.monotonic()))
+            last = codec.decode(data, GroundTruth)
+            if not poked and last.step >= 2:
+                # Malformed query, query for another robot's key, garbage command: all must be survived.
+                poked.append(await bus.get(keys.sensor_key(RUN, 0), b"\x93garbage", 5.0))
+                poked.append(await bus.get(keys.sensor_key(RUN, 0), codec.encode(SensorQuery(robot=1, step=last.step)), 5.0))
+                bus.put(keys.cmd_key(RUN, 0), b"\xc1\xff not a command")
+            if kill is not None and killed_at is None and last.step >= kill[1]:
+                kill[0].send_signal(signal.SIGKILL)
+                killed_at = last.step
+        return last, killed_at, poked
+
+
+def test_world_survives_bad_messages_and_a_killed_robot(procs):
+    n, steps = 3, 40
+    world = procs.start("world", *world_args(n, steps), "--step-timeout", "20", *procs.router.as_args())
+    procs.wait_for_endpoint(world)
+    robots = [procs.start(f"robot-{i}", "fake-robot", "--run", RUN, "--id", str(i), *procs.client.as_args())
+              for i in range(n)]
+    last, killed_at, poked = asyncio.run(_follow_truth_and_poke(procs, steps, kill=(robots[2], 8)))
+    assert world.wait(60) == 0, procs.log("world")
+    assert killed_at is not None
+    for replies in poked:
+        assert len(replies) == 1 and replies[0][0] is False
+        err = codec.decode(replies[0][1], ErrorReply)
+        assert err.reason
+    assert last.step == steps
+    np.testing.assert_array_equal(last.robot_ids, [0, 1])  # the killed robot left the ground truth
+    log = procs.log("world")
+    assert "robot 2 died" in log and f"world: {steps} steps" in log
+    assert "bad sensor query" in log and "dropped bad command" in log
+    for r in robots[:2]:
+        assert r.wait(30) == 0

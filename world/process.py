@@ -1,0 +1,186 @@
+"""The world process: serves sensor readings over Zenoh and advances lock-step time.
+
+A thin asyncio shell around :class:`world.sim.World`:
+
+1. Wait until the expected robots' liveliness tokens are present (or
+   ``start_timeout_s`` passes; robots still missing are retired).
+2. For each step: the readings are ready, a :class:`ClockTick` is
+   published; each robot queries its :class:`SensorReading` on its sensor
+   key and answers with a :class:`MotionCommand` on its command key. When
+   every live robot has commanded (robots whose token vanished are retired,
+   robots that stay silent past ``step_timeout_s`` keep their pose), the
+   world moves robots and targets and publishes :class:`GroundTruth`.
+3. After the last step a final tick (``final=True``) is published.
+
+A malformed query or command never stops the world: it is logged and
+answered with an :class:`ErrorReply` (queries) or dropped (commands).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol import codec, keys
+from protocol.errors import ProtocolError, ScoutError
+from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery
+from protocol.transport import Bus, ZenohSettings, open_session
+from world.sim import World
+
+log = logging.getLogger("scout.world")
+
+
+@dataclass(frozen=True)
+class WorldRunSettings:
+    """How the world process runs (not what it simulates)."""
+
+    run_id: str
+    steps: int  # number of lock-steps to simulate
+    expected_robots: int  # robots 0..n-1 the world waits for at start-up
+    start_timeout_s: float = 60.0  # wall time to wait for robots to come alive
+    step_timeout_s: float = 10.0  # wall time to wait for a silent live robot's command
+
+
+@dataclass
+class StepStats:
+    steps_done: int = 0
+    wall_s: float = 0.0
+    bad_messages: int = 0
+
+
+class WorldServer:
+    """Owns a :class:`World` and talks to the robots through a :class:`Bus`."""
+
+    def __init__(self, world: World, run: WorldRunSettings, bus: Bus) -> None:
+        self.world = world
+        self.run = run
+        self.bus = bus
+        self.alive: set[int] = set()
+        self.commands: dict[int, np.ndarray] = {}
+        self.stats = StepStats()
+        self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
+        self._changed = asyncio.Event()
+
+    # Runs on a zenoh thread: must only read prepared data.
+    def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
+        try:
+            q = codec.decode(payload, SensorQuery)
+            k = keys.parse_key(key)
+            if k.robot != q.robot:
+                raise ProtocolError(f"query for robot {q.robot} on the key of robot {k.robot}", "robot")
+            step, replies = self._served
+            if q.step != step:
+                raise ProtocolError(f"step {q.step} is not the current step {step}", "step")
+            data = replies.get(q.robot)
+            if data is None:
+                raise ProtocolError(f"robot {q.robot} is not a live robot of this world", "robot")
+            return True, data
+        except ScoutError as e:
+            log.warning("bad sensor query on %s: %s", key, e)
+            self.stats.bad_messages += 1
+            return False, codec.encode(ErrorReply(reason=str(e)))
+
+    def on_command(self, key: str, payload: bytes) -> None:
+        try:
+            cmd = codec.decode(payload, MotionCommand)
+            k = keys.parse_key(key)
+            if k.robot != cmd.robot:
+                raise ProtocolError(f"command of robot {cmd.robot} on the key of robot {k.robot}", "robot")
+            if cmd.step != self.world.step:
+                raise ProtocolError(f"command for step {cmd.step}, world is at step {self.world.step}", "step")
+            if cmd.robot not in self.world.poses_m:
+                raise ProtocolError(f"robot {cmd.robot} is not a live robot of this world", "robot")
+            self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
+            self._changed.set()
+        except ScoutError as e:
+            log.warning("dropped bad command on %s: %s", key, e)
+            self.stats.bad_messages += 1
+
+    def on_liveliness(self, key: str, kind: str) -> None:
+        try:
+            k = keys.parse_key(key)
+        except ProtocolError as e:
+            log.warning("ignored liveliness key %s: %s", key, e)
+            return
+        if kind == "put":
+            self.alive.add(k.id)
+        else:
+            self.alive.discard(k.id)
+            if k.id in self.world.poses_m:
+                log.warning("robot %d died at step %d: the world carries on without it", k.id, self.world.step)
+                self.world.retire(k.id)
+                self._prepare_replies()
+        self._changed.set()
+
+    def _prepare_replies(self) -> None:
+        w = self.world
+        replies = {i: codec.encode(w.reading(i)) for i in w.robots}
+        # One assignment: the zenoh thread sees either the old or the new pair.
+        self._served = (w.step, replies)
+
+    async def _pump(self, queue: asyncio.Queue, handler) -> None:
+        while True:
+            key, item = await queue.get()
+            handler(key, item)
+
+    async def _wait_for(self, predicate, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), remaining)
+            except TimeoutError:
+                pass
+        return True
+
+    async def serve(self) -> StepStats:
+        bus, run, w = self.bus, self.run, self.world
+        pumps = [
+            asyncio.ensure_future(self._pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
+            asyncio.ensure_future(self._pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
+        ]
+        bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
+        bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
+        bus.declare_token(keys.alive_key(run.run_id, "world", 0))
+        try:
+            expected = set(range(run.expected_robots))
+            if not await self._wait_for(lambda: expected <= self.alive, run.start_timeout_s):
+                log.warning("robots %s never came alive: starting without them", sorted(expected - self.alive))
+            for i in w.robots:
+                if i not in self.alive:
+                    w.retire(i)
+            t0 = time.perf_counter()
+            clock_key, truth_key = keys.clock_key(run.run_id), keys.truth_key(run.run_id)
+            bus.put(truth_key, codec.encode(w.truth()))
+            for _ in range(run.steps):
+                self.commands = {}
+                self._prepare_replies()
+                bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False)))
+                done = await self._wait_for(lambda: set(w.robots) <= set(self.commands), run.step_timeout_s)
+                if not done:
+                    log.warning("step %d: no command from robots %s, they keep their pose",
+                                w.step, sorted(set(w.robots) - set(self.commands)))
+                w.advance(self.commands)
+                bus.put(truth_key, codec.encode(w.truth()))
+                self.stats.steps_done += 1
+            self.stats.wall_s = time.perf_counter() - t0
+            self._prepare_replies()
+            bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=True)))
+            return self.stats
+        finally:
+            for p in pumps:
+                p.cancel()
+
+
+async def run_world(world: World, run: WorldRunSettings, zenoh_settings: ZenohSettings) -> StepStats:
+    """Run the world process until ``run.steps`` steps are done; always closes the session."""
+    with open_session(zenoh_settings) as session:
+        bus = Bus(session, asyncio.get_running_loop())
+        return await WorldServer(world, run, bus).serve()

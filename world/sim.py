@@ -1,0 +1,175 @@
+"""The world's pure core: ground truth, sensor readings and lock-step time.
+
+:class:`World` owns the ground-truth map, the targets, the robots' true
+poses and the run's one seeded ``numpy.random.Generator``. It has no I/O:
+the world process (``world.process``) is a thin shell that serves
+:meth:`World.reading` over Zenoh and feeds commands to :meth:`World.advance`.
+
+Determinism: at the start of each step all readings are computed eagerly
+for the live robots in increasing id order, and commands are applied in
+increasing id order, so the random draws do not depend on the order in
+which queries or commands arrive.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.errors import ConfigError
+from protocol.messages import GroundTruth, SensorReading, WorldMap
+from protocol.grid import FREE
+from world.grid import OccupancyGrid
+from world.metrics import explored_fraction
+from world.motion import step_towards
+from world.sensing import SensorModel, detect, field_of_view
+from world.targets import TargetModel, Targets
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Settings of the simulated world (paper Sec. IV defaults)."""
+
+    dt_s: float = 1.0  # length of one lock-step [s]
+    robot_max_speed_mps: float = 2.0  # v_max of every robot [m/s]
+    radio_range_m: float = 30.0  # robots within this Euclidean range are reported as radio neighbours [m]
+    sensor: SensorModel = field(default_factory=SensorModel)
+    targets: TargetModel = field(default_factory=TargetModel)
+    # Optional per-robot sensor ranges for heterogeneous teams (robot id -> range [m]).
+    sensor_range_by_robot: tuple[tuple[int, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ConfigError(f"must be > 0, got {self.dt_s!r}", "world.dt_s")
+        if not (np.isfinite(self.robot_max_speed_mps) and self.robot_max_speed_mps > 0):
+            raise ConfigError(f"must be > 0, got {self.robot_max_speed_mps!r}", "world.robot_max_speed_mps")
+        if not (self.radio_range_m > 0):
+            raise ConfigError(f"must be > 0, got {self.radio_range_m!r}", "world.radio_range_m")
+        for rid, r in self.sensor_range_by_robot:
+            if not (np.isfinite(r) and r > 0):
+                raise ConfigError(f"robot {rid}: must be > 0, got {r!r}", "world.sensor_range_by_robot")
+
+    def sensor_range_m(self, robot: int) -> float:
+        return dict(self.sensor_range_by_robot).get(robot, self.sensor.range_m)
+
+
+@dataclass(frozen=True)
+class Scan:
+    """What one robot's sensor returned at one step (before encoding)."""
+
+    fov_flat: np.ndarray  # seen cells, sorted flat indices
+    states: np.ndarray  # their true states (FREE / OCCUPIED)
+    detections_m: np.ndarray  # measurement set Z (M, 2)
+
+
+class World:
+    """Ground truth and lock-step simulated time.
+
+    ``robot_starts_m`` (n, 2) gives robot ``i`` its start pose. Robots that
+    die are :meth:`retire`-d: they stop sensing and are left out of the
+    ground truth.
+    """
+
+    def __init__(self, grid: OccupancyGrid, robot_starts_m: np.ndarray, config: WorldConfig | None = None,
+                 seed: int = 0) -> None:
+        self.grid = grid
+        self.config = config or WorldConfig()
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        g = grid.geometry
+        self.geometry = g
+        self.occupied = grid.occupied
+        self.blocked = grid.cells != FREE  # occupied and unknown cells stop motion
+        self.reachable = grid.reachable_free() if grid.start_m is not None else grid.free
+        self.known = np.zeros(g.shape, dtype=bool)
+        starts = np.asarray(robot_starts_m, dtype=float).reshape(-1, 2)
+        if not grid.is_free(starts).all():
+            bad = starts[~grid.is_free(starts)]
+            raise ConfigError(f"robot starts must be in free space, not {bad.tolist()}", "robot_starts_m")
+        self.poses_m: dict[int, np.ndarray] = {i: starts[i].copy() for i in range(len(starts))}
+        self.targets = Targets.spawn(self.rng, self.config.targets, g, self.blocked,
+                                     np.flatnonzero(self.reachable.ravel()))
+        self.step = 0
+        self.scans: dict[int, Scan] = {}
+        self._sense_all()
+
+    # --- queries -------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return self.step * self.config.dt_s
+
+    @property
+    def robots(self) -> list[int]:
+        return sorted(self.poses_m)
+
+    def radio_neighbours(self, robot: int) -> np.ndarray:
+        q = self.poses_m[robot]
+        r2 = self.config.radio_range_m ** 2
+        return np.array([j for j in self.robots if j != robot and np.sum((self.poses_m[j] - q) ** 2) <= r2],
+                        dtype=np.int32)
+
+    def reading(self, robot: int) -> SensorReading:
+        """The sensor reading robot ``robot`` gets at the current step."""
+        if robot not in self.poses_m:
+            raise ConfigError(f"no live robot {robot} in the world", "robot")
+        s = self.scans[robot]
+        return SensorReading(
+            step=self.step, robot=robot, pose_m=self.poses_m[robot].copy(),
+            seen_cells=s.fov_flat.astype(np.int32), seen_states=s.states.astype(np.int8),
+            detections_m=s.detections_m, radio_neighbours=self.radio_neighbours(robot),
+            sensor_range_m=self.config.sensor_range_m(robot))
+
+    def explored_fraction(self) -> float:
+        """Fraction of reachable free space some robot has seen so far."""
+        return explored_fraction(self.known, self.reachable)
+
+    def truth(self) -> GroundTruth:
+        ids = self.robots
+        return GroundTruth(
+            step=self.step, time_s=self.time_s, target_ids=self.targets.ids.copy(),
+            target_positions_m=self.targets.positions_m.copy(), robot_ids=np.array(ids, dtype=np.int32),
+            robot_poses_m=np.array([self.poses_m[i] for i in ids]).reshape(-1, 2),
+            explored_fraction=self.explored_fraction())
+
+    def world_map(self) -> WorldMap:
+        g = self.geometry
+        start = self.grid.start_m if self.grid.start_m is not None else (np.nan, np.nan)
+        return WorldMap(resolution_m=g.resolution_m, origin_m=np.array(g.origin_m),
+                        cells=self.grid.cells.copy(), start_m=np.array(start, dtype=float))
+
+    # --- time ----------------------------------------------------------
+    def retire(self, robot: int) -> None:
+        """Remove a robot that died: it no longer senses, moves or appears in the truth."""
+        self.poses_m.pop(robot, None)
+        self.scans.pop(robot, None)
+
+    def advance(self, waypoints_m: dict[int, np.ndarray]) -> None:
+        """Apply the step's motion commands, move the targets, start the next step.
+
+        Robots without a command stay where they are. Unknown robot ids are
+        ignored (the process layer rejects them before they get here).
+        """
+        cfg = self.config
+        ids = [i for i in self.robots if i in waypoints_m]
+        if ids:
+            poses = np.array([self.poses_m[i] for i in ids])
+            goals = np.array([np.asarray(waypoints_m[i], dtype=float) for i in ids])
+            new = step_towards(self.blocked, self.geometry, poses, goals, cfg.robot_max_speed_mps * cfg.dt_s)
+            for i, p in zip(ids, new):
+                self.poses_m[i] = p
+        self.targets.step(self.rng, cfg.dt_s)
+        self.step += 1
+        self._sense_all()
+
+    def _sense_all(self) -> None:
+        cfg = self.config
+        cells = self.grid.cells
+        self.scans = {}
+        for i in self.robots:
+            r = cfg.sensor_range_m(i)
+            fov = field_of_view(self.occupied, self.geometry, self.poses_m[i], r)
+            z = detect(self.rng, cfg.sensor, self.geometry, cells, fov, self.targets.positions_m)
+            states = cells.ravel()[fov]
+            self.scans[i] = Scan(fov, states, z)
+            self.known.ravel()[fov] = True
