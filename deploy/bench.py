@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from deploy.launch import scout_command, spawn, stop, wait_all
+from deploy.launch import scout_command, spawn, stop, wait_all, wait_for_endpoint
 from deploy.maps import fleet_starts, load_map
 from protocol.transport import ZenohSettings, unix_endpoint
 
@@ -56,8 +56,11 @@ def bench_world(robots: int, steps: int) -> None:
     wz = ZenohSettings(mode="router", listen=(ep,)).as_args()
     cz = ZenohSettings(mode="client", connect=(ep,)).as_args()
     world = spawn(scout_command("world", "--robots", str(robots), "--steps", str(steps), *wz), os.path.join(out, "world.log"))
-    procs = [world] + [spawn(scout_command("fake-robot", "--id", str(i), *cz)) for i in range(robots)]
+    procs = [world]
     try:
+        wait_for_endpoint(world, ep)
+        procs += [spawn(scout_command("fake-robot", "--id", str(i), *cz), os.path.join(out, f"robot-{i}.log"))
+                  for i in range(robots)]
         codes = wait_all(procs[:1], 600)
     finally:
         stop(procs)

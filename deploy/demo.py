@@ -14,7 +14,7 @@ import sys
 import tempfile
 import time
 
-from deploy.launch import scout_command, spawn, stop
+from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys
 from protocol.errors import ProtocolError
 from protocol.messages import GroundTruth
@@ -32,6 +32,7 @@ def _world_args(args) -> list[str]:
 
 async def _follow(run_id: str, settings: ZenohSettings, steps: int, world_proc) -> GroundTruth | None:
     last = None
+    tty = sys.stdout.isatty()
     with open_session(settings) as session:
         bus = Bus(session, asyncio.get_running_loop())
         truth = bus.subscribe(keys.truth_key(run_id))
@@ -47,10 +48,15 @@ async def _follow(run_id: str, settings: ZenohSettings, steps: int, world_proc) 
                 print(f"\nbad ground truth message: {e}", file=sys.stderr)
                 continue
             rate = last.step / max(time.monotonic() - t0, 1e-9)
-            print(f"\rstep {last.step:5d}/{steps}  sim {last.time_s:7.1f} s  {rate:6.1f} steps/s  "
-                  f"robots {len(last.robot_ids):3d}  targets {len(last.target_ids):3d}  "
-                  f"explored {last.explored_fraction:6.1%}", end="", flush=True)
-    print()
+            line = (f"step {last.step:5d}/{steps}  sim {last.time_s:7.1f} s  {rate:6.1f} steps/s  "
+                    f"robots {len(last.robot_ids):3d}  targets {len(last.target_ids):3d}  "
+                    f"explored {last.explored_fraction:6.1%}")
+            if tty:
+                print("\r" + line, end="", flush=True)
+            elif last.step % max(1, steps // 10) == 0:
+                print(line, flush=True)
+    if tty:
+        print()
     return last
 
 
@@ -65,11 +71,11 @@ def run_demo(args) -> int:
     world = spawn(scout_command("world", *_world_args(args), *world_z), os.path.join(out, "world.log"))
     procs = [world]
     try:
-        while not os.path.exists(endpoint.split("/", 1)[1]):
-            if world.poll() is not None:
-                print(f"the world process failed, see {out}/world.log", file=sys.stderr)
-                return 1
-            time.sleep(0.05)
+        try:
+            wait_for_endpoint(world, endpoint)
+        except RuntimeError as e:
+            print(f"the world process failed ({e}), see {out}/world.log", file=sys.stderr)
+            return 1
         for i in range(args.robots):
             procs.append(spawn(scout_command("fake-robot", "--run", args.run, "--id", str(i), *client_z.as_args()),
                                os.path.join(out, f"robot-{i}.log")))

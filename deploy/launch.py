@@ -55,3 +55,15 @@ def wait_all(procs: Sequence[subprocess.Popen], timeout_s: float) -> list[int | 
         except subprocess.TimeoutExpired:
             codes.append(None)
     return codes
+
+
+def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float = 30.0) -> None:
+    """Block until ``proc`` listens on the unix-socket ``endpoint`` (its socket file exists)."""
+    path = endpoint.split("/", 1)[1]
+    deadline = time.monotonic() + timeout_s
+    while not os.path.exists(path):
+        if proc.poll() is not None:
+            raise RuntimeError(f"process exited with code {proc.returncode} before listening: {proc.args}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"no listener on {endpoint} after {timeout_s} s")
+        time.sleep(0.02)

@@ -18,6 +18,7 @@ import asyncio
 import json
 import os
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -96,9 +97,21 @@ def settings_from_args(args) -> ZenohSettings:
 
 
 @contextmanager
-def open_session(settings: ZenohSettings) -> Iterator[zenoh.Session]:
-    """Open a Zenoh session that is always closed, whatever happens."""
-    session = zenoh.open(settings.to_config())
+def open_session(settings: ZenohSettings, connect_timeout_s: float = 15.0) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session that is always closed, whatever happens.
+
+    A client whose router is not listening yet retries for up to
+    ``connect_timeout_s`` (processes of a run start in any order).
+    """
+    deadline = time.monotonic() + connect_timeout_s
+    while True:
+        try:
+            session = zenoh.open(settings.to_config())
+            break
+        except zenoh.ZError as e:
+            if settings.mode != "client" or time.monotonic() >= deadline:
+                raise ConfigError(f"cannot open a Zenoh session ({e})", "zenoh.connect") from None
+            time.sleep(0.1)
     try:
         yield session
     finally:

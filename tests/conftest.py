@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
 
-from deploy.launch import scout_command, spawn, stop
+from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol.transport import ZenohSettings, unix_endpoint
 
 
@@ -32,12 +30,7 @@ class Procs:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
     def wait_for_endpoint(self, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
-        path = self.endpoint.split("/", 1)[1]
-        deadline = time.monotonic() + timeout_s
-        while not os.path.exists(path):
-            assert proc.poll() is None, f"process exited early: {proc.args}"
-            assert time.monotonic() < deadline, "router endpoint never appeared"
-            time.sleep(0.02)
+        wait_for_endpoint(proc, self.endpoint, timeout_s)
 
 
 @pytest.fixture
