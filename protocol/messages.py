@@ -383,6 +383,36 @@ class PhdHandoff(MessageBase):
 
 @register
 @dataclass(frozen=True, eq=False)
+class LinkUpdate(MessageBase):
+    """After computing its power cell, the sender tells a linked robot who its cell neighbours are.
+
+    Links (who talks to whom) must be symmetric so that each robot knows
+    whose messages to wait for. Both ends of a link see both neighbour
+    lists, so both decide alike whether to keep the link next step.
+
+    - ``neighbour_ids``: the robots whose power cells share an edge with the
+      sender's, in the sender's diagram (Sec. III-A.1, N_i).
+    - ``introduce_ids``/``introduce_poses_m``/``introduce_U``: robots the
+      sender links with whose cells touch the *receiver's* cell in the
+      sender's diagram (neighbours of neighbours), with their pose and NUSC
+      value; the sender introduces each such pair to both of its members,
+      so the new link is symmetric too.
+    """
+
+    KIND: ClassVar[str] = "link_update"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    neighbour_ids: np.ndarray = wire(ROBOT_IDS)
+    introduce_ids: np.ndarray = wire(ROBOT_IDS)
+    introduce_poses_m: np.ndarray = wire(POINTS_M)
+    introduce_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
+
+    def validate(self) -> None:
+        _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
+
+
+@register
+@dataclass(frozen=True, eq=False)
 class HaloRequest(MessageBase):
     """The sender asks a neighbour for the PHD weights of cells it owns (the sender's halo).
 
@@ -532,6 +562,7 @@ class WorldMap(MessageBase):
 
 #: Any message kind.
 Message = Union[
+    LinkUpdate,
     ClockTick,
     SensorQuery,
     SensorReading,

@@ -40,6 +40,7 @@ from protocol.messages import (
     MotionCommand,
     PartialNormaliser,
     PhdHandoff,
+    LinkUpdate,
     RobotState,
     SensorQuery,
     SensorReading,
@@ -173,7 +174,21 @@ def world_maps(draw):
     )
 
 
+@st.composite
+def link_updates(draw):
+    k = draw(lengths)
+    return LinkUpdate(
+        step=draw(steps),
+        sender=draw(robot_ids),
+        neighbour_ids=draw(lengths.flatmap(i4)),
+        introduce_ids=draw(i4(k)),
+        introduce_poses_m=draw(f8((k, 2))),
+        introduce_U=draw(f8(k, any_finite)),
+    )
+
+
 STRATEGIES: dict[type, st.SearchStrategy] = {
+    LinkUpdate: link_updates(),
     ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
     SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
     SensorReading: sensor_readings(),

@@ -1,0 +1,67 @@
+"""Every tunable of one robot, declared once with its default, unit and meaning.
+
+Defaults follow the paper (Chen, Ma, Dames, Sec. IV) where it gives a
+value; the others are documented choices. The paper's Fig. 4 ablations are
+settings too: ``partition`` ("power" or "voronoi"), ``d_f_m`` (50, inf, 20)
+and ``strategy`` ("full", "coverage", "tracking").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from protocol.errors import ConfigError
+
+PARTITIONS = ("power", "voronoi")
+STRATEGY_MODES = ("full", "coverage", "tracking")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    # Motion and sensing (paper Sec. IV).
+    max_speed_mps: float = 2.0  # v_max [m/s]
+    dt_s: float = 1.0  # lock-step length [s]
+    p_d: float = 0.8  # detection probability inside the field of view
+    noise_var_m2: float = 0.25  # measurement covariance sigma^2 per axis [m^2]
+    clutter_rate: float = 0.1  # expected false alarms per scan (paper: unstated; world default)
+    # PHD filter (Dames 2020 / TempleRAIL defaults).
+    target_max_speed_mps: float = 1.5  # bounds the random-walk motion model [m/s]
+    p_s: float = 1.0  # survival probability per step
+    birth_per_cell: float = 1e-4  # birth intensity per known free cell per step
+    prior_targets: float = 20.0  # initial expected number of targets over the whole grid
+    estimate_min_mass: float = 0.5  # PHD mass of a peak region needed to report a target
+    # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
+    partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)
+    nusc_mu: float = 2.0  # mu: 1 / (the highest PHD per cell expected, ~0.5 for a localised target)
+    nusc_radius_scale_m: float = 12.0  # power radius r_i = |U_i| * scale [m]
+    # Planner (Algorithm 1).
+    d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
+    strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
+    kde_bandwidth_m: float = 3.0  # h_x = h_y of the frontier KDE, Eq. (10) [m]
+    centre_sources: int = 6  # farthest-point sources used for the geodesic centre, Eq. (11)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("float", float):
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v):
+                    raise ConfigError(f"must be a number, got {v!r}", f"robot.{f.name}")
+        positive = ("max_speed_mps", "dt_s", "noise_var_m2", "target_max_speed_mps", "kde_bandwidth_m",
+                    "nusc_radius_scale_m", "nusc_mu", "d_f_m")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", f"robot.{name}")
+        for name in ("p_d", "p_s"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", f"robot.{name}")
+        for name in ("clutter_rate", "birth_per_cell", "prior_targets", "estimate_min_mass"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"robot.{name}")
+        if self.partition not in PARTITIONS:
+            raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
+        if self.strategy not in STRATEGY_MODES:
+            raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
+        if not (isinstance(self.centre_sources, int) and self.centre_sources >= 1):
+            raise ConfigError(f"must be an integer >= 1, got {self.centre_sources!r}", "robot.centre_sources")

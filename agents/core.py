@@ -1,0 +1,574 @@
+"""One robot's sans-I/O core: Algorithm 1 of the paper with the distributed PHD filter.
+
+In go the robot's own :class:`SensorReading` and the messages its linked
+neighbours address to it; out come messages addressed to linked neighbours,
+its target estimates and its motion command. The core never touches a
+clock, a socket or a random generator; the Zenoh process and the in-memory
+router (``agents.router``) drive the same code.
+
+Links (who talks to whom)
+-------------------------
+A robot exchanges messages only with its *links* ``L_i``, which are
+symmetric so each robot knows whose messages to wait for:
+
+- at step 0, the robots within radio range (the world's list; symmetric);
+- a link ``(i, j)`` is kept for the next step when either robot's power cell
+  shares an edge with the other's in its own diagram (``N_i``, Sec. III-A.1),
+  which both learn from the :class:`LinkUpdate` messages of the step;
+- a robot ``j`` introduces two of its links ``a`` and ``b`` to each other
+  when their cells share an edge in ``j``'s diagram (neighbours of
+  neighbours); it tells both, so the new link is symmetric too;
+- a link whose robot dies (liveliness) is dropped at once.
+
+One step, in phases (every phase sends one message of each kind to every
+link and waits for one from every link):
+
+1. ``RobotState`` + ``MapDelta``: pose, NUSC U, beta, strategy, neighbour
+   list; the map cells newly known (a new link gets the whole known map).
+   Then the power diagram (Eq. 8, geodesic) over self and links.
+2. ``LinkUpdate`` + ``PhdHandoff``: the sender's cell neighbours and
+   introductions; the predicted PHD (Eq. 1) of every cell it held that
+   another robot now owns.
+3. ``MeasurementSet``: field of view and detections.
+4. ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
+   (Eq. 2) over the sensors of self and links in increasing id; a robot
+   computes its share of sensor ``s``'s normalisers only after applying
+   every sensor ``< s`` that touches its cells, so the result equals the
+   centralised iterated corrector.
+5. Locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
+   1, Eqs. 9-12), the next waypoint along the geodesic path, estimates.
+
+PHD storage
+-----------
+Each robot *holds* a set of cells with their PHD mass. Cells only ever move
+between robots by hand-off, so mass is never duplicated or lost (except
+with a robot that dies). The whole grid is held from the start: the
+initial, uniform PHD (``prior_targets`` over the grid) sits on unknown
+cells too, where it is neither predicted nor updated, and unknown cells are
+owned by the Euclidean power distance. So a newly explored cell carries
+the prior density, as the paper requires, without any robot creating mass;
+a cell found to be occupied drops its mass. The initial holdings are the
+cells each robot owns in its step-0 diagram; they partition the grid when
+the start-up radio graph links every pair of robots whose cells touch (all
+robots start together in the paper's scenario).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents import phd as phdlib
+from agents import planner
+from agents.config import RobotConfig
+from agents.geodesic import FreeSpaceGraph, next_waypoint
+from agents.partition import cell_neighbours, power_diagram
+from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
+from protocol.messages import (
+    LinkUpdate,
+    MapDelta,
+    MeasurementSet,
+    MotionCommand,
+    PartialNormaliser,
+    PhdHandoff,
+    RobotState,
+    SensorReading,
+    TargetEstimates,
+    TotalNormaliser,
+)
+
+log = logging.getLogger("scout.robot")
+
+Outgoing = tuple[int, object]  # (addressee robot id, message)
+
+_PHASE_KINDS = {
+    1: (RobotState, MapDelta),
+    2: (LinkUpdate, PhdHandoff),
+    3: (MeasurementSet,),
+}
+
+
+@dataclass
+class StepResult:
+    """What one robot produced in one step (for the shell and for evaluation)."""
+
+    step: int
+    command: MotionCommand
+    estimates: TargetEstimates
+    strategy: int
+    goal_m: np.ndarray
+    beta_m: float
+    nusc_U: float
+    links: tuple[int, ...]
+    neighbours: tuple[int, ...]
+
+
+@dataclass
+class _Sensor:
+    fov: np.ndarray  # sorted flat indices of the free cells the sensor saw
+    Z: np.ndarray  # (M, 2) measurements [m]
+    area_m2: float
+
+
+@dataclass
+class _StepState:
+    step: int
+    reading: SensorReading
+    phase: int = 1
+    got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases 1-3
+    sensors: dict[int, _Sensor] = field(default_factory=dict)
+    order: list[int] = field(default_factory=list)  # sensor ids, increasing
+    cursor: int = 0
+    partials_sent: set = field(default_factory=set)
+    partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # for my own sensor
+    own_partial: np.ndarray | None = None
+    own_total_sent: bool = False
+    own_eta: np.ndarray | None = None
+    totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
+    result: StepResult | None = None
+
+
+class RobotCore:
+    """The state machine of robot ``robot_id`` (see the module docstring)."""
+
+    def __init__(self, robot_id: int, geometry: GridGeometry, config: RobotConfig | None = None) -> None:
+        self.id = int(robot_id)
+        self.geometry = geometry
+        self.config = cfg = config or RobotConfig()
+        self.model = phdlib.PhdModel(
+            geometry=geometry, survival_prob=cfg.p_s, max_speed_mps=cfg.target_max_speed_mps, dt_s=cfg.dt_s,
+            birth_per_step=cfg.birth_per_cell * geometry.resolution_m**2,
+            prior_per_cell=cfg.prior_targets / geometry.size, p_d=cfg.p_d, noise_var_m2=cfg.noise_var_m2,
+            clutter_rate=cfg.clutter_rate)
+        n = geometry.size
+        self.states = np.full(geometry.shape, UNKNOWN, dtype=np.int8)  # the explored map
+        self.weights = np.zeros(n)  # PHD mass per cell (only where held)
+        self.held = np.zeros(n, dtype=bool)
+        self.pending_delta: set[int] = set()  # known cells not yet sent to the links
+        self.links: set[int] = set()
+        self.link_has_map: set[int] = set()  # links that already got our whole map
+        self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
+        self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
+        self.beta_m = math.inf
+        self.strategy = 0
+        self.neighbours: set[int] = set()
+        self.pose_m = np.zeros(2)
+        self.goal_m = np.zeros(2)
+        self.owner: np.ndarray | None = None
+        self.cur: _StepState | None = None
+        self.early: list = []  # messages of the next step that arrived before it began
+        self.rejected: list[str] = []  # reasons of ignored messages (also logged)
+        self._kernels = phdlib.KernelCache(max_entries=2)
+        self._graph: FreeSpaceGraph | None = None
+        self._dist_self: np.ndarray | None = None
+        self._started = False
+
+    # ------------------------------------------------------------------ inputs
+    def start_step(self, reading: SensorReading) -> list[Outgoing]:
+        """Begin step ``reading.step`` with this robot's own sensor reading."""
+        if reading.robot != self.id:
+            raise ValueError(f"reading of robot {reading.robot} given to robot {self.id}")
+        if self.cur is not None and self.cur.result is None:
+            log.warning("robot %d: step %d abandoned unfinished", self.id, self.cur.step)
+        self.cur = _StepState(step=reading.step, reading=reading)
+        self.pose_m = np.array(reading.pose_m, dtype=float)
+        if not self._started:
+            self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id}
+            self._started = True
+        self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
+        out = self._send_phase1()
+        early, self.early = self.early, []
+        for msg in early:
+            out += self.receive(msg)
+        out += self._advance()
+        return out
+
+    def receive(self, msg) -> list[Outgoing]:
+        """A message addressed to this robot; bad or unexpected ones are ignored with a logged reason."""
+        sender = getattr(msg, "sender", None)
+        step = getattr(msg, "step", None)
+        cur = self.cur
+        if cur is None or step == cur.step + 1:
+            # A neighbour already in the next step (or before our first): keep it for then.
+            if len(self.early) < 64 * max(1, len(self.links)):
+                self.early.append(msg)
+                return []
+            return self._reject(msg, "too many early messages")
+        if step != cur.step:
+            return self._reject(msg, f"stale or future step {step} (now {cur.step})")
+        if sender not in self.links:
+            return self._reject(msg, f"sender {sender} is not a linked neighbour")
+        bad = self._check_content(msg)
+        if bad:
+            return self._reject(msg, bad)
+        if isinstance(msg, PartialNormaliser):
+            if msg.sensor != self.id or sender in cur.partials_in:
+                return self._reject(msg, "duplicate or misaddressed partial normaliser")
+            cur.partials_in[sender] = msg
+        elif isinstance(msg, TotalNormaliser):
+            if sender in cur.totals_in:
+                return self._reject(msg, "duplicate total normaliser")
+            cur.totals_in[sender] = msg
+        else:
+            key = (type(msg), sender)
+            if key in cur.got:
+                return self._reject(msg, f"duplicate {type(msg).KIND}")
+            cur.got[key] = msg
+        return self._advance()
+
+    def peer_lost(self, robot: int) -> list[Outgoing]:
+        """A linked robot died (its liveliness token vanished): stop waiting for it."""
+        if robot not in self.links:
+            return []
+        log.warning("robot %d: neighbour %d lost", self.id, robot)
+        self.links.discard(robot)
+        self.link_has_map.discard(robot)
+        self.peers.pop(robot, None)
+        if self.cur is not None and self.cur.result is None:
+            return self._advance()  # the corrector skips the sensors of lost robots
+        return []
+
+    @property
+    def result(self) -> StepResult | None:
+        return self.cur.result if self.cur is not None else None
+
+    # --------------------------------------------------------------- checks
+    def _reject(self, msg, reason: str) -> list[Outgoing]:
+        text = f"robot {self.id}: ignored {getattr(type(msg), 'KIND', type(msg).__name__)} from " \
+               f"{getattr(msg, 'sender', '?')}: {reason}"
+        log.info(text)
+        self.rejected.append(text)
+        return []
+
+    def _check_content(self, msg) -> str:
+        n = self.geometry.size
+        for name in ("cells", "fov_cells"):
+            cells = getattr(msg, name, None)
+            if cells is not None and cells.size and int(cells.max()) >= n:
+                return f"{name} outside the grid"
+        if isinstance(msg, PhdHandoff) and msg.receiver != self.id:
+            return "hand-off addressed to another robot"
+        if isinstance(msg, MapDelta) and msg.states.size != msg.cells.size:
+            return "cells and states differ in length"
+        if isinstance(msg, PartialNormaliser):
+            mine = self.cur.sensors.get(self.id)
+            if mine is not None and msg.eta_partial.size != len(mine.Z):
+                return "partial normalisers do not match my measurements"
+        if isinstance(msg, TotalNormaliser):
+            s = self.cur.sensors.get(msg.sender)
+            if s is not None and msg.eta.size != len(s.Z):
+                return "total normalisers do not match the sensor's measurements"
+        return ""
+
+    # ----------------------------------------------------------------- map
+    def _integrate(self, cells: np.ndarray, states: np.ndarray) -> None:
+        """Grow-only union: a cell once known stays known (occupied wins over free)."""
+        if cells.size == 0:
+            return
+        flat = self.states.reshape(-1)
+        old = flat[cells]
+        new = np.where(old == UNKNOWN, states, np.maximum(old, states))
+        changed = new != old
+        if changed.any():
+            flat[cells[changed]] = new[changed]
+            self.pending_delta.update(cells[changed].tolist())
+            self._graph = None
+
+    # -------------------------------------------------------------- phases
+    def _send_phase1(self) -> list[Outgoing]:
+        cur = self.cur
+        out: list[Outgoing] = []
+        nb = sorted(j for j in self.neighbours if j in self.peers)
+        state = RobotState(
+            step=cur.step, sender=self.id, pose_m=self.pose_m.copy(), nusc_U=float(self.nusc_U),
+            beta_m=float(self.beta_m), strategy=int(self.strategy), sensor_range_m=float(cur.reading.sensor_range_m),
+            neighbour_ids=np.array(nb, dtype=np.int32),
+            neighbour_poses_m=np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2),
+            neighbour_U=np.array([self.peers[j][1] for j in nb], dtype=float))
+        flat = self.states.reshape(-1)
+        delta = np.array(sorted(self.pending_delta), dtype=np.int64)
+        self.pending_delta.clear()
+        known = np.flatnonzero(flat != UNKNOWN)
+        for j in sorted(self.links):
+            cells = delta if j in self.link_has_map else known
+            self.link_has_map.add(j)
+            out.append((j, state))
+            out.append((j, MapDelta(step=cur.step, sender=self.id, cells=cells.astype(np.int32),
+                                    states=flat[cells].astype(np.int8))))
+        return out
+
+    def _phase_complete(self, phase: int) -> bool:
+        got = self.cur.got
+        return all((k, j) in got for j in self.links for k in _PHASE_KINDS[phase])
+
+    def _advance(self) -> list[Outgoing]:
+        cur = self.cur
+        out: list[Outgoing] = []
+        if cur is None or cur.result is not None:
+            return out
+        if cur.phase == 1 and self._phase_complete(1):
+            out += self._after_phase1()
+            cur.phase = 2
+        if cur.phase == 2 and self._phase_complete(2):
+            self._after_phase2()
+            out += self._send_phase3()
+            cur.phase = 3
+        if cur.phase == 3 and self._phase_complete(3):
+            self._after_phase3()
+            cur.phase = 4
+        if cur.phase == 4:
+            out += self._corrector()
+            if self._corrector_done():
+                self._finish()
+        return out
+
+    def _after_phase1(self) -> list[Outgoing]:
+        """Merge maps, compute the power diagram, predict and route the PHD; send phase 2."""
+        cur, cfg, g = self.cur, self.config, self.geometry
+        for j in sorted(self.links):
+            st: RobotState = cur.got[(RobotState, j)]
+            self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
+            d: MapDelta = cur.got[(MapDelta, j)]
+            self._integrate(np.asarray(d.cells, dtype=np.int64), np.asarray(d.states, dtype=np.int8))
+        links = sorted(self.links)
+        ids = np.array([self.id] + links, dtype=np.int64)
+        poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
+        us = np.array([self.nusc_U] + [self.peers[j][1] for j in links])
+        radii = np.array([planner.power_radius_m(u, cfg.nusc_radius_scale_m, cfg.partition) for u in us])
+        graph = self._graph or FreeSpaceGraph(self.states, g)
+        self._graph = graph
+        diagram = power_diagram(graph, poses, radii, ids)
+        self._dist_self = diagram.dist_m[0]
+        owner = diagram.owner.reshape(-1).copy()
+        # Unknown cells (and known free cells no generator reaches): Euclidean power distance.
+        flat_states = self.states.reshape(-1)
+        rest = np.flatnonzero((owner < 0) & (flat_states != OCCUPIED))
+        if rest.size:
+            centres = g.cell_to_world(g.unflat(rest))
+            power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
+            owner[rest] = ids[np.argmin(power, axis=0)]  # first minimum: generator order, self first
+        self.owner = owner.reshape(g.shape)
+        if cur.step == 0 and not self.held.any():
+            self.held[:] = owner == self.id  # the initial partition (module docstring)
+            self.weights[:] = np.where(self.held, self.model.prior_per_cell, 0.0)
+        self.neighbours = cell_neighbours(diagram.owner, self.id) & self.links
+        # Introductions: pairs of links whose cells share an edge in this diagram.
+        pairs = _adjacent_pairs(diagram.owner)
+        introduce = {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id)
+                     for j in links}
+        for a, b in pairs:
+            if b in introduce and a in self.links and a != self.id:
+                introduce[b] = sorted(set(introduce[b]) | {a})
+        # Predict (Eq. 1) the mass this robot holds, in push form: K applied to its own mass.
+        free = flat_states == FREE
+        w = np.where(self.held & free, self.weights, 0.0)
+        kernel = self._kernels.full(self.model, free.reshape(g.shape))
+        pushed = np.zeros(g.size)
+        if kernel.free_cells.size:
+            pushed[kernel.free_cells] = self.model.survival_prob * (kernel.matrix @ w[kernel.free_cells])
+        mine_free = free & (owner == self.id)
+        pushed[mine_free] += self.model.birth_per_step
+        unknown_held = self.held & (flat_states == UNKNOWN)
+        new_w = np.where(unknown_held, self.weights, 0.0) + pushed
+        new_held = unknown_held | (pushed > 0)
+        # Route: keep what this robot owns (or nobody else does), hand the rest to its owner.
+        out: list[Outgoing] = []
+        route = new_held & (owner != self.id) & (owner >= 0)
+        for j in links:
+            cells = np.flatnonzero(route & (owner == j))
+            out.append((j, LinkUpdate(
+                step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
+                introduce_ids=np.array(introduce[j], dtype=np.int32),
+                introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
+                introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float))))
+            out.append((j, PhdHandoff(step=cur.step, sender=self.id, receiver=j, cells=cells.astype(np.int32),
+                                      weights=new_w[cells])))
+        keep = new_held & ~route
+        self.held = keep
+        self.weights = np.where(keep, new_w, 0.0)
+        return out
+
+    def _after_phase2(self) -> None:
+        """Merge the hand-offs (in sender order, so sums are reproducible); note the links' neighbour lists."""
+        cur = self.cur
+        for j in sorted(self.links):
+            h: PhdHandoff = cur.got[(PhdHandoff, j)]
+            cells = np.asarray(h.cells, dtype=np.int64)
+            np.add.at(self.weights, cells, np.asarray(h.weights))
+            self.held[cells] = True
+        occupied = self.states.reshape(-1) == OCCUPIED
+        self.weights[occupied] = 0.0
+        self.held[occupied] = False
+
+    def _send_phase3(self) -> list[Outgoing]:
+        cur, g = self.cur, self.geometry
+        r = cur.reading
+        seen = np.asarray(r.seen_cells, dtype=np.int64)
+        fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
+        Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
+        cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
+        msg = MeasurementSet(step=cur.step, sender=self.id, sensor_pose_m=self.pose_m.copy(),
+                             sensor_range_m=float(r.sensor_range_m), fov_cells=fov.astype(np.int32),
+                             measurements_m=Z)
+        return [(j, msg) for j in sorted(self.links)]
+
+    def _after_phase3(self) -> None:
+        cur, g = self.cur, self.geometry
+        for j in sorted(self.links):
+            m: MeasurementSet = cur.got[(MeasurementSet, j)]
+            fov = np.unique(np.asarray(m.fov_cells, dtype=np.int64))
+            cur.sensors[j] = _Sensor(fov, np.asarray(m.measurements_m, dtype=float).reshape(-1, 2),
+                                     fov.size * g.resolution_m**2)
+        cur.order = sorted(cur.sensors)
+
+    # ------------------------------------------------------------ corrector
+    def _held_cells(self) -> np.ndarray:
+        return np.flatnonzero(self.held & (self.states.reshape(-1) == FREE))
+
+    def _touches(self, s: _Sensor) -> bool:
+        return bool(s.fov.size) and bool(self.held[s.fov].any())
+
+    def _corrector(self) -> list[Outgoing]:
+        """Iterated corrector (Eq. 2), sensors in increasing id (module docstring, phase 4)."""
+        cur, model = self.cur, self.model
+        out: list[Outgoing] = []
+        while cur.cursor < len(cur.order):
+            sid = cur.order[cur.cursor]
+            s = cur.sensors[sid]
+            lost = sid != self.id and sid not in self.links
+            if lost:
+                cur.cursor += 1
+                continue
+            cells = self._held_cells()
+            if sid != self.id:
+                if sid not in cur.partials_sent:
+                    part = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
+                    out.append((sid, PartialNormaliser(step=cur.step, sender=self.id, sensor=sid, eta_partial=part)))
+                    cur.partials_sent.add(sid)
+                if not self._touches(s):
+                    cur.cursor += 1
+                    continue
+                total = cur.totals_in.get(sid)
+                if total is None:
+                    return out  # wait for the sensing robot's total
+                eta = np.asarray(total.eta)
+            else:
+                if cur.own_partial is None:
+                    cur.own_partial = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
+                if not all(j in cur.partials_in for j in self.links):
+                    return out  # wait for every link's share
+                if not cur.own_total_sent:
+                    summed = cur.own_partial.copy()
+                    for j in sorted(self.links):
+                        summed = summed + np.asarray(cur.partials_in[j].eta_partial)
+                    eta = phdlib.total_normalisers(model, s.area_m2, s.Z, summed)
+                    cur.own_eta = eta
+                    total = TotalNormaliser(step=cur.step, sender=self.id, eta=eta)
+                    out += [(j, total) for j in sorted(self.links)]
+                    cur.own_total_sent = True
+                eta = cur.own_eta
+            if cells.size:
+                self.weights[cells] = phdlib.apply_update(model, cells, self.weights[cells], s.fov, s.Z, eta)
+            cur.cursor += 1
+        return out
+
+    def _corrector_done(self) -> bool:
+        cur = self.cur
+        if cur.cursor < len(cur.order):
+            return False
+        if self.id in cur.sensors and not cur.own_total_sent:
+            return False
+        return all(j in cur.totals_in for j in self.links)
+
+    # -------------------------------------------------------------- planner
+    def _finish(self) -> None:
+        cur, cfg, g = self.cur, self.config, self.geometry
+        flat_states = self.states.reshape(-1)
+        free_held = self.held & (flat_states == FREE)
+        # NUSC, Eqs. (5)-(7), over the field of view cells this robot holds.
+        fov = cur.sensors[self.id].fov
+        fov_w = self.weights[fov[self.held[fov]]]
+        _, _, self.nusc_U = planner.nusc(fov_w, cfg.p_d, cfg.nusc_mu)
+        # Algorithm 1.
+        own = (self.owner == self.id) & (self.states == FREE)
+        frontier_in_cell = planner.frontier_mask(self.states) & own
+        has_frontier = bool(frontier_in_cell.any())
+        graph = self._graph
+        dist_self = self._dist_self
+        if has_frontier:
+            self.beta_m = planner.frontier_distance(dist_self, frontier_in_cell)
+        else:
+            nbr = sorted(self.neighbours)
+            betas = np.array([self.peers[j][2] for j in nbr])
+            dists = np.array([_field_at(dist_self, g, self.peers[j][0]) for j in nbr])
+            self.beta_m = planner.relayed_frontier_distance(betas, dists)
+        self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
+        weights_grid = np.where(free_held, self.weights, 0.0).reshape(g.shape)
+        if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
+            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m)
+        elif self.strategy == planner.STRATEGY_TRACK:
+            goal = planner.weighted_centroid(own, weights_grid, g)
+            if goal is None:
+                goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
+        else:
+            goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
+        self.goal_m = np.asarray(goal, dtype=float)
+        waypoint = next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s)
+        cells = np.flatnonzero(free_held)
+        pos, mass = phdlib.extract_estimates(g, cells, self.weights[cells], min_mass=cfg.estimate_min_mass)
+        cur.result = StepResult(
+            step=cur.step,
+            command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(waypoint, dtype=float)),
+            estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
+                                      weights=np.asarray(mass, dtype=float)),
+            strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
+            links=tuple(sorted(self.links)), neighbours=tuple(sorted(self.neighbours)))
+        self._update_links()
+
+    def _update_links(self) -> None:
+        """Links for the next step (module docstring): keep cell neighbours either way, add introductions."""
+        cur = self.cur
+        keep = set()
+        introduced = set()
+        for j in sorted(self.links):
+            lu: LinkUpdate = cur.got[(LinkUpdate, j)]
+            if j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
+                keep.add(j)
+            for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
+                if m != self.id and m not in self.links:
+                    introduced.add(m)
+                    self.peers[m] = (np.array(pose), float(u), math.inf, 0)
+        self.links = keep | introduced
+        self.link_has_map &= self.links
+        for j in list(self.peers):
+            if j not in self.links:
+                self.peers.pop(j)
+
+    # ------------------------------------------------------------ accessors
+    def phd_grid(self) -> np.ndarray:
+        """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
+        free_held = self.held & (self.states.reshape(-1) == FREE)
+        return np.where(free_held, self.weights, 0.0).reshape(self.geometry.shape)
+
+
+def _adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
+    """Ordered pairs (a, b), a != b, of owners whose cells share an edge."""
+    pairs = set()
+    for a, b in ((owner[:, :-1], owner[:, 1:]), (owner[:-1, :], owner[1:, :])):
+        m = (a != b) & (a >= 0) & (b >= 0)
+        if m.any():
+            ab = np.unique(np.stack([a[m], b[m]], axis=1), axis=0)
+            for x, y in ab.tolist():
+                pairs.add((x, y))
+                pairs.add((y, x))
+    return pairs
+
+
+def _field_at(field_grid: np.ndarray, g: GridGeometry, p_m: np.ndarray) -> float:
+    ix, iy = g.world_to_cell(np.asarray(p_m))
+    if 0 <= ix < g.nx and 0 <= iy < g.ny:
+        return float(field_grid[iy, ix])
+    return math.inf
