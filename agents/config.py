@@ -28,13 +28,20 @@ class RobotConfig:
     # PHD filter (Dames 2020 / TempleRAIL defaults).
     target_max_speed_mps: float = 1.5  # bounds the random-walk motion model [m/s]
     p_s: float = 1.0  # survival probability per step
-    birth_per_cell: float = 1e-4  # birth intensity per known free cell per step
+    # Birth per known free cell per step. TempleRAIL's "1e-4 per step uniform over the map" read
+    # per 1 m cell would make an unobserved cell reach a detected target's density within a mission;
+    # 1e-5 per cell (0.08 per step over the paper map) keeps births visible but not spurious.
+    birth_per_cell: float = 1e-5
     prior_targets: float = 20.0  # initial expected number of targets over the whole grid
     estimate_min_mass: float = 0.5  # PHD mass of a peak region needed to report a target
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
     partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)
     nusc_mu: float = 2.0  # mu: 1 / (the highest PHD per cell expected, ~0.5 for a localised target)
     nusc_radius_scale_m: float = 12.0  # power radius r_i = |U_i| * scale [m]
+    # Links: robots this close exchange messages even if their cells do not touch, because their
+    # fields of view can overlap the other's cell (Dames 2020 sends measurements to every robot
+    # whose cell meets the footprint). Default: twice the 12 m sensor range.
+    link_range_m: float = 24.0
     # Planner (Algorithm 1).
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
@@ -48,7 +55,7 @@ class RobotConfig:
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v):
                     raise ConfigError(f"must be a number, got {v!r}", f"robot.{f.name}")
         positive = ("max_speed_mps", "dt_s", "noise_var_m2", "target_max_speed_mps", "kde_bandwidth_m",
-                    "nusc_radius_scale_m", "nusc_mu", "d_f_m")
+                    "nusc_radius_scale_m", "nusc_mu", "d_f_m", "link_range_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", f"robot.{name}")
@@ -63,5 +70,5 @@ class RobotConfig:
             raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
         if self.strategy not in STRATEGY_MODES:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
-        if not (isinstance(self.centre_sources, int) and self.centre_sources >= 1):
-            raise ConfigError(f"must be an integer >= 1, got {self.centre_sources!r}", "robot.centre_sources")
+        if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):
+            raise ConfigError(f"must be an integer >= 2, got {self.centre_sources!r}", "robot.centre_sources")

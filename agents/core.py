@@ -14,10 +14,15 @@ symmetric so each robot knows whose messages to wait for:
 - at step 0, the robots within radio range (the world's list; symmetric);
 - a link ``(i, j)`` is kept for the next step when either robot's power cell
   shares an edge with the other's in its own diagram (``N_i``, Sec. III-A.1),
-  which both learn from the :class:`LinkUpdate` messages of the step;
+  which both learn from the :class:`LinkUpdate` messages of the step, or
+  when the two are within ``link_range_m`` (twice the sensor range: their
+  fields of view can reach each other's cells, and Dames 2020 sends the
+  measurements to every robot whose cell meets the footprint). Both know
+  both poses of the step, so both decide alike;
 - a robot ``j`` introduces two of its links ``a`` and ``b`` to each other
-  when their cells share an edge in ``j``'s diagram (neighbours of
-  neighbours); it tells both, so the new link is symmetric too;
+  when their cells share an edge in ``j``'s diagram or they are within
+  ``link_range_m`` (neighbours of neighbours); it tells both, so the new
+  link is symmetric too;
 - a link whose robot dies (liveliness) is dropped at once.
 
 One step, in phases (every phase sends one message of each kind to every
@@ -351,17 +356,23 @@ class RobotCore:
             power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
             owner[rest] = ids[np.argmin(power, axis=0)]  # first minimum: generator order, self first
         self.owner = owner.reshape(g.shape)
+        self.neighbours = cell_neighbours(diagram.owner, self.id) & self.links
         if cur.step == 0 and not self.held.any():
             self.held[:] = owner == self.id  # the initial partition (module docstring)
             self.weights[:] = np.where(self.held, self.model.prior_per_cell, 0.0)
-        self.neighbours = cell_neighbours(diagram.owner, self.id) & self.links
-        # Introductions: pairs of links whose cells share an edge in this diagram.
+        # Introductions: pairs of links whose cells share an edge in this diagram, or within link range.
         pairs = _adjacent_pairs(diagram.owner)
+        nbr_list = sorted(self.neighbours)
+        for a in nbr_list:  # two cell neighbours of one robot are often neighbours (a Delaunay triangle)
+            for b in nbr_list:
+                if a != b:
+                    pairs.add((a, b))
+        for a in links:
+            for b in links:
+                if a != b and np.linalg.norm(self.peers[a][0] - self.peers[b][0]) <= cfg.link_range_m:
+                    pairs.add((a, b))
         introduce = {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id)
                      for j in links}
-        for a, b in pairs:
-            if b in introduce and a in self.links and a != self.id:
-                introduce[b] = sorted(set(introduce[b]) | {a})
         # Predict (Eq. 1) the mass this robot holds, in push form: K applied to its own mass.
         free = flat_states == FREE
         w = np.where(self.held & free, self.weights, 0.0)
@@ -516,7 +527,7 @@ class RobotCore:
         else:
             goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
         self.goal_m = np.asarray(goal, dtype=float)
-        waypoint = next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s)
+        waypoint = next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s, dist_self)
         cells = np.flatnonzero(free_held)
         pos, mass = phdlib.extract_estimates(g, cells, self.weights[cells], min_mass=cfg.estimate_min_mass)
         cur.result = StepResult(
@@ -535,7 +546,8 @@ class RobotCore:
         introduced = set()
         for j in sorted(self.links):
             lu: LinkUpdate = cur.got[(LinkUpdate, j)]
-            if j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
+            close = np.linalg.norm(self.peers[j][0] - self.pose_m) <= self.config.link_range_m
+            if close or j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
                 keep.add(j)
             for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
                 if m != self.id and m not in self.links:

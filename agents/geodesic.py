@@ -1,0 +1,315 @@
+"""Geodesic distances and paths inside a robot's known free space.
+
+The paper (Sec. III-A, "Power Cell Optimization") replaces the Euclidean norm
+of the power diagram by the geodesic distance ``d_E(a, b)``: the length of the
+shortest path from ``a`` to ``b`` that stays inside the known free space
+``E_known``, computed on the grid with Dijkstra's algorithm.
+
+The grid model used here:
+
+- Nodes are the cells whose state is ``FREE`` (``UNKNOWN`` and ``OCCUPIED`` are
+  both impassable), ordered by flat index ``iy * nx + ix``.
+- Each node links to its 8 neighbours. An axial edge is ``resolution_m`` long,
+  a diagonal edge ``resolution_m * sqrt(2)``. A diagonal edge exists only when
+  both axial cells it cuts past are free too, so no path cuts a corner of a
+  wall or of unknown space: the straight segment between the centres of two
+  adjacent nodes (or from any point of one node's cell to the other node's
+  centre) lies in free cells.
+- The distance between two points is the graph distance between the centres
+  of the cells they are snapped to (see :meth:`FreeSpaceGraph.snap`); the
+  offset between a point and its cell's centre is *not* added.
+
+All lengths are in metres (names end in ``_m``). Everything is pure: no I/O,
+no global state; a graph is immutable once built and is cheap enough to
+rebuild every step as the known map grows (under 1 ms on 100 x 100).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.sparse import csr_array
+from scipy.sparse.csgraph import dijkstra
+
+from protocol.errors import ConfigError
+from protocol.grid import FREE, GridGeometry
+
+# (dy, dx) of the 8 neighbours, in increasing flat-offset order so that each
+# CSR row comes out with sorted column indices.
+_OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+class FreeSpaceGraph:
+    """The 8-neighbour, no-corner-cutting graph over the known free cells.
+
+    Attributes:
+        geometry: the grid.
+        free: ``(ny, nx)`` bool, which cells are nodes (``states == FREE``).
+        node_of_flat: ``(ny * nx,)`` int64, node index of each flat cell index,
+            ``-1`` for cells that are not free.
+        flat_of_node: ``(n_nodes,)`` int64, flat cell index of each node
+            (increasing).
+        csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
+    """
+
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m")
+
+    def __init__(self, states: np.ndarray, geometry: GridGeometry) -> None:
+        states = np.asarray(states)
+        if states.shape != geometry.shape:
+            raise ConfigError(f"have shape {states.shape}, geometry says {geometry.shape}", "states")
+        ny, nx = geometry.shape
+        free = states == FREE
+        self.geometry = geometry
+        self.free = free
+        flat_of_node = np.flatnonzero(free)
+        n = flat_of_node.size
+        node_of_flat = np.full(ny * nx, -1, dtype=np.int64)
+        node_of_flat[flat_of_node] = np.arange(n, dtype=np.int64)
+        for arr in (free, flat_of_node, node_of_flat):
+            arr.flags.writeable = False
+        self.flat_of_node = flat_of_node
+        self.node_of_flat = node_of_flat
+
+        # Node ids on a grid padded by one non-free ring, so shifts never wrap.
+        padded = np.full((ny + 2, nx + 2), -1, dtype=np.int32)
+        padded[1:-1, 1:-1] = node_of_flat.reshape(ny, nx)
+
+        def shifted(dy: int, dx: int) -> np.ndarray:
+            return padded[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx]
+
+        # neighbour[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge.
+        neighbour = np.empty((n, 8), dtype=np.int32)
+        for d, (dy, dx) in enumerate(_OFFSETS):
+            nb = shifted(dy, dx)
+            if dy and dx:  # diagonal: both cut-past axial cells must be free
+                nb = np.where((shifted(dy, 0) >= 0) & (shifted(0, dx) >= 0), nb, -1)
+            neighbour[:, d] = nb.reshape(-1)[flat_of_node]
+        valid = neighbour >= 0
+        # Row-major selection keeps rows grouped and columns increasing.
+        indptr = np.zeros(n + 1, dtype=np.int32)
+        np.cumsum(np.bitwise_count(valid.view(np.uint64).reshape(-1)), out=indptr[1:])
+        res = geometry.resolution_m
+        lengths_m = np.array([res * math.sqrt(2.0) if dy and dx else res for dy, dx in _OFFSETS])
+        data = np.broadcast_to(lengths_m, (n, 8))[valid]
+        self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
+        self._centres_m: np.ndarray | None = None
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.flat_of_node.size)
+
+    @property
+    def node_centres_m(self) -> np.ndarray:
+        """``(n_nodes, 2)`` world coordinates [m] of the node cells' centres."""
+        if self._centres_m is None:
+            centres = self.geometry.cell_to_world(self.geometry.unflat(self.flat_of_node))
+            centres.flags.writeable = False
+            self._centres_m = centres
+        return self._centres_m
+
+    def snap(self, points_m: np.ndarray) -> np.ndarray:
+        """Node index of each point ``(k, 2)`` [m]; ``-1`` only if the graph is empty.
+
+        A point is snapped to the cell that contains it when that cell is known
+        free. Otherwise (the cell is unknown, occupied or off the grid) it is
+        snapped to the free cell whose centre is nearest in Euclidean distance,
+        ties going to the lowest flat index. Points must be finite.
+        """
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(pts)):
+            raise ConfigError(f"must be finite, got {pts!r}", "points_m")
+        out = np.full(pts.shape[0], -1, dtype=np.int64)
+        if self.n_nodes == 0:
+            return out
+        g = self.geometry
+        ixy = g.world_to_cell(pts)
+        inside = g.inside(ixy)
+        out[inside] = self.node_of_flat[g.flat(ixy[inside])]
+        for i in np.flatnonzero(out < 0):
+            d2 = np.sum((self.node_centres_m - pts[i]) ** 2, axis=1)
+            out[i] = int(np.argmin(d2))  # first minimum = lowest flat index
+        return out
+
+    def in_free(self, points_m: np.ndarray) -> np.ndarray:
+        """``(k,)`` bool: does each point ``(k, 2)`` [m] lie in a known free cell (on the grid)?"""
+        g = self.geometry
+        ixy = g.world_to_cell(np.asarray(points_m, dtype=float).reshape(-1, 2))
+        inside = g.inside(ixy)
+        out = np.zeros(ixy.shape[0], dtype=bool)
+        out[inside] = self.free.reshape(-1)[g.flat(ixy[inside])]
+        return out
+
+    def to_field(self, node_values: np.ndarray, fill: float = np.inf) -> np.ndarray:
+        """Scatter ``(..., n_nodes)`` per-node values into ``(..., ny, nx)`` grids."""
+        node_values = np.asarray(node_values, dtype=float)
+        lead = node_values.shape[:-1]
+        out = np.full((*lead, self.geometry.size), fill, dtype=float)
+        out[..., self.flat_of_node] = node_values
+        return out.reshape(*lead, *self.geometry.shape)
+
+
+def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray, limit_m: float | np.ndarray = np.inf) -> np.ndarray:
+    """Geodesic distance fields ``(k, ny, nx)`` [m] from each of ``k`` points ``(k, 2)`` [m].
+
+    Field ``i`` holds, for every free cell, the shortest-path length from the
+    centre of the cell ``points_m[i]`` snaps to (see :meth:`FreeSpaceGraph.snap`)
+    to that cell's centre. It is ``inf`` at cells that are not free, not
+    reachable, or farther than the limit.
+
+    ``limit_m`` (a scalar, or one value per point) only saves time: Dijkstra
+    stops expanding past it, every distance ``<= limit`` is exact and every
+    larger one reads ``inf``. With an empty graph every field is all ``inf``.
+    """
+    pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
+    k = pts.shape[0]
+    limits = np.broadcast_to(np.asarray(limit_m, dtype=float), (k,))
+    if not np.all(limits >= 0):  # also rejects NaN
+        raise ConfigError(f"must be >= 0, got {limit_m!r}", "limit_m")
+    if k == 0 or graph.n_nodes == 0:
+        return np.full((k, *graph.geometry.shape), np.inf)
+    sources = graph.snap(pts)
+    out = np.empty((k, graph.n_nodes))
+    for lim in np.unique(limits):
+        rows = np.flatnonzero(limits == lim)
+        out[rows] = dijkstra(graph.csr, directed=True, indices=sources[rows], limit=float(lim))
+    return graph.to_field(out)
+
+
+def shortest_path_m(
+    graph: FreeSpaceGraph,
+    start_m: np.ndarray,
+    goal_m: np.ndarray,
+    dist_from_start_m: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """The geodesic path from ``start_m`` to ``goal_m`` as an ``(m, 2)`` polyline [m], or None.
+
+    The polyline is ``start_m``, then the centres of the path's cells after the
+    start cell, then ``goal_m`` if its cell is free (otherwise the path ends at
+    the centre of the free cell the goal snaps to). Consecutive cells are
+    8-adjacent free cells with no cut corner, so every segment lies in free
+    space, except the first one when ``start_m`` itself is not in a known free
+    cell (it then leads to the centre of the free cell ``start_m`` snaps to).
+    None when the goal is not reachable from the start or the graph is empty.
+
+    ``dist_from_start_m`` optionally passes the ``(ny, nx)`` field
+    :func:`distances_from` gave for ``start_m`` on this graph (limited or not);
+    it only speeds the search up, by bounding it to the goal's distance.
+    Among equally short paths the one Dijkstra's predecessor tree holds is
+    taken (deterministic for a given graph).
+    """
+    start = np.asarray(start_m, dtype=float).reshape(2)
+    goal = np.asarray(goal_m, dtype=float).reshape(2)
+    if graph.n_nodes == 0:
+        return None
+    s, t = (int(v) for v in graph.snap(np.stack([start, goal])))
+    start_free, goal_free = graph.in_free(np.stack([start, goal]))
+    if s == t:
+        nodes = [s]
+    else:
+        limit = np.inf
+        if dist_from_start_m is not None:
+            field = np.asarray(dist_from_start_m, dtype=float)
+            if field.shape != graph.geometry.shape:
+                raise ConfigError(f"has shape {field.shape}, grid is {graph.geometry.shape}", "dist_from_start_m")
+            flat = field.reshape(-1)
+            if flat[graph.flat_of_node[s]] != 0.0:
+                raise ConfigError("is not the distance field of start_m on this graph", "dist_from_start_m")
+            to_goal = flat[graph.flat_of_node[t]]
+            if np.isfinite(to_goal):
+                limit = float(to_goal) * (1.0 + 1e-9) + 1e-9
+        _, pred = dijkstra(graph.csr, directed=True, indices=s, return_predecessors=True, limit=limit)
+        if pred[t] < 0 and np.isfinite(limit):  # a stale field: search again without the bound
+            _, pred = dijkstra(graph.csr, directed=True, indices=s, return_predecessors=True)
+        if pred[t] < 0:
+            return None
+        nodes = [t]
+        while nodes[-1] != s:
+            nodes.append(int(pred[nodes[-1]]))
+        nodes.reverse()
+    centres = graph.node_centres_m[nodes]
+    pieces = [start[None, :], centres[1:] if start_free else centres]
+    if goal_free:
+        pieces.append(goal[None, :])
+    poly = np.concatenate(pieces, axis=0)
+    # Drop zero-length segments (start or goal exactly at a cell centre).
+    keep = np.ones(poly.shape[0], dtype=bool)
+    keep[1:] = np.any(poly[1:] != poly[:-1], axis=1)
+    return poly[keep]
+
+
+def path_length_m(polyline_m: np.ndarray) -> float:
+    """Total length [m] of an ``(m, 2)`` polyline."""
+    poly = np.asarray(polyline_m, dtype=float).reshape(-1, 2)
+    return float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
+
+
+def segment_box_free(graph: FreeSpaceGraph, a_m: np.ndarray, b_m: np.ndarray) -> bool:
+    """Conservative line of sight: are all cells of the bounding box of segment a-b known free?
+
+    The segment lies inside the axis-aligned box spanned by its end points,
+    which is covered by the block of cells from the cell of the lower corner
+    to the cell of the upper one; if all of those are free, so is every point
+    of the segment. (May say False for a clear segment, never True for a
+    blocked one.)
+    """
+    g = graph.geometry
+    lo = g.world_to_cell(np.minimum(a_m, b_m))
+    hi = g.world_to_cell(np.maximum(a_m, b_m))
+    if not (g.inside(lo) and g.inside(hi)):
+        return False
+    return bool(graph.free[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1].all())
+
+
+def next_waypoint(
+    graph: FreeSpaceGraph,
+    start_m: np.ndarray,
+    goal_m: np.ndarray,
+    max_step_m: float,
+    dist_from_start_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """Where to drive next ``(2,)`` [m]: along the geodesic path, in a straight wall-free line.
+
+    If ``goal_m`` is at most ``max_step_m`` away in a straight line and that
+    segment passes :func:`segment_box_free`, it is returned as is. Otherwise
+    let ``p`` be the point ``max_step_m`` metres of path length along
+    :func:`shortest_path_m` (its end, i.e. ``goal_m`` itself when the goal's
+    cell is free, if the path is shorter). If ``p`` is on the path's first
+    segment, or the straight segment ``start_m -> p`` passes
+    :func:`segment_box_free`, ``p`` is returned; otherwise the farthest path
+    vertex before ``p`` that passes the test, and at worst the first vertex
+    (the centre of the next cell, always reachable in a straight line from a
+    point in a free start cell). So the straight move to the returned point
+    is at most ``max_step_m`` long and stays in known free space whenever
+    ``start_m`` is in a known free cell. Returns a copy of ``start_m`` when the goal is
+    unreachable (stay put). ``dist_from_start_m`` is passed on to
+    :func:`shortest_path_m`.
+    """
+    if not (np.isfinite(max_step_m) and max_step_m > 0):
+        raise ConfigError(f"must be a positive finite number, got {max_step_m!r}", "max_step_m")
+    start = np.asarray(start_m, dtype=float).reshape(2)
+    goal = np.asarray(goal_m, dtype=float).reshape(2)
+    if (
+        np.all(np.isfinite(goal))
+        and np.linalg.norm(goal - start) <= max_step_m
+        and segment_box_free(graph, start, goal)
+    ):
+        return goal.copy()  # in plain sight and within reach
+    poly = shortest_path_m(graph, start, goal, dist_from_start_m)
+    if poly is None or poly.shape[0] == 1:
+        return start.copy()
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    reach = np.concatenate([[0.0], np.cumsum(seg)])  # path length at each vertex
+    budget = float(max_step_m)
+    if reach[-1] <= budget:
+        i, target = len(seg) - 1, poly[-1].copy()
+    else:
+        i = int(np.searchsorted(reach, budget, side="right")) - 1  # reach[i] <= budget < reach[i + 1]
+        target = poly[i] + (poly[i + 1] - poly[i]) * ((budget - reach[i]) / seg[i])
+    if i == 0 or segment_box_free(graph, start, target):
+        return target
+    for j in range(i, 1, -1):
+        if segment_box_free(graph, start, poly[j]):
+            return poly[j].copy()
+    return poly[1].copy()

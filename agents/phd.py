@@ -1,0 +1,869 @@
+"""Grid PHD filter, centralised or distributed (Dames 2020; paper Eqs. 1-2, 5-7).
+
+The PHD ``nu`` is a weight per map cell: the expected number of targets in
+that cell (an SMC-PHD filter with one fixed particle at every cell centre,
+as in Chen & Dames, IROS 2020). It lives only on the *known free* cells;
+unknown and occupied cells carry nothing. A PHD held by one robot is a pair
+``(cells, weights)``: ``cells`` are sorted, unique int64 flat indices
+``iy * nx + ix`` (see :mod:`protocol.grid`), ``weights`` are float64 of the
+same length. The centralised reference holds one ``(ny, nx)`` array instead
+(zero outside the free cells).
+
+Everything here is a pure function (or a small frozen value) over numpy
+arrays: no I/O, no clock, no global state. The only memo is
+:class:`KernelCache`, which the caller owns.
+
+Model (:class:`PhdModel`)
+-------------------------
+Prediction, Eq. (1): ``nu_bar(x) = b(x) + sum_xi K(x | xi) p_s nu(xi)``.
+
+- Survival ``p_s`` (``survival_prob``, default 1: targets never vanish).
+- Motion kernel ``K`` (random walk bounded by the target speed): the mass of
+  source cell ``xi`` spreads uniformly over ``R(xi)``, the known free cells
+  whose centres lie within ``r = max_speed_mps * dt_s`` of the centre of
+  ``xi`` (1.5 m by default) *and* that are reachable from ``xi`` by a chain
+  of 8-neighbour steps through known free cells of that same disc. A
+  diagonal step is allowed when at least one of the two cells it cuts past
+  is free (no squeezing between two blocked corners). So mass never jumps a
+  wall (at 0.5 m cells the built-in 1 m walls are thinner than the 1.5 m
+  disc), never enters unknown space, and is conserved:
+  ``sum_x K(x | xi) = 1`` (``xi`` itself is always in ``R(xi)``).
+- Birth ``b(x) = birth_per_step`` on every known free cell (uniform).
+  Default ``1e-4`` per m^2 per step times the cell area, i.e. TempleRAIL's
+  ``1e-4`` per step per 1 m grid point.
+- A cell that becomes known free gets ``prior_per_cell`` (the initial,
+  uniform PHD). Default ``0.002`` per m^2 times the cell area: the paper's
+  20 targets over its 100 m x 100 m map. A known free cell that turns out to
+  be occupied loses its mass (it cannot hold a target).
+
+Update, Eq. (2), for sensor ``i`` with field of view ``F_i`` (flat indices;
+non-free cells in it are ignored) and measurements ``Z`` (positions [m])::
+
+    nu(x) = (1 - p_d(x)) nu_bar(x) + sum_z p_d(x) g(z | x) nu_bar(x) / eta_z
+    eta_z = kappa + sum_x p_d(x) g(z | x) nu_bar(x)
+
+- ``p_d(x) = p_d`` (0.8) on the free cells of ``F_i``, 0 elsewhere.
+- ``g(z | x) = N(z; c(x), sigma^2 I)`` [1/m^2] at the cell centre ``c(x)``,
+  ``sigma^2 = noise_var_m2`` (0.25 m^2), truncated to 0 beyond
+  ``gate_sigmas * sigma`` (4 sigma = 2 m; the 2-D Gaussian mass beyond it is
+  ``exp(-8) = 3.4e-4``), so a measurement's *support* is a small set of cells.
+- ``kappa = clutter_rate / area(free F_i)`` [1/m^2]: ``clutter_rate``
+  (0.1) false alarms per scan, uniform over the free part of the FOV.
+- Several sensors in one step: iterated corrector, sensors applied one after
+  another in increasing robot id.
+
+Distributed decomposition (Dames 2020, Algorithms 1-3)
+------------------------------------------------------
+Each robot owns the cells of its (power) cell and stores only their weights.
+
+Prediction. :func:`halo_cells_needed` lists the cells outside the owned set
+whose mass can move into it in one step (the "halo"); the robot pulls their
+weights from their owners (the owners' weights after this step's hand-off,
+before their own prediction), calls :func:`predict_local`, and keeps only its
+own cells. The result equals :func:`predict_grid` restricted to the owned
+cells. The halo depends only on (known map, owned cells); build a
+:class:`LocalKernel` once per change of either (:class:`KernelCache`).
+
+Update of sensor ``i``:
+
+1. the sensing robot computes the support of its measurements
+   (:func:`measurement_support`) and sends ``(F_i, Z)`` to the owners of the
+   support cells;
+2. each such owner returns ``eta_z^j`` (:func:`partial_normalisers`) over
+   its own cells (an owner without support cells would return zeros);
+3. the sensing robot sums them and adds the clutter term
+   (:func:`total_normalisers`) and sends ``eta`` to every owner whose cells
+   meet ``F_i`` (they need it even without support cells: their
+   ``(1 - p_d)`` factor still applies);
+4. each owner applies :func:`apply_update` to its own cells.
+
+Sensors are processed in increasing robot id; sensor ``k``'s partial
+normalisers are computed on the weights after sensors ``< k``.
+
+Hand-off when the partition changes
+-----------------------------------
+A step runs: (map/partition change) -> hand-off -> predict -> update. At the
+hand-off every robot splits what it holds by the new owner
+(:func:`split_by_owner`), keeps its part and sends the rest; the new owner
+of a newly known free cell creates it with the prior (:func:`new_cells`);
+each robot then merges what it kept, what it received and its new cells
+(:func:`redistribute`). A hand-off message carries the weights as of the
+end of the step it was sent after (the sender predicted and updated them as
+their owner up to then). If it arrives late (say one step), those weights
+are *in flight* for that step: they are neither predicted nor updated; the
+receiver, who already owns the cells, holds whatever its own predict/update
+produced there (it starts from 0) and *adds* the late weights on arrival
+(:func:`merge` sums duplicate cells; :func:`redistribute` forwards cells it
+no longer owns). Mass is therefore never lost or duplicated: with
+``p_s = 1`` and no sensing, owners' total + in-flight total equals the
+centralised total exactly; only the predict/update of the in-flight mass
+during its flight is skipped.
+
+Estimates (:func:`extract_estimates`) and NUSC (:func:`nusc`, Eqs. 5-7)
+are described in their docstrings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import numbers
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+from scipy import sparse
+
+from protocol.errors import ConfigError
+from protocol.grid import GridGeometry
+
+__all__ = [
+    "DEFAULT_BIRTH_DENSITY_M2",
+    "DEFAULT_PRIOR_DENSITY_M2",
+    "KernelCache",
+    "LocalKernel",
+    "MotionKernel",
+    "PhdModel",
+    "apply_update",
+    "cells_of",
+    "centralised_step",
+    "extract_estimates",
+    "fov_free_area",
+    "grow_known",
+    "halo_cells_needed",
+    "local_kernel",
+    "measurement_support",
+    "merge",
+    "motion_kernel",
+    "new_cells",
+    "nusc",
+    "partial_normalisers",
+    "predict_grid",
+    "predict_local",
+    "prior_grid",
+    "redistribute",
+    "split_by_owner",
+    "total_normalisers",
+    "update_grid",
+]
+
+#: Default initial PHD density [targets / m^2]: 20 targets over 100 m x 100 m.
+DEFAULT_PRIOR_DENSITY_M2 = 0.002
+#: Default birth density [targets / m^2 / step]: TempleRAIL's 1e-4 per step per 1 m cell.
+DEFAULT_BIRTH_DENSITY_M2 = 1e-4
+
+# 8-neighbour moves (dx, dy).
+_MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
+# -- model ------------------------------------------------------------------------
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class PhdModel:
+    """Every setting of the grid PHD filter (units in the names).
+
+    ``birth_per_step`` and ``prior_per_cell`` are per *cell*; left at
+    ``None`` they are derived from :data:`DEFAULT_BIRTH_DENSITY_M2` and
+    :data:`DEFAULT_PRIOR_DENSITY_M2` times the cell area, so the defaults do
+    not depend on the resolution.
+    """
+
+    geometry: GridGeometry
+    survival_prob: float = 1.0  # p_s per step
+    max_speed_mps: float = 1.5  # target speed bound [m/s]; kernel radius = max_speed_mps * dt_s
+    dt_s: float = 1.0  # prediction step [s]
+    birth_per_step: float | None = None  # b(x): expected new targets per known free cell per step
+    prior_per_cell: float | None = None  # PHD given to a cell when it becomes known free
+    p_d: float = 0.8  # detection probability inside the field of view
+    noise_var_m2: float = 0.25  # sigma^2 of g(z|x) per axis [m^2]
+    clutter_rate: float = 0.1  # expected false alarms per scan
+    gate_sigmas: float = 4.0  # g(z|x) is 0 beyond gate_sigmas * sigma
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.geometry, GridGeometry):
+            raise ConfigError(f"must be a GridGeometry, got {type(self.geometry).__name__}", "phd.geometry")
+        area = self.geometry.resolution_m**2
+        if self.birth_per_step is None:
+            object.__setattr__(self, "birth_per_step", DEFAULT_BIRTH_DENSITY_M2 * area)
+        if self.prior_per_cell is None:
+            object.__setattr__(self, "prior_per_cell", DEFAULT_PRIOR_DENSITY_M2 * area)
+        for name in ("survival_prob", "p_d"):
+            v = getattr(self, name)
+            if not (_is_real(v) and 0.0 <= v <= 1.0):
+                raise ConfigError(f"must be in [0, 1], got {v!r}", f"phd.{name}")
+        for name in ("max_speed_mps", "dt_s", "birth_per_step", "prior_per_cell", "clutter_rate"):
+            v = getattr(self, name)
+            if not (_is_real(v) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"phd.{name}")
+        for name in ("noise_var_m2", "gate_sigmas"):
+            v = getattr(self, name)
+            if not (_is_real(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"must be a finite number > 0, got {v!r}", f"phd.{name}")
+        for name in ("survival_prob", "max_speed_mps", "dt_s", "birth_per_step", "prior_per_cell",
+                     "p_d", "noise_var_m2", "clutter_rate", "gate_sigmas"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def cell_area_m2(self) -> float:
+        return self.geometry.resolution_m**2
+
+    @property
+    def motion_radius_m(self) -> float:
+        """Farthest a target moves in one step [m]: ``max_speed_mps * dt_s``."""
+        return self.max_speed_mps * self.dt_s
+
+    @property
+    def motion_radius_cells(self) -> int:
+        """The kernel's half-width in whole cells."""
+        return int(math.floor(self.motion_radius_m / self.geometry.resolution_m + 1e-9))
+
+    @property
+    def gate_radius_m(self) -> float:
+        """Radius [m] beyond which g(z|x) is truncated to 0."""
+        return self.gate_sigmas * math.sqrt(self.noise_var_m2)
+
+
+# -- input checks -----------------------------------------------------------------
+
+
+def _free_mask(model: PhdModel, free_mask) -> np.ndarray:
+    m = np.asarray(free_mask)
+    if m.shape != model.geometry.shape:
+        raise ConfigError(f"has shape {m.shape}, the grid is {model.geometry.shape}", "free_mask")
+    return m.astype(bool, copy=False)
+
+
+def _cells(cells, name: str) -> np.ndarray:
+    c = np.asarray(cells, dtype=np.int64).reshape(-1)
+    if c.size > 1 and not np.all(c[1:] > c[:-1]):
+        raise ConfigError("must be sorted, unique flat cell indices", name)
+    return c
+
+
+def _fov(fov) -> np.ndarray:
+    """The FOV as sorted unique int64 flat indices (sorted input is kept as is)."""
+    f = np.asarray(fov, dtype=np.int64).reshape(-1)
+    if f.size > 1 and not np.all(f[1:] > f[:-1]):
+        f = np.unique(f)
+    return f
+
+
+def _weights(weights, n: int, name: str) -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape[0] != n:
+        raise ConfigError(f"has {w.shape[0]} entries for {n} cells", name)
+    return w
+
+
+def _measurements(Z) -> np.ndarray:
+    z = np.asarray(Z, dtype=np.float64)
+    if z.size == 0:
+        return np.zeros((0, 2))
+    z = z.reshape(-1, 2)
+    if not np.all(np.isfinite(z)):
+        raise ConfigError("measurements must be finite", "Z")
+    return z
+
+
+def _grid_weights(model: PhdModel, weights_grid) -> np.ndarray:
+    w = np.asarray(weights_grid, dtype=np.float64)
+    if w.shape != model.geometry.shape:
+        raise ConfigError(f"has shape {w.shape}, the grid is {model.geometry.shape}", "weights_grid")
+    return w
+
+
+def _in_sorted(sorted_cells: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions in ``sorted_cells``, mask) of the entries of ``query`` present there."""
+    if sorted_cells.size == 0:
+        return np.zeros(query.shape, np.int64), np.zeros(query.shape, bool)
+    pos = np.searchsorted(sorted_cells, query)
+    pos = np.minimum(pos, sorted_cells.size - 1)
+    return pos, sorted_cells[pos] == query
+
+
+# -- motion kernel ----------------------------------------------------------------
+
+
+def _disc(model: PhdModel) -> tuple[int, np.ndarray]:
+    """(r, disc) with disc a (2r+3, 2r+3) bool window: offsets within the motion radius.
+
+    The window has a one-cell margin (always False) so that shifted views
+    stay inside it.
+    """
+    r = model.motion_radius_cells
+    off = np.arange(-r - 1, r + 2)
+    d2 = (off[None, :] ** 2 + off[:, None] ** 2) * model.geometry.resolution_m**2
+    disc = d2 <= model.motion_radius_m**2 + 1e-9
+    disc[0, :] = disc[-1, :] = disc[:, 0] = disc[:, -1] = False
+    return r, disc
+
+
+def _reach_blocked(wf: np.ndarray, allowed: np.ndarray, pad: int) -> np.ndarray:
+    """Flood fill of R(xi) inside each window (see :func:`_kernel_entries`).
+
+    ``wf[s]``: free cells of the window around source ``s`` (centre ``(pad,
+    pad)``); ``allowed[s]``: those inside the disc. Returns the reachable set.
+    """
+    w = 2 * pad + 1
+    inner = slice(1, w - 1)
+    cur = np.zeros_like(allowed)
+    cur[:, pad, pad] = True
+    corner_ok = {}
+    for sx, sy in _MOVES:
+        if sx and sy:  # step onto (y, x) cuts past (y - sy, x) and (y, x - sx)
+            corner_ok[(sx, sy)] = wf[:, 1 - sy : w - 1 - sy, inner] | wf[:, inner, 1 - sx : w - 1 - sx]
+    for _ in range(w * w):
+        nxt = cur.copy()
+        view = nxt[:, inner, inner]
+        for sx, sy in _MOVES:
+            step = cur[:, 1 - sy : w - 1 - sy, 1 - sx : w - 1 - sx]
+            if sx and sy:
+                step = step & corner_ok[(sx, sy)]
+            view |= step
+        nxt &= allowed
+        if np.array_equal(nxt, cur):
+            break
+        cur = nxt
+    return cur
+
+
+def _kernel_entries(model: PhdModel, free: np.ndarray, src: np.ndarray):
+    """(source position, target flat index, K value) of every nonzero of K(. | src).
+
+    R(xi): the free cells of the disc around xi reachable from xi by
+    8-neighbour steps through free cells of that disc (a diagonal step needs
+    at least one of the two cells it cuts past free); K(x | xi) = 1 / |R(xi)|
+    on R(xi). ``src`` must be free cells.
+    """
+    r, disc = _disc(model)
+    pad = r + 1
+    nx = model.geometry.nx
+    pw = nx + 2 * pad
+    fp = np.pad(free, pad, constant_values=False).reshape(-1)
+    iy, ix = np.divmod(src, nx)
+    base = (iy + pad) * pw + (ix + pad)
+    dy, dx = np.divmod(np.arange((2 * pad + 1) ** 2), 2 * pad + 1)
+    win_off = (dy - pad) * pw + (dx - pad)  # window offsets in the padded grid
+    flat_off = (dy - pad) * nx + (dx - pad)  # the same offsets on the grid
+    disc_flat = disc.reshape(-1)
+    n_disc = int(disc_flat.sum())
+    win = fp[base[:, None] + win_off[None, :]]  # (N, W*W) free cells of each window
+    allowed = win & disc_flat
+    full = allowed.sum(axis=1) == n_disc  # an obstacle-free lattice disc is connected
+    fi = np.flatnonzero(full)
+    s_full = np.repeat(fi, n_disc)
+    t_full = (src[fi][:, None] + flat_off[disc_flat][None, :]).reshape(-1)
+    v_full = np.full(s_full.size, 1.0 / n_disc)
+    rest = np.flatnonzero(~full)
+    if rest.size == 0:
+        return s_full, t_full, v_full
+    w = 2 * pad + 1
+    reach = _reach_blocked(win[rest].reshape(-1, w, w), allowed[rest].reshape(-1, w, w), pad)
+    reach = reach.reshape(rest.size, -1)
+    counts = reach.sum(axis=1)
+    k, o = np.nonzero(reach)
+    s = np.concatenate([s_full, rest[k]])
+    t = np.concatenate([t_full, src[rest[k]] + flat_off[o]])
+    v = np.concatenate([v_full, 1.0 / counts[k]])
+    return s, t, v
+
+
+@dataclass(frozen=True, eq=False)
+class MotionKernel:
+    """The motion kernel over all known free cells (centralised).
+
+    ``matrix[a, b] = K(free_cells[a] | free_cells[b])`` (CSR, columns sum to 1).
+    """
+
+    free_cells: np.ndarray  # sorted flat indices of the known free cells
+    matrix: sparse.csr_matrix
+
+
+def motion_kernel(model: PhdModel, free_mask) -> MotionKernel:
+    """Build :class:`MotionKernel` for a known free mask (Eq. 1's f(x | xi))."""
+    free = _free_mask(model, free_mask)
+    cells = np.flatnonzero(free).astype(np.int64)
+    n = cells.size
+    if n == 0:
+        return MotionKernel(cells, sparse.csr_matrix((0, 0)))
+    s, tgt, vals = _kernel_entries(model, free, cells)
+    row_of = np.full(model.geometry.size, -1, np.int64)
+    row_of[cells] = np.arange(n)
+    pos = row_of[tgt]
+    mat = sparse.csr_matrix((vals, (pos, s)), shape=(n, n))
+    return MotionKernel(cells, mat)
+
+
+@dataclass(frozen=True, eq=False)
+class LocalKernel:
+    """The rows of K for a robot's own cells.
+
+    ``matrix`` is ``(n_own, n_own + n_halo)``; its columns are ``own_cells``
+    then ``halo_cells``: ``nu_bar_own = b + p_s * matrix @ [nu_own, nu_halo]``.
+    """
+
+    own_cells: np.ndarray
+    halo_cells: np.ndarray  # sorted flat indices of the cells to pull from neighbours
+    matrix: sparse.csr_matrix
+
+
+def local_kernel(model: PhdModel, free_mask, own_cells) -> LocalKernel:
+    """Build the :class:`LocalKernel` of ``own_cells`` (sorted known free flat indices)."""
+    free = _free_mask(model, free_mask)
+    own = _cells(own_cells, "own_cells")
+    n_own = own.size
+    size = model.geometry.size
+    if n_own and (own[0] < 0 or own[-1] >= size or not free.reshape(-1)[own].all()):
+        raise ConfigError("must be known free cells of the grid", "own_cells")
+    # candidate halo: free cells within the motion radius of an own cell
+    r, disc = _disc(model)
+    pad = r + 1
+    mark = np.zeros((model.geometry.ny + 2 * pad, model.geometry.nx + 2 * pad), bool)
+    iy, ix = np.divmod(own, model.geometry.nx)
+    for dy, dx in np.argwhere(disc) - pad:
+        mark[iy + pad + dy, ix + pad + dx] = True
+    mark = mark[pad:-pad, pad:-pad] & free
+    flat_mark = mark.reshape(-1)
+    flat_mark[own] = False
+    cand = np.flatnonzero(flat_mark).astype(np.int64)
+    src = np.concatenate([own, cand])
+    s, tgt, vals = _kernel_entries(model, free, src)
+    row_of = np.full(size, -1, np.int64)
+    row_of[own] = np.arange(n_own)
+    rows = row_of[tgt]
+    keep = rows >= 0
+    s, rows, vals = s[keep], rows[keep], vals[keep]
+    used = np.unique(s[s >= n_own]) - n_own  # halo candidates that reach an own cell
+    col_of = np.full(src.size, -1, np.int64)
+    col_of[:n_own] = np.arange(n_own)
+    col_of[n_own + used] = n_own + np.arange(used.size)
+    mat = sparse.csr_matrix((vals, (rows, col_of[s])), shape=(n_own, n_own + used.size))
+    return LocalKernel(own, cand[used], mat)
+
+
+def halo_cells_needed(model: PhdModel, free_mask, own_cells) -> np.ndarray:
+    """Cells outside ``own_cells`` whose PHD a robot must pull to predict its own cells."""
+    return local_kernel(model, free_mask, own_cells).halo_cells
+
+
+def _mask_key(free: np.ndarray) -> bytes:
+    return hashlib.blake2b(np.packbits(free).tobytes() + repr(free.shape).encode(), digest_size=16).digest()
+
+
+class KernelCache:
+    """A small LRU of kernels keyed by (model, known free mask[, own cells]); the caller owns it."""
+
+    def __init__(self, max_entries: int = 8) -> None:
+        self._max = int(max_entries)
+        self._store: OrderedDict = OrderedDict()
+
+    def _get(self, key, build):
+        hit = self._store.get(key)
+        if hit is not None:
+            self._store.move_to_end(key)
+            return hit
+        value = build()
+        self._store[key] = value
+        if len(self._store) > self._max:
+            self._store.popitem(last=False)
+        return value
+
+    def full(self, model: PhdModel, free_mask) -> MotionKernel:
+        free = _free_mask(model, free_mask)
+        return self._get(("full", model, _mask_key(free)), lambda: motion_kernel(model, free))
+
+    def local(self, model: PhdModel, free_mask, own_cells) -> LocalKernel:
+        free = _free_mask(model, free_mask)
+        own = _cells(own_cells, "own_cells")
+        key = ("local", model, _mask_key(free), hashlib.blake2b(own.tobytes(), digest_size=16).digest())
+        return self._get(key, lambda: local_kernel(model, free, own))
+
+
+# -- prediction (Eq. 1) -----------------------------------------------------------
+
+
+def predict_local(
+    model: PhdModel,
+    free_mask,
+    own_cells,
+    own_weights,
+    halo_cells,
+    halo_weights,
+    *,
+    kernel: LocalKernel | None = None,
+) -> np.ndarray:
+    """Eq. (1) on a robot's own cells: ``b + p_s * K (nu over own + halo)``.
+
+    ``halo_cells``/``halo_weights`` must cover :func:`halo_cells_needed`
+    (extra cells are ignored). ``kernel`` (from :func:`local_kernel` or a
+    :class:`KernelCache`) skips the rebuild; it must be for ``own_cells``.
+    Returns the predicted weights of ``own_cells``; equals
+    :func:`predict_grid` there.
+    """
+    own = _cells(own_cells, "own_cells")
+    w_own = _weights(own_weights, own.size, "own_weights")
+    if kernel is None:
+        kernel = local_kernel(model, free_mask, own)
+    elif not np.array_equal(kernel.own_cells, own):
+        raise ConfigError("kernel was built for other cells", "kernel")
+    h_cells = np.asarray(halo_cells, dtype=np.int64).reshape(-1)
+    h_w = _weights(halo_weights, h_cells.size, "halo_weights")
+    need = kernel.halo_cells
+    if not np.array_equal(h_cells, need):
+        order = np.argsort(h_cells, kind="stable")
+        pos, ok = _in_sorted(h_cells[order], need)
+        if not ok.all():
+            raise ConfigError(f"misses {int((~ok).sum())} halo cells, e.g. {int(need[~ok][0])}", "halo_cells")
+        h_w = h_w[order[pos]]
+    src = np.concatenate([w_own, h_w])
+    return model.birth_per_step + model.survival_prob * (kernel.matrix @ src)
+
+
+def predict_grid(model: PhdModel, free_mask, weights_grid, *, kernel: MotionKernel | None = None) -> np.ndarray:
+    """Eq. (1) over the whole known space; ``weights_grid`` is ``(ny, nx)``, zero off the free cells."""
+    free = _free_mask(model, free_mask)
+    w = _grid_weights(model, weights_grid)
+    if kernel is None:
+        kernel = motion_kernel(model, free)
+    cells = kernel.free_cells
+    out = np.zeros(model.geometry.size)
+    out[cells] = model.birth_per_step + model.survival_prob * (kernel.matrix @ w.reshape(-1)[cells])
+    return out.reshape(model.geometry.shape)
+
+
+def prior_grid(model: PhdModel, free_mask) -> np.ndarray:
+    """The initial PHD: ``prior_per_cell`` on every known free cell."""
+    return np.where(_free_mask(model, free_mask), model.prior_per_cell, 0.0)
+
+
+def grow_known(model: PhdModel, prev_free_mask, free_mask, weights_grid) -> np.ndarray:
+    """Centralised map change: new free cells get the prior, cells no longer free lose their mass."""
+    prev = _free_mask(model, prev_free_mask)
+    free = _free_mask(model, free_mask)
+    w = _grid_weights(model, weights_grid)
+    return np.where(free, np.where(prev, w, model.prior_per_cell), 0.0)
+
+
+def new_cells(model: PhdModel, prev_free_mask, free_mask, own_cells) -> tuple[np.ndarray, np.ndarray]:
+    """The own cells that just became known free, with the prior: a part for :func:`redistribute`."""
+    prev = _free_mask(model, prev_free_mask).reshape(-1)
+    free = _free_mask(model, free_mask).reshape(-1)
+    own = _cells(own_cells, "own_cells")
+    cells = own[free[own] & ~prev[own]]
+    return cells, np.full(cells.size, model.prior_per_cell)
+
+
+# -- update (Eq. 2) ---------------------------------------------------------------
+
+
+def _psi(model: PhdModel, cells: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """``psi[m, k] = p_d * g(Z[m] | cells[k])`` with the gate (cells are in the FOV)."""
+    centres = model.geometry.cell_to_world(model.geometry.unflat(cells))
+    d2 = np.sum((Z[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
+    var = model.noise_var_m2
+    psi = (model.p_d / (2.0 * math.pi * var)) * np.exp(-0.5 * d2 / var)
+    psi[d2 > model.gate_radius_m**2] = 0.0
+    return psi
+
+
+def measurement_support(model: PhdModel, sensor_fov, z) -> np.ndarray:
+    """FOV cells where ``p_d g(z|x) > 0`` for a measurement ``z`` (2,) or any of ``Z`` (M, 2).
+
+    Only cells of ``sensor_fov`` are listed; pass the free part of the FOV
+    (non-free cells hold no PHD and have no owner).
+    """
+    fov = _fov(sensor_fov)
+    Z = _measurements(z)
+    if fov.size == 0 or Z.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    centres = model.geometry.cell_to_world(model.geometry.unflat(fov))
+    d2 = np.sum((Z[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
+    return fov[np.any(d2 <= model.gate_radius_m**2, axis=0)]
+
+
+def fov_free_area(model: PhdModel, free_mask, sensor_fov) -> float:
+    """Area [m^2] of the known free cells of a field of view (the clutter's support)."""
+    free = _free_mask(model, free_mask).reshape(-1)
+    fov = _fov(sensor_fov)
+    return float(np.count_nonzero(free[fov])) * model.cell_area_m2
+
+
+def partial_normalisers(model: PhdModel, own_cells, own_weights, sensor_fov, Z) -> np.ndarray:
+    """``eta_z^j = sum_{x in own & F} p_d g(z|x) nu_bar(x)`` for every z: shape (M,)."""
+    own = _cells(own_cells, "own_cells")
+    w = _weights(own_weights, own.size, "own_weights")
+    Z = _measurements(Z)
+    pos, ok = _in_sorted(own, _fov(sensor_fov))
+    idx = pos[ok]
+    if Z.shape[0] == 0 or idx.size == 0:
+        return np.zeros(Z.shape[0])
+    return _psi(model, own[idx], Z) @ w[idx]
+
+
+def total_normalisers(model: PhdModel, sensor_fov_free_area_m2: float, Z, partial_sum) -> np.ndarray:
+    """``eta_z = kappa + sum_j eta_z^j`` with ``kappa = clutter_rate / area(free F)`` (0 if the area is 0)."""
+    Z = _measurements(Z)
+    part = _weights(partial_sum, Z.shape[0], "partial_sum")
+    area = float(sensor_fov_free_area_m2)
+    kappa = model.clutter_rate / area if area > 0 else 0.0
+    return kappa + part
+
+
+def apply_update(model: PhdModel, own_cells, own_weights, sensor_fov, Z, eta) -> np.ndarray:
+    """Eq. (2) on a robot's own cells given the total normalisers ``eta`` (M,).
+
+    Cells outside the FOV are unchanged. A term with ``eta_z = 0`` (no PHD
+    and no clutter) is 0. Returns new weights (the input is not modified).
+    """
+    own = _cells(own_cells, "own_cells")
+    w = _weights(own_weights, own.size, "own_weights").copy()
+    Z = _measurements(Z)
+    eta = _weights(eta, Z.shape[0], "eta")
+    pos, ok = _in_sorted(own, _fov(sensor_fov))
+    idx = pos[ok]
+    if idx.size == 0:
+        return w
+    factor = np.full(idx.size, 1.0 - model.p_d)
+    if Z.shape[0]:
+        inv = np.divide(1.0, eta, out=np.zeros_like(eta), where=eta > 0)
+        factor += inv @ _psi(model, own[idx], Z)
+    w[idx] = w[idx] * factor
+    return w
+
+
+def update_grid(model: PhdModel, free_mask, weights_grid, sensor_fov, Z) -> np.ndarray:
+    """Eq. (2) for one sensor over the whole known space (the centralised reference)."""
+    free = _free_mask(model, free_mask).reshape(-1)
+    w = _grid_weights(model, weights_grid).reshape(-1).copy()
+    Z = _measurements(Z)
+    fov = _fov(sensor_fov)
+    fov = fov[free[fov]]
+    if fov.size == 0:
+        return w.reshape(model.geometry.shape)
+    nu = w[fov]
+    factor = np.full(fov.size, 1.0 - model.p_d)
+    if Z.shape[0]:
+        psi = _psi(model, fov, Z)
+        area = fov.size * model.cell_area_m2
+        eta = model.clutter_rate / area + psi @ nu
+        inv = np.divide(1.0, eta, out=np.zeros_like(eta), where=eta > 0)
+        factor += inv @ psi
+    w[fov] = nu * factor
+    return w.reshape(model.geometry.shape)
+
+
+def centralised_step(
+    model: PhdModel,
+    free_mask,
+    weights_grid,
+    sensors: Iterable[tuple[int, np.ndarray, np.ndarray]],
+    *,
+    kernel: MotionKernel | None = None,
+) -> np.ndarray:
+    """The reference step: predict over the known space, then the iterated corrector.
+
+    ``sensors`` is a list of ``(robot_id, fov_cells, Z)``; sensors are
+    applied in increasing robot id.
+    """
+    w = predict_grid(model, free_mask, weights_grid, kernel=kernel)
+    for _, fov, Z in sorted(sensors, key=lambda s: s[0]):
+        w = update_grid(model, free_mask, w, fov, Z)
+    return w
+
+
+# -- hand-off ---------------------------------------------------------------------
+
+
+def cells_of(owner_grid, robot_id: int) -> np.ndarray:
+    """Sorted flat indices of the cells ``owner_grid`` gives to ``robot_id``."""
+    return np.flatnonzero(np.asarray(owner_grid).reshape(-1) == robot_id).astype(np.int64)
+
+
+def split_by_owner(cells, weights, owner_grid) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Split a PHD by cell owner (``owner_grid``: owner id per cell, -1 for none).
+
+    Returns ``{owner: (cells, weights)}``; key -1 collects cells nobody owns
+    (they are no longer known free: their mass is dropped by the caller).
+    """
+    c = np.asarray(cells, dtype=np.int64).reshape(-1)
+    w = _weights(weights, c.size, "weights")
+    owners = np.asarray(owner_grid).reshape(-1)[c].astype(np.int64)
+    order = np.argsort(owners, kind="stable")
+    uniq, start = np.unique(owners[order], return_index=True)
+    bounds = list(start[1:]) + [c.size]
+    out = {}
+    for o, a, b in zip(uniq.tolist(), start.tolist(), bounds):
+        sel = order[a:b]
+        sel = sel[np.argsort(c[sel], kind="stable")]
+        out[int(o)] = (c[sel], w[sel])
+    return out
+
+
+def merge(*parts: tuple[np.ndarray, np.ndarray], cells=None) -> tuple[np.ndarray, np.ndarray]:
+    """Union of PHD parts; weights of a cell present in several parts are *added*.
+
+    (Adding is right for a late hand-off: the receiver's own weights plus
+    the in-flight mass.) With ``cells`` (sorted) the result is aligned to
+    them: zero where no part has weight; a part holding a cell outside
+    ``cells`` is an error (its mass would be lost).
+    """
+    cs = [np.asarray(p[0], dtype=np.int64).reshape(-1) for p in parts]
+    ws = [_weights(p[1], c.size, "weights") for p, c in zip(parts, cs)]
+    allc = np.concatenate(cs) if cs else np.zeros(0, np.int64)
+    allw = np.concatenate(ws) if ws else np.zeros(0)
+    if cells is None:
+        uniq, inv = np.unique(allc, return_inverse=True)
+        return uniq, np.bincount(inv, weights=allw, minlength=uniq.size).astype(np.float64)
+    target = _cells(cells, "cells")
+    pos, ok = _in_sorted(target, allc)
+    if not ok.all():
+        raise ConfigError(f"{int((~ok).sum())} cells are outside the target cells", "parts")
+    return target.copy(), np.bincount(pos, weights=allw, minlength=target.size).astype(np.float64)
+
+
+def redistribute(
+    robot_id: int, owner_grid, *parts: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """A robot's hand-off: merge what it holds/received, keep its cells, route the rest.
+
+    Returns ``(own_cells, own_weights, outgoing)``: ``own_cells`` are all the
+    cells ``owner_grid`` gives to ``robot_id`` (weight 0 where nothing is
+    held yet, e.g. mass still in flight), ``outgoing`` maps every other
+    owner to the part to send it (key -1: unowned cells, mass to drop).
+    """
+    held_c, held_w = merge(*parts)
+    split = split_by_owner(held_c, held_w, owner_grid)
+    mine = split.pop(int(robot_id), (np.zeros(0, np.int64), np.zeros(0)))
+    own = cells_of(owner_grid, robot_id)
+    own_c, own_w = merge(mine, cells=own)
+    return own_c, own_w, split
+
+
+# -- estimates --------------------------------------------------------------------
+
+
+def extract_estimates(
+    geometry: GridGeometry,
+    cells,
+    weights,
+    *,
+    min_mass: float = 0.5,
+    peak_density_m2: float = 0.2,
+    merge_radius_m: float = 1.0,
+    region_radius_m: float = 2.0,
+    owned_cells=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Target estimates from a (local) PHD: ``(positions_m (K, 2), masses (K,))``.
+
+    Rule:
+
+    1. peaks: cells that beat every held 8-neighbour (higher weight, ties to
+       the lower flat index) with density ``weight / cell area`` at least
+       ``peak_density_m2`` (a detected target gives about
+       ``1 / (2 pi sigma^2) = 0.64`` per m^2; the prior and birth give far less);
+    2. non-maximum suppression: strongest first, a peak within
+       ``merge_radius_m`` of a kept one is dropped;
+    3. regions: every held cell within ``region_radius_m`` of a kept peak
+       joins the nearest one (ties to the stronger);
+    4. a region of mass ``m`` gives ``n = floor(m + 0.5)`` estimates (none if
+       ``m < min_mass``) at its weighted mean cell centre (sub-cell accuracy),
+       each with mass ``m / n``.
+
+    ``owned_cells``: when given, ``cells`` may include a halo held for
+    context; only regions whose peak is owned are reported (each target is
+    reported once across robots). Estimates come strongest peak first.
+    """
+    c = np.asarray(cells, dtype=np.int64).reshape(-1)
+    w = _weights(weights, c.size, "weights")
+    empty = (np.zeros((0, 2)), np.zeros(0))
+    if c.size == 0:
+        return empty
+    order = np.argsort(c, kind="stable")
+    c, w = c[order], w[order]
+    ixy = geometry.unflat(c)
+    lo = ixy.min(axis=0)
+    hi = ixy.max(axis=0)
+    shape = (int(hi[1] - lo[1]) + 3, int(hi[0] - lo[0]) + 3)
+    wgrid = np.full(shape, -np.inf)
+    igrid = np.full(shape, np.iinfo(np.int64).max, dtype=np.int64)
+    ly, lx = ixy[:, 1] - lo[1] + 1, ixy[:, 0] - lo[0] + 1
+    wgrid[ly, lx] = w
+    igrid[ly, lx] = c
+    is_peak = w >= peak_density_m2 * geometry.resolution_m**2
+    for dx, dy in _MOVES:
+        wn = wgrid[ly + dy, lx + dx]
+        inb = igrid[ly + dy, lx + dx]
+        is_peak &= (w > wn) | ((w == wn) & (c < inb))
+    peaks = np.flatnonzero(is_peak)
+    if peaks.size == 0:
+        return empty
+    peaks = peaks[np.lexsort((c[peaks], -w[peaks]))]  # strongest first
+    centres = geometry.cell_to_world(ixy)
+    kept: list[int] = []
+    for p in peaks:
+        if all(np.sum((centres[p] - centres[k]) ** 2) > merge_radius_m**2 for k in kept):
+            kept.append(int(p))
+    seeds = np.asarray(kept)
+    d2 = np.sum((centres[:, None, :] - centres[None, seeds, :]) ** 2, axis=-1)
+    label = np.argmin(d2, axis=1)  # first minimum = the stronger seed
+    inside = d2[np.arange(c.size), label] <= region_radius_m**2
+    label = np.where(inside, label, seeds.size)
+    mass = np.bincount(label, weights=w, minlength=seeds.size + 1)[: seeds.size]
+    sx = np.bincount(label, weights=w * centres[:, 0], minlength=seeds.size + 1)[: seeds.size]
+    sy = np.bincount(label, weights=w * centres[:, 1], minlength=seeds.size + 1)[: seeds.size]
+    owned = None if owned_cells is None else np.asarray(owned_cells, dtype=np.int64).reshape(-1)
+    pos, masses = [], []
+    for k, s in enumerate(seeds):
+        if owned is not None and not np.isin(c[s], owned):
+            continue
+        m = mass[k]
+        n = int(math.floor(m + 0.5))
+        if m < min_mass or n < 1 or m <= 0:
+            continue
+        mean = np.array([sx[k] / m, sy[k] / m])
+        pos.extend([mean] * n)
+        masses.extend([m / n] * n)
+    if not pos:
+        return empty
+    return np.asarray(pos), np.asarray(masses)
+
+
+# -- NUSC (Eqs. 5-7) --------------------------------------------------------------
+
+
+def nusc(model: PhdModel, cells, weights, sensor_fov, mu: float) -> tuple[float, float, float]:
+    """Normalized unused sensing capacity ``(C_max, C_exp, U)`` of one sensor.
+
+    Over the cells of the FOV ``F`` present in ``(cells, weights)`` (the
+    robot's own cells plus any visible cells it received):
+
+    - ``C_max = mu * max_{x in F} p_d(x) nu(x)`` (Eq. 5), with ``nu`` the PHD
+      *density* [targets / m^2] = weight / cell area, so ``mu`` [m^2] does
+      not depend on the resolution (``mu = 1 / nu_max`` puts ``C_max`` in
+      ``[0, p_d]``);
+    - ``C_exp = sum_F p_d nu / sum_F nu`` (Eq. 6); with ``p_d`` constant in
+      the FOV this is ``p_d`` whenever the FOV holds mass; when it holds no
+      mass it is defined as its limit, the plain mean of ``p_d`` over ``F``
+      (= ``p_d``);
+    - ``U = C_max - C_exp`` (Eq. 7).
+
+    A FOV with no known free cell in ``cells`` gives ``(0, 0, 0)``.
+    """
+    c = np.asarray(cells, dtype=np.int64).reshape(-1)
+    w = _weights(weights, c.size, "weights")
+    order = np.argsort(c, kind="stable")
+    pos, ok = _in_sorted(c[order], _fov(sensor_fov))
+    if not ok.any():
+        return 0.0, 0.0, 0.0
+    nu = w[order[pos[ok]]] / model.cell_area_m2
+    pd = np.full(nu.size, model.p_d)
+    c_max = float(mu) * float(np.max(pd * nu))
+    total = float(np.sum(nu))
+    c_exp = float(np.sum(pd * nu)) / total if total > 0 else float(np.mean(pd))
+    return c_max, c_exp, c_max - c_exp

@@ -1,0 +1,403 @@
+"""Geodesic distances and paths against an independent plain-Python Dijkstra."""
+
+from __future__ import annotations
+
+import heapq
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from agents.geodesic import (
+    FreeSpaceGraph,
+    distances_from,
+    next_waypoint,
+    path_length_m,
+    segment_box_free,
+    shortest_path_m,
+)
+from protocol.errors import ConfigError
+from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
+
+SQ2 = math.sqrt(2.0)
+
+
+# ---------------------------------------------------------------- oracle
+
+
+def oracle_distances(states: np.ndarray, res: float, source: tuple[int, int]) -> np.ndarray:
+    """Plain heapq Dijkstra on the 8-neighbour, no-corner-cutting graph; source = (iy, ix)."""
+    ny, nx = states.shape
+
+    def free(iy: int, ix: int) -> bool:
+        return 0 <= iy < ny and 0 <= ix < nx and states[iy, ix] == FREE
+
+    dist = np.full((ny, nx), np.inf)
+    if not free(*source):
+        return dist
+    dist[source] = 0.0
+    heap = [(0.0, source)]
+    done = set()
+    while heap:
+        d, (iy, ix) = heapq.heappop(heap)
+        if (iy, ix) in done:
+            continue
+        done.add((iy, ix))
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if (dy, dx) == (0, 0) or not free(iy + dy, ix + dx):
+                    continue
+                if dy and dx and not (free(iy + dy, ix) and free(iy, ix + dx)):
+                    continue  # would cut a corner
+                nd = d + (res * SQ2 if dy and dx else res)
+                if nd < dist[iy + dy, ix + dx]:
+                    dist[iy + dy, ix + dx] = nd
+                    heapq.heappush(heap, (nd, (iy + dy, ix + dx)))
+    return dist
+
+
+def random_map(seed: int, ny: int, nx: int, density: float, door_wall: bool) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    states = np.where(rng.random((ny, nx)) < density, OCCUPIED, FREE).astype(np.int8)
+    states[rng.random((ny, nx)) < density / 3] = UNKNOWN
+    if door_wall and nx >= 3:
+        x = int(rng.integers(1, nx - 1))
+        states[:, x] = OCCUPIED
+        states[int(rng.integers(0, ny)), x] = FREE  # a one-cell door
+    return states
+
+
+maps = st.builds(
+    random_map,
+    seed=st.integers(0, 2**32 - 1),
+    ny=st.integers(1, 13),
+    nx=st.integers(1, 13),
+    density=st.floats(0.0, 0.45),
+    door_wall=st.booleans(),
+)
+resolutions = st.sampled_from([1.0, 0.5, 0.05, 2.5])
+
+
+def _geom(states: np.ndarray, res: float, origin=(-3.0, 7.5)) -> GridGeometry:
+    return GridGeometry(res, origin, states.shape)
+
+
+def _centre(g: GridGeometry, iy: int, ix: int) -> np.ndarray:
+    return g.cell_to_world(np.array([ix, iy]))
+
+
+# ---------------------------------------------------------------- graph
+
+
+def test_open_3x3_graph_has_all_8_neighbour_edges_and_is_symmetric():
+    g = GridGeometry(1.0, (0.0, 0.0), (3, 3))
+    graph = FreeSpaceGraph(np.zeros((3, 3), np.int8), g)
+    assert graph.n_nodes == 9
+    assert graph.csr.nnz == 2 * (12 + 8)  # 12 axial + 8 diagonal undirected edges
+    dense = graph.csr.toarray()
+    np.testing.assert_array_equal(dense, dense.T)
+    assert set(np.unique(graph.csr.data)) == {1.0, SQ2}
+    assert graph.node_of_flat[graph.flat_of_node].tolist() == list(range(9))
+
+
+def test_diagonal_is_not_allowed_past_a_blocked_corner():
+    g = GridGeometry(1.0, (0.0, 0.0), (2, 2))
+    for blocker in (OCCUPIED, UNKNOWN):
+        states = np.array([[FREE, blocker], [FREE, FREE]], np.int8)  # (iy=0, ix=1) blocked
+        d = distances_from(FreeSpaceGraph(states, g), [_centre(g, 0, 0)])[0]
+        assert d[1, 1] == 2.0  # around through (1, 0), not sqrt(2)
+        assert d[0, 1] == np.inf
+    states = np.array([[FREE, OCCUPIED], [OCCUPIED, FREE]], np.int8)
+    d = distances_from(FreeSpaceGraph(states, g), [_centre(g, 0, 0)])[0]
+    assert d[1, 1] == np.inf  # diagonal squeeze between two walls is closed
+
+
+def test_graph_rejects_wrong_shape_and_is_read_only():
+    g = GridGeometry(1.0, (0.0, 0.0), (3, 4))
+    with pytest.raises(ConfigError):
+        FreeSpaceGraph(np.zeros((4, 3), np.int8), g)
+    graph = FreeSpaceGraph(np.zeros((3, 4), np.int8), g)
+    with pytest.raises(ValueError):
+        graph.free[0, 0] = False
+
+
+# ---------------------------------------------------------------- distances
+
+
+@settings(max_examples=120, deadline=None)
+@given(states=maps, res=resolutions, data=st.data())
+def test_distances_equal_plain_python_dijkstra(states, res, data):
+    g = _geom(states, res)
+    graph = FreeSpaceGraph(states, g)
+    free_cells = np.argwhere(states == FREE)
+    if len(free_cells) == 0:
+        assert np.all(distances_from(graph, [[0.0, 0.0]]) == np.inf)
+        return
+    picks = data.draw(st.lists(st.integers(0, len(free_cells) - 1), min_size=1, max_size=3))
+    cells = [tuple(int(v) for v in free_cells[p]) for p in picks]
+    # Any point inside the cell, not only its centre, gives the same field.
+    offsets = data.draw(st.lists(st.tuples(st.floats(0.01, 0.99), st.floats(0.01, 0.99)), min_size=3, max_size=3))
+    pts = [np.asarray(g.origin_m) + (np.array([ix, iy]) + np.array(o)) * res for (iy, ix), o in zip(cells, offsets)]
+    fields = distances_from(graph, np.array(pts))
+    assert fields.shape == (len(cells), *states.shape)
+    for f, c in zip(fields, cells):
+        want = oracle_distances(states, res, c)
+        np.testing.assert_array_equal(np.isinf(f), np.isinf(want))
+        fin = np.isfinite(want)
+        np.testing.assert_allclose(f[fin], want[fin], rtol=0, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(states=maps, data=st.data())
+def test_limited_distances_are_exact_up_to_the_limit(states, data):
+    g = _geom(states, 1.0)
+    graph = FreeSpaceGraph(states, g)
+    free_cells = np.argwhere(states == FREE)
+    if len(free_cells) == 0:
+        return
+    iy, ix = free_cells[data.draw(st.integers(0, len(free_cells) - 1))]
+    limit = data.draw(st.floats(0.0, 15.0))
+    got = distances_from(graph, [_centre(g, iy, ix)], limit_m=limit)[0]
+    want = oracle_distances(states, 1.0, (int(iy), int(ix)))
+    clear = np.abs(want - limit) > 1e-9  # skip cells right at the limit
+    inside = clear & (want <= limit)
+    np.testing.assert_allclose(got[inside], want[inside], rtol=0, atol=1e-9)
+    assert np.all(np.isinf(got[clear & ~inside]))
+
+
+def test_per_point_limits():
+    g = GridGeometry(1.0, (0.0, 0.0), (1, 10))
+    graph = FreeSpaceGraph(np.zeros((1, 10), np.int8), g)
+    f = distances_from(graph, [[0.5, 0.5], [0.5, 0.5]], limit_m=np.array([3.0, np.inf]))
+    assert np.isfinite(f[0]).sum() == 4 and np.isfinite(f[1]).sum() == 10
+    with pytest.raises(ConfigError):
+        distances_from(graph, [[0.5, 0.5]], limit_m=-1.0)
+    with pytest.raises(ConfigError):
+        distances_from(graph, [[0.5, 0.5]], limit_m=np.nan)
+    with pytest.raises(ConfigError):
+        distances_from(graph, [[np.nan, 0.5]])
+
+
+@pytest.mark.parametrize("res", [1.0, 0.25])
+def test_open_space_axis_and_diagonal_lines_are_euclidean(res):
+    n = 21
+    g = GridGeometry(res, (2.0, -4.0), (n, n))
+    graph = FreeSpaceGraph(np.zeros((n, n), np.int8), g)
+    c = n // 2
+    d = distances_from(graph, [_centre(g, c, c)])[0]
+    centres = g.centres_m()
+    euclid = np.linalg.norm(centres - _centre(g, c, c), axis=-1)
+    iy, ix = np.indices((n, n))
+    on_lines = (iy == c) | (ix == c) | (np.abs(iy - c) == np.abs(ix - c))
+    np.testing.assert_allclose(d[on_lines], euclid[on_lines], rtol=0, atol=1e-9)
+    # Elsewhere the 8-neighbour (octile) metric is longer, by at most 8.3 %.
+    assert np.all(d >= euclid - 1e-9) and np.all(d <= euclid * 1.0824 + 1e-9)
+    assert np.all(d[~on_lines] > euclid[~on_lines])
+
+
+def test_wall_with_a_door_makes_the_distance_go_around():
+    g = GridGeometry(1.0, (0.0, 0.0), (20, 20))
+    states = np.zeros((20, 20), np.int8)
+    states[:, 10] = OCCUPIED
+    states[15, 10] = FREE  # door at (iy=15, ix=10)
+    graph = FreeSpaceGraph(states, g)
+    a, b = _centre(g, 5, 5), _centre(g, 5, 15)
+    d = distances_from(graph, [a])[0][5, 15]
+    # (5,5) -> (15,9): 4 diagonal + 6 axial steps; through the door axially
+    # (no corner cutting): 2 steps; (15,11) -> (5,15): 4 diagonal + 6 axial.
+    assert d == pytest.approx(8 * SQ2 + 14, abs=1e-9)
+    assert d > np.linalg.norm(b - a) + 10
+
+
+def test_snapping_of_points_outside_free_space():
+    g = GridGeometry(1.0, (0.0, 0.0), (5, 5))
+    states = np.full((5, 5), UNKNOWN, np.int8)
+    states[2, 1:4] = FREE
+    graph = FreeSpaceGraph(states, g)
+    # In the free cell: itself. In unknown / occupied / off the grid: nearest free centre.
+    nodes = graph.snap([[2.5, 2.5], [1.4, 0.2], [4.9, 2.6], [-10.0, 2.5], [100.0, 100.0]])
+    cells = graph.geometry.unflat(graph.flat_of_node[nodes]).tolist()
+    assert cells == [[2, 2], [1, 2], [3, 2], [1, 2], [3, 2]]
+    # Equidistant from two free centres: the lower flat index wins.
+    assert graph.geometry.unflat(graph.flat_of_node[graph.snap([[2.0, 0.5]])]).tolist() == [[1, 2]]
+    f = distances_from(graph, [[1.4, 0.2]])[0]
+    assert f[2, 1] == 0.0 and f[2, 3] == 2.0 and np.isinf(f[0, 0])
+    assert graph.in_free([[2.5, 2.5], [0.5, 0.5], [-1.0, 2.5]]).tolist() == [True, False, False]
+
+
+def test_empty_graph():
+    g = GridGeometry(1.0, (0.0, 0.0), (3, 3))
+    graph = FreeSpaceGraph(np.full((3, 3), OCCUPIED, np.int8), g)
+    assert graph.n_nodes == 0
+    assert graph.snap([[1.0, 1.0]]).tolist() == [-1]
+    assert np.all(np.isinf(distances_from(graph, [[1.0, 1.0], [2.0, 2.0]])))
+    assert distances_from(graph, np.zeros((0, 2))).shape == (0, 3, 3)
+    assert shortest_path_m(graph, [1.0, 1.0], [2.0, 2.0]) is None
+    np.testing.assert_array_equal(next_waypoint(graph, [1.0, 1.0], [2.0, 2.0], 1.0), [1.0, 1.0])
+
+
+# ---------------------------------------------------------------- paths
+
+
+def _segment_enters_box(a, b, lo, hi) -> bool:
+    """Slab test: does segment a->b spend positive length inside the open box (lo, hi)?"""
+    t0, t1 = 0.0, 1.0
+    for k in range(2):
+        d = b[k] - a[k]
+        if d == 0.0:
+            if not (lo[k] < a[k] < hi[k]):
+                return False
+            continue
+        ta, tb = (lo[k] - a[k]) / d, (hi[k] - a[k]) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0, t1 = max(t0, ta), min(t1, tb)
+    return t1 - t0 > 1e-9
+
+
+def _segment_in_free(states, g, a, b) -> bool:
+    lo_xy, hi_xy = np.asarray(g.extent_m)[[0, 2]], np.asarray(g.extent_m)[[1, 3]]
+    for p in (a, b):
+        if np.any(p < lo_xy - 1e-12) or np.any(p > hi_xy + 1e-12):
+            return False
+    res, o = g.resolution_m, np.asarray(g.origin_m)
+    for iy, ix in np.argwhere(states != FREE):
+        lo = o + np.array([ix, iy]) * res
+        if _segment_enters_box(a, b, lo, lo + res):
+            return False
+    return True
+
+
+def _random_free_point(rng, states, g):
+    cells = np.argwhere(states == FREE)
+    iy, ix = cells[rng.integers(len(cells))]
+    return np.asarray(g.origin_m) + (np.array([ix, iy]) + rng.uniform(0.02, 0.98, 2)) * g.resolution_m
+
+
+@settings(max_examples=80, deadline=None)
+@given(states=maps, seed=st.integers(0, 2**32 - 1), step=st.sampled_from([0.3, 1.0, 2.0, 3.7, 50.0]))
+def test_next_waypoint_walk_reaches_the_goal_in_straight_free_moves(states, seed, step):
+    if not np.any(states == FREE):
+        return
+    rng = np.random.default_rng(seed)
+    g = _geom(states, 1.0)
+    graph = FreeSpaceGraph(states, g)
+    start, goal = _random_free_point(rng, states, g), _random_free_point(rng, states, g)
+    reachable = shortest_path_m(graph, start, goal) is not None
+    want = oracle_distances(states, 1.0, tuple(g.world_to_cell(start)[::-1]))
+    assert reachable == bool(np.isfinite(want[tuple(g.world_to_cell(goal)[::-1])]))
+    pos = start.copy()
+    for _ in range(10 * states.size + 10):
+        nxt = next_waypoint(graph, pos, goal, step)
+        assert np.linalg.norm(nxt - pos) <= step + 1e-9
+        assert _segment_in_free(states, g, pos, nxt)
+        if not reachable:
+            np.testing.assert_array_equal(nxt, start)  # stays put
+            return
+        if np.array_equal(nxt, goal):
+            return
+        pos = nxt
+    pytest.fail("did not reach the goal")
+
+
+@settings(max_examples=60, deadline=None)
+@given(states=maps, seed=st.integers(0, 2**32 - 1))
+def test_shortest_path_is_a_chain_of_adjacent_free_cells_of_geodesic_length(states, seed):
+    if not np.any(states == FREE):
+        return
+    rng = np.random.default_rng(seed)
+    g = _geom(states, 0.5)
+    graph = FreeSpaceGraph(states, g)
+    cells = np.argwhere(states == FREE)
+    (ay, ax), (by, bx) = cells[rng.integers(len(cells))], cells[rng.integers(len(cells))]
+    a, b = _centre(g, ay, ax), _centre(g, by, bx)
+    want = oracle_distances(states, 0.5, (int(ay), int(ax)))[by, bx]
+    field = distances_from(graph, [a])[0]
+    for poly in (shortest_path_m(graph, a, b), shortest_path_m(graph, a, b, dist_from_start_m=field)):
+        if not np.isfinite(want):
+            assert poly is None
+            continue
+        assert path_length_m(poly) == pytest.approx(want, abs=1e-9)
+        np.testing.assert_array_equal(poly[0], a)
+        np.testing.assert_array_equal(poly[-1], b)
+        ixy = g.world_to_cell(poly)
+        assert np.all(states[ixy[:, 1], ixy[:, 0]] == FREE)
+        steps = np.diff(ixy, axis=0)
+        assert np.all(np.abs(steps).max(axis=1) == 1)  # 8-adjacent, no repeats
+        for (x0, y0), (sx, sy) in zip(ixy[:-1], steps):
+            if sx and sy:
+                assert states[y0, x0 + sx] == FREE and states[y0 + sy, x0] == FREE
+
+
+def test_next_waypoint_returns_goal_when_close_and_caps_the_step_otherwise():
+    g = GridGeometry(1.0, (0.0, 0.0), (10, 10))
+    graph = FreeSpaceGraph(np.zeros((10, 10), np.int8), g)
+    start, goal = np.array([2.3, 2.6]), np.array([3.9, 3.1])
+    np.testing.assert_array_equal(next_waypoint(graph, start, goal, 2.0), goal)
+    w = next_waypoint(graph, np.array([2.3, 2.5]), np.array([8.5, 2.5]), 2.0)
+    np.testing.assert_allclose(w, [4.3, 2.5], atol=1e-12)  # along a cell row: a full step
+    # Goal in an unknown cell: ends at the centre of the free cell it snaps to.
+    states = np.zeros((10, 10), np.int8)
+    states[:, 9] = UNKNOWN
+    graph = FreeSpaceGraph(states, g)
+    np.testing.assert_array_equal(next_waypoint(graph, [7.5, 4.5], [9.5, 4.5], 5.0), [8.5, 4.5])
+    with pytest.raises(ConfigError):
+        next_waypoint(graph, start, goal, 0.0)
+
+
+def test_next_waypoint_goes_around_a_wall_through_the_door():
+    g = GridGeometry(1.0, (0.0, 0.0), (20, 20))
+    states = np.zeros((20, 20), np.int8)
+    states[:, 10] = OCCUPIED
+    states[15, 10] = FREE
+    graph = FreeSpaceGraph(states, g)
+    pos, goal = np.array([5.5, 5.5]), np.array([15.2, 5.7])
+    visited = [pos]
+    for _ in range(100):
+        nxt = next_waypoint(graph, pos, goal, 2.0)
+        assert _segment_in_free(states, g, pos, nxt)
+        assert np.linalg.norm(nxt - pos) <= 2.0 + 1e-9
+        pos = nxt
+        visited.append(pos)
+        if np.array_equal(pos, goal):
+            break
+    assert np.array_equal(pos, goal)
+    crossings = []
+    for a, b in zip(visited[:-1], visited[1:]):  # where the walk crosses the wall line x = 10
+        if (a[0] - 10.0) * (b[0] - 10.0) < 0:
+            crossings.append(a[1] + (b[1] - a[1]) * (10.0 - a[0]) / (b[0] - a[0]))
+    assert len(crossings) == 1 and 15.0 <= crossings[0] <= 16.0  # once, through the door
+    assert len(visited) - 1 <= math.ceil((8 * SQ2 + 14 + 2) / 2.0) + 3
+
+
+def test_dist_from_start_must_belong_to_start():
+    g = GridGeometry(1.0, (0.0, 0.0), (5, 5))
+    graph = FreeSpaceGraph(np.zeros((5, 5), np.int8), g)
+    wrong = distances_from(graph, [[4.5, 4.5]])[0]
+    with pytest.raises(ConfigError):
+        shortest_path_m(graph, [0.5, 0.5], [3.5, 0.5], dist_from_start_m=wrong)
+    with pytest.raises(ConfigError):
+        shortest_path_m(graph, [0.5, 0.5], [3.5, 0.5], dist_from_start_m=np.zeros((4, 4)))
+
+
+def test_segment_box_free():
+    g = GridGeometry(1.0, (0.0, 0.0), (3, 3))
+    states = np.zeros((3, 3), np.int8)
+    states[1, 1] = OCCUPIED
+    graph = FreeSpaceGraph(states, g)
+    assert segment_box_free(graph, np.array([0.5, 0.5]), np.array([0.5, 2.5]))
+    assert not segment_box_free(graph, np.array([0.5, 0.5]), np.array([2.5, 2.5]))
+    assert not segment_box_free(graph, np.array([0.5, 0.5]), np.array([3.5, 0.5]))  # off the grid
+
+
+def test_a_stale_distance_field_only_costs_time():
+    g = GridGeometry(1.0, (0.0, 0.0), (10, 10))
+    states = np.zeros((10, 10), np.int8)
+    graph_then = FreeSpaceGraph(states, g)
+    states[:9, 5] = OCCUPIED  # a wall appeared; its end is at iy = 9
+    graph_now = FreeSpaceGraph(states, g)
+    stale = distances_from(graph_then, [[1.5, 1.5]])[0]
+    poly = shortest_path_m(graph_now, [1.5, 1.5], [8.5, 1.5], dist_from_start_m=stale)
+    assert poly is not None
+    assert path_length_m(poly) == pytest.approx(distances_from(graph_now, [[1.5, 1.5]])[0][1, 8], abs=1e-9)

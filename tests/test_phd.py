@@ -1,0 +1,647 @@
+"""Grid PHD filter: brute-force references, mass identities, distributed == centralised, hand-offs."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from agents import phd
+from agents.phd import PhdModel
+from protocol.errors import ConfigError
+from protocol.grid import GridGeometry
+
+# -- fixtures -------------------------------------------------------------------------
+
+
+def random_map(rng, res: float, size_m: float = 20.0):
+    """A walled rectangle with 2-cell thick inner walls (each with a door) and an unknown patch."""
+    n = int(round(size_m / res))
+    g = GridGeometry(res, (-3.0, 2.0), (n, n + 3))
+    occ = np.zeros(g.shape, bool)
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    for _ in range(rng.integers(1, 4)):
+        if rng.random() < 0.5:
+            x = rng.integers(4, g.nx - 5)
+            occ[:, x : x + 2] = True
+            d = rng.integers(3, g.ny - 6)
+            occ[d : d + 3, x : x + 2] = False
+        else:
+            y = rng.integers(4, g.ny - 5)
+            occ[y : y + 2, :] = True
+            d = rng.integers(3, g.nx - 6)
+            occ[y : y + 2, d : d + 3] = False
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    free = ~occ
+    # an unknown patch: neither free nor occupied as far as the robots know
+    uy, ux = rng.integers(2, g.ny - 6), rng.integers(2, g.nx - 6)
+    known = np.ones(g.shape, bool)
+    known[uy : uy + 4, ux : ux + 4] = False
+    return g, free & known, free
+
+
+def nearest_seed_partition(rng, g: GridGeometry, free: np.ndarray, n_owners: int) -> np.ndarray:
+    cells = np.flatnonzero(free.reshape(-1))
+    seeds = rng.choice(cells, size=n_owners, replace=False)
+    c = g.cell_to_world(g.unflat(cells))
+    s = g.cell_to_world(g.unflat(seeds))
+    owner = np.full(g.size, -1, np.int64)
+    owner[cells] = np.argmin(np.sum((c[:, None] - s[None]) ** 2, axis=-1), axis=1) + 10  # ids 10, 11, ...
+    return owner.reshape(g.shape)
+
+
+def disc_fov(g: GridGeometry, free: np.ndarray, q, radius_m: float, with_walls: bool = True) -> np.ndarray:
+    """Cells within radius of q; free ones, plus (optionally) the occupied ones, which the filter must ignore."""
+    centres = g.centres_m().reshape(-1, 2)
+    near = np.sum((centres - np.asarray(q)) ** 2, axis=1) <= radius_m**2
+    keep = near if with_walls else near & free.reshape(-1)
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def scripted_measurements(rng, g, owner, fov, n: int) -> np.ndarray:
+    """Measurements on cell corners between two owners (support spans owners), in cells, and stray."""
+    fov_set = set(fov.tolist())
+    border = []
+    for c in fov:
+        ix, iy = c % g.nx, c // g.nx
+        for dx, dy in ((1, 0), (0, 1), (1, 1)):
+            jx, jy = ix + dx, iy + dy
+            if jx < g.nx and jy < g.ny and owner.flat[c] >= 0 and owner[jy, jx] >= 0 and owner[jy, jx] != owner.flat[c]:
+                border.append((ix, iy))
+    z = []
+    if border:
+        for k in rng.choice(len(border), size=min(n, len(border)), replace=False):
+            ix, iy = border[k]
+            corner = np.asarray(g.origin_m) + (np.array([ix, iy]) + 1.0) * g.resolution_m
+            z.append(corner + rng.normal(0, 1e-3 * g.resolution_m, 2))
+    cells = np.array(sorted(fov_set))
+    for c in rng.choice(cells, size=n):
+        z.append(g.cell_to_world(g.unflat(c)) + rng.uniform(-0.5, 0.5, 2) * g.resolution_m)
+    z.append(g.cell_to_world(g.unflat(cells[0])) + np.array([30.0, 0.0]))  # far away: no support
+    return np.asarray(z)
+
+
+def split_grid(owner: np.ndarray, w_grid: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    out = {}
+    for o in np.unique(owner[owner >= 0]):
+        cells = phd.cells_of(owner, int(o))
+        out[int(o)] = (cells, w_grid.reshape(-1)[cells].copy())
+    return out
+
+
+def union_grid(g: GridGeometry, parts: dict) -> np.ndarray:
+    out = np.zeros(g.size)
+    seen = np.zeros(g.size, bool)
+    for cells, w in parts.values():
+        assert not seen[cells].any(), "a cell is owned twice"
+        seen[cells] = True
+        out[cells] = w
+    return out.reshape(g.shape)
+
+
+def lookup(parts: dict, owner: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """What the owners of ``cells`` would answer to a halo request."""
+    out = np.empty(cells.size)
+    own_of = owner.reshape(-1)[cells]
+    for o in np.unique(own_of):
+        sel = own_of == o
+        oc, ow = parts[int(o)]
+        pos = np.searchsorted(oc, cells[sel])
+        assert np.array_equal(oc[pos], cells[sel])
+        out[sel] = ow[pos]
+    return out
+
+
+def distributed_predict(model, free, owner, parts):
+    new = {}
+    for o, (cells, w) in parts.items():
+        halo = phd.halo_cells_needed(model, free, cells)
+        new[o] = (cells, phd.predict_local(model, free, cells, w, halo, lookup(parts, owner, halo)))
+    return new
+
+
+def distributed_update(model, free, owner, parts, sensors):
+    """The message rounds of Dames 2020, sensors in increasing id."""
+    parts = dict(parts)
+    for _, fov, Z in sorted(sensors, key=lambda s: s[0]):
+        free_fov = fov[free.reshape(-1)[fov]]
+        support = phd.measurement_support(model, free_fov, Z)
+        asked = set(owner.reshape(-1)[support].tolist()) - {-1}
+        partial = np.zeros(len(Z))
+        for o, (cells, w) in parts.items():
+            p = phd.partial_normalisers(model, cells, w, fov, Z)
+            if o in asked:
+                partial = partial + p
+            else:
+                assert np.all(p == 0.0), "an owner without support cells must contribute nothing"
+        eta = phd.total_normalisers(model, phd.fov_free_area(model, free, fov), Z, partial)
+        meets = set(owner.reshape(-1)[fov].tolist()) - {-1}
+        for o in meets:
+            cells, w = parts[o]
+            parts[o] = (cells, phd.apply_update(model, cells, w, fov, Z, eta))
+    return parts
+
+
+def border_cells(g, owner):
+    o = owner
+    right = (o[:, :-1] >= 0) & (o[:, 1:] >= 0) & (o[:, :-1] != o[:, 1:])
+    up = (o[:-1, :] >= 0) & (o[1:, :] >= 0) & (o[:-1, :] != o[1:, :])
+    mask = np.zeros(o.shape, bool)
+    mask[:, :-1] |= right
+    mask[:-1, :] |= up
+    return np.flatnonzero(mask)
+
+
+def make_sensors(rng, g, free, owner, n_sensors, with_walls=True):
+    cells = np.flatnonzero(free.reshape(-1))
+    sensors = []
+    for k in range(n_sensors):
+        # the first sensor sits on a border between owners and sees measurements there
+        q = g.cell_to_world(g.unflat(rng.choice(border_cells(g, owner) if k == 0 else cells)))
+        fov = disc_fov(g, free, q, rng.uniform(3.0, 7.0), with_walls=with_walls)
+        Z = scripted_measurements(rng, g, owner, fov, int(rng.integers(2 if k == 0 else 0, 4)))
+        sensors.append((int(rng.permutation(50)[k]), fov, Z))
+    return sensors
+
+
+# -- brute-force references -----------------------------------------------------------
+
+
+def brute_kernel(model: PhdModel, free: np.ndarray) -> np.ndarray:
+    """K[t, s] over all grid cells by BFS per source (independent of the vectorised code)."""
+    g = model.geometry
+    R = model.motion_radius_m
+    res = g.resolution_m
+    K = np.zeros((g.size, g.size))
+
+    def ok(x, y):
+        return 0 <= x < g.nx and 0 <= y < g.ny and free[y, x]
+
+    for sy in range(g.ny):
+        for sx in range(g.nx):
+            if not free[sy, sx]:
+                continue
+
+            def in_disc(x, y):
+                return ((x - sx) ** 2 + (y - sy) ** 2) * res * res <= R * R + 1e-9
+
+            seen = {(sx, sy)}
+            todo = deque([(sx, sy)])
+            while todo:
+                x, y = todo.popleft()
+                for dx in (-1, 0, 1):
+                    for dy in (-1, 0, 1):
+                        nx_, ny_ = x + dx, y + dy
+                        if (dx, dy) == (0, 0) or (nx_, ny_) in seen:
+                            continue
+                        if not (ok(nx_, ny_) and in_disc(nx_, ny_)):
+                            continue
+                        if dx and dy and not (ok(x + dx, y) or ok(x, y + dy)):
+                            continue
+                        seen.add((nx_, ny_))
+                        todo.append((nx_, ny_))
+            for x, y in seen:
+                K[y * g.nx + x, sy * g.nx + sx] = 1.0 / len(seen)
+    return K
+
+
+def brute_update(model: PhdModel, free, w_grid, fov, Z):
+    g = model.geometry
+    w = w_grid.reshape(-1)
+    F = [c for c in sorted(set(int(c) for c in fov)) if free.reshape(-1)[c]]
+    var = model.noise_var_m2
+    out = w.copy()
+
+    def psi(z, c):
+        cx, cy = g.cell_to_world(g.unflat(c))
+        d2 = (z[0] - cx) ** 2 + (z[1] - cy) ** 2
+        if d2 > model.gate_radius_m**2:
+            return 0.0
+        return model.p_d * math.exp(-d2 / (2 * var)) / (2 * math.pi * var)
+
+    kappa = model.clutter_rate / (len(F) * g.resolution_m**2) if F else 0.0
+    etas = [kappa + sum(psi(z, c) * w[c] for c in F) for z in Z]
+    for c in F:
+        out[c] = (1 - model.p_d) * w[c] + sum(psi(z, c) * w[c] / e for z, e in zip(Z, etas) if e > 0)
+    return out.reshape(g.shape)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]), speed=st.sampled_from([1.5, 1.0, 2.3, 0.4]))
+def test_motion_kernel_matches_bfs_reference(seed, res, speed):
+    rng = np.random.default_rng(seed)
+    g = GridGeometry(res, (0.0, 0.0), (9, 11))
+    free = rng.random(g.shape) > 0.3
+    model = PhdModel(g, max_speed_mps=speed)
+    K = phd.motion_kernel(model, free)
+    dense = np.zeros((g.size, g.size))
+    cells = K.free_cells
+    dense[np.ix_(cells, cells)] = K.matrix.toarray()
+    np.testing.assert_allclose(dense, brute_kernel(model, free), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(K.matrix.sum(axis=0)).ravel(), 1.0, rtol=0, atol=1e-12)
+
+
+def test_kernel_never_jumps_a_one_metre_wall_at_half_metre_cells():
+    g = GridGeometry(0.5, (0.0, 0.0), (10, 12))
+    free = np.ones(g.shape, bool)
+    free[:, 5:7] = False  # 1 m thick wall, thinner than the 1.5 m motion disc
+    model = PhdModel(g, birth_per_step=0.0)
+    w = np.zeros(g.shape)
+    w[4, 4] = 1.0  # just left of the wall
+    out = phd.predict_grid(model, free, w)
+    assert out[:, 7:].sum() == 0.0
+    assert out[:, :5].sum() == pytest.approx(1.0, abs=1e-12)
+    # the 29-cell disc: 18 cells this side, 10 in the wall, and (7, 4) beyond it, free but unreachable
+    assert np.count_nonzero(out) == 18
+    # unknown cells receive nothing either
+    known = free.copy()
+    known[4, 3] = False
+    out = phd.predict_grid(model, known, np.where(known, w, 0.0))
+    assert out[4, 3] == 0.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_update_grid_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, 1.0, size_m=14.0)
+    model = PhdModel(g, clutter_rate=float(rng.choice([0.0, 0.1, 2.0])))
+    w = np.where(free, rng.random(g.shape), 0.0)
+    q = g.cell_to_world(g.unflat(rng.choice(np.flatnonzero(free))))
+    fov = disc_fov(g, free, q, 5.0)
+    Z = g.cell_to_world(g.unflat(rng.choice(fov, size=int(rng.integers(0, 5))))) + rng.normal(0, 0.5, (1, 2))
+    np.testing.assert_allclose(
+        phd.update_grid(model, free, w, fov, Z), brute_update(model, free, w, fov, Z), rtol=1e-12, atol=1e-15
+    )
+
+
+# -- model ---------------------------------------------------------------------------------
+
+
+def test_model_defaults_and_validation():
+    m = PhdModel(GridGeometry(0.5, (0, 0), (4, 4)))
+    assert m.prior_per_cell == pytest.approx(phd.DEFAULT_PRIOR_DENSITY_M2 * 0.25)
+    assert m.birth_per_step == pytest.approx(phd.DEFAULT_BIRTH_DENSITY_M2 * 0.25)
+    assert (m.p_d, m.noise_var_m2, m.clutter_rate, m.survival_prob) == (0.8, 0.25, 0.1, 1.0)
+    assert m.motion_radius_m == 1.5 and m.motion_radius_cells == 3 and m.gate_radius_m == 2.0
+    assert PhdModel(GridGeometry(1.0, (0, 0), (4, 4))).birth_per_step == pytest.approx(1e-4)
+    hash(m)
+    for bad in ({"p_d": 1.5}, {"survival_prob": -0.1}, {"noise_var_m2": 0.0}, {"clutter_rate": float("nan")},
+                {"max_speed_mps": -1.0}, {"birth_per_step": -1e-3}, {"gate_sigmas": 0}, {"p_d": True}):
+        with pytest.raises(ConfigError):
+            PhdModel(m.geometry, **bad)
+
+
+# -- mass identities ------------------------------------------------------------------------
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]))
+def test_prediction_mass(seed, res):
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, res)
+    w = np.where(free, rng.random(g.shape), 0.0)
+    n_free = int(free.sum())
+    m0 = PhdModel(g, birth_per_step=0.0)
+    assert phd.predict_grid(m0, free, w).sum() == pytest.approx(w.sum(), rel=1e-12)
+    mb = PhdModel(g, birth_per_step=3e-3)
+    assert phd.predict_grid(mb, free, w).sum() - w.sum() == pytest.approx(3e-3 * n_free, rel=1e-9)
+    ms = PhdModel(g, birth_per_step=3e-3, survival_prob=0.7)
+    assert phd.predict_grid(ms, free, w).sum() == pytest.approx(0.7 * w.sum() + 3e-3 * n_free, rel=1e-12)
+    assert np.all(phd.predict_grid(ms, free, w)[~free] == 0.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_update_mass_identities(seed):
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, 1.0)
+    model = PhdModel(g)
+    w = np.where(free, rng.random(g.shape) * 0.1, 0.0)
+    q = g.cell_to_world(g.unflat(rng.choice(np.flatnonzero(free))))
+    fov = disc_fov(g, free, q, 6.0)
+    in_fov = w.reshape(-1)[fov].sum()  # non-free cells carry 0
+    missed = w.sum() - model.p_d * in_fov
+    assert phd.update_grid(model, free, w, fov, np.zeros((0, 2))).sum() == pytest.approx(missed, rel=1e-12)
+    Z = g.cell_to_world(g.unflat(rng.choice(fov, size=5))) + rng.normal(0, 0.3, (5, 2))
+    gained = phd.update_grid(model, free, w, fov, Z).sum() - missed
+    assert -1e-12 <= gained <= len(Z) + 1e-12
+    for z in Z:  # each measurement adds at most 1
+        assert phd.update_grid(model, free, w, fov, z[None]).sum() - missed <= 1.0 + 1e-12
+    # no clutter and a measurement on top of mass: it adds exactly 1
+    m0 = PhdModel(g, clutter_rate=0.0)
+    z = g.cell_to_world(g.unflat(fov[free.reshape(-1)[fov]][:1]))
+    assert phd.update_grid(m0, free, w, fov, z).sum() - missed == pytest.approx(1.0, rel=1e-12)
+
+
+# -- distributed == centralised ----------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]), n_owners=st.integers(3, 5),
+       n_sensors=st.integers(2, 4))
+def test_distributed_equals_centralised(seed, res, n_owners, n_sensors):
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, res)
+    model = PhdModel(g, birth_per_step=float(rng.choice([0.0, 1e-3])), survival_prob=float(rng.choice([1.0, 0.9])))
+    owner = nearest_seed_partition(rng, g, free, n_owners)
+    w = np.where(free, rng.random(g.shape) * rng.choice([0.01, 1.0]), 0.0)
+    sensors = make_sensors(rng, g, free, owner, n_sensors)
+    # the scripted border measurements really do span several owners
+    spans = [len(set(owner.reshape(-1)[phd.measurement_support(model, f[free.reshape(-1)[f]], z)].tolist()) - {-1})
+             for _, f, Z in sensors for z in Z]
+    assert max(spans) >= 2
+
+    central = phd.centralised_step(model, free, w, sensors)
+    parts = distributed_predict(model, free, owner, split_grid(owner, w))
+    np.testing.assert_allclose(union_grid(g, parts), phd.predict_grid(model, free, w), rtol=0, atol=1e-12)
+    parts = distributed_update(model, free, owner, parts, sensors)
+    np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-9)
+    assert np.max(np.abs(union_grid(g, parts) - central)) <= 1e-12 * max(1.0, central.max())
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]))
+def test_distributed_equals_centralised_over_steps_with_map_growth_and_repartition(seed, res):
+    rng = np.random.default_rng(seed)
+    g, known, truth_free = random_map(rng, res)
+    model = PhdModel(g, birth_per_step=1e-3)
+    central = phd.prior_grid(model, known)
+    owner = nearest_seed_partition(rng, g, known, 4)
+    parts = split_grid(owner, central)
+    for step in range(3):
+        prev = known
+        if step == 1:
+            known = truth_free  # the unknown patch is explored
+        central = phd.grow_known(model, prev, known, central)
+        new_owner = nearest_seed_partition(rng, g, known, int(rng.integers(3, 6)))
+        outgoing = {}
+        held = {}
+        for o, (cells, w) in parts.items():
+            own_c, own_w, out = phd.redistribute(o, new_owner, (cells, w))
+            held[o] = (own_c, own_w)
+            for dest, part in out.items():
+                outgoing.setdefault(dest, []).append(part)
+        assert -1 not in outgoing  # known cells never vanish here
+        parts = {}
+        for o in np.unique(new_owner[new_owner >= 0]).tolist():
+            own = phd.cells_of(new_owner, o)
+            mine = [held[o]] if o in held else []
+            fresh = phd.new_cells(model, prev, known, own)
+            c, w = phd.merge(*mine, *outgoing.get(o, []), fresh, cells=own)
+            parts[o] = (c, w)
+        owner = new_owner
+        np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-12)
+        sensors = make_sensors(rng, g, known, owner, 3)
+        central = phd.centralised_step(model, known, central, sensors)
+        parts = distributed_update(model, known, owner, distributed_predict(model, known, owner, parts), sensors)
+        np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-9)
+
+
+def test_halo_is_outside_own_free_and_within_motion_radius():
+    rng = np.random.default_rng(3)
+    g, free, _ = random_map(rng, 0.5)
+    model = PhdModel(g)
+    owner = nearest_seed_partition(rng, g, free, 4)
+    for o in range(10, 14):
+        own = phd.cells_of(owner, o)
+        halo = phd.halo_cells_needed(model, free, own)
+        assert np.all(np.diff(halo) > 0)
+        assert not np.isin(halo, own).any()
+        assert free.reshape(-1)[halo].all()
+        ch = g.cell_to_world(g.unflat(halo))
+        co = g.cell_to_world(g.unflat(own))
+        d = np.sqrt(np.min(np.sum((ch[:, None] - co[None]) ** 2, axis=-1), axis=1))
+        assert np.all(d <= model.motion_radius_m + 1e-9)
+        # a missing halo cell is an error, extra or shuffled ones are fine
+        w = np.ones(own.size)
+        with pytest.raises(ConfigError):
+            phd.predict_local(model, free, own, w, halo[1:], np.ones(halo.size - 1))
+        extra = np.concatenate([halo, own[:3]])[::-1]
+        a = phd.predict_local(model, free, own, w, extra, np.ones(extra.size))
+        b = phd.predict_local(model, free, own, w, halo, np.ones(halo.size),
+                              kernel=phd.local_kernel(model, free, own))
+        np.testing.assert_array_equal(a, b)
+
+
+def test_kernel_cache_hits_and_misses():
+    rng = np.random.default_rng(0)
+    g, free, truth = random_map(rng, 1.0)
+    model = PhdModel(g)
+    cache = phd.KernelCache(max_entries=2)
+    own = phd.cells_of(nearest_seed_partition(rng, g, free, 3), 10)
+    k1 = cache.local(model, free, own)
+    assert cache.local(model, free.copy(), own) is k1
+    assert cache.local(model, truth, own[free.reshape(-1)[own] & truth.reshape(-1)[own]]) is not k1
+    f1 = cache.full(model, free)
+    assert cache.full(model, free) is f1
+    assert cache.local(model, free, own) is not k1  # evicted (two entries max)
+
+
+# -- hand-offs --------------------------------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_repartition_hands_off_every_cell_once(seed):
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, 1.0)
+    w = np.where(free, rng.random(g.shape), 0.0)
+    before = nearest_seed_partition(rng, g, free, int(rng.integers(2, 6)))
+    after = nearest_seed_partition(rng, g, free, int(rng.integers(2, 6)))
+    parts = split_grid(before, w)
+    outgoing, held = {}, {}
+    for o, (c, ww) in parts.items():
+        own_c, own_w, out = phd.redistribute(o, after, (c, ww))
+        held[o] = (own_c, own_w)
+        for dest, part in out.items():
+            outgoing.setdefault(dest, []).append(part)
+    new = {}
+    for o in np.unique(after[after >= 0]).tolist():
+        own = phd.cells_of(after, o)
+        new[o] = phd.merge(*([held[o]] if o in held else []), *outgoing.get(o, []), cells=own)
+    total_before = sum(p[1].sum() for p in parts.values())
+    total_after = sum(p[1].sum() for p in new.values())
+    assert total_after == pytest.approx(total_before, rel=1e-12)
+    np.testing.assert_array_equal(union_grid(g, new), w)  # no cell lost or owned twice, weights intact
+
+
+def test_split_merge_basics():
+    owner = np.array([[0, 0, 1], [1, -1, 2]])
+    parts = phd.split_by_owner([5, 0, 2, 4, 3], [5.0, 0.5, 2.0, 4.0, 3.0], owner)
+    assert set(parts) == {0, 1, 2, -1}
+    np.testing.assert_array_equal(parts[1][0], [2, 3])
+    np.testing.assert_array_equal(parts[1][1], [2.0, 3.0])
+    np.testing.assert_array_equal(parts[-1][0], [4])
+    c, w = phd.merge(([1, 3], [1.0, 2.0]), ([3, 5], [0.5, 1.0]))
+    np.testing.assert_array_equal(c, [1, 3, 5])
+    np.testing.assert_array_equal(w, [1.0, 2.5, 1.0])
+    c, w = phd.merge(([3], [1.0]), cells=[1, 3, 4])
+    np.testing.assert_array_equal(w, [0.0, 1.0, 0.0])
+    with pytest.raises(ConfigError):
+        phd.merge(([2], [1.0]), cells=[1, 3])
+    with pytest.raises(ConfigError):
+        phd.predict_local(PhdModel(GridGeometry(1.0, (0, 0), (2, 2))), np.ones((2, 2), bool), [1, 0], [1, 1], [], [])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]))
+def test_one_step_late_handoff_conserves_total_mass(seed, res):
+    """Owners' total + in-flight total equals the centralised total at every step (p_s = 1, no sensing)."""
+    rng = np.random.default_rng(seed)
+    g, free, _ = random_map(rng, res)
+    model = PhdModel(g, birth_per_step=2e-3)
+    central = np.where(free, rng.random(g.shape), 0.0)
+    owner = nearest_seed_partition(rng, g, free, 4)
+    parts = split_grid(owner, central)
+    late: dict[int, list] = {}  # messages that arrive at the next step
+    max_in_flight = 0.0
+    for step in range(4):
+        new_owner = nearest_seed_partition(rng, g, free, int(rng.integers(3, 6)))
+        arriving, late = late, {}
+        on_time: dict[int, list] = {}
+        held = {}
+        for o, (c, w) in parts.items():
+            own_c, own_w, out = phd.redistribute(o, new_owner, (c, w), *arriving.pop(o, []))
+            held[o] = (own_c, own_w)
+            for dest, part in out.items():
+                box = late if (step < 3 and rng.random() < 0.5) else on_time
+                box.setdefault(dest, []).append(part)
+        for dest, ps in arriving.items():  # late mail for a robot that owned nothing: route it on time
+            for dest2, part in phd.split_by_owner(*phd.merge(*ps), new_owner).items():
+                on_time.setdefault(dest2, []).append(part)
+        parts = {}
+        for o in np.unique(new_owner[new_owner >= 0]).tolist():
+            own = phd.cells_of(new_owner, o)
+            parts[o] = phd.merge(*([held[o]] if o in held else []), *on_time.get(o, []), cells=own)
+        owner = new_owner
+        union = union_grid(g, parts)  # asserts no cell is owned twice
+        in_flight = sum(p[1].sum() for ps in late.values() for p in ps)
+        max_in_flight = max(max_in_flight, in_flight)
+        assert union.sum() + in_flight == pytest.approx(central.sum(), rel=1e-12)
+        parts = distributed_predict(model, free, owner, parts)
+        central = phd.predict_grid(model, free, central)
+        assert sum(p[1].sum() for p in parts.values()) + in_flight == pytest.approx(central.sum(), rel=1e-12)
+    assert not late
+    assert max_in_flight > 0.0  # the test did exercise late hand-offs
+
+
+def test_single_owner_and_empty_owner():
+    rng = np.random.default_rng(5)
+    g, free, _ = random_map(rng, 0.5)
+    model = PhdModel(g)
+    w = np.where(free, rng.random(g.shape), 0.0)
+    everything = np.flatnonzero(free.reshape(-1))
+    assert phd.halo_cells_needed(model, free, everything).size == 0
+    out = phd.predict_local(model, free, everything, w.reshape(-1)[everything], [], [])
+    np.testing.assert_allclose(out, phd.predict_grid(model, free, w).reshape(-1)[everything], rtol=0, atol=1e-14)
+    none = np.zeros(0, np.int64)
+    assert phd.halo_cells_needed(model, free, none).size == 0
+    assert phd.predict_local(model, free, none, [], [], []).size == 0
+    assert phd.apply_update(model, none, [], everything, [[1.0, 5.0]], [1.0]).size == 0
+    assert phd.partial_normalisers(model, none, [], everything, [[1.0, 5.0]]).tolist() == [0.0]
+    with pytest.raises(ConfigError):  # own cells must be known free
+        phd.local_kernel(model, free, np.flatnonzero(~free.reshape(-1))[:3])
+
+
+# -- estimates ---------------------------------------------------------------------------
+
+
+def blob(g, centre, mass, sigma=0.5):
+    c = g.centres_m()
+    d2 = np.sum((c - np.asarray(centre)) ** 2, axis=-1)
+    b = np.exp(-d2 / (2 * sigma**2))
+    b[d2 > (4 * sigma) ** 2] = 0.0
+    return mass * b / b.sum()
+
+
+@pytest.mark.parametrize("res", [1.0, 0.5, 0.25])
+def test_extract_estimates_two_blobs(res):
+    g = GridGeometry(res, (0.0, 0.0), (int(20 / res), int(24 / res)))
+    model = PhdModel(g)
+    b1, b2 = blob(g, (5.3, 6.7), 1.0), blob(g, (14.2, 13.9), 1.0)
+    w = (model.prior_per_cell + b1 + b2).reshape(-1)
+    cells = np.arange(g.size)
+    pos, mass = phd.extract_estimates(g, cells, w)
+    assert pos.shape == (2, 2) and mass.shape == (2,)
+    c = g.centres_m().reshape(-1, 2)
+    for b in (b1, b2):
+        mean = (b.reshape(-1)[:, None] * c).sum(0) / b.sum()
+        d = np.linalg.norm(pos - mean, axis=1)
+        assert d.min() < 0.05 * res + 0.02
+        assert np.linalg.norm(mean - np.array([5.3, 6.7])) < 0.1 or np.linalg.norm(mean - np.array([14.2, 13.9])) < 0.1
+    np.testing.assert_allclose(mass, 1.0, atol=0.1)
+
+
+def test_extract_estimates_counts_and_ownership():
+    g = GridGeometry(0.5, (0.0, 0.0), (40, 40))
+    cells = np.arange(g.size)
+    # a double-mass blob gives two estimates, a faint one none, the background none
+    w = (blob(g, (5.0, 5.0), 2.0) + blob(g, (15.0, 15.0), 0.3) + 1e-3).reshape(-1)
+    pos, mass = phd.extract_estimates(g, cells, w)
+    assert len(pos) == 2
+    np.testing.assert_allclose(pos, [[5.0, 5.0], [5.0, 5.0]], atol=0.2)
+    assert phd.extract_estimates(g, cells, np.full(g.size, 1e-3))[0].shape == (0, 2)
+    assert phd.extract_estimates(g, np.zeros(0, np.int64), np.zeros(0))[0].shape == (0, 2)
+    # a blob across two owners: each holds all cells (own + halo), only the peak's owner reports it
+    w = blob(g, (10.1, 10.2), 1.0).reshape(-1)
+    left = cells[g.cell_to_world(g.unflat(cells))[:, 0] < 10.0]
+    right = cells[g.cell_to_world(g.unflat(cells))[:, 0] >= 10.0]
+    n_left = len(phd.extract_estimates(g, cells, w, owned_cells=left)[0])
+    n_right = len(phd.extract_estimates(g, cells, w, owned_cells=right)[0])
+    assert (n_left, n_right) == (0, 1)
+
+
+# -- NUSC ------------------------------------------------------------------------------
+
+
+def test_nusc_limiting_cases():
+    g = GridGeometry(0.5, (0.0, 0.0), (20, 20))
+    model = PhdModel(g)
+    cells = np.arange(g.size)
+    fov = np.arange(50, 150)
+    uniform = np.full(g.size, 0.01)
+    c_max, c_exp, u = phd.nusc(model, cells, uniform, fov, mu=2.0)
+    assert c_exp == pytest.approx(model.p_d)
+    assert c_max == pytest.approx(2.0 * model.p_d * 0.01 / 0.25)
+    assert u == pytest.approx(c_max - c_exp)
+    c_max4, _, _ = phd.nusc(model, cells, uniform, fov, mu=4.0)
+    assert c_max4 == pytest.approx(2 * c_max)
+    peaked = uniform.copy()
+    peaked[77] = 0.5
+    assert phd.nusc(model, cells, peaked, fov, mu=1.0)[0] == pytest.approx(model.p_d * 0.5 / 0.25)
+    assert phd.nusc(model, cells, peaked, fov, mu=1.0)[1] == pytest.approx(model.p_d)
+    assert phd.nusc(model, cells, uniform, np.zeros(0, np.int64), mu=1.0) == (0.0, 0.0, 0.0)
+    assert phd.nusc(model, cells[:10], uniform[:10], fov, mu=1.0) == (0.0, 0.0, 0.0)  # FOV outside held cells
+    zero = phd.nusc(model, cells, np.zeros(g.size), fov, mu=1.0)
+    assert zero == pytest.approx((0.0, model.p_d, -model.p_d))
+    assert phd.nusc(model, cells, uniform, fov, mu=0.0) == pytest.approx((0.0, model.p_d, -model.p_d))
+
+
+# -- edge cases of the update pieces ----------------------------------------------------
+
+
+def test_update_pieces_edge_cases():
+    g = GridGeometry(1.0, (0.0, 0.0), (6, 6))
+    model = PhdModel(g, clutter_rate=0.0)
+    own = np.arange(6, 12)
+    w = np.zeros(6)
+    fov = np.arange(0, 18)
+    Z = np.array([[2.5, 1.5]])
+    part = phd.partial_normalisers(model, own, w, fov, Z)
+    eta = phd.total_normalisers(model, 18.0, Z, part)
+    assert eta[0] == 0.0
+    np.testing.assert_array_equal(phd.apply_update(model, own, w, fov, Z, eta), 0.0)  # 0/0 is 0, no NaN
+    assert phd.total_normalisers(PhdModel(g), 0.0, Z, [0.0])[0] == 0.0
+    # no measurements: only the (1 - p_d) factor, only inside the FOV, input untouched
+    w = np.ones(6)
+    out = phd.apply_update(model, own, w, [7, 9, 40], np.zeros((0, 2)), np.zeros(0))
+    np.testing.assert_allclose(out, [1, 0.2, 1, 0.2, 1, 1])
+    assert np.all(w == 1.0)
+    support = phd.measurement_support(model, fov, Z)
+    c = g.cell_to_world(g.unflat(support))
+    assert np.all(np.linalg.norm(c - Z[0], axis=1) <= model.gate_radius_m)
+    assert phd.measurement_support(model, fov, np.zeros((0, 2))).size == 0

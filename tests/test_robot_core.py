@@ -1,0 +1,169 @@
+"""The robot core under the in-memory router: neighbour-only traffic, robustness, the mission."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.config import RobotConfig
+from agents.planner import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK
+from deploy.inmemory import InMemoryRun
+from deploy.maps import fleet_starts, load_map
+from protocol import codec
+from protocol.errors import ConfigError
+from protocol.grid import UNKNOWN
+from protocol.messages import MapDelta, PhdHandoff, RobotState
+from world.sim import World, WorldConfig
+from world.targets import TargetModel
+
+
+def _run(map_name="procedural:2", robots=4, targets=6, seed=1, config=None):
+    grid = load_map(map_name)
+    world = World(grid, fleet_starts(grid, robots), WorldConfig(targets=TargetModel(count=targets)), seed=seed)
+    return InMemoryRun.create(world, config)
+
+
+def _total_mass(run):
+    return sum(float(c.weights[c.held].sum()) for c in run.router.cores.values())
+
+
+def test_neighbour_only_traffic_and_information_flow():
+    """Every message goes to a link; links are symmetric and justified; knowledge flows only along links."""
+    run = _run(robots=6)
+    n = len(run.router.cores)
+    links_hist, reach = [], {i: {i} for i in run.router.cores}
+    seen_by = {i: set() for i in run.router.cores}
+    for k in range(60):
+        readings = {i: run.world.reading(i) for i in run.router.cores}
+        for i, r in readings.items():
+            seen_by[i] |= set(r.seen_cells.tolist())
+        start = len(run.router.deliveries)
+        results = run.router.run_step(readings)
+        links = {i: set(res.links) for i, res in results.items()}
+        nbrs = {i: set(res.neighbours) for i, res in results.items()}
+        for d in run.router.deliveries[start:]:
+            assert d.step == k and d.to in links[d.sender], f"step {k}: {d.sender}->{d.to} {d.kind} not a link"
+        for i in links:
+            for j in links[i]:
+                assert i in links[j], f"step {k}: link {i}-{j} is not symmetric"
+                if k == 0:
+                    assert j in set(readings[i].radio_neighbours.tolist())
+                else:
+                    prev_l, prev_n = links_hist[-1]
+                    kept = j in prev_l[i] and (j in prev_n[i] or i in prev_n[j])
+                    introduced = any(i in prev_l[m] and j in prev_l[m] for m in prev_l)
+                    assert kept or introduced, f"step {k}: link {i}-{j} has no justification"
+            assert nbrs[i] <= links[i]
+        # Information flow: what a robot knows can only come from robots it is causally linked to.
+        reach = {i: reach[i] | set().union(*(reach[j] for j in links[i])) for i in links} if k else \
+            {i: {i} | links[i] for i in links}
+        for i, core in run.router.cores.items():
+            known = set(np.flatnonzero(core.states.reshape(-1) != UNKNOWN).tolist())
+            possible = set().union(*(seen_by[r] for r in reach[i]))
+            assert known <= possible, f"robot {i} knows cells it could not have learned"
+            assert set(core.peers) <= links[i] | set(core.links)
+        links_hist.append((links, nbrs))
+        run.world.advance({i: res.command.waypoint_m for i, res in results.items()})
+    assert any(len(links[i]) < n - 1 for i in links), "links never pruned: the test proves nothing"
+
+
+def test_bad_messages_are_rejected_and_the_robot_keeps_working():
+    run = _run(robots=3)
+    run.step()
+    core = run.router.cores[0]
+    step = core.cur.step + 1
+    readings = {i: run.world.reading(i) for i in run.router.cores}
+    assert readings[0].step == step
+    good = RobotState(step=step, sender=1, pose_m=np.zeros(2), nusc_U=0.0, beta_m=1.0, strategy=1,
+                      sensor_range_m=12.0, neighbour_ids=np.zeros(0, np.int32),
+                      neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0))
+    # Start the step for robot 0 only, then feed it faults before the real traffic flows.
+    outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
+    before = len(core.rejected)
+    run.router.inject(0, b"\x00\x01 not msgpack")  # malformed
+    run.router.inject(0, codec.encode(RobotState(**{**good.__dict__, "sender": 77})))  # from a non-neighbour
+    run.router.inject(0, codec.encode(RobotState(**{**good.__dict__, "step": step - 1})))  # stale step
+    run.router.inject(0, codec.encode(PhdHandoff(step=step, sender=1, receiver=0, cells=np.array([10**8], np.int32),
+                                                 weights=np.ones(1))))  # a cell off the grid
+    assert len(core.rejected) - before == 4
+    # Deliver the real traffic; a duplicate of one real message is rejected too.
+    from collections import deque
+
+    queue = deque((i, to, m) for i in sorted(outs) for to, m in outs[i])
+    dup_done = False
+    while queue:
+        frm, to, msg = queue.popleft()
+        data = codec.encode(msg)
+        if to not in run.router.cores:
+            continue
+        nxt = run.router.inject(to, data)
+        if not dup_done and to == 0 and isinstance(msg, MapDelta):
+            run.router.inject(0, data)
+            dup_done = True
+        queue.extend((to, t2, m2) for t2, m2 in nxt)
+    assert dup_done and any("duplicate" in r for r in core.rejected)
+    assert all(c.result is not None and c.result.step == step for c in run.router.cores.values())
+
+
+def test_killed_robot_does_not_stop_the_others():
+    run = _run(robots=4)
+    for _ in range(5):
+        run.step()
+    run.router.kill(3)
+    run.world.retire(3)
+    for _ in range(5):
+        m = run.step()
+    assert sorted(run.router.cores) == [0, 1, 2] and m.explored > 0
+
+
+def test_same_seed_same_run():
+    a, b = _run(seed=4), _run(seed=4)
+    for _ in range(15):
+        ma, mb = a.step(), b.step()
+        assert ma == mb
+    for i in a.router.cores:
+        np.testing.assert_array_equal(a.router.cores[i].weights, b.router.cores[i].weights)
+
+
+@pytest.mark.parametrize("partition", ["power", "voronoi"])
+def test_mass_is_conserved_across_hand_offs(partition):
+    """p_s = 1, no birth, p_d = 0, map known: prediction and hand-offs only move mass; none is lost or doubled."""
+    cfg = RobotConfig(birth_per_cell=0.0, p_d=0.0, partition=partition)
+    run = _run(robots=5, config=cfg)
+    for c in run.router.cores.values():
+        c.states[:] = run.world.grid.cells  # every robot knows the map: no cell is found occupied later
+    run.step()
+    total0 = _total_mass(run)
+    n_free = int(run.world.grid.free.sum())
+    assert total0 == pytest.approx(n_free * run.router.cores[0].model.prior_per_cell, rel=1e-12)
+    moved = 0
+    streak = np.zeros(run.world.geometry.size, int)  # consecutive steps a cell was held by two robots
+    for _ in range(25):
+        before = {i: c.held.copy() for i, c in run.router.cores.items()}
+        run.step()
+        moved += sum(int((before[i] != c.held).sum()) for i, c in run.router.cores.items())
+        assert _total_mass(run) == pytest.approx(total0, rel=1e-12, abs=1e-12)
+        held = sum(c.held.astype(int) for c in run.router.cores.values())
+        # A robot whose diagram lacks a generator can route a cell to the wrong neighbour, which
+        # forwards it next step: the mass is split for a step, never doubled, and it does not last.
+        streak = np.where(held > 1, streak + 1, 0)
+        assert streak.max() <= 2, "a cell stays split between two robots"
+        assert (held > 1).sum() <= 0.05 * held.size
+    assert moved > 0, "no cell changed hands: the test proves nothing"
+
+
+def test_config_rejects_impossible_values():
+    for kw in (dict(p_d=2.0), dict(d_f_m=0.0), dict(partition="hex"), dict(strategy="random")):
+        with pytest.raises(ConfigError):
+            RobotConfig(**kw)
+
+
+def test_paper_mission_explores_and_switches_strategies():
+    """20 robots, 20 targets on the paper map: the building gets explored and all strategies occur."""
+    run = _run(map_name="paper", robots=20, targets=20, seed=0)
+    seen = set()
+    for _ in range(260):
+        m = run.step()
+        seen |= set(m.strategies)
+    assert m.explored >= 0.95, m.explored
+    assert {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK} <= seen
