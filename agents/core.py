@@ -380,8 +380,6 @@ class RobotCore:
         pushed = np.zeros(g.size)
         if kernel.free_cells.size:
             pushed[kernel.free_cells] = self.model.survival_prob * (kernel.matrix @ w[kernel.free_cells])
-        mine_free = free & (owner == self.id)
-        pushed[mine_free] += self.model.birth_per_step
         unknown_held = self.held & (flat_states == UNKNOWN)
         new_w = np.where(unknown_held, self.weights, 0.0) + pushed
         new_held = unknown_held | (pushed > 0)
@@ -403,7 +401,7 @@ class RobotCore:
         return out
 
     def _after_phase2(self) -> None:
-        """Merge the hand-offs (in sender order, so sums are reproducible); note the links' neighbour lists."""
+        """Merge the hand-offs (in sender order, so sums are reproducible), drop occupied cells, add birth."""
         cur = self.cur
         for j in sorted(self.links):
             h: PhdHandoff = cur.got[(PhdHandoff, j)]
@@ -413,6 +411,9 @@ class RobotCore:
         occupied = self.states.reshape(-1) == OCCUPIED
         self.weights[occupied] = 0.0
         self.held[occupied] = False
+        # Birth b(x) of Eq. (1) on the free cells this robot now holds (each is held by one robot).
+        free_held = self.held & (self.states.reshape(-1) == FREE)
+        self.weights[free_held] += self.model.birth_per_step
 
     def _send_phase3(self) -> list[Outgoing]:
         cur, g = self.cur, self.geometry

@@ -158,15 +158,18 @@ def nusc(weights_fov: np.ndarray, p_d: float, mu: float) -> tuple[float, float, 
     """Eqs. (5)-(7): (C_max, C_exp, U) of a robot from the PHD over its field of view.
 
     ``weights_fov``: PHD mass of each free cell of F_i (p_d is constant on F_i).
-    C_max = mu * max_F p_d nu; C_exp = (sum_F p_d nu) / (sum_F nu), which is
-    p_d for any non-zero PHD (we define it as p_d for a PHD that is zero on F_i
-    too); U = C_max - C_exp. With mu = 1 / (highest PHD per cell expected) U
-    lies in about [-p_d, 0]: near -p_d where the view holds little target
-    density (a large power cell), near 0 where it watches a localised target
-    (a smaller cell, so that neighbours come closer), as the paper intends.
+    C_max = mu * max_F p_d nu, with mu = 1 / (the highest PHD per cell expected,
+    "the maximum target density in the task space"); we cap ``mu * max nu`` at
+    1, which is what makes the capacity *normalised*: a view denser than the
+    nominal maximum counts as full, not as more than full.
+    C_exp = (sum_F p_d nu) / (sum_F nu), which is p_d for any non-zero PHD (we
+    define it as p_d for a PHD that is zero on F_i too). U = C_max - C_exp then
+    lies in [-p_d, 0]: near -p_d where the view holds little target density
+    (a large power cell), 0 where it watches a localised target (a smaller
+    cell, so that neighbours come closer), as the paper intends.
     """
     w = np.asarray(weights_fov, dtype=float)
-    c_max = mu * p_d * float(w.max()) if w.size else 0.0
+    c_max = p_d * min(1.0, mu * float(w.max())) if w.size else 0.0
     total = float(w.sum())
     c_exp = p_d * total / total if total > 0 else p_d
     return c_max, c_exp, c_max - c_exp

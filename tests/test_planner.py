@@ -531,15 +531,23 @@ def test_nusc_matches_eqs_5_to_7_and_scales_linearly_in_mu():
     w = rng.random(40) ** 3
     p_d = 0.7
     pd = np.full(w.shape, p_d)
-    for mu in (0.5, 1.0, 3.0):
+    for mu in (0.2, 0.5, 1.0 / w.max()):  # below the cap mu * max(nu) <= 1
         c_max, c_exp, u = nusc(w, p_d, mu)
         assert c_max == pytest.approx(mu * np.max(pd * w))  # Eq. (5)
         assert c_exp == pytest.approx(np.sum(pd * w) / np.sum(w))  # Eq. (6)
         assert u == pytest.approx(c_max - c_exp)  # Eq. (7)
-    a, e1, _ = nusc(w, p_d, 1.0)
-    b, e2, _ = nusc(w, p_d, 2.5)
+    a, e1, _ = nusc(w, p_d, 0.3)
+    b, e2, _ = nusc(w, p_d, 0.75)
     assert b == pytest.approx(2.5 * a)
     assert e1 == e2
+
+
+def test_nusc_is_normalised_above_the_nominal_maximum_density():
+    """mu * max(nu) is capped at 1: a view denser than the nominal maximum is just full (U = 0)."""
+    w = np.array([0.1, 3.0, 0.2])
+    for mu in (1.0, 2.0, 10.0):
+        c_max, c_exp, u = nusc(w, 0.8, mu)
+        assert c_max == pytest.approx(0.8) and u == pytest.approx(0.0, abs=1e-12)
 
 
 def test_nusc_u_in_minus_pd_to_zero_when_mu_max_nu_at_most_one():
