@@ -29,7 +29,8 @@ One step, in phases (every phase sends one message of each kind to every
 link and waits for one from every link):
 
 1. ``RobotState`` + ``MapDelta``: pose, NUSC U, beta, strategy, neighbour
-   list; the map cells newly known (a new link gets the whole known map).
+   list; the map cells learned since the last delta that peer got (all of the
+   known map for a peer never linked before).
    Then the power diagram (Eq. 8, geodesic) over self and links.
 2. ``LinkUpdate`` + ``PhdHandoff``: the sender's cell neighbours and
    introductions; the predicted PHD (Eq. 1) of every cell it held that
@@ -152,9 +153,11 @@ class RobotCore:
         self.states = np.full(geometry.shape, UNKNOWN, dtype=np.int8)  # the explored map
         self.weights = np.zeros(n)  # PHD mass per cell (only where held)
         self.held = np.zeros(n, dtype=bool)
-        self.pending_delta: set[int] = set()  # known cells not yet sent to the links
+        # Map relay: when each cell became known (a counter, not a clock), and how far each peer got.
+        self.learned_seq = np.full(n, -1, dtype=np.int64)
+        self.seq = 0
+        self.sent_seq: dict[int, int] = {}  # peer -> learned_seq already sent to it
         self.links: set[int] = set()
-        self.link_has_map: set[int] = set()  # links that already got our whole map
         self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
         self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
         self.beta_m = math.inf
@@ -230,7 +233,6 @@ class RobotCore:
             return []
         log.warning("robot %d: neighbour %d lost", self.id, robot)
         self.links.discard(robot)
-        self.link_has_map.discard(robot)
         self.peers.pop(robot, None)
         if self.cur is not None and self.cur.result is None:
             return self._advance()  # the corrector skips the sensors of lost robots
@@ -279,7 +281,8 @@ class RobotCore:
         changed = new != old
         if changed.any():
             flat[cells[changed]] = new[changed]
-            self.pending_delta.update(cells[changed].tolist())
+            self.seq += 1
+            self.learned_seq[cells[changed]] = self.seq
             self._graph = None
 
     # -------------------------------------------------------------- phases
@@ -294,12 +297,10 @@ class RobotCore:
             neighbour_poses_m=np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2),
             neighbour_U=np.array([self.peers[j][1] for j in nb], dtype=float))
         flat = self.states.reshape(-1)
-        delta = np.array(sorted(self.pending_delta), dtype=np.int64)
-        self.pending_delta.clear()
-        known = np.flatnonzero(flat != UNKNOWN)
         for j in sorted(self.links):
-            cells = delta if j in self.link_has_map else known
-            self.link_has_map.add(j)
+            # Everything learned since the last delta this peer got (all of the map for a new peer).
+            cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
+            self.sent_seq[j] = self.seq
             out.append((j, state))
             out.append((j, MapDelta(step=cur.step, sender=self.id, cells=cells.astype(np.int32),
                                     states=flat[cells].astype(np.int8))))
@@ -555,7 +556,6 @@ class RobotCore:
                     introduced.add(m)
                     self.peers[m] = (np.array(pose), float(u), math.inf, 0)
         self.links = keep | introduced
-        self.link_has_map &= self.links
         for j in list(self.peers):
             if j not in self.links:
                 self.peers.pop(j)

@@ -4,6 +4,8 @@
   the paper map (12 m lidar), over poses spread through the building.
 - ``scout bench world``: world steps per second with N scripted robots as
   separate processes over Zenoh, next to the pure world's own step time.
+- ``scout bench robot``: one robot's cost per step (median, and by part) in
+  the paper mission under the in-memory router.
 """
 
 from __future__ import annotations
@@ -73,9 +75,77 @@ def bench_world(robots: int, steps: int) -> None:
           f"{m.group(3)} steps/s ({float(m.group(2)) / int(m.group(1)) * 1e3:.1f} ms per step)")
 
 
+PARTS = {
+    "distances (graph + Dijkstra)": ("agents/geodesic.py:", ("__init__", "distances_from")),
+    "partition (power cells)": ("agents/partition.py:", ("power_cells", "certified_mask", "cell_neighbours")),
+    "PHD (kernel, update, estimates)": ("agents/phd.py:", ("full", "partial_normalisers", "apply_update",
+                                                          "extract_estimates", "total_normalisers")),
+    "frontiers and goals": ("agents/planner.py:", ("frontier_mask", "frontier_goal", "geodesic_centre",
+                                                   "weighted_centroid", "nusc")),
+    "path (next waypoint)": ("agents/geodesic.py:", ("next_waypoint",)),
+}
+
+
+def bench_robot(robots: int, steps: int, warmup: int = 20) -> None:
+    """Per-robot cost of one step on the paper map, by part (cProfile), and its median."""
+    import cProfile
+    import pstats
+
+    from agents.core import RobotCore
+    from deploy.inmemory import InMemoryRun
+    from world.sim import World
+
+    grid = load_map("paper")
+    run = InMemoryRun.create(World(grid, fleet_starts(grid, robots), seed=0))
+    per_robot: list[float] = []
+    orig_start, orig_recv = RobotCore.start_step, RobotCore.receive
+    acc: dict[int, float] = {}
+
+    def timed(fn):
+        def wrapper(self, *a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(self, *a, **k)
+            finally:
+                acc[self.id] = acc.get(self.id, 0.0) + time.perf_counter() - t
+        return wrapper
+
+    for _ in range(warmup):
+        run.step()
+    RobotCore.start_step, RobotCore.receive = timed(orig_start), timed(orig_recv)
+    try:
+        for _ in range(steps):  # timed, not profiled
+            acc.clear()
+            run.step()
+            per_robot.extend(acc.values())
+    finally:
+        RobotCore.start_step, RobotCore.receive = orig_start, orig_recv
+    prof = cProfile.Profile()
+    for _ in range(steps):  # profiled, for the breakdown
+        prof.enable()
+        run.step()
+        prof.disable()
+    m = run.metrics[-1]
+    print(f"robot step, paper map, {robots} robots, steps {warmup}..{warmup + 2 * steps} "
+          f"(explored {m.explored:.0%} at the end):")
+    print(f"  per robot-step: median {statistics.median(per_robot) * 1e3:.2f} ms, "
+          f"p90 {np.percentile(per_robot, 90) * 1e3:.2f} ms, mean links {np.mean([len(c.links) for c in run.router.cores.values()]):.1f}")
+    stats = pstats.Stats(prof).stats
+    n = steps * robots
+    total = sum(v[2] for v in stats.values())  # tottime of everything profiled
+    print(f"  breakdown (cumulative time per robot-step, profiled, so slower than above; total {total / n * 1e3:.2f} ms):")
+    for label, (path, names) in PARTS.items():
+        cum = sum(v[3] for (f, _line, fn), v in stats.items() if f.endswith(path[:-1]) and fn in names)
+        print(f"    {label:34s} {cum / n * 1e3:6.2f} ms")
+    codec_t = sum(v[3] for (f, _l, fn), v in stats.items() if f.endswith("protocol/codec.py") and fn in ("encode", "decode"))
+    print(f"    {'wire codec (router, not the core)':34s} {codec_t / n * 1e3:6.2f} ms")
+
+
 def main(args) -> int:
     if args.which == "visibility":
         bench_visibility(args.repeats)
+    elif args.which == "robot":
+        bench_robot(args.robots, args.steps)
     else:
         bench_world(args.robots, args.steps)
     return 0

@@ -150,7 +150,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("which", choices=["visibility", "world"])
+    p.add_argument("which", choices=["visibility", "world", "robot"])
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=200)
