@@ -368,10 +368,12 @@ class RobotCore:
             for b in nbr_list:
                 if a != b:
                     pairs.add((a, b))
-        for a in links:
-            for b in links:
-                if a != b and np.linalg.norm(self.peers[a][0] - self.peers[b][0]) <= cfg.link_range_m:
-                    pairs.add((a, b))
+        if len(links) > 1:
+            lp = poses[1:]
+            close = np.sum((lp[:, None] - lp[None]) ** 2, axis=-1) <= cfg.link_range_m**2
+            for a, b in zip(*np.nonzero(close)):
+                if a != b:
+                    pairs.add((links[a], links[b]))
         introduce = {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id)
                      for j in links}
         # Predict (Eq. 1) the mass this robot holds, in push form: K applied to its own mass.

@@ -14,6 +14,7 @@ key                                                what
 ``scout/<run>/world/truth``                        GroundTruth (evaluation only)
 ``scout/<run>/world/map``                          WorldMap (evaluation only)
 ``scout/<run>/est/<robot>``                        TargetEstimates of a robot
+``scout/<run>/status/<robot>``                     RobotStatus of a robot (monitoring)
 ``scout/<run>/alive/<role>/<id>``                  liveliness token of a process
 =================================================  ===========================
 
@@ -40,7 +41,7 @@ PREFIX = "scout"
 ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor")
 
 #: Families :func:`parse_key` reports.
-FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "alive")
+FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive")
 
 #: Largest id in a key (robot ids also travel as int32).
 MAX_ID = MAX_ROBOT_ID
@@ -185,6 +186,16 @@ def est_all(run: str) -> str:
     return f"{run_prefix(run)}/est/*"
 
 
+def status_key(run: str, robot: int) -> str:
+    """``scout/<run>/status/<robot>``: a robot's RobotStatus (strategy, goal, links) for monitors."""
+    return f"{run_prefix(run)}/status/{_check_id(robot, 'robot')}"
+
+
+def status_all(run: str) -> str:
+    """``scout/<run>/status/*``: the status of every robot."""
+    return f"{run_prefix(run)}/status/*"
+
+
 def alive_key(run: str, role: str, id: int) -> str:
     """``scout/<run>/alive/<role>/<id>``: the liveliness token of a process."""
     return f"{run_prefix(run)}/alive/{_check_role(role)}/{_check_id(id, 'id')}"
@@ -244,9 +255,9 @@ def parse_key(key: str) -> ParsedKey:
             _expect_len(chunks, 5, key)
             return ParsedKey(run, _WORLD_ROBOT[leaf], robot=_parse_id(chunks[4], "robot"))
         raise ProtocolError(f"unknown world key {leaf!r:.80}", "family")
-    if family == "est":
+    if family in ("est", "status"):
         _expect_len(chunks, 4, key)
-        return ParsedKey(run, "est", robot=_parse_id(chunks[3], "robot"))
+        return ParsedKey(run, family, robot=_parse_id(chunks[3], "robot"))
     if family == "alive":
         _expect_len(chunks, 5, key)
         role = _check_role(chunks[3])
@@ -277,5 +288,7 @@ __all__ = [
     "run_prefix",
     "sensor_all",
     "sensor_key",
+    "status_all",
+    "status_key",
     "truth_key",
 ]

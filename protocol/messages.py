@@ -499,6 +499,31 @@ class TotalNormaliser(MessageBase):
 
 @register
 @dataclass(frozen=True, eq=False)
+class RobotStatus(MessageBase):
+    """What a robot decided in one step, for monitors and the recording (not for other robots).
+
+    ``strategy`` (1 explore, 2 cover, 3 track), its temporary goal, its frontier
+    distance ``beta_m`` (may be +inf), NUSC ``U``, the robots it exchanged
+    messages with this step (``links``) and its power-cell neighbours.
+    """
+
+    KIND: ClassVar[str] = "robot_status"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    pose_m: np.ndarray = wire(POSITION_M)
+    goal_m: np.ndarray = wire(POSITION_M)
+    strategy: int = wire(Int(min=STRATEGY_NONE, max=STRATEGY_TRACK))
+    beta_m: float = wire(Float(min=0.0, finite=False))
+    nusc_U: float = wire(Float())
+    links: np.ndarray = wire(ROBOT_IDS)
+    neighbours: np.ndarray = wire(ROBOT_IDS)
+    messages_sent: int = wire(Int(min=0))
+    bytes_sent: int = wire(Int(min=0))
+
+
+
+@register
+@dataclass(frozen=True, eq=False)
 class TargetEstimates(MessageBase):
     """The sender's target estimates (PHD peaks) ``positions_m`` [m] with their weights.
 
@@ -562,6 +587,7 @@ class WorldMap(MessageBase):
 
 #: Any message kind.
 Message = Union[
+    RobotStatus,
     LinkUpdate,
     ClockTick,
     SensorQuery,

@@ -94,6 +94,7 @@ def test_families_are_all_reachable():
         keys.truth_key("r"),
         keys.map_key("r"),
         keys.est_key("r", 0),
+        keys.status_key("r", 0),
         keys.alive_key("r", "world", 0),
     ]
     assert sorted(parse_key(k).family for k in built) == sorted(keys.FAMILIES)
@@ -254,3 +255,11 @@ def test_builders_validate_inputs(call, field):
 
 def test_numpy_ints_are_accepted_by_builders():
     assert keys.sensor_key("r", np.int32(4)) == "scout/r/world/sensor/4"
+
+
+def test_status_keys_round_trip():
+    k = keys.status_key("r1", 7)
+    assert k == "scout/r1/status/7"
+    p = keys.parse_key(k)
+    assert p.family == "status" and p.robot == 7 and p.run == "r1"
+    assert zenoh.KeyExpr(keys.status_all("r1")).intersects(zenoh.KeyExpr(k))

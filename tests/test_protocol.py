@@ -41,6 +41,7 @@ from protocol.messages import (
     PartialNormaliser,
     PhdHandoff,
     LinkUpdate,
+    RobotStatus,
     RobotState,
     SensorQuery,
     SensorReading,
@@ -189,6 +190,20 @@ def link_updates(draw):
 
 STRATEGIES: dict[type, st.SearchStrategy] = {
     LinkUpdate: link_updates(),
+    RobotStatus: st.builds(
+        RobotStatus,
+        step=steps,
+        sender=robot_ids,
+        pose_m=pose,
+        goal_m=pose,
+        strategy=st.integers(0, 3),
+        beta_m=st.one_of(nonneg, st.just(math.inf)),
+        nusc_U=any_finite,
+        links=lengths.flatmap(i4),
+        neighbours=lengths.flatmap(i4),
+        messages_sent=st.integers(0, 2**40),
+        bytes_sent=st.integers(0, 2**50),
+    ),
     ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
     SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
     SensorReading: sensor_readings(),
