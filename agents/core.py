@@ -563,6 +563,15 @@ class RobotCore:
                 self.peers.pop(j)
 
     # ------------------------------------------------------------ accessors
+    def layers(self) -> dict:
+        """What this robot used in its last step, for the recording: P_i, l_i, F_i and its PHD."""
+        own = (self.owner == self.id) & (self.states == FREE) if self.owner is not None \
+            else np.zeros(self.geometry.shape, bool)
+        frontier = np.flatnonzero((planner.frontier_mask(self.states) & own).ravel())
+        cur = self.cur
+        fov = cur.sensors[self.id].fov if cur is not None and self.id in cur.sensors else np.zeros(0, np.int64)
+        return {"own": own, "frontier": frontier, "fov": fov, "phd": self.phd_grid()}
+
     def phd_grid(self) -> np.ndarray:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
         free_held = self.held & (self.states.reshape(-1) == FREE)

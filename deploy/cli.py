@@ -5,8 +5,10 @@ Subcommands:
 - ``scout world``: the world process (ground truth, sensor readings, clock).
 - ``scout fake-robot``: one scripted robot process (for testing the world).
 - ``scout fleet``: spawn N scripted robot processes and wait for them.
-- ``scout demo``: the main job until the robots exist: world + scripted fleet
-  as separate processes over Zenoh on this machine, with a progress line.
+- ``scout run``: the mission: world and robot processes over Zenoh, with a
+  progress bar, results and a Rerun recording in an output folder.
+- ``scout robot``: one process of robot tasks (started by ``scout run``).
+- ``scout demo``: the world with a scripted fleet of fake robots.
 - ``scout router``: a plain Zenoh router (for multi-host set-ups).
 - ``scout bench visibility|world``: benchmarks that print figures.
 """
@@ -26,6 +28,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 def _world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
+    p.add_argument("--scenario", default=None, help="scenario TOML (its values win over the options below)")
     p.add_argument("--map", default="paper", help="paper | procedural:SEED | FILE.yaml (ROS map)")
     p.add_argument("--resolution", type=float, default=1.0, help="cell size of built-in maps [m]")
     p.add_argument("--robots", type=int, default=20)
@@ -45,6 +48,13 @@ def build_world(args):
     from world.sim import World, WorldConfig
     from world.targets import TargetModel
 
+    if args.scenario:
+        from deploy import scenario as scen
+
+        sc = scen.load(args.scenario)
+        m = sc.mission
+        grid = load_map(m.map, m.resolution_m)
+        return World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     grid = load_map(args.map, args.resolution)
     cfg = WorldConfig(targets=TargetModel(count=args.targets))
     if args.clutter_rate is not None:
@@ -56,12 +66,42 @@ def cmd_world(args) -> int:
     from world.process import WorldRunSettings, run_world
 
     world = build_world(args)
-    run = WorldRunSettings(run_id=args.run, steps=args.steps, expected_robots=args.robots,
+    steps, robots = args.steps, args.robots
+    if args.scenario:
+        from deploy import scenario as scen
+
+        sc = scen.load(args.scenario)
+        steps, robots = sc.steps, sc.mission.robots
+    run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
                            start_timeout_s=args.start_timeout, step_timeout_s=args.step_timeout)
-    stats = asyncio.run(run_world(world, run, settings_from_args(args)))
+    stats = asyncio.run(run_world(world, run, settings_from_args(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "
           f"explored {world.explored_fraction():.3f}, bad messages {stats.bad_messages}", flush=True)
+    return 0
+
+
+def _recording_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rrd", default=None, help="save this process's part of the Rerun recording here")
+    p.add_argument("--connect-url", default=None, help="stream the recording to a viewer (rerun+http://...)")
+
+
+def cmd_robot(args) -> int:
+    from agents.process import run_robots
+    from deploy import scenario as scen
+    from deploy.maps import load_map
+
+    sc = scen.load(args.scenario)
+    try:
+        ids = sorted({int(x) for x in args.ids.split(",") if x.strip()})
+    except ValueError:
+        raise ScoutError(f"--ids must be comma-separated integers, got {args.ids!r}") from None
+    # The robots know the extent of the grid they map into, never its contents.
+    geometry = load_map(sc.mission.map, sc.mission.resolution_m).geometry
+    steps = asyncio.run(run_robots(args.run, ids, geometry, sc.robot_config(), settings_from_args(args),
+                                   args.step_timeout, args.rrd, args.connect_url, args.run,
+                                   sc.mission.log_every_steps, args.stats_dir))
+    logging.getLogger("scout.robot").info("robots %s done: %s steps", ids, steps)
     return 0
 
 
@@ -103,6 +143,38 @@ def cmd_router(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    from deploy import scenario as scen
+    from deploy.run import run_mission
+
+    sc = scen.load(args.scenario) if args.scenario else scen.Scenario()
+    sc = scen.with_overrides(
+        sc,
+        mission=dict(map=args.map, resolution_m=args.resolution, robots=args.robots, targets=args.targets,
+                     duration_s=args.duration, seed=args.seed, agents_per_process=args.agents_per_process),
+        robot=dict(partition=args.partition, d_f_m=args.d_f, strategy=args.strategy))
+    if sc.mission.map.endswith((".yaml", ".yml")):
+        from deploy.maps import load_map
+
+        load_map(sc.mission.map)  # a broken map fails now, before anything starts
+    out = Path(args.out) if args.out else Path("runs") / time.strftime(f"%Y%m%d-%H%M%S-seed{sc.mission.seed}")
+    m = sc.mission
+    print(f"scout run: {m.robots} robots, {m.targets} targets, map {m.map}, {m.duration_s:.0f} s, seed {m.seed}, "
+          f"{m.agents_per_process} robot(s) per process; output in {out}", flush=True)
+    summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect)
+    keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
+                  "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
+    print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
+    print(f"results: {out}/summary.json, metrics.csv, targets.csv, recording.rrd, scenario.toml")
+    if summary.get("interrupted"):
+        return 130
+    return 0 if summary.get("world_exit_code") == 0 else 1
+
+
 def cmd_demo(args) -> int:
     from deploy.demo import run_demo
 
@@ -122,8 +194,19 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("world", help="run the world process")
     _world_parser(p)
+    _recording_args(p)
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=cmd_world)
+
+    p = sub.add_parser("robot", help="run robot tasks (one or several) in this process")
+    p.add_argument("--run", default="run0")
+    p.add_argument("--ids", required=True, help="comma-separated robot ids, e.g. 0,1,2")
+    p.add_argument("--scenario", required=True, help="scenario TOML (written by scout run)")
+    p.add_argument("--step-timeout", type=float, default=60.0)
+    p.add_argument("--stats-dir", default=None, help="write robot-<id>.json message counts here")
+    _recording_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_robot)
 
     p = sub.add_parser("fake-robot", help="run one scripted robot")
     p.add_argument("--run", default="run0")
@@ -143,6 +226,23 @@ def make_parser() -> argparse.ArgumentParser:
     _world_parser(p)
     p.add_argument("--out", default=None, help="folder for process logs (default: a temp folder)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="run the mission: world + one process per robot over Zenoh")
+    p.add_argument("--scenario", default=None, help="scenario TOML file (options below override it)")
+    p.add_argument("--map", default=None, help="paper | procedural:SEED | FILE.yaml (ROS map)")
+    p.add_argument("--resolution", type=float, default=None, help="cell size of built-in maps [m]")
+    p.add_argument("--robots", type=int, default=None)
+    p.add_argument("--targets", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", default=None, help="output folder (default runs/<date>-seed<K>)")
+    p.add_argument("--partition", choices=["power", "voronoi"], default=None)
+    p.add_argument("--d-f", type=float, default=None, help="frontier distance threshold d_f [m] (inf allowed)")
+    p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None)
+    p.add_argument("--agents-per-process", type=int, default=None)
+    p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
+    p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer (rerun+http://...)")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("router", help="a plain Zenoh router")
     p.add_argument("--listen", action="append", default=[])

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol import codec, keys
+from protocol import codec, keys, recording
 from protocol.errors import ProtocolError, ScoutError
 from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery
 from protocol.transport import Bus, ZenohSettings, open_session
@@ -55,8 +55,9 @@ class StepStats:
 class WorldServer:
     """Owns a :class:`World` and talks to the robots through a :class:`Bus`."""
 
-    def __init__(self, world: World, run: WorldRunSettings, bus: Bus) -> None:
+    def __init__(self, world: World, run: WorldRunSettings, bus: Bus, rec=None) -> None:
         self.world = world
+        self.rec = rec
         self.run = run
         self.bus = bus
         self.alive: set[int] = set()
@@ -122,6 +123,12 @@ class WorldServer:
         # One assignment: the zenoh thread sees either the old or the new pair.
         self._served = (w.step, replies)
 
+    def _publish_truth(self) -> None:
+        truth = self.world.truth()
+        self.bus.put(keys.truth_key(self.run.run_id), codec.encode(truth))
+        if self.rec is not None:
+            recording.log_truth(self.rec, self.world.geometry, truth)
+
     async def _pump(self, queue: asyncio.Queue, handler) -> None:
         while True:
             key, item = await queue.get()
@@ -158,7 +165,7 @@ class WorldServer:
                     w.retire(i)
             t0 = time.perf_counter()
             clock_key, truth_key = keys.clock_key(run.run_id), keys.truth_key(run.run_id)
-            bus.put(truth_key, codec.encode(w.truth()))
+            self._publish_truth()
             for _ in range(run.steps):
                 self.commands = {}
                 self._prepare_replies()
@@ -168,7 +175,7 @@ class WorldServer:
                     log.warning("step %d: no command from robots %s, they keep their pose",
                                 w.step, sorted(set(w.robots) - set(self.commands)))
                 w.advance(self.commands)
-                bus.put(truth_key, codec.encode(w.truth()))
+                self._publish_truth()
                 self.stats.steps_done += 1
             self.stats.wall_s = time.perf_counter() - t0
             self._prepare_replies()
@@ -179,8 +186,17 @@ class WorldServer:
                 p.cancel()
 
 
-async def run_world(world: World, run: WorldRunSettings, zenoh_settings: ZenohSettings) -> StepStats:
-    """Run the world process until ``run.steps`` steps are done; always closes the session."""
-    with open_session(zenoh_settings) as session:
-        bus = Bus(session, asyncio.get_running_loop())
-        return await WorldServer(world, run, bus).serve()
+async def run_world(world: World, run: WorldRunSettings, zenoh_settings: ZenohSettings,
+                    rrd_path: str | None = None, connect_url: str | None = None) -> StepStats:
+    """Run the world process until ``run.steps`` steps are done; always closes the session and recording."""
+    rec = None
+    if rrd_path or connect_url:
+        rec = recording.open_recording(run.run_id, rrd_path, connect_url)
+        recording.log_map(rec, world.geometry, world.grid.cells)
+    try:
+        with open_session(zenoh_settings) as session:
+            bus = Bus(session, asyncio.get_running_loop())
+            return await WorldServer(world, run, bus, rec).serve()
+    finally:
+        if rec is not None:
+            recording.close_recording(rec)

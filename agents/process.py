@@ -1,0 +1,215 @@
+"""Robot process: one or more :class:`RobotCore` tasks in one asyncio loop, over Zenoh.
+
+A thin shell. Each robot task
+
+- declares its liveliness token ``scout/<run>/alive/robot/<id>``;
+- subscribes only to its own inbox ``scout/<run>/nbr/<id>/**``;
+- on each clock tick queries its sensor reading, feeds it to the core, and
+  publishes what the core sends on ``scout/<run>/nbr/<to>/<id>/<kind>``;
+- feeds every inbox message to the core (a message that does not decode, or
+  whose key does not match its content, is dropped with a logged reason);
+- when the core finishes the step, publishes its target estimates, its
+  status and then its motion command;
+- tells the core when a linked robot's liveliness token vanishes.
+
+Several tasks in one process (``--agents-per-process``) use the same code
+and the same Zenoh keys, so placement does not change what is computed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agents.config import RobotConfig
+from agents.core import RobotCore
+from protocol import codec, keys
+from protocol import recording as rec_mod
+from protocol.errors import ProtocolError
+from protocol.grid import GridGeometry
+from protocol.messages import ClockTick, ErrorReply, RobotStatus, SensorQuery, SensorReading
+from protocol.transport import Bus, ZenohSettings, open_session
+
+log = logging.getLogger("scout.robot")
+
+
+@dataclass
+class RobotTask:
+    core: RobotCore
+    bus: Bus
+    run_id: str
+    rec: object | None = None
+    log_every: int = 10
+    messages_sent: int = 0
+    bytes_sent: int = 0
+    bad_messages: int = 0
+    steps_done: int = 0
+
+    def __post_init__(self) -> None:
+        self.done = asyncio.Event()
+        self.trajectory: list[np.ndarray] = []
+
+    @property
+    def id(self) -> int:
+        return self.core.id
+
+    def send(self, out) -> None:
+        for to, msg in out:
+            data = codec.encode(msg)
+            self.bus.put(keys.nbr_key(self.run_id, to, self.id, type(msg).KIND), data)
+            self.messages_sent += 1
+            self.bytes_sent += len(data)
+        self._check_done()
+
+    def _check_done(self) -> None:
+        r = self.core.result
+        if r is not None and not self.done.is_set() and self.core.cur is not None and r.step == self.core.cur.step:
+            self.done.set()
+
+    def on_message(self, key: str, data: bytes) -> None:
+        try:
+            k = keys.parse_key(key)
+            msg = codec.decode(data)
+            if k.to != self.id or getattr(msg, "sender", None) != k.frm or type(msg).KIND != k.kind:
+                raise ProtocolError(f"key {key} does not match the message it carries", "key")
+        except ProtocolError as e:
+            self.bad_messages += 1
+            log.warning("robot %d: dropped bad message on %s: %s", self.id, key, e)
+            return
+        self.send(self.core.receive(msg))
+
+    async def step(self, tick: ClockTick, timeout_s: float) -> bool:
+        replies = await self.bus.get(keys.sensor_key(self.run_id, self.id),
+                                     codec.encode(SensorQuery(robot=self.id, step=tick.step)), timeout_s)
+        reading = None
+        for ok, data in replies:
+            try:
+                msg = codec.decode(data, SensorReading if ok else ErrorReply)
+            except ProtocolError as e:
+                log.warning("robot %d: bad sensor reply: %s", self.id, e)
+                continue
+            if ok:
+                reading = msg
+            else:
+                log.warning("robot %d: the world refused the query: %s", self.id, msg.reason)
+        if reading is None:
+            return False
+        self.done.clear()
+        self.send(self.core.start_step(reading))
+        try:
+            await asyncio.wait_for(self.done.wait(), timeout_s)
+        except TimeoutError:
+            log.warning("robot %d: step %d did not complete in %.0f s", self.id, tick.step, timeout_s)
+            return False
+        r = self.core.result
+        self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))
+        status = RobotStatus(step=r.step, sender=self.id, pose_m=self.core.pose_m.copy(), goal_m=r.goal_m,
+                             strategy=r.strategy, beta_m=r.beta_m if not math.isnan(r.beta_m) else math.inf,
+                             nusc_U=r.nusc_U, links=np.array(r.links, dtype=np.int32),
+                             neighbours=np.array(r.neighbours, dtype=np.int32),
+                             messages_sent=self.messages_sent, bytes_sent=self.bytes_sent)
+        self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
+        self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
+        self.steps_done += 1
+        if self.rec is not None:
+            heavy = r.step % self.log_every == 0
+            self.trajectory.append(self.core.pose_m.copy())
+            rec_mod.log_robot(self.rec, self.core.geometry, self.id, self.core.pose_m, r, tick.time_s,
+                              self.core.layers() if heavy else None)
+            if heavy:
+                rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, np.array(self.trajectory))
+        return True
+
+
+async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config: RobotConfig,
+                     zenoh_settings: ZenohSettings, step_timeout_s: float = 60.0, rrd_path: str | None = None,
+                     connect_url: str | None = None, recording_id: str | None = None, log_every: int = 10,
+                     stats_dir: str | None = None) -> dict[int, int]:
+    """Run robot tasks ``ids`` until the world's final tick or the world's death; steps done per robot."""
+    rec = None
+    if rrd_path or connect_url:
+        rec = rec_mod.open_recording(recording_id or run_id, rrd_path, connect_url)
+    tasks: dict[int, RobotTask] = {}
+    try:
+        with open_session(zenoh_settings) as session:
+            loop = asyncio.get_running_loop()
+            bus = Bus(session, loop)
+            ticks = bus.subscribe(keys.clock_key(run_id))
+            lives = bus.watch_liveliness(keys.alive_all(run_id, "robot"))
+            world = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
+            pumps = []
+            for i in ids:
+                task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every)
+                tasks[i] = task
+                inbox = bus.subscribe(keys.nbr_inbox(run_id, i))
+                pumps.append(asyncio.ensure_future(_pump(inbox, task.on_message)))
+            for i in ids:
+                bus.declare_token(keys.alive_key(run_id, "robot", i))
+            pumps.append(asyncio.ensure_future(_watch_peers(lives, tasks)))
+            world_gone = asyncio.ensure_future(_until_deleted(world))
+            try:
+                while True:
+                    nxt = asyncio.ensure_future(ticks.get())
+                    done, _ = await asyncio.wait({nxt, world_gone}, return_when=asyncio.FIRST_COMPLETED)
+                    if world_gone in done:
+                        nxt.cancel()
+                        log.info("robots %s: the world is gone, stopping", ids)
+                        break
+                    _key, data = nxt.result()
+                    try:
+                        tick = codec.decode(data, ClockTick)
+                    except ProtocolError as e:
+                        log.warning("robots %s: bad clock tick: %s", ids, e)
+                        continue
+                    if tick.final:
+                        break
+                    await asyncio.gather(*(t.step(tick, step_timeout_s) for t in tasks.values()))
+            finally:
+                world_gone.cancel()
+                for p in pumps:
+                    p.cancel()
+    finally:
+        if rec is not None:
+            rec_mod.close_recording(rec)
+        if stats_dir:
+            for i, t in tasks.items():
+                stats = dict(robot=i, steps=t.steps_done, messages_sent=t.messages_sent, bytes_sent=t.bytes_sent,
+                             bad_messages=t.bad_messages, rejected=len(t.core.rejected))
+                (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
+    return {i: t.steps_done for i, t in tasks.items()}
+
+
+async def _pump(queue: asyncio.Queue, handler) -> None:
+    while True:
+        key, data = await queue.get()
+        try:
+            handler(key, data)
+        except Exception:  # a peer's message must never kill the robot
+            log.exception("robot: error while handling a message on %s (ignored)", key)
+
+
+async def _watch_peers(queue: asyncio.Queue, tasks: dict[int, RobotTask]) -> None:
+    while True:
+        key, kind = await queue.get()
+        if kind != "delete":
+            continue
+        try:
+            robot = keys.parse_key(key).id
+        except ProtocolError:
+            continue
+        for t in tasks.values():
+            if robot != t.id:
+                t.send(t.core.peer_lost(robot))
+
+
+async def _until_deleted(queue: asyncio.Queue) -> None:
+    while True:
+        _key, kind = await queue.get()
+        if kind == "delete":
+            return

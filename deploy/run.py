@@ -1,0 +1,427 @@
+"""``scout run``: the supervisor of a mission.
+
+It validates the scenario (nothing starts if a value is bad), writes it to
+the output folder, starts the world process (the Zenoh router, on a private
+unix socket) and the robot processes (spawned, never forked), waits for
+their liveliness tokens, and then watches the run as a monitor:
+
+- it evaluates every step (OSPA of the union of the robots' estimates
+  against the ground truth, explored fraction, robots per strategy) and
+  writes ``metrics.csv`` and ``targets.csv`` as it goes;
+- it checks that every neighbour message a robot sends is addressed to one
+  of that robot's links of that step (from the robots' status messages);
+- it counts messages and bytes per robot.
+
+When the world finishes (or on Ctrl-C, or when the world dies) it stops
+every process, killing those that hang, merges the processes' Rerun files
+into ``recording.rrd`` and writes ``summary.json``: what was recorded so far
+is never lost. A robot process that dies does not stop the mission; it is
+reported, and never restarted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deploy import scenario as scen
+from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
+from protocol import codec, keys, recording
+from protocol.errors import ProtocolError
+from protocol.messages import GroundTruth, RobotStatus, TargetEstimates
+from protocol.transport import Bus, ZenohSettings, open_session
+from world.metrics import ospa
+
+log = logging.getLogger("scout.run")
+
+
+@dataclass
+class StepRecord:
+    step: int
+    time_s: float
+    ospa_m: float
+    explored: float
+    true_count: int
+    est_count: int
+    strategies: dict[int, int]
+
+
+@dataclass
+class Monitor:
+    """Evaluates the run from what the world and the robots publish (no robot talks to it)."""
+
+    sc: scen.Scenario
+    out: Path
+    rec: object | None = None
+    truths: dict[int, GroundTruth] = field(default_factory=dict)
+    estimates: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
+    statuses: dict[int, dict[int, RobotStatus]] = field(default_factory=dict)
+    pending_nbr: dict[int, list[tuple[int, str]]] = field(default_factory=dict)  # sender -> [(to, kind)]
+    records: list[StepRecord] = field(default_factory=list)
+    violations: list[str] = field(default_factory=list)
+    messages: dict[int, int] = field(default_factory=dict)
+    nbytes: dict[int, int] = field(default_factory=dict)
+    bad: int = 0
+    done_step: int = -1
+    killed: list = field(default_factory=list)  # (robot process index, step) killed by fault injection
+
+    def __post_init__(self) -> None:
+        self._metrics_f = open(self.out / "metrics.csv", "w", newline="")
+        self._targets_f = open(self.out / "targets.csv", "w", newline="")
+        self.metrics_csv = csv.writer(self._metrics_f)
+        self.targets_csv = csv.writer(self._targets_f)
+        self.metrics_csv.writerow(["time_s", "step", "ospa_m", "explored_fraction", "true_targets",
+                                   "estimated_targets", "robots_explore", "robots_cover", "robots_track"])
+        self.targets_csv.writerow(["time_s", "kind", "id", "x_m", "y_m"])
+
+    def close(self) -> None:
+        self._metrics_f.close()
+        self._targets_f.close()
+
+    # --- inputs --------------------------------------------------------------
+    def dispatch(self, key: str, data: bytes) -> None:
+        family = key.split("/", 3)[2] if key.count("/") >= 2 else ""
+        if family == "nbr":
+            self.on_nbr(key, data)
+        elif family == "status":
+            self.on_status(key, data)
+        elif family == "est":
+            self.on_estimates(key, data)
+        elif key.endswith("/world/truth"):
+            self.on_truth(key, data)
+
+    def on_truth(self, key: str, data: bytes) -> None:
+        try:
+            t = codec.decode(data, GroundTruth)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.truths[t.step] = t
+        self._try_finalise()
+
+    def on_estimates(self, key: str, data: bytes) -> None:
+        try:
+            e = codec.decode(data, TargetEstimates)
+        except ProtocolError as err:
+            self._bad(key, err)
+            return
+        self.estimates.setdefault(e.step, {})[e.sender] = np.asarray(e.positions_m).reshape(-1, 2)
+        self._try_finalise()
+
+    def on_status(self, key: str, data: bytes) -> None:
+        try:
+            s = codec.decode(data, RobotStatus)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.statuses.setdefault(s.step, {})[s.sender] = s
+        links = set(s.links.tolist())
+        for to, kind in self.pending_nbr.pop(s.sender, []):
+            if to not in links:
+                self.violations.append(f"step {s.step}: robot {s.sender} sent {kind} to {to}, "
+                                       f"not one of its links {sorted(links)}")
+        self._try_finalise()
+
+    def on_nbr(self, key: str, data: bytes) -> None:
+        try:
+            k = keys.parse_key(key)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.pending_nbr.setdefault(k.frm, []).append((k.to, k.kind))
+        self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
+        self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
+
+    def _bad(self, key: str, e: Exception) -> None:
+        self.bad += 1
+        log.warning("monitor: bad message on %s: %s", key, e)
+
+    # --- evaluation ------------------------------------------------------------
+    def _try_finalise(self) -> None:
+        while True:
+            k = self.done_step + 1
+            t = self.truths.get(k)
+            if t is None:
+                return
+            got = self.estimates.get(k, {})
+            later = (k + 2) in self.truths
+            if not (set(t.robot_ids.tolist()) <= set(got)) and not later:
+                return
+            self._finalise(k, t, got)
+
+    def _finalise(self, k: int, t: GroundTruth, got: dict[int, np.ndarray]) -> None:
+        m = self.sc.mission
+        est = np.concatenate([got[i] for i in sorted(got)]) if got else np.zeros((0, 2))
+        d = ospa(t.target_positions_m, est, m.ospa_c_m, m.ospa_p)
+        strategies: dict[int, int] = {}
+        for s in self.statuses.get(k, {}).values():
+            strategies[s.strategy] = strategies.get(s.strategy, 0) + 1
+        r = StepRecord(k, t.time_s, d, t.explored_fraction, len(t.target_ids), len(est), strategies)
+        self.records.append(r)
+        self.metrics_csv.writerow([f"{t.time_s:.3f}", k, f"{d:.6f}", f"{t.explored_fraction:.6f}", len(t.target_ids),
+                                   len(est), strategies.get(1, 0), strategies.get(2, 0), strategies.get(3, 0)])
+        for tid, p in zip(t.target_ids.tolist(), t.target_positions_m):
+            self.targets_csv.writerow([f"{t.time_s:.3f}", "truth", tid, f"{p[0]:.4f}", f"{p[1]:.4f}"])
+        n = 0
+        for i in sorted(got):
+            for p in got[i]:
+                self.targets_csv.writerow([f"{t.time_s:.3f}", "estimate", f"{i}.{n}", f"{p[0]:.4f}", f"{p[1]:.4f}"])
+                n += 1
+        if self.rec is not None:
+            recording.log_metrics(self.rec, k, t.time_s, d, t.explored_fraction, strategies, len(t.target_ids), len(est))
+        self.done_step = k
+        for store in (self.truths, self.estimates, self.statuses):
+            for old in [s for s in store if s < k - 2]:
+                del store[old]
+
+    def summary(self) -> dict:
+        m = self.sc.mission
+        recs = self.records
+        out: dict = {}
+        if recs:
+            times = np.array([r.time_s for r in recs])
+            o = np.array([r.ospa_m for r in recs])
+            ex = np.array([r.explored for r in recs])
+            last = times >= times[-1] - 1000.0 + 1e-9
+            reach = np.flatnonzero(ex >= 0.99)
+            out = {
+                "final_ospa_m": float(o[-1]),
+                "mean_ospa_last_1000s_m": float(o[last].mean()),
+                "final_explored_fraction": float(ex[-1]),
+                "time_to_99pct_explored_s": float(times[reach[0]]) if reach.size else None,
+                "explored_fraction_at_s": {str(s): float(ex[np.searchsorted(times, s, side="right") - 1])
+                                           for s in (500, 1000, 2000, 4000) if times[-1] >= s},
+                "steps_evaluated": len(recs),
+            }
+        out["ospa"] = {"c_m": m.ospa_c_m, "p": m.ospa_p}
+        robots = sorted(set(self.messages) | set(range(m.robots)))
+        out["messages_per_robot"] = {str(i): self.messages.get(i, 0) for i in robots}
+        out["bytes_per_robot"] = {str(i): self.nbytes.get(i, 0) for i in robots}
+        out["neighbour_violations"] = len(self.violations)
+        out["neighbour_violation_examples"] = self.violations[:10]
+        out["bad_messages_seen"] = self.bad
+        return out
+
+
+async def _pump(queue: asyncio.Queue, handler) -> None:
+    while True:
+        key, data = await queue.get()
+        handler(key, data)
+
+
+async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: subprocess.Popen,
+                   robots: list[subprocess.Popen], steps: int, dt_s: float, stop_event: asyncio.Event,
+                   kill_at: tuple[int, int] | None = None) -> None:
+    with open_session(settings) as session:
+        bus = Bus(session, asyncio.get_running_loop())
+        # One subscriber for everything: a sender's messages then arrive in the order it sent them
+        # (separate subscribers run on separate zenoh threads and could interleave differently).
+        pumps = [asyncio.ensure_future(_pump(bus.subscribe(keys.run_all(run_id)), mon.dispatch))]
+        bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
+        t0 = time.monotonic()
+        tty = sys.stdout.isatty()
+        last_print = 0.0
+        dead_reported: set[int] = set()
+        try:
+            while world.poll() is None and not stop_event.is_set():
+                await asyncio.sleep(0.2)
+                if kill_at is not None and mon.records and mon.records[-1].step >= kill_at[1]:
+                    log.warning("fault injection: killing robot process %d at step %d", kill_at[0], mon.records[-1].step)
+                    robots[kill_at[0]].send_signal(signal.SIGKILL)
+                    mon.killed.append((kill_at[0], mon.records[-1].step))
+                    kill_at = None
+                for i, p in enumerate(robots):
+                    if p.poll() is not None and p.returncode != 0 and i not in dead_reported:
+                        dead_reported.add(i)
+                        log.warning("robot process %d exited (code %s): the mission goes on without it", i, p.returncode)
+                now = time.monotonic()
+                if mon.records and (now - last_print > (0.5 if tty else 10.0)):
+                    last_print = now
+                    r = mon.records[-1]
+                    wall = now - t0
+                    line = (f"[{_bar(r.step / max(steps, 1))}] t={r.time_s:6.0f}/{steps * dt_s:.0f} s  "
+                            f"x{r.time_s / max(wall, 1e-9):5.1f} real time  explored {r.explored:6.1%}  "
+                            f"OSPA {r.ospa_m:5.2f} m  S1/S2/S3 {r.strategies.get(1, 0)}/{r.strategies.get(2, 0)}/"
+                            f"{r.strategies.get(3, 0)}")
+                    print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
+            # Let the last estimates arrive.
+            deadline = time.monotonic() + 2.0
+            while mon.done_step < steps - 1 and time.monotonic() < deadline and not stop_event.is_set():
+                await asyncio.sleep(0.05)
+        finally:
+            if tty:
+                print()
+            for p in pumps:
+                p.cancel()
+
+
+def _bar(frac: float, width: int = 24) -> str:
+    n = int(round(max(0.0, min(1.0, frac)) * width))
+    return "#" * n + "." * (width - n)
+
+
+def _merge_recordings(parts: list[Path], target: Path) -> str | None:
+    parts = [p for p in parts if p.exists() and p.stat().st_size > 0]
+    if not parts:
+        return "no recording parts were written"
+    exe = Path(sys.executable).with_name("rerun")
+    cmd = [str(exe) if exe.exists() else "rerun", "rrd", "merge", *map(str, parts), "-o", str(target)]
+    env = dict(os.environ)
+    cfg = tempfile.mkdtemp(prefix="scout-rerun-")
+    env.setdefault("XDG_CONFIG_HOME", cfg)
+    env.setdefault("XDG_DATA_HOME", cfg)
+    try:
+        subprocess.run([cmd[0], "analytics", "disable"], env=env, capture_output=True, timeout=60)
+        res = subprocess.run(cmd, env=env, capture_output=True, timeout=600, start_new_session=True)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"merge failed: {e}"
+    if res.returncode != 0:
+        return f"merge failed: {res.stderr.decode(errors='replace')[-500:]}"
+    return None
+
+
+def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
+                run_id: str | None = None, kill_robot_process_at: tuple[int, int] | None = None) -> dict:
+    """Run the whole mission as separate processes; returns the summary (also written to summary.json).
+
+    ``kill_robot_process_at = (index, step)`` is fault injection for tests: the
+    supervisor SIGKILLs that robot process once the run reaches that step.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    parts = out / "parts"
+    parts.mkdir(exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    scenario_path.write_text(sc.to_toml())
+    m = sc.mission
+    run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
+    sock_dir = tempfile.mkdtemp(prefix="scout-")
+    endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
+    router = ZenohSettings(mode="router", listen=(endpoint,))
+    client = ZenohSettings(mode="client", connect=(endpoint,))
+    viewer_proc = None
+    if viewer and not connect_url:
+        exe = Path(sys.executable).with_name("rerun")
+        viewer_proc = spawn([str(exe) if exe.exists() else "rerun"], str(out / "viewer.log"))
+        connect_url = "rerun+http://127.0.0.1:9876/proxy"
+    rec_args = (lambda name: ["--connect-url", connect_url]) if connect_url else \
+        (lambda name: ["--rrd", str(parts / f"{name}.rrd")])
+    sup_rec = recording.open_recording(run_id, None if connect_url else str(parts / "supervisor.rrd"), connect_url)
+    recording.send_blueprint(sup_rec)
+    mon = Monitor(sc, out, sup_rec)
+    procs: list[subprocess.Popen] = []
+    robots: list[subprocess.Popen] = []
+    interrupted = False
+    t_start = time.monotonic()
+    world = spawn(scout_command("world", "--run", run_id, "--scenario", str(scenario_path), *rec_args("world"),
+                                *router.as_args()), str(out / "world.log"))
+    procs.append(world)
+    stop_event = asyncio.Event()
+    old_int = signal.getsignal(signal.SIGINT)
+    old_term = signal.getsignal(signal.SIGTERM)
+    try:
+        wait_for_endpoint(world, endpoint, 60.0)
+        ids = list(range(m.robots))
+        groups = [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]
+        for g in groups:
+            name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
+            p = spawn(scout_command("robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario",
+                                    str(scenario_path), "--stats-dir", str(parts), *rec_args(name),
+                                    *client.as_args()), str(out / f"{name}.log"))
+            procs.append(p)
+            robots.append(p)
+        loop = asyncio.new_event_loop()
+
+        def on_signal(*_):
+            nonlocal interrupted
+            interrupted = True
+            loop.call_soon_threadsafe(stop_event.set)
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        try:
+            loop.run_until_complete(_monitor(run_id, client, mon, world, robots, sc.steps, sc.world.dt_s, stop_event,
+                                             kill_robot_process_at))
+        finally:
+            loop.close()
+        if not interrupted:
+            for p in procs:
+                try:
+                    p.wait(15.0)
+                except subprocess.TimeoutExpired:
+                    log.warning("process %s did not exit: stopping it", p.args[3] if len(p.args) > 3 else p.args)
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+        stop(procs)
+        wall = time.monotonic() - t_start
+        mon.close()
+        recording.close_recording(sup_rec)
+        merge_error = None if connect_url else _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
+        if viewer_proc is not None:
+            pass  # the viewer stays open for the user
+        summary = {
+            "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
+            "seed": m.seed,
+            "run_id": run_id,
+            "interrupted": interrupted,
+            "world_exit_code": world.returncode,
+            "robot_exit_codes": [p.returncode for p in robots],
+            "killed_by_fault_injection": mon.killed,
+            **mon.summary(),
+            "wall_time_s": wall,
+            "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
+            "speed_vs_real_time": (mon.records[-1].time_s / wall) if mon.records and wall > 0 else 0.0,
+            "recording": None if connect_url else str(out / "recording.rrd"),
+            "recording_error": merge_error,
+            "robot_stats": _robot_stats(parts),
+        }
+        summary = _finite(summary)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    return summary
+
+
+def _robot_stats(parts: Path) -> dict:
+    stats = {}
+    for f in sorted(parts.glob("robot-*.json")):
+        try:
+            d = json.loads(f.read_text())
+            stats[str(d["robot"])] = d
+        except (OSError, ValueError, KeyError):
+            continue
+    return stats
+
+
+def _finite(o):
+    """JSON has no infinity: write non-finite numbers as strings ("inf")."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return str(o)
+    return o
+
+
+def _json_default(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return str(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

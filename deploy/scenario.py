@@ -1,0 +1,229 @@
+"""A mission's scenario: every setting of a run, from a TOML file and the command line.
+
+A scenario file has up to three tables; every key is optional and defaults to
+the paper's scenario (Sec. IV)::
+
+    [mission]                 # what is run
+    map = "paper"             # paper | procedural:SEED | path/to/map.yaml (ROS)
+    resolution_m = 1.0        # cell size of built-in maps [m]
+    robots = 20
+    targets = 20
+    duration_s = 4000.0
+    seed = 0
+    agents_per_process = 1    # robot tasks per process
+    ospa_c_m = 10.0           # OSPA cut-off c [m]
+    ospa_p = 1.0              # OSPA order p
+    log_every_steps = 10      # heavy Rerun layers (images) every this many steps
+
+    [world]                   # world.sim.WorldConfig, sensor and targets
+    dt_s = 1.0
+    robot_max_speed_mps = 2.0
+    radio_range_m = 30.0
+    sensor_range_m = 12.0
+    p_d = 0.8
+    noise_var_m2 = 0.25
+    clutter_rate = 0.1
+    target_max_speed_mps = 1.5
+    target_turn_rate_per_s = 0.1
+    static_targets = false
+    birth_rate_per_s = 0.0
+    death_prob_per_s = 0.0
+
+    [robot]                   # agents.config.RobotConfig (partition, d_f_m, strategy, ...)
+    partition = "power"
+    d_f_m = 50.0              # "inf" for the d_f = infinity ablation
+    strategy = "full"
+
+The robots' sensing and motion settings (p_d, noise, clutter, speeds, dt)
+follow the world's unless the [robot] table sets them. A bad value fails
+before anything starts, with a :class:`ConfigError` naming the setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from agents.config import RobotConfig
+from protocol.errors import ConfigError
+from world.sensing import SensorModel
+from world.sim import WorldConfig
+from world.targets import TargetModel
+
+
+@dataclass(frozen=True)
+class MissionSettings:
+    map: str = "paper"
+    resolution_m: float = 1.0
+    robots: int = 20
+    targets: int = 20
+    duration_s: float = 4000.0
+    seed: int = 0
+    agents_per_process: int = 1
+    ospa_c_m: float = 10.0
+    ospa_p: float = 1.0
+    log_every_steps: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("robots", "agents_per_process", "log_every_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(f"must be an integer >= 1, got {v!r}", f"mission.{name}")
+        if not (isinstance(self.targets, int) and self.targets >= 0):
+            raise ConfigError(f"must be an integer >= 0, got {self.targets!r}", "mission.targets")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
+            raise ConfigError(f"must be an integer >= 0, got {self.seed!r}", "mission.seed")
+        for name in ("resolution_m", "duration_s", "ospa_c_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"must be a positive number, got {v!r}", f"mission.{name}")
+        if not (isinstance(self.ospa_p, (int, float)) and self.ospa_p >= 1):
+            raise ConfigError(f"must be >= 1, got {self.ospa_p!r}", "mission.ospa_p")
+        if not isinstance(self.map, str) or not self.map:
+            raise ConfigError(f"must be a map name or a .yaml path, got {self.map!r}", "mission.map")
+
+
+@dataclass(frozen=True)
+class WorldSettings:
+    dt_s: float = 1.0
+    robot_max_speed_mps: float = 2.0
+    radio_range_m: float = 30.0
+    sensor_range_m: float = 12.0
+    p_d: float = 0.8
+    noise_var_m2: float = 0.25
+    clutter_rate: float = 0.1
+    target_max_speed_mps: float = 1.5
+    target_turn_rate_per_s: float = 0.1
+    static_targets: bool = False
+    birth_rate_per_s: float = 0.0
+    death_prob_per_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    mission: MissionSettings = field(default_factory=MissionSettings)
+    world: WorldSettings = field(default_factory=WorldSettings)
+    robot: dict[str, Any] = field(default_factory=dict)  # overrides of RobotConfig fields
+
+    # --- derived configurations -------------------------------------------
+    @property
+    def steps(self) -> int:
+        return int(round(self.mission.duration_s / self.world.dt_s))
+
+    def world_config(self) -> WorldConfig:
+        w = self.world
+        return WorldConfig(
+            dt_s=w.dt_s, robot_max_speed_mps=w.robot_max_speed_mps, radio_range_m=w.radio_range_m,
+            sensor=SensorModel(range_m=w.sensor_range_m, p_d=w.p_d, noise_var_m2=w.noise_var_m2,
+                               clutter_rate=w.clutter_rate),
+            targets=TargetModel(count=self.mission.targets, max_speed_mps=w.target_max_speed_mps,
+                                turn_rate_per_s=w.target_turn_rate_per_s, static=w.static_targets,
+                                birth_rate_per_s=w.birth_rate_per_s, death_prob_per_s=w.death_prob_per_s))
+
+    def robot_config(self) -> RobotConfig:
+        w = self.world
+        base = dict(max_speed_mps=w.robot_max_speed_mps, dt_s=w.dt_s, p_d=w.p_d, noise_var_m2=w.noise_var_m2,
+                    clutter_rate=w.clutter_rate, target_max_speed_mps=w.target_max_speed_mps,
+                    prior_targets=float(self.mission.targets) if self.mission.targets else 1.0)
+        base.update(self.robot)
+        return RobotConfig(**base)
+
+    def validate(self) -> "Scenario":
+        """Build every derived configuration once so that a bad value fails now, by name."""
+        self.world_config()
+        self.robot_config()
+        if self.steps < 1:
+            raise ConfigError("must last at least one step", "mission.duration_s")
+        return self
+
+    # --- files -------------------------------------------------------------
+    def to_toml(self) -> str:
+        lines = ["# scout scenario (written by scout run; reload with --scenario)", "", "[mission]"]
+        lines += [f"{f.name} = {_toml_value(getattr(self.mission, f.name))}" for f in fields(self.mission)]
+        lines += ["", "[world]"]
+        lines += [f"{f.name} = {_toml_value(getattr(self.world, f.name))}" for f in fields(self.world)]
+        lines += ["", "[robot]"]
+        rc = self.robot_config()
+        lines += [f"{f.name} = {_toml_value(getattr(rc, f.name))}" for f in fields(rc)]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    return str(v)
+
+
+def _coerce(table: str, cls, raw: dict[str, Any]) -> dict[str, Any]:
+    known = {f.name: f for f in fields(cls)}
+    out = {}
+    for k, v in raw.items():
+        if k not in known:
+            raise ConfigError(f"unknown setting (known: {', '.join(sorted(known))})", f"{table}.{k}")
+        default = known[k].default
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ConfigError(f"must be true or false, got {v!r}", f"{table}.{k}")
+        elif isinstance(default, float):
+            if isinstance(v, str) and v.strip().lower() in ("inf", "infinity"):
+                v = math.inf
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"must be a number, got {v!r}", f"{table}.{k}")
+            v = float(v)
+        elif isinstance(default, int):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"must be an integer, got {v!r}", f"{table}.{k}")
+        elif isinstance(default, str) and not isinstance(v, str):
+            raise ConfigError(f"must be a string, got {v!r}", f"{table}.{k}")
+        out[k] = v
+    return out
+
+
+def from_dict(data: dict[str, Any]) -> Scenario:
+    """A validated scenario from the tables of a TOML document."""
+    unknown = set(data) - {"mission", "world", "robot"}
+    if unknown:
+        raise ConfigError(f"unknown table(s) {sorted(unknown)}; use [mission], [world], [robot]", "scenario")
+    for t in ("mission", "world", "robot"):
+        if t in data and not isinstance(data[t], dict):
+            raise ConfigError("must be a table", t)
+    mission = MissionSettings(**_coerce("mission", MissionSettings, data.get("mission", {})))
+    world = WorldSettings(**_coerce("world", WorldSettings, data.get("world", {})))
+    robot = _coerce("robot", RobotConfig, data.get("robot", {}))
+    return Scenario(mission, world, robot).validate()
+
+
+def load(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"cannot read {p}: {e.strerror}", "scenario") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p} is not valid TOML: {e}", "scenario") from None
+    return from_dict(data)
+
+
+def with_overrides(sc: Scenario, mission: dict[str, Any] | None = None, world: dict[str, Any] | None = None,
+                   robot: dict[str, Any] | None = None) -> Scenario:
+    """The scenario with command-line overrides (None values are ignored), validated."""
+    m = {k: v for k, v in (mission or {}).items() if v is not None}
+    w = {k: v for k, v in (world or {}).items() if v is not None}
+    r = {k: v for k, v in (robot or {}).items() if v is not None}
+    m = _coerce("mission", MissionSettings, m)
+    w = _coerce("world", WorldSettings, w)
+    r = _coerce("robot", RobotConfig, r)
+    return Scenario(dataclasses.replace(sc.mission, **m), dataclasses.replace(sc.world, **w),
+                    {**sc.robot, **r}).validate()

@@ -1,0 +1,159 @@
+"""The Rerun recording every scout process writes its part of.
+
+All processes of a run use one application id (``scout``) and one recording
+id (the run id), so their parts form one recording: each process saves its
+own ``.rrd`` file (merged by the supervisor at the end) or streams to a
+viewer. Entity paths, like keys, are a shared contract:
+
+- ``world/map`` (static): the ground-truth map; ``world/targets``,
+  ``world/robots``: true positions each step.
+- ``robots/<id>/pose``, ``.../goal`` (labelled with the strategy),
+  ``.../estimates``, ``.../frontiers`` (l_i), and every few steps the heavy
+  layers ``.../fov``, ``.../cell`` (power cell boundary), ``.../phd`` and
+  ``.../trajectory``.
+- ``metrics/ospa``, ``metrics/explored``, ``metrics/strategy/<name>``,
+  ``metrics/targets/true|estimated``: time series (supervisor).
+
+2-D entities are in map pixels: ``u = (x - x0) / res``, ``v = ny - (y - y0) / res``,
+so the map image and the points line up with y pointing up. Time is the
+simulation clock (``sim_time``) and the step number (``step``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from protocol.grid import FREE, OCCUPIED, GridGeometry
+
+APP_ID = "scout"
+STRATEGY_NAMES = {0: "none", 1: "explore", 2: "cover", 3: "track"}
+_PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
+                     [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
+                     [0, 128, 128], [220, 190, 255], [170, 110, 40], [255, 250, 200], [128, 0, 0],
+                     [170, 255, 195], [128, 128, 0], [255, 215, 180], [0, 0, 128], [128, 128, 128]], np.uint8)
+
+
+def robot_colour(robot: int) -> np.ndarray:
+    return _PALETTE[robot % len(_PALETTE)]
+
+
+def open_recording(recording_id: str, path: str | None = None, connect_url: str | None = None) -> rr.RecordingStream:
+    """A recording stream of the run: saved to ``path`` and/or streamed to a viewer at ``connect_url``."""
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    if connect_url:
+        rec.connect_grpc(connect_url)
+    elif path:
+        rec.save(path)
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream) -> None:
+    rec.flush()
+    rec.disconnect()
+
+
+def to_px(geometry: GridGeometry, xy_m: np.ndarray) -> np.ndarray:
+    xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+    o = np.asarray(geometry.origin_m)
+    u = (xy[:, 0] - o[0]) / geometry.resolution_m
+    v = geometry.ny - (xy[:, 1] - o[1]) / geometry.resolution_m
+    return np.stack([u, v], axis=1)
+
+
+def _cells_px(geometry: GridGeometry, flat: np.ndarray) -> np.ndarray:
+    return to_px(geometry, geometry.cell_to_world(geometry.unflat(np.asarray(flat, dtype=np.int64))))
+
+
+def set_time(rec: rr.RecordingStream, step: int, time_s: float) -> None:
+    rec.set_time("step", sequence=int(step))
+    rec.set_time("sim_time", duration=float(time_s))
+
+
+def log_map(rec: rr.RecordingStream, geometry: GridGeometry, cells: np.ndarray) -> None:
+    """The ground-truth map as a static image (walls dark, free light, unknown grey)."""
+    img = np.full(cells.shape, 128, np.uint8)
+    img[cells == FREE] = 245
+    img[cells == OCCUPIED] = 40
+    rec.log("world/map", rr.Image(img[::-1]), static=True)
+
+
+def log_truth(rec: rr.RecordingStream, geometry: GridGeometry, truth) -> None:
+    set_time(rec, truth.step, truth.time_s)
+    rec.log("world/targets", rr.Points2D(to_px(geometry, truth.target_positions_m), radii=0.8,
+                                         colors=[255, 255, 255], labels=[str(i) for i in truth.target_ids]))
+    rec.log("world/robots", rr.Points2D(to_px(geometry, truth.robot_poses_m), radii=0.6, colors=[0, 0, 0]))
+
+
+def log_robot(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, pose_m: np.ndarray, result,
+              time_s: float, layers: dict | None = None) -> None:
+    """One robot's step: pose, goal and strategy, estimates; the heavy ``layers`` when given.
+
+    ``layers`` (see ``RobotCore.layers``): ``own`` (bool grid of P_i),
+    ``frontier`` and ``fov`` (flat cells), ``phd`` (grid of held PHD mass).
+    """
+    g = geometry
+    base = f"robots/{robot}"
+    colour = robot_colour(robot)
+    set_time(rec, result.step, time_s)
+    rec.log(f"{base}/pose", rr.Points2D(to_px(g, pose_m), radii=1.0, colors=colour, labels=[str(robot)]))
+    rec.log(f"{base}/goal", rr.Points2D(to_px(g, result.goal_m), radii=0.7, colors=colour,
+                                        labels=[STRATEGY_NAMES.get(result.strategy, "?")]))
+    rec.log(f"{base}/estimates", rr.Points2D(to_px(g, result.estimates.positions_m), radii=0.9,
+                                             colors=[255, 0, 0]))
+    rec.log(f"{base}/strategy", rr.Scalars(float(result.strategy)))
+    if layers is None:
+        return
+    own = layers["own"]
+    rec.log(f"{base}/frontiers", rr.Points2D(_cells_px(g, layers["frontier"]), radii=0.5, colors=[255, 200, 0]))
+    edge = own & ~_eroded(own)
+    rec.log(f"{base}/cell", rr.Points2D(_cells_px(g, np.flatnonzero(edge.ravel())), radii=0.35, colors=colour))
+    rec.log(f"{base}/fov", rr.Points2D(_cells_px(g, layers["fov"]), radii=0.2, colors=np.append(colour, 60)))
+    phd = np.asarray(layers["phd"]).ravel()
+    cells = np.flatnonzero(phd > 0.01)
+    rec.log(f"{base}/phd", rr.Points2D(_cells_px(g, cells), radii=np.clip(phd[cells], 0.05, 1.0),
+                                       colors=[200, 0, 200, 120]))
+
+
+def _eroded(mask: np.ndarray) -> np.ndarray:
+    m = mask.copy()
+    m[1:, :] &= mask[:-1, :]
+    m[:-1, :] &= mask[1:, :]
+    m[:, 1:] &= mask[:, :-1]
+    m[:, :-1] &= mask[:, 1:]
+    return m
+
+
+def log_trajectory(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, poses_m: np.ndarray) -> None:
+    rec.log(f"robots/{robot}/trajectory", rr.LineStrips2D([to_px(geometry, poses_m)], colors=robot_colour(robot),
+                                                          radii=0.15))
+
+
+def log_metrics(rec: rr.RecordingStream, step: int, time_s: float, ospa_m: float, explored: float,
+                strategies: dict[int, int], true_count: int, est_count: int) -> None:
+    set_time(rec, step, time_s)
+    rec.log("metrics/ospa", rr.Scalars(float(ospa_m)))
+    rec.log("metrics/explored", rr.Scalars(float(explored)))
+    rec.log("metrics/targets/true", rr.Scalars(float(true_count)))
+    rec.log("metrics/targets/estimated", rr.Scalars(float(est_count)))
+    for s in (1, 2, 3):
+        rec.log(f"metrics/strategy/{STRATEGY_NAMES[s]}", rr.Scalars(float(strategies.get(s, 0))))
+
+
+def send_blueprint(rec: rr.RecordingStream) -> None:
+    """The layout: the map with everything on it, and the time series beside it."""
+    bp = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="building", origin="/", contents=["/world/**", "/robots/**"]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="OSPA [m]", origin="/metrics/ospa"),
+                rrb.TimeSeriesView(name="explored fraction", origin="/metrics/explored"),
+                rrb.TimeSeriesView(name="robots per strategy", origin="/metrics/strategy"),
+                rrb.TimeSeriesView(name="targets", origin="/metrics/targets"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+    rec.send_blueprint(bp)
