@@ -108,7 +108,7 @@ class StepResult:
     goal_m: np.ndarray
     beta_m: float
     nusc_U: float
-    links: tuple[int, ...]
+    links: tuple[int, ...]  # the robots it was linked to when the step began (a lost one included)
     neighbours: tuple[int, ...]
 
 
@@ -135,6 +135,7 @@ class _StepState:
     own_eta: np.ndarray | None = None
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
     result: StepResult | None = None
+    links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
 
 
 class RobotCore:
@@ -187,6 +188,7 @@ class RobotCore:
             self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id}
             self._started = True
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
+        self.cur.links_at_start = tuple(sorted(self.links))
         out = self._send_phase1()
         early, self.early = self.early, []
         for msg in early:
@@ -540,7 +542,7 @@ class RobotCore:
             estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
                                       weights=np.asarray(mass, dtype=float)),
             strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
-            links=tuple(sorted(self.links)), neighbours=tuple(sorted(self.neighbours)))
+            links=cur.links_at_start, neighbours=tuple(sorted(self.neighbours)))
         self._update_links()
 
     def _update_links(self) -> None:

@@ -19,7 +19,7 @@ Prediction, Eq. (1): ``nu_bar(x) = b(x) + sum_xi K(x | xi) p_s nu(xi)``.
 
 - Survival ``p_s`` (``survival_prob``, default 1: targets never vanish).
 - Motion kernel ``K`` (random walk bounded by the target speed): the mass of
-  source cell ``xi`` spreads uniformly over ``R(xi)``, the known free cells
+  source cell ``xi`` spreads over ``R(xi)``, the known free cells
   whose centres lie within ``r = max_speed_mps * dt_s`` of the centre of
   ``xi`` (1.5 m by default) *and* that are reachable from ``xi`` by a chain
   of 8-neighbour steps through known free cells of that same disc. A
@@ -28,6 +28,23 @@ Prediction, Eq. (1): ``nu_bar(x) = b(x) + sum_xi K(x | xi) p_s nu(xi)``.
   wall (at 0.5 m cells the built-in 1 m walls are thinner than the 1.5 m
   disc), never enters unknown space, and is conserved:
   ``sum_x K(x | xi) = 1`` (``xi`` itself is always in ``R(xi)``).
+  ``K(x | xi) = a(x - xi) / sum_{R(xi)} a`` with offset weights ``a``
+  (``kernel_weighting``):
+
+  * ``"speed"`` (default): ``a(o)`` is the probability that a target at a
+    uniformly random point of a cell, moving for ``dt_s`` in a uniformly
+    random direction at a speed uniform in ``[0, max_speed_mps)`` (the
+    paper's "random velocities below 1.5 m/s in random directions"), ends in
+    the cell at offset ``o`` (:func:`displacement_weights`). Such a
+    displacement is concentrated near 0 (its density falls as
+    ``1 / |d|``): at 1 m cells and 1.5 m/s the source cell keeps 0.32 of
+    the mass, each edge neighbour 0.11, each diagonal one 0.05, and the 5 %
+    that would land beyond the disc is spread over ``R(xi)`` by the
+    normalisation (so are the shares of blocked cells: a blocked target
+    picks another velocity);
+  * ``"uniform"``: ``a = 1`` on the disc, i.e. ``K = 1 / |R(xi)|`` (the
+    flattest kernel with this support; it spreads a detected target about
+    three times wider per step than the motion it models).
 - Birth ``b(x) = birth_per_step`` on every known free cell (uniform).
   Default ``1e-4`` per m^2 per step times the cell area, i.e. TempleRAIL's
   ``1e-4`` per step per 1 m grid point.
@@ -121,6 +138,7 @@ from protocol.grid import GridGeometry
 __all__ = [
     "DEFAULT_BIRTH_DENSITY_M2",
     "DEFAULT_PRIOR_DENSITY_M2",
+    "KERNEL_WEIGHTINGS",
     "KernelCache",
     "LocalKernel",
     "MotionKernel",
@@ -128,6 +146,7 @@ __all__ = [
     "apply_update",
     "cells_of",
     "centralised_step",
+    "displacement_weights",
     "extract_estimates",
     "fov_free_area",
     "grow_known",
@@ -152,6 +171,8 @@ __all__ = [
 DEFAULT_PRIOR_DENSITY_M2 = 0.002
 #: Default birth density [targets / m^2 / step]: TempleRAIL's 1e-4 per step per 1 m cell.
 DEFAULT_BIRTH_DENSITY_M2 = 1e-4
+#: Weightings of the motion kernel over R(xi) (see the module docstring).
+KERNEL_WEIGHTINGS = ("speed", "uniform")
 
 # 8-neighbour moves (dx, dy).
 _MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -184,6 +205,7 @@ class PhdModel:
     noise_var_m2: float = 0.25  # sigma^2 of g(z|x) per axis [m^2]
     clutter_rate: float = 0.1  # expected false alarms per scan
     gate_sigmas: float = 4.0  # g(z|x) is 0 beyond gate_sigmas * sigma
+    kernel_weighting: str = "speed"  # motion kernel weights on R(xi): "speed" or "uniform" (module docstring)
 
     def __post_init__(self) -> None:
         if not isinstance(self.geometry, GridGeometry):
@@ -205,6 +227,9 @@ class PhdModel:
             v = getattr(self, name)
             if not (_is_real(v) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", f"phd.{name}")
+        if self.kernel_weighting not in KERNEL_WEIGHTINGS:
+            raise ConfigError(f"must be one of {KERNEL_WEIGHTINGS}, got {self.kernel_weighting!r}",
+                              "phd.kernel_weighting")
         for name in ("survival_prob", "max_speed_mps", "dt_s", "birth_per_step", "prior_per_cell",
                      "p_d", "noise_var_m2", "clutter_rate", "gate_sigmas"):
             object.__setattr__(self, name, float(getattr(self, name)))
@@ -333,15 +358,76 @@ def _reach_blocked(wf: np.ndarray, allowed: np.ndarray, pad: int) -> np.ndarray:
     return cur
 
 
+_QUAD_SPEEDS = 256  # midpoint nodes over the speed in displacement_weights
+_QUAD_HEADINGS = 1024  # midpoint nodes over the heading
+
+
+def _displacement_weights(radius_cells: float, half_width: int) -> np.ndarray:
+    """``a[dy + h, dx + h]`` for |dx|, |dy| <= h = ``half_width`` (see :func:`displacement_weights`).
+
+    A start point uniform in the unit cell moved by ``d`` lands in the cell at
+    offset ``o`` with probability ``tri(d_x - o_x) tri(d_y - o_y)``, ``tri(t) =
+    max(0, 1 - |t|)`` (the overlap of the moved cell with the target cell);
+    ``a(o)`` is its mean over ``d = s (cos t, sin t)``, ``s`` uniform in
+    ``[0, radius_cells)``, ``t`` uniform in ``[0, 2 pi)`` (midpoint rule).
+    """
+    s = (np.arange(_QUAD_SPEEDS) + 0.5) / _QUAD_SPEEDS * radius_cells
+    t = (np.arange(_QUAD_HEADINGS) + 0.5) / _QUAD_HEADINGS * (2.0 * math.pi)
+    dx = (s[:, None] * np.cos(t)[None, :]).reshape(-1)
+    dy = (s[:, None] * np.sin(t)[None, :]).reshape(-1)
+    off = np.arange(-half_width, half_width + 1, dtype=np.float64)
+    tx = np.maximum(0.0, 1.0 - np.abs(dx[None, :] - off[:, None]))  # (2h+1, n)
+    ty = np.maximum(0.0, 1.0 - np.abs(dy[None, :] - off[:, None]))
+    return (ty @ tx.T) / dx.size
+
+
+def displacement_weights(model: PhdModel) -> np.ndarray:
+    """The offset weights ``a`` of the motion kernel over the disc window of :func:`_disc`.
+
+    Shape ``(2r+3, 2r+3)`` (``r = motion_radius_cells``, centre ``(r+1,
+    r+1)``), 0 outside the disc. ``"uniform"``: 1 on the disc. ``"speed"``:
+    the probability that a target at a uniformly random point of a cell ends
+    in the cell at that offset after moving for ``dt_s`` in a uniformly random
+    direction at a speed uniform in ``[0, max_speed_mps)``; over *all*
+    offsets these sum to 1, over the disc to a little less (the rest is
+    redistributed by the kernel's normalisation).
+    """
+    return _offset_weights(model).copy()
+
+
+_WEIGHTS_MEMO: OrderedDict = OrderedDict()
+
+
+def _offset_weights(model: PhdModel) -> np.ndarray:
+    r, disc = _disc(model)
+    key = (model.kernel_weighting, model.motion_radius_m, model.geometry.resolution_m, r)
+    hit = _WEIGHTS_MEMO.get(key)
+    if hit is not None:
+        return hit
+    if model.kernel_weighting == "uniform":
+        a = disc.astype(np.float64)
+    else:
+        a = np.zeros(disc.shape)
+        a[1:-1, 1:-1] = _displacement_weights(model.motion_radius_m / model.geometry.resolution_m, r)
+        a[~disc] = 0.0
+    a.setflags(write=False)
+    _WEIGHTS_MEMO[key] = a
+    if len(_WEIGHTS_MEMO) > 16:
+        _WEIGHTS_MEMO.popitem(last=False)
+    return a
+
+
 def _kernel_entries(model: PhdModel, free: np.ndarray, src: np.ndarray):
     """(source position, target flat index, K value) of every nonzero of K(. | src).
 
     R(xi): the free cells of the disc around xi reachable from xi by
     8-neighbour steps through free cells of that disc (a diagonal step needs
-    at least one of the two cells it cuts past free); K(x | xi) = 1 / |R(xi)|
-    on R(xi). ``src`` must be free cells.
+    at least one of the two cells it cuts past free); K(x | xi) = a(x - xi) /
+    sum_{R(xi)} a on R(xi) (:func:`displacement_weights`). ``src`` must be
+    free cells.
     """
     r, disc = _disc(model)
+    a_flat = _offset_weights(model).reshape(-1)
     pad = r + 1
     nx = model.geometry.nx
     pw = nx + 2 * pad
@@ -359,18 +445,19 @@ def _kernel_entries(model: PhdModel, free: np.ndarray, src: np.ndarray):
     fi = np.flatnonzero(full)
     s_full = np.repeat(fi, n_disc)
     t_full = (src[fi][:, None] + flat_off[disc_flat][None, :]).reshape(-1)
-    v_full = np.full(s_full.size, 1.0 / n_disc)
+    a_disc = a_flat[disc_flat]
+    v_full = np.tile(a_disc / a_disc.sum(), fi.size)
     rest = np.flatnonzero(~full)
     if rest.size == 0:
         return s_full, t_full, v_full
     w = 2 * pad + 1
     reach = _reach_blocked(win[rest].reshape(-1, w, w), allowed[rest].reshape(-1, w, w), pad)
     reach = reach.reshape(rest.size, -1)
-    counts = reach.sum(axis=1)
+    totals = reach.astype(np.float64) @ a_flat  # > 0: the source itself is always reached
     k, o = np.nonzero(reach)
     s = np.concatenate([s_full, rest[k]])
     t = np.concatenate([t_full, src[rest[k]] + flat_off[o]])
-    v = np.concatenate([v_full, 1.0 / counts[k]])
+    v = np.concatenate([v_full, a_flat[o] / totals[k]])
     return s, t, v
 
 
@@ -771,9 +858,11 @@ def extract_estimates(
        ``merge_radius_m`` of a kept one is dropped;
     3. regions: every held cell within ``region_radius_m`` of a kept peak
        joins the nearest one (ties to the stronger);
-    4. a region of mass ``m`` gives ``n = floor(m + 0.5)`` estimates (none if
-       ``m < min_mass``) at its weighted mean cell centre (sub-cell accuracy),
-       each with mass ``m / n``.
+    4. a region of mass ``m >= min_mass`` gives ``n = max(1, floor(m + 0.5))``
+       estimates (none if ``m < min_mass``) at its weighted mean cell centre
+       (sub-cell accuracy), each with mass ``m / n``. With ``min_mass >= 0.5``
+       this is plain rounding; a lower ``min_mass`` reports a peak that holds
+       a target's mass after a missed detection, ``(1 - p_d) = 0.2`` of it.
 
     ``owned_cells``: when given, ``cells`` may include a halo held for
     context; only regions whose peak is owned are reported (each target is
@@ -823,9 +912,9 @@ def extract_estimates(
         if owned is not None and not np.isin(c[s], owned):
             continue
         m = mass[k]
-        n = int(math.floor(m + 0.5))
-        if m < min_mass or n < 1 or m <= 0:
+        if m < min_mass or m <= 0:
             continue
+        n = max(1, int(math.floor(m + 0.5)))
         mean = np.array([sx[k] / m, sy[k] / m])
         pos.extend([mean] * n)
         masses.extend([m / n] * n)
