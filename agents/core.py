@@ -159,6 +159,7 @@ class RobotCore:
         self.seq = 0
         self.sent_seq: dict[int, int] = {}  # peer -> learned_seq already sent to it
         self.links: set[int] = set()
+        self.dead: set[int] = set()  # robots whose liveliness vanished: never linked again
         self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
         self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
         self.beta_m = math.inf
@@ -185,7 +186,7 @@ class RobotCore:
         self.cur = _StepState(step=reading.step, reading=reading)
         self.pose_m = np.array(reading.pose_m, dtype=float)
         if not self._started:
-            self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id}
+            self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id} - self.dead
             self._started = True
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
@@ -231,6 +232,7 @@ class RobotCore:
 
     def peer_lost(self, robot: int) -> list[Outgoing]:
         """A linked robot died (its liveliness token vanished): stop waiting for it."""
+        self.dead.add(robot)
         if robot not in self.links:
             return []
         log.warning("robot %d: neighbour %d lost", self.id, robot)
@@ -556,10 +558,10 @@ class RobotCore:
             if close or j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
                 keep.add(j)
             for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
-                if m != self.id and m not in self.links:
+                if m != self.id and m not in self.links and m not in self.dead:
                     introduced.add(m)
                     self.peers[m] = (np.array(pose), float(u), math.inf, 0)
-        self.links = keep | introduced
+        self.links = (keep | introduced) - self.dead
         for j in list(self.peers):
             if j not in self.links:
                 self.peers.pop(j)

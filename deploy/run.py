@@ -348,7 +348,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         def on_signal(*_):
             nonlocal interrupted
             interrupted = True
-            loop.call_soon_threadsafe(stop_event.set)
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(stop_event.set)
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)

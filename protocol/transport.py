@@ -118,6 +118,14 @@ def open_session(settings: ZenohSettings, connect_timeout_s: float = 15.0) -> It
         session.close()
 
 
+def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
+    """Hand work to the event loop from a zenoh thread; dropped once the loop has closed (shutdown)."""
+    try:
+        loop.call_soon_threadsafe(fn, *args)
+    except RuntimeError:
+        pass
+
+
 @dataclass
 class Bus:
     """An asyncio view of a Zenoh session.
@@ -136,8 +144,7 @@ class Bus:
         loop = self.loop
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes())
-            loop.call_soon_threadsafe(queue.put_nowait, item)
+            _post(loop, queue.put_nowait, (str(sample.key_expr), sample.payload.to_bytes()))
 
         self._keep.append(self.session.declare_subscriber(key, on_sample))
         return queue
@@ -149,7 +156,7 @@ class Bus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
-            loop.call_soon_threadsafe(queue.put_nowait, (str(sample.key_expr), kind))
+            _post(loop, queue.put_nowait, (str(sample.key_expr), kind))
 
         self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
         return queue
@@ -195,7 +202,7 @@ class Bus:
                 replies.append((False, reply.err.payload.to_bytes()))
 
         def on_done() -> None:
-            loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            _post(loop, lambda: done.done() or done.set_result(None))
 
         self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout_s)
         await done
