@@ -165,7 +165,7 @@ def cmd_run(args) -> int:
     m = sc.mission
     print(f"scout run: {m.robots} robots, {m.targets} targets, map {m.map}, {m.duration_s:.0f} s, seed {m.seed}, "
           f"{m.agents_per_process} robot(s) per process; output in {out}", flush=True)
-    summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect)
+    summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect, router_endpoint=args.router)
     keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
                   "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
     print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
@@ -242,6 +242,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents-per-process", type=int, default=None)
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
     p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer (rerun+http://...)")
+    p.add_argument("--router", default=None, metavar="ENDPOINT",
+                   help="join this Zenoh router (scout router) instead of making the world the router")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("router", help="a plain Zenoh router")

@@ -295,11 +295,15 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
 
 
 def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
-                run_id: str | None = None, kill_robot_process_at: tuple[int, int] | None = None) -> dict:
+                run_id: str | None = None, kill_robot_process_at: tuple[int, int] | None = None,
+                router_endpoint: str | None = None) -> dict:
     """Run the whole mission as separate processes; returns the summary (also written to summary.json).
 
     ``kill_robot_process_at = (index, step)`` is fault injection for tests: the
     supervisor SIGKILLs that robot process once the run reaches that step.
+    ``router_endpoint``: join a Zenoh router that already runs (``scout router``,
+    possibly on another host) instead of making the world process the router;
+    the world, the robots and the supervisor then all connect to it as clients.
     """
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
@@ -309,8 +313,12 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     m = sc.mission
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix="scout-")
-    endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
-    router = ZenohSettings(mode="router", listen=(endpoint,))
+    if router_endpoint:
+        endpoint = router_endpoint
+        router = ZenohSettings(mode="client", connect=(endpoint,))  # the world joins the external router
+    else:
+        endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
+        router = ZenohSettings(mode="router", listen=(endpoint,))
     client = ZenohSettings(mode="client", connect=(endpoint,))
     viewer_proc = None
     if viewer and not connect_url:
@@ -333,7 +341,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     old_int = signal.getsignal(signal.SIGINT)
     old_term = signal.getsignal(signal.SIGTERM)
     try:
-        wait_for_endpoint(world, endpoint, 60.0)
+        if router_endpoint is None:
+            wait_for_endpoint(world, endpoint, 60.0)
         ids = list(range(m.robots))
         groups = [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]
         for g in groups:

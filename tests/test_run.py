@@ -93,3 +93,24 @@ def test_scenario_round_trips_through_toml(tmp_path):
     assert back.robot_config() == sc.robot_config()
     assert back.robot_config().d_f_m == float("inf")
     json.dumps(back.mission.__dict__)
+
+
+def test_mission_through_a_separate_router_process(tmp_path):
+    """The multi-host set-up on loopback: a `scout router` process, everything else its clients."""
+    import socket
+
+    from deploy.launch import scout_command, spawn, stop
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = spawn(scout_command("router", "--listen", endpoint), str(tmp_path / "router.log"))
+    try:
+        s = run_mission(_scenario(robots=3, duration_s=30.0), tmp_path / "out", run_id="viarouter",
+                        router_endpoint=endpoint)
+    finally:
+        stop([router])
+    assert s["world_exit_code"] == 0 and s["steps_evaluated"] == 30
+    assert s["neighbour_violations"] == 0
+    assert "router listening" in (tmp_path / "router.log").read_text()
