@@ -66,7 +66,7 @@ def main(argv: list[str]) -> int:
     if cmd == "test":
         args = [str(py), "-m", "pytest", *rest]
     elif cmd == "run":
-        args = [str(py), "-m", "deploy.cli", "demo", *rest]
+        args = [str(py), "-m", "deploy.cli", "run", *rest]
     else:
         args = [str(py), "-m", "deploy.cli", *rest]
     return subprocess.call(args, cwd=ROOT, env=env)
