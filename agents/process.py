@@ -29,11 +29,11 @@ import numpy as np
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
-from protocol import codec, keys
+from protocol import codec, keys, lockstep
 from protocol import recording as rec_mod
 from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
-from protocol.messages import ClockTick, ErrorReply, RobotStatus, SensorQuery, SensorReading
+from protocol.messages import ClockTick, RobotStatus
 from protocol.transport import Bus, ZenohSettings, open_session
 
 log = logging.getLogger("scout.robot")
@@ -85,19 +85,7 @@ class RobotTask:
         self.send(self.core.receive(msg))
 
     async def step(self, tick: ClockTick, timeout_s: float) -> bool:
-        replies = await self.bus.get(keys.sensor_key(self.run_id, self.id),
-                                     codec.encode(SensorQuery(robot=self.id, step=tick.step)), timeout_s)
-        reading = None
-        for ok, data in replies:
-            try:
-                msg = codec.decode(data, SensorReading if ok else ErrorReply)
-            except ProtocolError as e:
-                log.warning("robot %d: bad sensor reply: %s", self.id, e)
-                continue
-            if ok:
-                reading = msg
-            else:
-                log.warning("robot %d: the world refused the query: %s", self.id, msg.reason)
+        reading, _ = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, timeout_s)
         if reading is None:
             return False
         self.done.clear()
@@ -140,9 +128,8 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
         with open_session(zenoh_settings) as session:
             loop = asyncio.get_running_loop()
             bus = Bus(session, loop)
-            ticks = bus.subscribe(keys.clock_key(run_id))
             lives = bus.watch_liveliness(keys.alive_all(run_id, "robot"))
-            world = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
+            clock = lockstep.Clock(bus, run_id, f"robots {ids}")  # before the tokens: no tick is missed
             pumps = []
             for i in ids:
                 task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every)
@@ -152,26 +139,10 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             for i in ids:
                 bus.declare_token(keys.alive_key(run_id, "robot", i))
             pumps.append(asyncio.ensure_future(_watch_peers(lives, tasks)))
-            world_gone = asyncio.ensure_future(_until_deleted(world))
             try:
-                while True:
-                    nxt = asyncio.ensure_future(ticks.get())
-                    done, _ = await asyncio.wait({nxt, world_gone}, return_when=asyncio.FIRST_COMPLETED)
-                    if world_gone in done:
-                        nxt.cancel()
-                        log.info("robots %s: the world is gone, stopping", ids)
-                        break
-                    _key, data = nxt.result()
-                    try:
-                        tick = codec.decode(data, ClockTick)
-                    except ProtocolError as e:
-                        log.warning("robots %s: bad clock tick: %s", ids, e)
-                        continue
-                    if tick.final:
-                        break
+                async for tick in clock:
                     await asyncio.gather(*(t.step(tick, step_timeout_s) for t in tasks.values()))
             finally:
-                world_gone.cancel()
                 for p in pumps:
                     p.cancel()
     finally:
@@ -206,10 +177,3 @@ async def _watch_peers(queue: asyncio.Queue, tasks: dict[int, RobotTask]) -> Non
         for t in tasks.values():
             if robot != t.id:
                 t.send(t.core.peer_lost(robot))
-
-
-async def _until_deleted(queue: asyncio.Queue) -> None:
-    while True:
-        _key, kind = await queue.get()
-        if kind == "delete":
-            return

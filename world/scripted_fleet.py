@@ -18,9 +18,8 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol import codec, keys
-from protocol.errors import ProtocolError
-from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery, SensorReading
+from protocol import codec, keys, lockstep
+from protocol.messages import MotionCommand, SensorReading
 from protocol.transport import Bus, ZenohSettings, open_session
 
 log = logging.getLogger("scout.fleet")
@@ -52,41 +51,12 @@ async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
     steps = 0
     try:
         with open_session(zenoh_settings) as session:
-            loop = asyncio.get_running_loop()
-            bus = Bus(session, loop)
-            ticks = bus.subscribe(keys.clock_key(run_id))
-            world_alive = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
+            bus = Bus(session, asyncio.get_running_loop())
+            clock = lockstep.Clock(bus, run_id, f"robot {robot}")  # before the token: no tick is missed
             bus.declare_token(keys.alive_key(run_id, "robot", robot))
             start: np.ndarray | None = None
-            world_watch = asyncio.ensure_future(_until_deleted(world_alive))
-            while True:
-                tick_task = asyncio.ensure_future(ticks.get())
-                done, _ = await asyncio.wait({tick_task, world_watch}, return_when=asyncio.FIRST_COMPLETED)
-                if world_watch in done:
-                    tick_task.cancel()
-                    log.info("robot %d: world is gone, stopping", robot)
-                    break
-                _key, payload = tick_task.result()
-                try:
-                    tick = codec.decode(payload, ClockTick)
-                except ProtocolError as e:
-                    log.warning("robot %d: bad tick: %s", robot, e)
-                    continue
-                if tick.final:
-                    break
-                replies = await bus.get(keys.sensor_key(run_id, robot),
-                                        codec.encode(SensorQuery(robot=robot, step=tick.step)), query_timeout_s)
-                reading, reading_bytes = None, b""
-                for ok, data in replies:
-                    try:
-                        msg = codec.decode(data, SensorReading if ok else ErrorReply)
-                    except ProtocolError as e:
-                        log.warning("robot %d: bad reply: %s", robot, e)
-                        continue
-                    if ok:
-                        reading, reading_bytes = msg, data
-                    else:
-                        log.warning("robot %d: world refused query: %s", robot, msg.reason)
+            async for tick in clock:
+                reading, reading_bytes = await lockstep.query_reading(bus, run_id, robot, tick.step, query_timeout_s)
                 if reading is None:
                     continue
                 if start is None:
@@ -97,18 +67,10 @@ async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
                 steps += 1
                 if record:
                     record.write(msgpack.packb([reading_bytes, cmd_bytes]))
-            world_watch.cancel()
     finally:
         if record:
             record.close()
     return steps
-
-
-async def _until_deleted(queue: asyncio.Queue) -> None:
-    while True:
-        _key, kind = await queue.get()
-        if kind == "delete":
-            return
 
 
 def read_record(path: str) -> list[tuple[SensorReading, MotionCommand]]:
