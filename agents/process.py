@@ -110,8 +110,9 @@ class RobotTask:
             self.trajectory.append(self.core.pose_m.copy())
             rec_mod.log_robot(self.rec, self.core.geometry, self.id, self.core.pose_m, r, tick.time_s,
                               self.core.layers() if heavy else None)
-            if heavy:
-                rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, np.array(self.trajectory))
+            if heavy:  # the path so far, thinned to at most ~500 points (it is re-logged each time)
+                path = np.array(self.trajectory)
+                rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, path[:: max(1, len(path) // 500)])
         return True
 
 

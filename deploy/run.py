@@ -204,7 +204,8 @@ class Monitor:
                 "final_explored_fraction": float(ex[-1]),
                 "time_to_99pct_explored_s": float(times[reach[0]]) if reach.size else None,
                 "explored_fraction_at_s": {str(s): float(ex[np.searchsorted(times, s, side="right") - 1])
-                                           for s in (500, 1000, 2000, 4000) if times[-1] >= s},
+                                           for s in (500, 1000, 2000, 4000)
+                                           if times[-1] + self.sc.world.dt_s >= s},
                 "steps_evaluated": len(recs),
             }
         out["ospa"] = {"c_m": m.ospa_c_m, "p": m.ospa_p}
@@ -381,6 +382,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         mon.close()
         recording.close_recording(sup_rec)
         merge_error = None if connect_url else _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
+        if merge_error is None and not connect_url:
+            for part in parts.glob("*.rrd"):  # merged: the parts would double the disk use
+                part.unlink()
         if viewer_proc is not None:
             pass  # the viewer stays open for the user
         summary = {

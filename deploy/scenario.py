@@ -13,7 +13,7 @@ the paper's scenario (Sec. IV)::
     agents_per_process = 1    # robot tasks per process
     ospa_c_m = 10.0           # OSPA cut-off c [m]
     ospa_p = 1.0              # OSPA order p
-    log_every_steps = 10      # heavy Rerun layers (images) every this many steps
+    log_every_steps = 20      # heavy Rerun layers (view, cell, PHD, path) every this many steps
 
     [world]                   # world.sim.WorldConfig, sensor and targets
     dt_s = 1.0
@@ -66,7 +66,7 @@ class MissionSettings:
     agents_per_process: int = 1
     ospa_c_m: float = 10.0
     ospa_p: float = 1.0
-    log_every_steps: int = 10
+    log_every_steps: int = 20
 
     def __post_init__(self) -> None:
         for name in ("robots", "agents_per_process", "log_every_steps"):
