@@ -145,7 +145,7 @@ def main(args) -> int:
     if args.which == "visibility":
         bench_visibility(args.repeats)
     elif args.which == "robot":
-        bench_robot(args.robots, args.steps)
+        bench_robot(args.robots, args.steps, args.warmup)
     else:
         bench_world(args.robots, args.steps)
     return 0

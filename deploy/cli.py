@@ -256,6 +256,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=200)
+    p.add_argument("--warmup", type=int, default=20, help="robot: mission steps before measuring")
     p.set_defaults(func=cmd_bench)
     return parser
 
