@@ -558,9 +558,12 @@ class RobotCore:
             if close or j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
                 keep.add(j)
             for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
-                if m != self.id and m not in self.links and m not in self.dead:
+                # An introduction also keeps an existing link (no link that is dropped and re-introduced
+                # every other step, during which the two diagrams would disagree).
+                if m != self.id and m not in self.dead:
                     introduced.add(m)
-                    self.peers[m] = (np.array(pose), float(u), math.inf, 0)
+                    if m not in self.links:
+                        self.peers[m] = (np.array(pose), float(u), math.inf, 0)
         self.links = (keep | introduced) - self.dead
         for j in list(self.peers):
             if j not in self.links:

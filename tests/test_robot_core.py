@@ -29,7 +29,7 @@ def _total_mass(run):
 
 def test_neighbour_only_traffic_and_information_flow():
     """Every message goes to a link; links are symmetric and justified; knowledge flows only along links."""
-    run = _run(robots=6)
+    run = _run(map_name="paper", robots=8)
     n = len(run.router.cores)
     links_hist, reach = [], {i: {i} for i in run.router.cores}
     seen_by = {i: set() for i in run.router.cores}
