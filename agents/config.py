@@ -33,7 +33,14 @@ class RobotConfig:
     # 1e-5 per cell (0.08 per step over the paper map) keeps births visible but not spurious.
     birth_per_cell: float = 1e-5
     prior_targets: float = 20.0  # initial expected number of targets over the whole grid
-    estimate_min_mass: float = 0.5  # PHD mass of a peak region needed to report a target
+    # PHD mass of a peak region needed to report a target (a region of at least this mass reports
+    # max(1, round(mass)) targets). Not 0.5: a target that the last sensor of the iterated corrector
+    # missed keeps (1 - p_d) = 0.2 of its mass for that step, which happens to 20 % of the targets in
+    # view at every step (p_d = 0.8); at 0.5 they all vanish from the estimate and come back at the
+    # next detection, which made about 1.3 m of the 3.1-3.4 m steady-state OSPA (c = 10 m; seeds 0
+    # and 1, 300-800 s). 0.1 keeps them and stays above a one-step clutter spike (about 0.02) and a
+    # target missed twice (0.04); OSPA over 300-800 s fell to about 1.8-2.1 m.
+    estimate_min_mass: float = 0.1
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
     partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)
     nusc_mu: float = 2.0  # mu: 1 / (the highest PHD per cell expected, ~0.5 for a localised target)

@@ -10,8 +10,11 @@ same length. The centralised reference holds one ``(ny, nx)`` array instead
 (zero outside the free cells).
 
 Everything here is a pure function (or a small frozen value) over numpy
-arrays: no I/O, no clock, no global state. The only memo is
-:class:`KernelCache`, which the caller owns.
+arrays: no I/O, no clock, no global state. The memos are
+:class:`KernelCache`, which the caller owns, and a small table of the
+motion kernel's offset weights (a pure function of the weighting, the
+radius and the resolution, about 10 ms to compute; kept so that a robot
+whose map changes every step does not recompute them).
 
 Model (:class:`PhdModel`)
 -------------------------
@@ -43,8 +46,10 @@ Prediction, Eq. (1): ``nu_bar(x) = b(x) + sum_xi K(x | xi) p_s nu(xi)``.
     normalisation (so are the shares of blocked cells: a blocked target
     picks another velocity);
   * ``"uniform"``: ``a = 1`` on the disc, i.e. ``K = 1 / |R(xi)|`` (the
-    flattest kernel with this support; it spreads a detected target about
-    three times wider per step than the motion it models).
+    flattest kernel with this support). At 1 m cells and 1.5 m/s its mean
+    squared step is 1.33 m^2 against 0.88 m^2 for ``"speed"`` (the motion
+    itself: ``r^2 / 3 = 0.75`` m^2, plus the cells' quantisation), and it
+    leaves the source cell 1/9 of the mass instead of 0.33.
 - Birth ``b(x) = birth_per_step`` on every known free cell (uniform).
   Default ``1e-4`` per m^2 per step times the cell area, i.e. TempleRAIL's
   ``1e-4`` per step per 1 m grid point.
@@ -841,7 +846,7 @@ def extract_estimates(
     weights,
     *,
     min_mass: float = 0.5,
-    peak_density_m2: float = 0.2,
+    peak_density_m2: float = 0.02,
     merge_radius_m: float = 1.0,
     region_radius_m: float = 2.0,
     owned_cells=None,
@@ -852,8 +857,12 @@ def extract_estimates(
 
     1. peaks: cells that beat every held 8-neighbour (higher weight, ties to
        the lower flat index) with density ``weight / cell area`` at least
-       ``peak_density_m2`` (a detected target gives about
-       ``1 / (2 pi sigma^2) = 0.64`` per m^2; the prior and birth give far less);
+       ``peak_density_m2``. A detected target gives about ``1 / (2 pi
+       sigma^2) = 0.64`` per m^2; one step after a missed detection it keeps
+       ``(1 - p_d) = 0.2`` of its mass, predicted once, which peaks at about
+       0.03-0.05 per m^2 (0.02-0.03 with the uniform kernel); the prior (0.002
+       per m^2) and birth (1e-5 per m^2 per unobserved step) give less
+       (birth needs 2000 unobserved steps to reach the default 0.02);
     2. non-maximum suppression: strongest first, a peak within
        ``merge_radius_m`` of a kept one is dropped;
     3. regions: every held cell within ``region_radius_m`` of a kept peak

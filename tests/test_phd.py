@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from agents import phd
+from agents.config import RobotConfig
 from agents.phd import PhdModel
 from protocol.errors import ConfigError
 from protocol.grid import GridGeometry
@@ -171,11 +172,17 @@ def make_sensors(rng, g, free, owner, n_sensors, with_walls=True):
 
 
 def brute_kernel(model: PhdModel, free: np.ndarray) -> np.ndarray:
-    """K[t, s] over all grid cells by BFS per source (independent of the vectorised code)."""
+    """K[t, s] over all grid cells by BFS per source (independent of the vectorised code).
+
+    The reachable set R(xi) is found here; the offset weights a(x - xi) are
+    phd.displacement_weights (checked on their own against Monte Carlo below).
+    """
     g = model.geometry
     R = model.motion_radius_m
     res = g.resolution_m
     K = np.zeros((g.size, g.size))
+    a = phd.displacement_weights(model)
+    h = a.shape[0] // 2  # the window's centre
 
     def ok(x, y):
         return 0 <= x < g.nx and 0 <= y < g.ny and free[y, x]
@@ -203,8 +210,9 @@ def brute_kernel(model: PhdModel, free: np.ndarray) -> np.ndarray:
                             continue
                         seen.add((nx_, ny_))
                         todo.append((nx_, ny_))
+            total = sum(a[y - sy + h, x - sx + h] for x, y in seen)
             for x, y in seen:
-                K[y * g.nx + x, sy * g.nx + sx] = 1.0 / len(seen)
+                K[y * g.nx + x, sy * g.nx + sx] = a[y - sy + h, x - sx + h] / total
     return K
 
 
@@ -230,18 +238,91 @@ def brute_update(model: PhdModel, free, w_grid, fov, Z):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]), speed=st.sampled_from([1.5, 1.0, 2.3, 0.4]))
-def test_motion_kernel_matches_bfs_reference(seed, res, speed):
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]), speed=st.sampled_from([1.5, 1.0, 2.3, 0.4]),
+       weighting=st.sampled_from(phd.KERNEL_WEIGHTINGS))
+def test_motion_kernel_matches_bfs_reference(seed, res, speed, weighting):
     rng = np.random.default_rng(seed)
     g = GridGeometry(res, (0.0, 0.0), (9, 11))
     free = rng.random(g.shape) > 0.3
-    model = PhdModel(g, max_speed_mps=speed)
+    model = PhdModel(g, max_speed_mps=speed, kernel_weighting=weighting)
     K = phd.motion_kernel(model, free)
     dense = np.zeros((g.size, g.size))
     cells = K.free_cells
     dense[np.ix_(cells, cells)] = K.matrix.toarray()
     np.testing.assert_allclose(dense, brute_kernel(model, free), rtol=0, atol=1e-15)
     np.testing.assert_allclose(np.asarray(K.matrix.sum(axis=0)).ravel(), 1.0, rtol=0, atol=1e-12)
+
+
+def test_uniform_weighting_is_one_over_the_reachable_cells():
+    g = GridGeometry(1.0, (0.0, 0.0), (7, 7))
+    free = np.ones(g.shape, bool)
+    a = phd.displacement_weights(PhdModel(g, kernel_weighting="uniform"))
+    assert a.sum() == 9 and set(np.unique(a)) == {0.0, 1.0}
+    K = phd.motion_kernel(PhdModel(g, kernel_weighting="uniform"), free).matrix.toarray()
+    centre = 3 * 7 + 3
+    np.testing.assert_allclose(K[K[:, centre] > 0, centre], 1.0 / 9, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("res,speed", [(1.0, 1.5), (0.5, 1.5), (1.0, 0.4), (0.5, 2.3)])
+def test_speed_weights_are_the_cell_to_cell_displacement_probabilities(res, speed):
+    """a(o) = P(a target uniform in a cell, moving one step at a uniform speed in [0, v) in a uniform
+    direction, lands in the cell at offset o): compared with Monte Carlo of exactly that motion."""
+    g = GridGeometry(res, (0.0, 0.0), (4, 4))
+    model = PhdModel(g, max_speed_mps=speed)
+    a = phd.displacement_weights(model)
+    h = a.shape[0] // 2
+    rng = np.random.default_rng(7)
+    n = 400_000
+    start = rng.random((n, 2)) * res
+    v = rng.random(n) * speed
+    t = rng.random(n) * 2 * np.pi
+    end = start + np.stack([v * np.cos(t), v * np.sin(t)], axis=1) * model.dt_s
+    off = np.floor(end / res).astype(int)
+    _, disc = phd._disc(model)
+    for dy, dx in np.argwhere(disc) - h:
+        p = np.mean((off[:, 0] == dx) & (off[:, 1] == dy))
+        assert a[dy + h, dx + h] == pytest.approx(p, abs=4 * math.sqrt(p * (1 - p) / n) + 2e-4)
+    assert np.all(a[~disc] == 0.0)
+    np.testing.assert_allclose(a, a[::-1, :], atol=1e-15)  # symmetric
+    np.testing.assert_allclose(a, a.T, atol=1e-15)
+    assert a[h, h] == a.max()
+    axis = a[h, h:]
+    assert np.all(np.diff(axis[axis > 0]) < 0)  # falls with the distance
+    # over every offset (not only the disc) the probabilities sum to 1
+    full = phd._displacement_weights(speed * model.dt_s / res, int(math.ceil(speed * model.dt_s / res)) + 1)
+    assert full.sum() == pytest.approx(1.0, abs=1e-9)
+    assert a.sum() <= 1.0 and (a.sum() > 0.9 or disc.sum() == 1)  # slow targets: the disc is the cell itself
+
+
+def test_speed_kernel_is_sharper_than_uniform_and_conserves_mass():
+    g = GridGeometry(1.0, (0.0, 0.0), (9, 9))
+    free = np.ones(g.shape, bool)
+    free[:, 5] = False  # a wall one cell right of the source
+    w = np.zeros(g.shape)
+    w[4, 4] = 1.0
+    outs = {}
+    for weighting in phd.KERNEL_WEIGHTINGS:
+        model = PhdModel(g, birth_per_step=0.0, kernel_weighting=weighting)
+        out = phd.predict_grid(model, free, w)
+        assert out.sum() == pytest.approx(1.0, abs=1e-12)
+        assert out[:, 5:].sum() == 0.0
+        assert np.count_nonzero(out) == 6  # the 3 x 3 disc minus its 3 wall cells
+        outs[weighting] = out
+    # 1 m cells, 1.5 m/s: the source keeps its weight 0.3155 over the sum of the six reachable weights
+    assert outs["speed"][4, 4] == pytest.approx(0.3155 / (0.3155 + 3 * 0.1080 + 2 * 0.0508), abs=2e-3)
+    assert outs["uniform"][4, 4] == pytest.approx(1 / 6)
+    # open space: the speed kernel's mean squared step is far below the uniform one's
+    model_s = PhdModel(g, birth_per_step=0.0)
+    model_u = PhdModel(g, birth_per_step=0.0, kernel_weighting="uniform")
+    open_free = np.ones(g.shape, bool)
+    c = g.centres_m()
+    d2 = np.sum((c - c[4, 4]) ** 2, axis=-1)
+    msd_s = (phd.predict_grid(model_s, open_free, w) * d2).sum()
+    msd_u = (phd.predict_grid(model_u, open_free, w) * d2).sum()
+    assert msd_u == pytest.approx(12 / 9)
+    assert msd_s < 0.7 * msd_u  # 0.88 m^2 vs 1.33 m^2
+    with pytest.raises(ConfigError):
+        PhdModel(g, kernel_weighting="gaussian")
 
 
 def test_kernel_never_jumps_a_one_metre_wall_at_half_metre_cells():
@@ -593,6 +674,49 @@ def test_extract_estimates_counts_and_ownership():
     n_left = len(phd.extract_estimates(g, cells, w, owned_cells=left)[0])
     n_right = len(phd.extract_estimates(g, cells, w, owned_cells=right)[0])
     assert (n_left, n_right) == (0, 1)
+
+
+@pytest.mark.parametrize("res", [1.0, 0.5])
+@pytest.mark.parametrize("weighting", phd.KERNEL_WEIGHTINGS)
+def test_extract_estimates_keeps_a_target_after_a_missed_detection(res, weighting):
+    """A detected target, predicted once and missed: 0.2 of its mass, still one estimate at the robots' min_mass."""
+    g = GridGeometry(res, (0.0, 0.0), (int(20 / res), int(20 / res)))
+    model = PhdModel(g, kernel_weighting=weighting)
+    free = np.ones(g.shape, bool)
+    cells = np.arange(g.size)
+    everything = np.flatnonzero(free)
+    min_mass = RobotConfig().estimate_min_mass
+    assert min_mass <= 0.15
+    for centre in [(10.0, 10.0), (10.3, 9.8), (10.5, 10.5)]:  # on a cell corner, off-centre, on a centre
+        w = model.prior_per_cell * 0.01 + blob(g, centre, 1.0)
+        w = phd.update_grid(model, free, phd.predict_grid(model, free, w), everything, np.zeros((0, 2)))
+        assert w.sum() == pytest.approx(0.2, abs=0.01)
+        assert w.max() / res**2 >= 0.02  # the default peak density
+        pos, mass = phd.extract_estimates(g, cells, w.reshape(-1), min_mass=min_mass)
+        assert pos.shape == (1, 2)
+        # (the 2 m region is centred on the peak cell, so a blob on a cell corner is pulled towards it)
+        assert np.linalg.norm(pos[0] - centre) < 0.3 * res + 0.05
+        assert 0.15 <= mass[0] <= 0.2 + 1e-12  # the region misses a little of the predicted spread
+        assert phd.extract_estimates(g, cells, w.reshape(-1))[0].shape == (0, 2)  # min_mass 0.5: lost
+        # a second miss (0.04 left) is not reported
+        w2 = phd.update_grid(model, free, phd.predict_grid(model, free, w), everything, np.zeros((0, 2)))
+        assert phd.extract_estimates(g, cells, w2.reshape(-1), min_mass=min_mass)[0].shape == (0, 2)
+
+
+def test_extract_estimates_low_min_mass_rounds_up_and_ignores_flat_mass():
+    g = GridGeometry(1.0, (0.0, 0.0), (30, 30))
+    cells = np.arange(g.size)
+    w = (blob(g, (5.0, 5.0), 0.3) + blob(g, (15.0, 15.0), 1.3) + blob(g, (25.0, 25.0), 2.6)).reshape(-1)
+    pos, mass = phd.extract_estimates(g, cells, w, min_mass=0.15)
+    assert len(pos) == 1 + 1 + 3
+    np.testing.assert_allclose(np.sort(mass), np.sort([0.3, 1.3] + [2.6 / 3] * 3), atol=0.02)
+    assert len(phd.extract_estimates(g, cells, w, min_mass=0.5)[0]) == 1 + 3  # the plain rounding
+    # flat mass below the peak density gives nothing, though 2 m regions of it would hold 0.2
+    flat = np.full(g.size, 0.015)
+    assert phd.extract_estimates(g, cells, flat, min_mass=0.15)[0].shape == (0, 2)
+    # a one-step clutter spike on the background (about 0.02 of mass) is not a target either
+    spike = flat * 0.001 + blob(g, (12.0, 20.0), 0.02).reshape(-1)
+    assert phd.extract_estimates(g, cells, spike, min_mass=0.15)[0].shape == (0, 2)
 
 
 # -- NUSC ------------------------------------------------------------------------------
