@@ -37,9 +37,11 @@ class RobotConfig:
     # max(1, round(mass)) targets). Not 0.5: a target that the last sensor of the iterated corrector
     # missed keeps (1 - p_d) = 0.2 of its mass for that step, which happens to 20 % of the targets in
     # view at every step (p_d = 0.8); at 0.5 they all vanish from the estimate and come back at the
-    # next detection, which made about 1.3 m of the 3.1-3.4 m steady-state OSPA (c = 10 m; seeds 0
-    # and 1, 300-800 s). 0.1 keeps them and stays above a one-step clutter spike (about 0.02) and a
-    # target missed twice (0.04); OSPA over 300-800 s fell to about 1.8-2.1 m.
+    # next detection. 0.1 keeps them and stays above a one-step clutter spike on the background
+    # (about 0.02) and a target missed twice (0.04). Measured on the paper map, 20 robots, seeds 0
+    # and 1, mean OSPA (c = 10 m, p = 1) over 300-800 s: 0.5 -> 0.1 took 1.3-1.4 m off (e.g. 3.31 ->
+    # 1.96 m): the cardinality part fell by 1.7 m, the localisation part rose by 0.35 m (more matched
+    # estimates, each with its error). The estimates do not steer the robots: same runs, same paths.
     estimate_min_mass: float = 0.1
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
     partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)
