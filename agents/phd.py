@@ -861,8 +861,9 @@ def extract_estimates(
        sigma^2) = 0.64`` per m^2; one step after a missed detection it keeps
        ``(1 - p_d) = 0.2`` of its mass, predicted once, which peaks at about
        0.03-0.05 per m^2 (0.02-0.03 with the uniform kernel); the prior (0.002
-       per m^2) and birth (1e-5 per m^2 per unobserved step) give less
-       (birth needs 2000 unobserved steps to reach the default 0.02);
+       per m^2) and birth (the robots' default 1e-6 per m^2 per unobserved
+       step) give less (birth needs 20000 unobserved steps to reach the
+       default 0.02);
     2. non-maximum suppression: strongest first, a peak within
        ``merge_radius_m`` of a kept one is dropped;
     3. regions: every held cell within ``region_radius_m`` of a kept peak
