@@ -33,12 +33,14 @@ class RobotConfig:
     # cell reach a detected target's density within a mission. 1e-6 (0.009 per step over the paper
     # map, whose targets are never born): in Strategy 3 a robot heads for the PHD-weighted centroid
     # of its cell, and the birth mass of its unobserved part (about 1e-5 * 425 cells * ~50 s = 0.2 at
-    # 1e-5) pulled trackers off their targets, the more so after a missed detection leaves a target
-    # 0.2. Paper map, 20 robots, seeds 0-2, mean OSPA over 300-800 s, 1e-5 -> 1e-6: 2.45 -> 2.24,
-    # 1.96 -> 1.61, 2.28 -> 2.19 m (0.3-0.9 more targets in view). The filter alone (same paths) is
-    # 0.03 m worse at 1e-6 (a target entering the view needs one more detection); an idle robot's
-    # goal, the centroid of birth mass alone, does not depend on the rate. At 1e-6 a never-seen
-    # nook needs 20000 s to reach the estimator's peak density (0.02 per m^2): no false estimates.
+    # 1e-5) pulls trackers off their targets, the more so after a missed detection leaves a target
+    # 0.2 (seed 0, 300-600 s: the median distance from a tracker's goal to the nearest target it
+    # sees fell from 1.34 to 0.96 m at 1e-6). Paper map, 20 robots, seeds 0-2, mean OSPA over
+    # 300-800 s, 1e-5 -> 1e-6: 2.45 -> 2.24, 1.96 -> 1.61, 2.28 -> 2.19 m (0.3-0.9 more targets in
+    # view). The filter alone (same paths) is 0.03 m worse at 1e-6 (a target entering the view
+    # needs one more detection); an idle robot's goal, the centroid of birth mass alone, does not
+    # depend on the rate. At 1e-6 a nook left unobserved needs 20000 s to reach the estimator's
+    # peak density (0.02 per m^2), so birth never makes a false estimate within a mission.
     birth_per_cell: float = 1e-6
     prior_targets: float = 20.0  # initial expected number of targets over the whole grid
     # PHD mass of a peak region needed to report a target (a region of at least this mass reports

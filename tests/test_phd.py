@@ -711,12 +711,14 @@ def test_extract_estimates_low_min_mass_rounds_up_and_ignores_flat_mass():
     assert len(pos) == 1 + 1 + 3
     np.testing.assert_allclose(np.sort(mass), np.sort([0.3, 1.3] + [2.6 / 3] * 3), atol=0.02)
     assert len(phd.extract_estimates(g, cells, w, min_mass=0.5)[0]) == 1 + 3  # the plain rounding
-    # flat mass below the peak density gives nothing, though 2 m regions of it would hold 0.2
+    # at the robots' min_mass, flat mass below the peak density gives nothing, though 2 m regions of
+    # it would hold 0.2, and a one-step clutter spike on the background (about 0.02) is no target
+    min_mass = RobotConfig().estimate_min_mass
     flat = np.full(g.size, 0.015)
-    assert phd.extract_estimates(g, cells, flat, min_mass=0.15)[0].shape == (0, 2)
-    # a one-step clutter spike on the background (about 0.02 of mass) is not a target either
+    assert 13 * 0.015 >= min_mass
+    assert phd.extract_estimates(g, cells, flat, min_mass=min_mass)[0].shape == (0, 2)
     spike = flat * 0.001 + blob(g, (12.0, 20.0), 0.02).reshape(-1)
-    assert phd.extract_estimates(g, cells, spike, min_mass=0.15)[0].shape == (0, 2)
+    assert phd.extract_estimates(g, cells, spike, min_mass=min_mass)[0].shape == (0, 2)
 
 
 # -- NUSC ------------------------------------------------------------------------------
