@@ -295,10 +295,24 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
     return None
 
 
+VIEWERS: list[subprocess.Popen] = []
+"""Viewers started by ``run_mission(viewer=True)`` in this process: left running for the user after the run
+(held here so they are reaped, not reported as leaked; a test stops them with ``launch.stop(VIEWERS)``)."""
+
+
 def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
                 run_id: str | None = None, kill_robot_process_at: tuple[int, int] | None = None,
-                router_endpoint: str | None = None) -> dict:
+                router_endpoint: str | None = None, viewer_command: list[str] | None = None,
+                viewer_port: int = 9876) -> dict:
     """Run the whole mission as separate processes; returns the summary (also written to summary.json).
+
+    Every process saves its part of the recording (merged into
+    ``recording.rrd`` at the end); with ``connect_url`` (or ``viewer``) it also
+    streams it live to the Rerun viewer there. ``viewer`` starts
+    ``viewer_command`` (default: the venv's ``rerun``) with ``--port
+    viewer_port`` and streams to it; the viewer is left running for the user.
+    Tests pass a headless collector (``rerun --serve-grpc --save FILE``) as
+    ``viewer_command``.
 
     ``kill_robot_process_at = (index, step)`` is fault injection for tests: the
     supervisor SIGKILLs that robot process once the run reaches that step.
@@ -323,12 +337,17 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     client = ZenohSettings(mode="client", connect=(endpoint,))
     viewer_proc = None
     if viewer and not connect_url:
-        exe = Path(sys.executable).with_name("rerun")
-        viewer_proc = spawn([str(exe) if exe.exists() else "rerun"], str(out / "viewer.log"))
-        connect_url = "rerun+http://127.0.0.1:9876/proxy"
-    rec_args = (lambda name: ["--connect-url", connect_url]) if connect_url else \
-        (lambda name: ["--rrd", str(parts / f"{name}.rrd")])
-    sup_rec = recording.open_recording(run_id, None if connect_url else str(parts / "supervisor.rrd"), connect_url)
+        if viewer_command is None:
+            exe = Path(sys.executable).with_name("rerun")
+            viewer_command = [str(exe) if exe.exists() else "rerun"]
+        viewer_proc = spawn([*viewer_command, "--port", str(viewer_port)], str(out / "viewer.log"))
+        VIEWERS.append(viewer_proc)
+        connect_url = f"rerun+http://127.0.0.1:{viewer_port}/proxy"
+
+    def rec_args(name: str) -> list[str]:  # every part is saved; live runs also stream it
+        return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
+
+    sup_rec = recording.open_recording(run_id, str(parts / "supervisor.rrd"), connect_url)
     recording.send_blueprint(sup_rec)
     mon = Monitor(sc, out, sup_rec)
     procs: list[subprocess.Popen] = []
@@ -381,12 +400,11 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         wall = time.monotonic() - t_start
         mon.close()
         recording.close_recording(sup_rec)
-        merge_error = None if connect_url else _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
-        if merge_error is None and not connect_url:
+        merge_error = _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
+        if merge_error is None:
             for part in parts.glob("*.rrd"):  # merged: the parts would double the disk use
                 part.unlink()
-        if viewer_proc is not None:
-            pass  # the viewer stays open for the user
+        # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
             "seed": m.seed,
@@ -399,8 +417,10 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
             "speed_vs_real_time": (mon.records[-1].time_s / wall) if mon.records and wall > 0 else 0.0,
-            "recording": None if connect_url else str(out / "recording.rrd"),
+            "recording": None if merge_error else str(out / "recording.rrd"),
             "recording_error": merge_error,
+            "recording_streamed_to": connect_url,
+            "viewer_pid": viewer_proc.pid if viewer_proc is not None else None,
             "robot_stats": _robot_stats(parts),
         }
         summary = _finite(summary)

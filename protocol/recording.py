@@ -2,8 +2,8 @@
 
 All processes of a run use one application id (``scout``) and one recording
 id (the run id), so their parts form one recording: each process saves its
-own ``.rrd`` file (merged by the supervisor at the end) or streams to a
-viewer. Entity paths, like keys, are a shared contract:
+own ``.rrd`` file (merged by the supervisor at the end) and, when watched
+live, also streams to a viewer. Entity paths, like keys, are a shared contract:
 
 - ``world/map`` (static): the ground-truth map; ``world/targets``,
   ``world/robots``: true positions each step.
@@ -21,6 +21,8 @@ simulation clock (``sim_time``) and the step number (``step``).
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -28,6 +30,7 @@ import rerun.blueprint as rrb
 from protocol.grid import FREE, OCCUPIED, GridGeometry
 
 APP_ID = "scout"
+log = logging.getLogger(__name__)
 STRATEGY_NAMES = {0: "none", 1: "explore", 2: "cover", 3: "track"}
 _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
                      [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
@@ -40,17 +43,33 @@ def robot_colour(robot: int) -> np.ndarray:
 
 
 def open_recording(recording_id: str, path: str | None = None, connect_url: str | None = None) -> rr.RecordingStream:
-    """A recording stream of the run: saved to ``path`` and/or streamed to a viewer at ``connect_url``."""
+    """A recording stream of the run: saved to ``path`` and/or streamed to a viewer at ``connect_url``.
+
+    With both, every chunk goes to both sinks (Rerun's tee: ``set_sinks``), so a
+    live run still leaves its file; the file is complete even when no viewer
+    is listening at ``connect_url``.
+    """
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    sinks = []
+    if path:
+        sinks.append(rr.FileSink(path))
     if connect_url:
-        rec.connect_grpc(connect_url)
-    elif path:
-        rec.save(path)
+        sinks.append(rr.GrpcSink(connect_url))
+    if sinks:
+        rec.set_sinks(*sinks)
     return rec
 
 
-def close_recording(rec: rr.RecordingStream) -> None:
-    rec.flush()
+def close_recording(rec: rr.RecordingStream, timeout_s: float = 30.0) -> None:
+    """Flush (bounded: a viewer that is gone or stalls must not hang the process), then close every sink.
+
+    A failed flush (no viewer at the URL: Rerun raises after a few seconds) is
+    logged, not raised; ``disconnect`` still finishes the file.
+    """
+    try:
+        rec.flush(timeout_sec=timeout_s)
+    except Exception as e:  # noqa: BLE001 - rerun raises a bare RuntimeError
+        log.warning("recording flush failed (the file sink is still closed): %s", e)
     rec.disconnect()
 
 

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
 import subprocess
 import sys
+import time
+import warnings
+from pathlib import Path
 
 import pytest
 
 from deploy import scenario as scen
+from deploy.launch import spawn, stop
 from deploy.run import run_mission
 from protocol.errors import ConfigError
 
@@ -43,19 +49,148 @@ def test_run_is_the_same_whatever_the_placement_and_only_neighbours_talk(tmp_pat
     assert one["recording_error"] is None
 
 
-def test_merged_recording_has_every_process(tmp_path):
-    s = run_mission(_scenario(robots=3, duration_s=25.0, log_every_steps=5), tmp_path, run_id="rec1")
+def _read_rrd(path) -> tuple[set[str], list[str]]:
+    """Entity paths and recording ids of an .rrd file (a collector's file has no footer: Rerun warns)."""
     import rerun.chunk as rc
 
-    reader = rc.RrdReader(str(tmp_path / "recording.rrd"))
-    entities = {str(ch.entity_path) for ch in reader.stream()}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = rc.RrdReader(str(path))
+        return {str(ch.entity_path) for ch in reader.stream()}, [r.recording_id for r in reader.recordings()]
+
+
+def _assert_every_process(entities: set[str], robots: int) -> None:
     assert any(e.startswith("/world/map") for e in entities)  # world process
     assert any(e.startswith("/world/targets") for e in entities)
     assert any(e.startswith("/metrics/ospa") for e in entities)  # supervisor
-    for i in range(3):  # every robot process
+    for i in range(robots):  # every robot process
         assert f"/robots/{i}/pose" in entities and f"/robots/{i}/cell" in entities
-    assert [r.recording_id for r in reader.recordings()] == ["rec1"]
+
+
+def test_merged_recording_has_every_process(tmp_path):
+    s = run_mission(_scenario(robots=3, duration_s=25.0, log_every_steps=5), tmp_path, run_id="rec1")
+    entities, ids = _read_rrd(tmp_path / "recording.rrd")
+    _assert_every_process(entities, 3)
+    assert ids == ["rec1"]
     assert s["world_exit_code"] == 0
+
+
+RERUN = str(Path(sys.executable).with_name("rerun"))
+
+
+@pytest.fixture
+def rerun_env(tmp_path, monkeypatch):
+    """The rerun CLI's config and data in tmp_path, analytics off (as deploy/run.py does for merging)."""
+    cfg = tmp_path / "rerun-cfg"
+    cfg.mkdir()
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(cfg))
+    monkeypatch.setenv("XDG_DATA_HOME", str(cfg))
+    subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60, start_new_session=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _collector_command(save_to: Path) -> list[str]:
+    """A headless Rerun gRPC server that writes everything it receives to ``save_to`` (no display needed)."""
+    return [RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--save", str(save_to)]
+
+
+def _wait_listening(port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.5).close()
+            return
+        except OSError:
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"collector exited with code {proc.returncode}") from None
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"nothing listening on port {port} after {timeout_s} s") from None
+            time.sleep(0.05)
+
+
+def _wait_file_settled(path: Path, timeout_s: float = 10.0) -> None:
+    """Until the collector has written what it received (size unchanged for 0.5 s), at most ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    last, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        size = path.stat().st_size if path.exists() else -1
+        if size != last:
+            last, since = size, time.monotonic()
+        elif size > 0 and time.monotonic() - since >= 0.5:
+            return
+        time.sleep(0.1)
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether any live (non-zombie) process is in process group ``pgid``."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path("/proc", d, "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # state ppid pgrp ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+def test_connect_streams_every_process_to_a_running_viewer_and_still_saves(tmp_path, rerun_env):
+    """`scout run --connect URL` with a headless collector in the viewer's place."""
+    port = _free_port()
+    live = tmp_path / "live.rrd"
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    collector = spawn([*_collector_command(live), "--port", str(port)], str(tmp_path / "collector.log"))
+    try:
+        _wait_listening(port, 30.0, collector)
+        s = run_mission(_scenario(robots=3, duration_s=25.0, log_every_steps=5), tmp_path / "out", run_id="live1",
+                        connect_url=url)
+        _wait_file_settled(live)
+    finally:
+        stop([collector])  # SIGINT, SIGTERM, SIGKILL to its process group (a Python wrapper and the binary)
+    assert not _group_alive(collector.pid)
+    assert s["world_exit_code"] == 0 and all(c == 0 for c in s["robot_exit_codes"])
+    entities, ids = _read_rrd(live)  # what the viewer got: every process, one recording
+    _assert_every_process(entities, 3)
+    assert ids == ["live1"]
+    # The run also saved and merged its parts, as without --connect.
+    assert s["recording"] == str(tmp_path / "out" / "recording.rrd") and s["recording_error"] is None
+    assert s["recording_streamed_to"] == url and s["viewer_pid"] is None
+    entities, ids = _read_rrd(tmp_path / "out" / "recording.rrd")
+    _assert_every_process(entities, 3)
+    assert ids == ["live1"]
+    assert not list((tmp_path / "out" / "parts").glob("*.rrd"))
+
+
+def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rerun_env):
+    """`--viewer` with a headless collector as the viewer command (the real viewer needs a display)."""
+    from deploy import run
+
+    port = _free_port()
+    live = tmp_path / "live.rrd"
+    before = len(run.VIEWERS)
+    try:
+        s = run_mission(_scenario(robots=2, duration_s=15.0, log_every_steps=5), tmp_path / "out", run_id="view1",
+                        viewer=True, viewer_command=_collector_command(live), viewer_port=port)
+        viewer = run.VIEWERS[before]
+        assert s["viewer_pid"] == viewer.pid and viewer.poll() is None  # left running for the user
+        _wait_file_settled(live)
+    finally:
+        started = run.VIEWERS[before:]
+        stop(started)
+        del run.VIEWERS[before:]
+    assert len(started) == 1 and not _group_alive(started[0].pid)
+    assert s["recording_streamed_to"] == f"rerun+http://127.0.0.1:{port}/proxy"
+    entities, ids = _read_rrd(live)
+    _assert_every_process(entities, 2)
+    assert ids == ["view1"]
+    assert s["recording_error"] is None and (tmp_path / "out" / "recording.rrd").exists()
 
 
 def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
