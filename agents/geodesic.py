@@ -27,6 +27,7 @@ rebuild every step as the known map grows (under 1 ms on 100 x 100).
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 
 import numpy as np
 from scipy.sparse import csr_array
@@ -53,7 +54,10 @@ class FreeSpaceGraph:
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m")
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees")
+
+    #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100.
+    MAX_TREES = 64
 
     def __init__(self, states: np.ndarray, geometry: GridGeometry) -> None:
         states = np.asarray(states)
@@ -95,6 +99,7 @@ class FreeSpaceGraph:
         data = np.broadcast_to(lengths_m, (n, 8))[valid]
         self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
         self._centres_m: np.ndarray | None = None
+        self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     @property
     def n_nodes(self) -> int:
@@ -108,6 +113,37 @@ class FreeSpaceGraph:
             centres.flags.writeable = False
             self._centres_m = centres
         return self._centres_m
+
+    def trees(self, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unlimited single-source shortest paths from each node of ``sources`` ``(k,)``.
+
+        Returns ``(dist_m, pred)``, both ``(k, n_nodes)``: the distance [m] of
+        every node from the source (``inf`` if unreachable) and its predecessor
+        on Dijkstra's shortest-path tree (``-9999`` at the source and at
+        unreachable nodes, as scipy gives it). The graph is immutable, so a
+        tree depends only on its source: the last :attr:`MAX_TREES` trees are
+        kept and reused (a robot that stays on its cell, or a neighbour that
+        does, costs no new Dijkstra). A reused tree is the very array computed
+        before, so results never depend on what was cached.
+        """
+        src = np.asarray(sources, dtype=np.int64).reshape(-1)
+        missing = sorted({int(s) for s in src} - self._trees.keys())
+        if missing:
+            dist, pred = dijkstra(self.csr, directed=True, indices=missing, return_predecessors=True)
+            for row, node in enumerate(missing):
+                d, p = dist[row].copy(), pred[row].copy()
+                d.flags.writeable = False
+                p.flags.writeable = False
+                self._trees[node] = (d, p)
+        out_d = np.empty((src.size, self.n_nodes))
+        out_p = np.empty((src.size, self.n_nodes), dtype=np.int32)
+        for row, node in enumerate(src.tolist()):
+            d, p = self._trees[node]
+            self._trees.move_to_end(node)
+            out_d[row], out_p[row] = d, p
+        while len(self._trees) > max(self.MAX_TREES, src.size):
+            self._trees.popitem(last=False)
+        return out_d, out_p
 
     def snap(self, points_m: np.ndarray) -> np.ndarray:
         """Node index of each point ``(k, 2)`` [m]; ``-1`` only if the graph is empty.
@@ -170,6 +206,8 @@ def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray, limit_m: float |
     if k == 0 or graph.n_nodes == 0:
         return np.full((k, *graph.geometry.shape), np.inf)
     sources = graph.snap(pts)
+    if np.all(np.isinf(limits)):
+        return graph.to_field(graph.trees(sources)[0])
     out = np.empty((k, graph.n_nodes))
     for lim in np.unique(limits):
         rows = np.flatnonzero(limits == lim)
@@ -193,9 +231,10 @@ def shortest_path_m(
     cell (it then leads to the centre of the free cell ``start_m`` snaps to).
     None when the goal is not reachable from the start or the graph is empty.
 
-    ``dist_from_start_m`` optionally passes the ``(ny, nx)`` field
-    :func:`distances_from` gave for ``start_m`` on this graph (limited or not);
-    it only speeds the search up, by bounding it to the goal's distance.
+    ``dist_from_start_m``, if given, must be the ``(ny, nx)`` field
+    :func:`distances_from` gave for ``start_m`` on this graph (it is checked,
+    and kept for callers; the path comes from the start's shortest-path tree,
+    :meth:`FreeSpaceGraph.trees`, which the field's computation kept).
     Among equally short paths the one Dijkstra's predecessor tree holds is
     taken (deterministic for a given graph).
     """
@@ -208,20 +247,13 @@ def shortest_path_m(
     if s == t:
         nodes = [s]
     else:
-        limit = np.inf
         if dist_from_start_m is not None:
             field = np.asarray(dist_from_start_m, dtype=float)
             if field.shape != graph.geometry.shape:
                 raise ConfigError(f"has shape {field.shape}, grid is {graph.geometry.shape}", "dist_from_start_m")
-            flat = field.reshape(-1)
-            if flat[graph.flat_of_node[s]] != 0.0:
+            if field.reshape(-1)[graph.flat_of_node[s]] != 0.0:
                 raise ConfigError("is not the distance field of start_m on this graph", "dist_from_start_m")
-            to_goal = flat[graph.flat_of_node[t]]
-            if np.isfinite(to_goal):
-                limit = float(to_goal) * (1.0 + 1e-9) + 1e-9
-        _, pred = dijkstra(graph.csr, directed=True, indices=s, return_predecessors=True, limit=limit)
-        if pred[t] < 0 and np.isfinite(limit):  # a stale field: search again without the bound
-            _, pred = dijkstra(graph.csr, directed=True, indices=s, return_predecessors=True)
+        pred = graph.trees(np.array([s]))[1][0]  # the start's tree (usually already kept)
         if pred[t] < 0:
             return None
         nodes = [t]

@@ -60,8 +60,11 @@ class RobotTask:
         return self.core.id
 
     def send(self, out) -> None:
+        encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
         for to, msg in out:
-            data = codec.encode(msg)
+            data = encoded.get(id(msg))
+            if data is None:
+                data = encoded[id(msg)] = codec.encode(msg)
             self.bus.put(keys.nbr_key(self.run_id, to, self.id, type(msg).KIND), data)
             self.messages_sent += 1
             self.bytes_sent += len(data)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import sys
 
 from protocol.errors import ScoutError
@@ -266,6 +267,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format=f"%(asctime)s {args.command} %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
     try:
+        profile_dir = os.environ.get("SCOUT_PROFILE_DIR")
+        if profile_dir:  # opt-in: a cProfile dump per process, for finding where a run's time goes
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                return prof.runcall(args.func, args)
+            finally:
+                name = f"{args.command}-{os.getpid()}.prof"
+                prof.dump_stats(os.path.join(profile_dir, name))
         return args.func(args)
     except ScoutError as e:
         print(f"scout {args.command}: error: {e}", file=sys.stderr)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
+import tracemalloc
 import typing
 
 import msgpack
@@ -573,11 +573,15 @@ def test_array_errors_are_named():
 
 def test_huge_declared_shapes_are_rejected_before_allocation():
     good = {f.name: getattr(good_sensor_reading(), f.name) for f in dataclasses.fields(SensorReading)}
-    start = time.perf_counter()
-    for shape in ([10**12, 2], [2**64 - 1, 2], [3_000_000, 2], [MAX_ARRAY_ELEMENTS + 1, 2], [0, 10**9]):
-        wire = raw_payload("sensor_reading", {**good, "detections_m": ext_raw("<f8", shape, b"")})
-        assert error_field(wire) == "detections_m"
-    assert time.perf_counter() - start < 1.0
+    tracemalloc.start()  # numpy reports its buffers to tracemalloc
+    try:
+        for shape in ([10**12, 2], [2**64 - 1, 2], [3_000_000, 2], [MAX_ARRAY_ELEMENTS + 1, 2], [0, 10**9]):
+            wire = raw_payload("sensor_reading", {**good, "detections_m": ext_raw("<f8", shape, b"")})
+            assert error_field(wire) == "detections_m"
+        _, peak_bytes = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak_bytes < 4 * 1024 * 1024  # nothing near the declared sizes was allocated
 
 
 def test_cross_field_checks_are_named():
@@ -788,13 +792,9 @@ def test_appended_bytes_are_rejected(msg, tail):
     assert error_field(encode(msg) + tail) == ""
 
 
-def test_hot_path_speed():
-    """A RobotState with 10 neighbours encodes and decodes in well under a millisecond."""
+def test_hot_path_message_is_compact():
+    """A RobotState with 10 neighbours costs its raw arrays plus a small envelope (speed: ``scout bench``)."""
     msg = good_robot_state(10)
     wire = encode(msg)
-    start = time.perf_counter()
-    for _ in range(200):
-        decode(encode(msg))
-    per_round_trip_s = (time.perf_counter() - start) / 200
-    assert per_round_trip_s < 1e-3
+    assert messages_equal(decode(wire), msg)
     assert len(wire) < 600
