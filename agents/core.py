@@ -28,13 +28,13 @@ symmetric so each robot knows whose messages to wait for:
 One step, in phases (every phase sends one message of each kind to every
 link and waits for one from every link):
 
-1. ``RobotState`` + ``MapDelta``: pose, NUSC U, beta, strategy, neighbour
-   list; the map cells learned since the last delta that peer got (all of the
-   known map for a peer never linked before).
+1. ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, and the
+   map cells learned since the last delta that peer got (all of the known
+   map for a peer never linked before).
    Then the power diagram (Eq. 8, geodesic) over self and links.
-2. ``LinkUpdate`` + ``PhdHandoff``: the sender's cell neighbours and
-   introductions; the predicted PHD (Eq. 1) of every cell it held that
-   another robot now owns.
+2. ``LinkUpdate``: the sender's cell neighbours and introductions, and the
+   predicted PHD (Eq. 1) of every cell it held that the receiver now owns
+   (the hand-off).
 3. ``MeasurementSet``: field of view and detections.
 4. ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
    (Eq. 2) over the sensors of self and links in increasing id; a robot
@@ -75,11 +75,9 @@ from agents.partition import cell_neighbours, power_diagram
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
     LinkUpdate,
-    MapDelta,
     MeasurementSet,
     MotionCommand,
     PartialNormaliser,
-    PhdHandoff,
     RobotState,
     SensorReading,
     TargetEstimates,
@@ -91,8 +89,8 @@ log = logging.getLogger("scout.robot")
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
 _PHASE_KINDS = {
-    1: (RobotState, MapDelta),
-    2: (LinkUpdate, PhdHandoff),
+    1: (RobotState,),
+    2: (LinkUpdate,),
     3: (MeasurementSet,),
 }
 
@@ -256,14 +254,10 @@ class RobotCore:
 
     def _check_content(self, msg) -> str:
         n = self.geometry.size
-        for name in ("cells", "fov_cells"):
+        for name in ("map_cells", "handoff_cells", "fov_cells"):
             cells = getattr(msg, name, None)
             if cells is not None and cells.size and int(cells.max()) >= n:
                 return f"{name} outside the grid"
-        if isinstance(msg, PhdHandoff) and msg.receiver != self.id:
-            return "hand-off addressed to another robot"
-        if isinstance(msg, MapDelta) and msg.states.size != msg.cells.size:
-            return "cells and states differ in length"
         if isinstance(msg, PartialNormaliser):
             mine = self.cur.sensors.get(self.id)
             if mine is not None and msg.eta_partial.size != len(mine.Z):
@@ -294,20 +288,19 @@ class RobotCore:
         cur = self.cur
         out: list[Outgoing] = []
         nb = sorted(j for j in self.neighbours if j in self.peers)
-        state = RobotState(
-            step=cur.step, sender=self.id, pose_m=self.pose_m.copy(), nusc_U=float(self.nusc_U),
-            beta_m=float(self.beta_m), strategy=int(self.strategy), sensor_range_m=float(cur.reading.sensor_range_m),
-            neighbour_ids=np.array(nb, dtype=np.int32),
-            neighbour_poses_m=np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2),
-            neighbour_U=np.array([self.peers[j][1] for j in nb], dtype=float))
+        ids = np.array(nb, dtype=np.int32)
+        poses = np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2)
+        us = np.array([self.peers[j][1] for j in nb], dtype=float)
         flat = self.states.reshape(-1)
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
             cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
             self.sent_seq[j] = self.seq
-            out.append((j, state))
-            out.append((j, MapDelta(step=cur.step, sender=self.id, cells=cells.astype(np.int32),
-                                    states=flat[cells].astype(np.int8))))
+            out.append((j, RobotState(
+                step=cur.step, sender=self.id, pose_m=self.pose_m.copy(), nusc_U=float(self.nusc_U),
+                beta_m=float(self.beta_m), strategy=int(self.strategy),
+                sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
+                neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8))))
         return out
 
     def _phase_complete(self, phase: int) -> bool:
@@ -341,8 +334,7 @@ class RobotCore:
         for j in sorted(self.links):
             st: RobotState = cur.got[(RobotState, j)]
             self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
-            d: MapDelta = cur.got[(MapDelta, j)]
-            self._integrate(np.asarray(d.cells, dtype=np.int64), np.asarray(d.states, dtype=np.int8))
+            self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
         links = sorted(self.links)
         ids = np.array([self.id] + links, dtype=np.int64)
         poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
@@ -399,9 +391,8 @@ class RobotCore:
                 step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
                 introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
-                introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float))))
-            out.append((j, PhdHandoff(step=cur.step, sender=self.id, receiver=j, cells=cells.astype(np.int32),
-                                      weights=new_w[cells])))
+                introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
+                handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells])))
         keep = new_held & ~route
         self.held = keep
         self.weights = np.where(keep, new_w, 0.0)
@@ -411,9 +402,9 @@ class RobotCore:
         """Merge the hand-offs (in sender order, so sums are reproducible), drop occupied cells, add birth."""
         cur = self.cur
         for j in sorted(self.links):
-            h: PhdHandoff = cur.got[(PhdHandoff, j)]
-            cells = np.asarray(h.cells, dtype=np.int64)
-            np.add.at(self.weights, cells, np.asarray(h.weights))
+            h: LinkUpdate = cur.got[(LinkUpdate, j)]
+            cells = np.asarray(h.handoff_cells, dtype=np.int64)
+            np.add.at(self.weights, cells, np.asarray(h.handoff_weights))
             self.held[cells] = True
         occupied = self.states.reshape(-1) == OCCUPIED
         self.weights[occupied] = 0.0

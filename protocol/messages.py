@@ -327,6 +327,10 @@ class RobotState(MessageBase):
     - ``neighbour_ids``/``neighbour_poses_m``/``neighbour_U``: the sender's
       own current view of its neighbours (equal lengths), which lets
       receivers reason about two-hop neighbourhoods.
+    - ``map_cells``/``map_states``: the map delta for this receiver, the
+      cells whose state the sender learned since the last delta it sent
+      there (0 free, 1 occupied; equal lengths), merged into the receiver's
+      map. (One message per link per step instead of two.)
     """
 
     KIND: ClassVar[str] = "robot_state"
@@ -340,45 +344,12 @@ class RobotState(MessageBase):
     neighbour_ids: np.ndarray = wire(ROBOT_IDS)
     neighbour_poses_m: np.ndarray = wire(POINTS_M)
     neighbour_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
+    map_cells: np.ndarray = wire(CELLS)
+    map_states: np.ndarray = wire(CELL_STATES)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
-
-
-@register
-@dataclass(frozen=True, eq=False)
-class MapDelta(MessageBase):
-    """Cells whose state the sender newly learned (0 free, 1 occupied), shared to merge maps."""
-
-    KIND: ClassVar[str] = "map_delta"
-    step: int = wire(STEP)
-    sender: int = wire(ROBOT_ID)
-    cells: np.ndarray = wire(CELLS)
-    states: np.ndarray = wire(CELL_STATES)
-
-    def validate(self) -> None:
-        _same_length(self, "cells", "states")
-
-
-@register
-@dataclass(frozen=True, eq=False)
-class PhdHandoff(MessageBase):
-    """PHD mass of cells that left the sender's power cell, handed to their new owner ``receiver``.
-
-    ``weights[i]`` is the expected number of targets in ``cells[i]``; the
-    receiver adds it to its own PHD so that no mass is lost when power
-    cells move.
-    """
-
-    KIND: ClassVar[str] = "phd_handoff"
-    step: int = wire(STEP)
-    sender: int = wire(ROBOT_ID)
-    receiver: int = wire(ROBOT_ID)
-    cells: np.ndarray = wire(CELLS)
-    weights: np.ndarray = wire(WEIGHTS)
-
-    def validate(self) -> None:
-        _same_length(self, "cells", "weights")
+        _same_length(self, "map_cells", "map_states")
 
 
 @register
@@ -397,6 +368,10 @@ class LinkUpdate(MessageBase):
       sender's diagram (neighbours of neighbours), with their pose and NUSC
       value; the sender introduces each such pair to both of its members,
       so the new link is symmetric too.
+    - ``handoff_cells``/``handoff_weights``: the PHD hand-off to this
+      receiver, the predicted mass (expected number of targets per cell) of
+      the cells that left the sender's power cell for the receiver's; the
+      receiver adds it to its own PHD, so no mass is lost when cells move.
     """
 
     KIND: ClassVar[str] = "link_update"
@@ -406,9 +381,12 @@ class LinkUpdate(MessageBase):
     introduce_ids: np.ndarray = wire(ROBOT_IDS)
     introduce_poses_m: np.ndarray = wire(POINTS_M)
     introduce_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
+    handoff_cells: np.ndarray = wire(CELLS)
+    handoff_weights: np.ndarray = wire(WEIGHTS)
 
     def validate(self) -> None:
         _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
+        _same_length(self, "handoff_cells", "handoff_weights")
 
 
 @register
@@ -595,8 +573,6 @@ Message = Union[
     ErrorReply,
     MotionCommand,
     RobotState,
-    MapDelta,
-    PhdHandoff,
     HaloRequest,
     HaloReply,
     MeasurementSet,
@@ -649,13 +625,11 @@ __all__ = [
     "Int",
     "MESSAGE_TYPES",
     "MAX_ROBOT_ID",
-    "MapDelta",
     "MeasurementSet",
     "Message",
     "MessageBase",
     "MotionCommand",
     "PartialNormaliser",
-    "PhdHandoff",
     "RobotState",
     "SPEC_KEY",
     "STRATEGY_COVER",

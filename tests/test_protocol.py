@@ -33,13 +33,11 @@ from protocol.messages import (
     HaloReply,
     HaloRequest,
     Int,
-    MapDelta,
     MeasurementSet,
     Message,
     MessageBase,
     MotionCommand,
     PartialNormaliser,
-    PhdHandoff,
     LinkUpdate,
     RobotStatus,
     RobotState,
@@ -104,6 +102,7 @@ def sensor_readings(draw):
 @st.composite
 def robot_states(draw):
     k = draw(lengths)
+    n = draw(lengths)
     return RobotState(
         step=draw(steps),
         sender=draw(robot_ids),
@@ -115,24 +114,8 @@ def robot_states(draw):
         neighbour_ids=draw(i4(k)),
         neighbour_poses_m=draw(f8((k, 2))),
         neighbour_U=draw(f8(k, any_finite)),
-    )
-
-
-@st.composite
-def map_deltas(draw):
-    n = draw(lengths)
-    return MapDelta(step=draw(steps), sender=draw(robot_ids), cells=draw(i4(n)), states=draw(i1(n)))
-
-
-@st.composite
-def phd_handoffs(draw):
-    n = draw(lengths)
-    return PhdHandoff(
-        step=draw(steps),
-        sender=draw(robot_ids),
-        receiver=draw(robot_ids),
-        cells=draw(i4(n)),
-        weights=draw(f8(n, nonneg)),
+        map_cells=draw(i4(n)),
+        map_states=draw(i1(n)),
     )
 
 
@@ -178,6 +161,7 @@ def world_maps(draw):
 @st.composite
 def link_updates(draw):
     k = draw(lengths)
+    n = draw(lengths)
     return LinkUpdate(
         step=draw(steps),
         sender=draw(robot_ids),
@@ -185,6 +169,8 @@ def link_updates(draw):
         introduce_ids=draw(i4(k)),
         introduce_poses_m=draw(f8((k, 2))),
         introduce_U=draw(f8(k, any_finite)),
+        handoff_cells=draw(i4(n)),
+        handoff_weights=draw(f8(n, nonneg)),
     )
 
 
@@ -210,8 +196,6 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     ErrorReply: st.builds(ErrorReply, reason=st.text(max_size=50)),
     MotionCommand: st.builds(MotionCommand, step=steps, robot=robot_ids, waypoint_m=pose),
     RobotState: robot_states(),
-    MapDelta: map_deltas(),
-    PhdHandoff: phd_handoffs(),
     HaloRequest: st.builds(HaloRequest, step=steps, sender=robot_ids, cells=lengths.flatmap(i4)),
     HaloReply: halo_replies(),
     MeasurementSet: st.builds(
@@ -305,6 +289,8 @@ def good_robot_state(k: int = 3) -> RobotState:
         neighbour_ids=np.arange(k, dtype=np.int32),
         neighbour_poses_m=np.zeros((k, 2)),
         neighbour_U=np.ones(k),
+        map_cells=np.arange(5, dtype=np.int32),
+        map_states=np.array([0, 1, 0, 0, 1], dtype=np.int8),
     )
 
 
@@ -425,21 +411,23 @@ def test_encode_normalises_layout_and_byte_order():
 
 
 def test_encode_casts_safely_and_only_safely():
-    msg = MapDelta(step=0, sender=1, cells=[3, 4, 5], states=np.array([0, 1, 0], dtype=np.int64))
-    back = decode(encode(msg))
-    assert back.cells.dtype.str == "<i4" and back.states.dtype.str == "|i1"
-    assert back.cells.tolist() == [3, 4, 5]
-    empty = decode(encode(MapDelta(step=0, sender=1, cells=[], states=[])))
-    assert empty.cells.shape == (0,) and empty.cells.dtype.str == "<i4"
+    def state(cells, states):
+        return dataclasses.replace(good_robot_state(), map_cells=cells, map_states=states)
+
+    back = decode(encode(state([3, 4, 5], np.array([0, 1, 0], dtype=np.int64))))
+    assert back.map_cells.dtype.str == "<i4" and back.map_states.dtype.str == "|i1"
+    assert back.map_cells.tolist() == [3, 4, 5]
+    empty = decode(encode(state([], [])))
+    assert empty.map_cells.shape == (0,) and empty.map_cells.dtype.str == "<i4"
     with pytest.raises(ProtocolError) as info:
-        encode(MapDelta(step=0, sender=1, cells=np.array([2**40]), states=np.array([0])))
-    assert info.value.field == "cells"
+        encode(state(np.array([2**40]), np.array([0])))
+    assert info.value.field == "map_cells"
     with pytest.raises(ProtocolError) as info:
-        encode(MapDelta(step=0, sender=1, cells=np.array([1.0]), states=np.array([0])))
-    assert info.value.field == "cells"
+        encode(state(np.array([1.0]), np.array([0])))
+    assert info.value.field == "map_cells"
     with pytest.raises(ProtocolError) as info:
-        encode(MapDelta(step=0, sender=1, cells=["a"], states=np.array([0])))
-    assert info.value.field == "cells"
+        encode(state(["a"], np.array([0])))
+    assert info.value.field == "map_cells"
     # numpy scalars are fine for scalar fields
     tick = decode(encode(ClockTick(step=np.int64(3), time_s=np.float32(0.5))))
     assert tick.step == 3 and type(tick.step) is int and tick.time_s == 0.5
@@ -629,7 +617,11 @@ INVALID_MESSAGES = [
     ("strategy", dataclasses.replace(good_robot_state(), strategy=4)),
     ("nusc_U", dataclasses.replace(good_robot_state(), nusc_U=math.inf)),
     ("weights", HaloReply(step=0, sender=0, cells=np.zeros(1, np.int32), weights=np.array([-1.0]))),
-    ("weights", PhdHandoff(step=0, sender=0, receiver=1, cells=np.zeros(2, np.int32), weights=np.ones(1))),
+    ("handoff_weights", LinkUpdate(step=0, sender=0, neighbour_ids=np.zeros(0, np.int32),
+                                 introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
+                                 introduce_U=np.zeros(0), handoff_cells=np.zeros(2, np.int32),
+                                 handoff_weights=np.ones(1))),
+    ("map_states", dataclasses.replace(good_robot_state(), map_states=np.zeros(4, np.int8))),
     ("eta", TotalNormaliser(step=0, sender=0, eta=np.array([math.nan]))),
     ("cells", WorldMap(resolution_m=1.0, origin_m=np.zeros(2), cells=np.zeros(4, np.int8), start_m=np.zeros(2))),
 ]

@@ -12,7 +12,7 @@ from deploy.maps import fleet_starts, load_map
 from protocol import codec
 from protocol.errors import ConfigError
 from protocol.grid import UNKNOWN
-from protocol.messages import MapDelta, PhdHandoff, RobotState
+from protocol.messages import RobotState
 from world.sim import World, WorldConfig
 from world.targets import TargetModel
 
@@ -76,15 +76,16 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
     assert readings[0].step == step
     good = RobotState(step=step, sender=1, pose_m=np.zeros(2), nusc_U=0.0, beta_m=1.0, strategy=1,
                       sensor_range_m=12.0, neighbour_ids=np.zeros(0, np.int32),
-                      neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0))
+                      neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0),
+                      map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8))
     # Start the step for robot 0 only, then feed it faults before the real traffic flows.
     outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
     before = len(core.rejected)
     run.router.inject(0, b"\x00\x01 not msgpack")  # malformed
     run.router.inject(0, codec.encode(RobotState(**{**good.__dict__, "sender": 77})))  # from a non-neighbour
     run.router.inject(0, codec.encode(RobotState(**{**good.__dict__, "step": step - 1})))  # stale step
-    run.router.inject(0, codec.encode(PhdHandoff(step=step, sender=1, receiver=0, cells=np.array([10**8], np.int32),
-                                                 weights=np.ones(1))))  # a cell off the grid
+    run.router.inject(0, codec.encode(RobotState(**{**good.__dict__, "map_cells": np.array([10**8], np.int32),
+                                                    "map_states": np.zeros(1, np.int8)})))  # a cell off the grid
     assert len(core.rejected) - before == 4
     # Deliver the real traffic; a duplicate of one real message is rejected too.
     from collections import deque
@@ -97,7 +98,7 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
         if to not in run.router.cores:
             continue
         nxt = run.router.inject(to, data)
-        if not dup_done and to == 0 and isinstance(msg, MapDelta):
+        if not dup_done and to == 0 and isinstance(msg, RobotState):
             run.router.inject(0, data)
             dup_done = True
         queue.extend((to, t2, m2) for t2, m2 in nxt)
