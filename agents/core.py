@@ -25,23 +25,24 @@ symmetric so each robot knows whose messages to wait for:
   link is symmetric too;
 - a link whose robot dies (liveliness) is dropped at once.
 
-One step, in phases (every phase sends one message of each kind to every
-link and waits for one from every link):
+One step, in phases (phases 1 and 2 send one message to every link and
+wait for one from every link):
 
-1. ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, and the
-   map cells learned since the last delta that peer got (all of the known
-   map for a peer never linked before).
+1. ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
+   cells learned since the last delta that peer got (all of the known map
+   for a peer never linked before), and this step's field of view and
+   detections (the sensor of the corrector).
    Then the power diagram (Eq. 8, geodesic) over self and links.
 2. ``LinkUpdate``: the sender's cell neighbours and introductions, and the
    predicted PHD (Eq. 1) of every cell it held that the receiver now owns
    (the hand-off).
-3. ``MeasurementSet``: field of view and detections.
-4. ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
+3. ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
    (Eq. 2) over the sensors of self and links in increasing id; a robot
    computes its share of sensor ``s``'s normalisers only after applying
    every sensor ``< s`` that touches its cells, so the result equals the
-   centralised iterated corrector.
-5. Locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
+   centralised iterated corrector. A sensor with no detection needs no
+   normaliser, so none is exchanged for it.
+4. Locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
    1, Eqs. 9-12), the next waypoint along the geodesic path, estimates.
 
 PHD storage
@@ -75,7 +76,6 @@ from agents.partition import cell_neighbours, power_diagram
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
     LinkUpdate,
-    MeasurementSet,
     MotionCommand,
     PartialNormaliser,
     RobotState,
@@ -91,7 +91,6 @@ Outgoing = tuple[int, object]  # (addressee robot id, message)
 _PHASE_KINDS = {
     1: (RobotState,),
     2: (LinkUpdate,),
-    3: (MeasurementSet,),
 }
 
 
@@ -122,7 +121,7 @@ class _StepState:
     step: int
     reading: SensorReading
     phase: int = 1
-    got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases 1-3
+    got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases 1-2
     sensors: dict[int, _Sensor] = field(default_factory=dict)
     order: list[int] = field(default_factory=list)  # sensor ids, increasing
     cursor: int = 0
@@ -292,6 +291,12 @@ class RobotCore:
         poses = np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2)
         us = np.array([self.peers[j][1] for j in nb], dtype=float)
         flat = self.states.reshape(-1)
+        r, g = cur.reading, self.geometry
+        seen = np.asarray(r.seen_cells, dtype=np.int64)
+        fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
+        Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
+        cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
+        fov_wire = fov.astype(np.int32)
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
             cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
@@ -300,7 +305,8 @@ class RobotCore:
                 step=cur.step, sender=self.id, pose_m=self.pose_m.copy(), nusc_U=float(self.nusc_U),
                 beta_m=float(self.beta_m), strategy=int(self.strategy),
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
-                neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8))))
+                neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
+                fov_cells=fov_wire, measurements_m=Z)))
         return out
 
     def _phase_complete(self, phase: int) -> bool:
@@ -317,12 +323,8 @@ class RobotCore:
             cur.phase = 2
         if cur.phase == 2 and self._phase_complete(2):
             self._after_phase2()
-            out += self._send_phase3()
             cur.phase = 3
-        if cur.phase == 3 and self._phase_complete(3):
-            self._after_phase3()
-            cur.phase = 4
-        if cur.phase == 4:
+        if cur.phase == 3:
             out += self._corrector()
             if self._corrector_done():
                 self._finish()
@@ -335,6 +337,10 @@ class RobotCore:
             st: RobotState = cur.got[(RobotState, j)]
             self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
+            fov = np.unique(np.asarray(st.fov_cells, dtype=np.int64))
+            cur.sensors[j] = _Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
+                                     fov.size * g.resolution_m**2)
+        cur.order = sorted(cur.sensors)
         links = sorted(self.links)
         ids = np.array([self.id] + links, dtype=np.int64)
         poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
@@ -413,27 +419,6 @@ class RobotCore:
         free_held = self.held & (self.states.reshape(-1) == FREE)
         self.weights[free_held] += self.model.birth_per_step
 
-    def _send_phase3(self) -> list[Outgoing]:
-        cur, g = self.cur, self.geometry
-        r = cur.reading
-        seen = np.asarray(r.seen_cells, dtype=np.int64)
-        fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
-        Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
-        cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
-        msg = MeasurementSet(step=cur.step, sender=self.id, sensor_pose_m=self.pose_m.copy(),
-                             sensor_range_m=float(r.sensor_range_m), fov_cells=fov.astype(np.int32),
-                             measurements_m=Z)
-        return [(j, msg) for j in sorted(self.links)]
-
-    def _after_phase3(self) -> None:
-        cur, g = self.cur, self.geometry
-        for j in sorted(self.links):
-            m: MeasurementSet = cur.got[(MeasurementSet, j)]
-            fov = np.unique(np.asarray(m.fov_cells, dtype=np.int64))
-            cur.sensors[j] = _Sensor(fov, np.asarray(m.measurements_m, dtype=float).reshape(-1, 2),
-                                     fov.size * g.resolution_m**2)
-        cur.order = sorted(cur.sensors)
-
     # ------------------------------------------------------------ corrector
     def _held_cells(self) -> np.ndarray:
         return np.flatnonzero(self.held & (self.states.reshape(-1) == FREE))
@@ -442,7 +427,12 @@ class RobotCore:
         return bool(s.fov.size) and bool(self.held[s.fov].any())
 
     def _corrector(self) -> list[Outgoing]:
-        """Iterated corrector (Eq. 2), sensors in increasing id (module docstring, phase 4)."""
+        """Iterated corrector (Eq. 2), sensors in increasing id (module docstring, phase 3).
+
+        A sensor with no measurement needs no normaliser (Eq. 2 is then the
+        factor ``1 - p_d`` on its field of view), so for it nothing is sent
+        and nothing awaited: every link knows its measurements from phase 1.
+        """
         cur, model = self.cur, self.model
         out: list[Outgoing] = []
         while cur.cursor < len(cur.order):
@@ -453,7 +443,9 @@ class RobotCore:
                 cur.cursor += 1
                 continue
             cells = self._held_cells()
-            if sid != self.id:
+            if len(s.Z) == 0:
+                eta = np.zeros(0)
+            elif sid != self.id:
                 if sid not in cur.partials_sent:
                     part = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
                     out.append((sid, PartialNormaliser(step=cur.step, sender=self.id, sensor=sid, eta_partial=part)))
@@ -486,12 +478,14 @@ class RobotCore:
         return out
 
     def _corrector_done(self) -> bool:
+        """Every sensor applied, and every normaliser of the step sent and received (none arrives late)."""
         cur = self.cur
         if cur.cursor < len(cur.order):
             return False
-        if self.id in cur.sensors and not cur.own_total_sent:
+        own = cur.sensors.get(self.id)
+        if own is not None and len(own.Z) and not cur.own_total_sent:
             return False
-        return all(j in cur.totals_in for j in self.links)
+        return all(j in cur.totals_in for j in self.links if len(cur.sensors[j].Z))
 
     # -------------------------------------------------------------- planner
     def _finish(self) -> None:

@@ -22,6 +22,7 @@ import asyncio
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +53,8 @@ class RobotTask:
     steps_done: int = 0
 
     def __post_init__(self) -> None:
+        # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
+        self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
         self.trajectory: list[np.ndarray] = []
 
@@ -62,10 +65,14 @@ class RobotTask:
     def send(self, out) -> None:
         encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
         for to, msg in out:
+            t = time.thread_time()
             data = encoded.get(id(msg))
             if data is None:
                 data = encoded[id(msg)] = codec.encode(msg)
+            t2 = time.thread_time()
             self.bus.put(keys.nbr_key(self.run_id, to, self.id, type(msg).KIND), data)
+            self.cpu_s["encode"] += t2 - t
+            self.cpu_s["put"] += time.thread_time() - t2
             self.messages_sent += 1
             self.bytes_sent += len(data)
         self._check_done()
@@ -76,6 +83,7 @@ class RobotTask:
             self.done.set()
 
     def on_message(self, key: str, data: bytes) -> None:
+        t0 = time.thread_time()
         try:
             k = keys.parse_key(key)
             msg = codec.decode(data)
@@ -85,20 +93,28 @@ class RobotTask:
             self.bad_messages += 1
             log.warning("robot %d: dropped bad message on %s: %s", self.id, key, e)
             return
-        self.send(self.core.receive(msg))
+        t = time.thread_time()
+        self.cpu_s["decode"] += t - t0
+        out = self.core.receive(msg)
+        self.cpu_s["core"] += time.thread_time() - t
+        self.send(out)
 
     async def step(self, tick: ClockTick, timeout_s: float) -> bool:
         reading, _ = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, timeout_s)
         if reading is None:
             return False
         self.done.clear()
-        self.send(self.core.start_step(reading))
+        t = time.thread_time()
+        out = self.core.start_step(reading)
+        self.cpu_s["core"] += time.thread_time() - t
+        self.send(out)
         try:
             await asyncio.wait_for(self.done.wait(), timeout_s)
         except TimeoutError:
             log.warning("robot %d: step %d did not complete in %.0f s", self.id, tick.step, timeout_s)
             return False
         r = self.core.result
+        t = time.thread_time()
         self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))
         status = RobotStatus(step=r.step, sender=self.id, pose_m=self.core.pose_m.copy(), goal_m=r.goal_m,
                              strategy=r.strategy, beta_m=r.beta_m if not math.isnan(r.beta_m) else math.inf,
@@ -108,6 +124,8 @@ class RobotTask:
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
         self.steps_done += 1
+        t2 = time.thread_time()
+        self.cpu_s["publish"] += t2 - t
         if self.rec is not None:
             heavy = r.step % self.log_every == 0
             self.trajectory.append(self.core.pose_m.copy())
@@ -116,6 +134,7 @@ class RobotTask:
             if heavy:  # the path so far, thinned to at most ~500 points (it is re-logged each time)
                 path = np.array(self.trajectory)
                 rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, path[:: max(1, len(path) // 500)])
+        self.cpu_s["rerun"] += time.thread_time() - t2
         return True
 
 
@@ -124,6 +143,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                      connect_url: str | None = None, recording_id: str | None = None, log_every: int = 10,
                      stats_dir: str | None = None) -> dict[int, int]:
     """Run robot tasks ``ids`` until the world's final tick or the world's death; steps done per robot."""
+    startup_cpu_s = time.process_time()  # interpreter and imports, before any robot work
     rec = None
     if rrd_path or connect_url:
         rec = rec_mod.open_recording(recording_id or run_id, rrd_path, connect_url)
@@ -155,6 +175,10 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
         if stats_dir:
             for i, t in tasks.items():
                 stats = dict(robot=i, steps=t.steps_done, messages_sent=t.messages_sent, bytes_sent=t.bytes_sent,
+                             cpu_s={k: round(v, 3) for k, v in t.cpu_s.items()},
+                             process_cpu_s=round(time.process_time(), 3),
+                             main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
+                             robots_in_process=len(tasks),
                              bad_messages=t.bad_messages, rejected=len(t.core.rejected))
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
     return {i: t.steps_done for i, t in tasks.items()}

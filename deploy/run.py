@@ -159,7 +159,9 @@ class Monitor:
                 return
             got = self.estimates.get(k, {})
             later = (k + 2) in self.truths
-            if not (set(t.robot_ids.tolist()) <= set(got)) and not later:
+            alive = set(t.robot_ids.tolist())
+            # Each robot publishes its estimates, then its status: wait for both (strategy counts).
+            if not (alive <= set(got) and alive <= set(self.statuses.get(k, {}))) and not later:
                 return
             self._finalise(k, t, got)
 

@@ -330,7 +330,14 @@ class RobotState(MessageBase):
     - ``map_cells``/``map_states``: the map delta for this receiver, the
       cells whose state the sender learned since the last delta it sent
       there (0 free, 1 occupied; equal lengths), merged into the receiver's
-      map. (One message per link per step instead of two.)
+      map.
+    - ``fov_cells``/``measurements_m``: this step's sensor, the free cells
+      of the sender's field of view and its detections [m] (from
+      ``pose_m``), for the distributed PHD update: every robot holding cells
+      in the field of view computes its share of the normalisers
+      (PartialNormaliser).
+
+    One message per link per step carries all of this (it used to be three).
     """
 
     KIND: ClassVar[str] = "robot_state"
@@ -346,6 +353,8 @@ class RobotState(MessageBase):
     neighbour_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
     map_cells: np.ndarray = wire(CELLS)
     map_states: np.ndarray = wire(CELL_STATES)
+    fov_cells: np.ndarray = wire(CELLS)
+    measurements_m: np.ndarray = wire(POINTS_M)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
@@ -417,25 +426,6 @@ class HaloReply(MessageBase):
 
     def validate(self) -> None:
         _same_length(self, "cells", "weights")
-
-
-@register
-@dataclass(frozen=True, eq=False)
-class MeasurementSet(MessageBase):
-    """The sender's detections of this step, for neighbours whose cells its sensor covers.
-
-    The distributed PHD update needs, for each measurement, the normaliser
-    summed over every robot owning cells inside the sensor's field of view
-    (``fov_cells``); the owners compute their share (PartialNormaliser).
-    """
-
-    KIND: ClassVar[str] = "measurement_set"
-    step: int = wire(STEP)
-    sender: int = wire(ROBOT_ID)
-    sensor_pose_m: np.ndarray = wire(POSITION_M)
-    sensor_range_m: float = wire(RANGE_M)
-    fov_cells: np.ndarray = wire(CELLS)
-    measurements_m: np.ndarray = wire(POINTS_M)
 
 
 @register
@@ -575,7 +565,6 @@ Message = Union[
     RobotState,
     HaloRequest,
     HaloReply,
-    MeasurementSet,
     PartialNormaliser,
     TotalNormaliser,
     TargetEstimates,
@@ -625,7 +614,6 @@ __all__ = [
     "Int",
     "MESSAGE_TYPES",
     "MAX_ROBOT_ID",
-    "MeasurementSet",
     "Message",
     "MessageBase",
     "MotionCommand",

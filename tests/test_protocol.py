@@ -33,7 +33,6 @@ from protocol.messages import (
     HaloReply,
     HaloRequest,
     Int,
-    MeasurementSet,
     Message,
     MessageBase,
     MotionCommand,
@@ -116,6 +115,8 @@ def robot_states(draw):
         neighbour_U=draw(f8(k, any_finite)),
         map_cells=draw(i4(n)),
         map_states=draw(i1(n)),
+        fov_cells=draw(lengths.flatmap(i4)),
+        measurements_m=draw(lengths.flatmap(lambda m: f8((m, 2)))),
     )
 
 
@@ -198,15 +199,6 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     RobotState: robot_states(),
     HaloRequest: st.builds(HaloRequest, step=steps, sender=robot_ids, cells=lengths.flatmap(i4)),
     HaloReply: halo_replies(),
-    MeasurementSet: st.builds(
-        MeasurementSet,
-        step=steps,
-        sender=robot_ids,
-        sensor_pose_m=pose,
-        sensor_range_m=positive,
-        fov_cells=lengths.flatmap(i4),
-        measurements_m=lengths.flatmap(lambda m: f8((m, 2))),
-    ),
     PartialNormaliser: st.builds(
         PartialNormaliser,
         step=steps,
@@ -291,6 +283,8 @@ def good_robot_state(k: int = 3) -> RobotState:
         neighbour_U=np.ones(k),
         map_cells=np.arange(5, dtype=np.int32),
         map_states=np.array([0, 1, 0, 0, 1], dtype=np.int8),
+        fov_cells=np.arange(3, dtype=np.int32),
+        measurements_m=np.zeros((1, 2)),
     )
 
 
@@ -391,15 +385,9 @@ def test_wire_format_is_as_documented():
 
 
 def test_arrays_are_compact():
-    msg = MeasurementSet(
-        step=1,
-        sender=0,
-        sensor_pose_m=np.zeros(2),
-        sensor_range_m=5.0,
-        fov_cells=np.zeros(0, np.int32),
-        measurements_m=np.random.default_rng(0).normal(size=(1000, 2)),
-    )
-    assert len(encode(msg)) < 1000 * 16 + 200
+    base = good_robot_state()  # one measurement
+    msg = dataclasses.replace(base, measurements_m=np.random.default_rng(0).normal(size=(1000, 2)))
+    assert len(encode(msg)) - len(encode(base)) <= 999 * 16 + 8  # the raw bytes, and a longer length prefix
 
 
 def test_encode_normalises_layout_and_byte_order():
@@ -789,4 +777,5 @@ def test_hot_path_message_is_compact():
     msg = good_robot_state(10)
     wire = encode(msg)
     assert messages_equal(decode(wire), msg)
-    assert len(wire) < 600
+    raw = sum(getattr(msg, f.name).nbytes for f in dataclasses.fields(msg) if isinstance(getattr(msg, f.name), np.ndarray))
+    assert len(wire) - raw < 24 * len(dataclasses.fields(msg))  # name, type tag and length per field

@@ -77,7 +77,8 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
     good = RobotState(step=step, sender=1, pose_m=np.zeros(2), nusc_U=0.0, beta_m=1.0, strategy=1,
                       sensor_range_m=12.0, neighbour_ids=np.zeros(0, np.int32),
                       neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0),
-                      map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8))
+                      map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8),
+                      fov_cells=np.zeros(0, np.int32), measurements_m=np.zeros((0, 2)))
     # Start the step for robot 0 only, then feed it faults before the real traffic flows.
     outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
     before = len(core.rejected)
