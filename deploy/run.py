@@ -282,7 +282,9 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
     if not parts:
         return "no recording parts were written"
     exe = Path(sys.executable).with_name("rerun")
-    cmd = [str(exe) if exe.exists() else "rerun", "rrd", "merge", *map(str, parts), "-o", str(target)]
+    # `optimize` merges and compacts: the parts hold one tiny chunk per logged row (each process logs a
+    # few rows per step); compacted, the full mission's recording went from 717 MB to 21 MB, same rows.
+    cmd = [str(exe) if exe.exists() else "rerun", "rrd", "optimize", *map(str, parts), "-o", str(target)]
     env = dict(os.environ)
     cfg = tempfile.mkdtemp(prefix="scout-rerun-")
     env.setdefault("XDG_CONFIG_HOME", cfg)
