@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import logging
 
+from datetime import timedelta
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -49,7 +51,12 @@ def open_recording(recording_id: str, path: str | None = None, connect_url: str 
     live run still leaves its file; the file is complete even when no viewer
     is listening at ``connect_url``.
     """
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    # Rows are batched into chunks for this long (Rerun's default is 0.2 s: at a few steps per second
+    # that is a chunk per logged row, whose overhead dominated both CPU and file size); a live viewer
+    # gets them sooner.
+    tick = timedelta(seconds=0.5 if connect_url else 2.0)
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id,
+                             batcher_config=rr.ChunkBatcherConfig(flush_tick=tick))
     sinks = []
     if path:
         sinks.append(rr.FileSink(path))
