@@ -349,3 +349,16 @@ def test_a_crashed_world_stops_the_run_cleanly(tmp_path):
         assert summary["recording_error"] is None
     finally:
         _stop_all(proc, out)
+
+
+def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):
+    import pstats
+
+    env = {**os.environ, "SCOUT_PROFILE_DIR": str(tmp_path)}
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", "visibility", "--repeats", "3"], env=env,
+                         capture_output=True, timeout=120)
+    assert res.returncode == 0, res.stderr.decode()[-500:]
+    dumps = list(tmp_path.glob("bench-*.prof"))
+    assert len(dumps) == 1
+    names = {fn for (_file, _line, fn) in pstats.Stats(str(dumps[0])).stats}
+    assert "field_of_view" in names
