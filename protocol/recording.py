@@ -22,7 +22,6 @@ simulation clock (``sim_time``) and the step number (``step``).
 from __future__ import annotations
 
 import logging
-
 from datetime import timedelta
 
 import numpy as np

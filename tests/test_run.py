@@ -251,9 +251,9 @@ def test_mission_through_a_separate_router_process(tmp_path):
     assert "router listening" in (tmp_path / "router.log").read_text()
 
 
-def _processes_mentioning(text: str) -> list[int]:
-    """Pids of live processes whose command line contains ``text`` (every child of a run names its folder)."""
-    pids = []
+def _run_processes(text: str) -> dict[int, str]:
+    """Live processes whose command line contains ``text`` (every child of a run names its folder): pid -> line."""
+    found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
@@ -263,8 +263,17 @@ def _processes_mentioning(text: str) -> list[int]:
         except OSError:
             continue
         if text in cmdline and "zombie" not in state:
-            pids.append(int(entry.name))
-    return pids
+            found[int(entry.name)] = cmdline
+    return found
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    return sorted(_run_processes(text))
+
+
+def _pids_of_role(out: Path, role: str) -> list[int]:
+    """Pids of the run's ``scout <role>`` processes (role: world, robot)."""
+    return [pid for pid, line in _run_processes(str(out)).items() if f" deploy.cli {role} " in line]
 
 
 def _start_cli_run(out: Path) -> subprocess.Popen:
@@ -314,10 +323,8 @@ def test_ctrl_c_stops_every_process_even_a_hung_one_and_keeps_what_was_recorded(
     proc = _start_cli_run(out)
     try:
         _wait_for_steps(out, proc, 15)
-        pids = _processes_mentioning(str(out))
-        assert len(pids) == 5  # the supervisor, the world and 3 robots
-        robot = next(pid for pid in pids if b" robot " in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" "))
-        os.kill(robot, 19)  # SIGSTOP: a robot that hangs must be killed too
+        assert len(_processes_mentioning(str(out))) == 5  # the supervisor, the world and 3 robots
+        os.kill(_pids_of_role(out, "robot")[0], 19)  # SIGSTOP: a robot that hangs must be killed too
         proc.send_signal(2)  # SIGINT, as Ctrl-C in a terminal
         assert proc.wait(60) == 130
         _assert_nothing_left(out)
@@ -337,8 +344,7 @@ def test_a_crashed_world_stops_the_run_cleanly(tmp_path):
     proc = _start_cli_run(out)
     try:
         _wait_for_steps(out, proc, 10)
-        world = [pid for pid in _processes_mentioning(str(out))
-                 if b" world " in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")]
+        world = _pids_of_role(out, "world")
         assert len(world) == 1
         os.kill(world[0], 9)
         assert proc.wait(60) == 1  # the world did not exit 0
