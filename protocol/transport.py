@@ -1,10 +1,11 @@
 """Zenoh sessions for scout processes: loopback-safe configuration and an asyncio bridge.
 
 Zenoh 1.10's Python API has no asyncio interface: subscriber and reply
-callbacks run on zenoh threads. :class:`Bus` copies each payload to
-``bytes`` in the callback and hands it to the event loop with
-``call_soon_threadsafe`` (REFERENCE.md section 6), never blocking a zenoh
-thread.
+callbacks run on zenoh threads (here directly on the receiving thread,
+``indirect=False``, not on a Python thread of their own). :class:`Bus`
+copies each payload to ``bytes`` in the callback and hands it to the event
+loop with ``call_soon_threadsafe`` (REFERENCE.md section 6), one loop
+wake-up per burst of samples, never blocking a zenoh thread.
 
 Defaults stay on this machine: explicit endpoints only, multicast
 scouting off. ``open_session`` must always be used as a context manager:
@@ -19,6 +20,7 @@ import json
 import os
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -126,6 +128,44 @@ def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
         pass
 
 
+def _direct(fn: Callable) -> "zenoh.handlers.Callback":
+    """A zenoh callback handler that runs ``fn`` on the zenoh thread that received the item.
+
+    Zenoh-python's default (``indirect=True``) hands every item to a Python
+    thread of its own, one per subscriber and a new one per ``get``: an extra
+    thread wake-up per message and a thread start per query. Every callback
+    here only copies the payload and posts it to the event loop, so running
+    it in place is safe and saves that hop.
+    """
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
+class _Inbox:
+    """Samples from a zenoh thread into an ``asyncio.Queue``, one loop wake-up per burst.
+
+    ``call_soon_threadsafe`` writes to the loop's wake-up pipe on every call;
+    here only the sample that finds the buffer empty schedules a drain, and
+    the drain moves everything that arrived meanwhile (appends and pops of a
+    ``deque`` are atomic). Order is kept.
+    """
+
+    __slots__ = ("loop", "queue", "buffer")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
+        self.loop, self.queue, self.buffer = loop, queue, deque()
+
+    def push(self, item) -> None:
+        buf = self.buffer
+        buf.append(item)
+        if len(buf) == 1:
+            _post(self.loop, self._drain)
+
+    def _drain(self) -> None:
+        buf, put = self.buffer, self.queue.put_nowait
+        while buf:
+            put(buf.popleft())
+
+
 @dataclass
 class Bus:
     """An asyncio view of a Zenoh session.
@@ -141,12 +181,12 @@ class Bus:
 
     def subscribe(self, key: str) -> asyncio.Queue:
         queue: asyncio.Queue = asyncio.Queue()
-        loop = self.loop
+        push = _Inbox(self.loop, queue).push
 
         def on_sample(sample: zenoh.Sample) -> None:
-            _post(loop, queue.put_nowait, (str(sample.key_expr), sample.payload.to_bytes()))
+            push((str(sample.key_expr), sample.payload.to_bytes()))
 
-        self._keep.append(self.session.declare_subscriber(key, on_sample))
+        self._keep.append(self.session.declare_subscriber(key, _direct(on_sample)))
         return queue
 
     def watch_liveliness(self, key: str) -> asyncio.Queue:
@@ -158,7 +198,7 @@ class Bus:
             kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
             _post(loop, queue.put_nowait, (str(sample.key_expr), kind))
 
-        self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+        self._keep.append(self.session.liveliness().declare_subscriber(key, _direct(on_sample), history=True))
         return queue
 
     def declare_token(self, key: str) -> None:
@@ -179,7 +219,7 @@ class Bus:
             else:
                 query.reply_err(data)
 
-        self._keep.append(self.session.declare_queryable(key, on_query))
+        self._keep.append(self.session.declare_queryable(key, _direct(on_query)))
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish reliably: congestion control BLOCK (the default DROP loses messages)."""
@@ -204,7 +244,8 @@ class Bus:
         def on_done() -> None:
             _post(loop, lambda: done.done() or done.set_result(None))
 
-        self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout_s)
+        handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)  # see _direct
+        self.session.get(key, handler, payload=payload, timeout=timeout_s)
         await done
         return replies
 
