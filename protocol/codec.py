@@ -59,6 +59,9 @@ MAX_ARRAY_ELEMENTS = 4_000_000
 #: Most dimensions an array may have on the wire.
 MAX_NDIM = 8
 
+#: Arrays up to this many elements have their values checked in plain Python (see ``small_ok``).
+_SMALL_ARRAY = 16
+
 #: Largest itemsize among ALLOWED_DTYPES, hence the largest array payload.
 _MAX_ITEMSIZE = max(np.dtype(d).itemsize for d in ALLOWED_DTYPES)
 MAX_ARRAY_BYTES = MAX_ARRAY_ELEMENTS * _MAX_ITEMSIZE
@@ -235,15 +238,54 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
     shape_text = _shape_text(want_shape)
     finite, lo, hi, excl = spec.finite, spec.min, spec.max, spec.exclusive_min
     is_bool = dt.kind == "b"
+    is_float = dt.kind == "f"
+    needs_values = bool(finite or lo is not None or hi is not None)
     iinfo = np.iinfo(dt) if dt.kind in "iu" else None
+    # The canonical wire form of this dtype, as to_wire writes it: [dtype, [dims...], bin].
+    dt_prefix = msgpack.packb([dt_str], use_bin_type=True)
+    dt_prefix = bytes([0x93]) + dt_prefix[1:]  # fixarray of 3, then the dtype string
+    n_prefix = len(dt_prefix)
+    # A zero-length array has one encoding per fixed shape; decode it to one shared read-only array.
+    empty_wire, empty_arr = None, None
+    if ndim and all(w is not None for w in want_shape[1:]):
+        empty_shape = (0, *want_shape[1:])
+        empty_wire = msgpack.packb([dt_str, list(empty_shape), b""], use_bin_type=True)
+        empty_arr = np.frombuffer(b"", dtype=dt).reshape(empty_shape)
+
+    def parse_canonical(data: bytes) -> tuple[tuple[int, ...], bytes] | None:
+        """``(shape, raw)`` if ``data`` is exactly [dtype, [dims < 128], bin] as to_wire writes it, else None.
+
+        Byte for byte these are the values msgpack would unpack, so the
+        checks that follow are the same; any other form (or anything
+        suspicious) goes through the general msgpack path.
+        """
+        if not data.startswith(dt_prefix) or len(data) < n_prefix + 1 + ndim + 2:
+            return None
+        p = n_prefix
+        if data[p] != 0x90 | ndim:
+            return None
+        dims = data[p + 1 : p + 1 + ndim]
+        if ndim and max(dims) >= 0x80:
+            return None
+        p += 1 + ndim
+        tag = data[p]
+        if tag == 0xC4:
+            n, p = data[p + 1], p + 2
+        elif tag == 0xC5:
+            n, p = int.from_bytes(data[p + 1 : p + 3], "big"), p + 3
+        elif tag == 0xC6:
+            n, p = int.from_bytes(data[p + 1 : p + 5], "big"), p + 5
+        else:
+            return None
+        if len(data) - p != n:
+            return None
+        return tuple(dims), data[p:]
 
     def check_shape(shape: tuple[int, ...]) -> None:
         if len(shape) != ndim or any(w is not None and d != w for d, w in zip(shape, want_shape)):
             raise ProtocolError(f"must have shape {shape_text}, got {tuple(shape)}", name)
 
-    def check_values(arr: np.ndarray) -> np.ndarray:
-        if arr.size == 0:
-            return arr
+    def check_values_numpy(arr: np.ndarray) -> np.ndarray:
         if finite and not np.isfinite(arr).all():
             raise ProtocolError("must contain only finite values", name)
         if lo is not None:
@@ -256,9 +298,53 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
                 raise ProtocolError(f"values must be <= {hi}, found {m!r}", name)
         return arr
 
+    def small_ok(arr: np.ndarray) -> bool:
+        """True if a small array certainly passes :func:`check_values_numpy` (Python floats/ints, no numpy calls).
+
+        Most arrays on the wire have a handful of elements, where three numpy
+        reductions cost more than the message's other checks together. Only
+        a pass is decided here; anything doubtful (a non-finite sum, a value
+        out of bounds) goes to the numpy checks, which also word the error.
+        """
+        vals = arr.ravel().tolist()
+        if is_float:
+            total = sum(vals)
+            if total - total != 0.0:  # NaN or inf among the values (or an overflowing sum)
+                return False
+        if lo is not None:
+            m = min(vals)
+            if not (m > lo if excl else m >= lo):
+                return False
+        if hi is not None and not max(vals) <= hi:
+            return False
+        return True
+
+    def check_values(arr: np.ndarray) -> np.ndarray:
+        n = arr.size
+        if n == 0 or not needs_values:
+            return arr
+        if n <= _SMALL_ARRAY and small_ok(arr):
+            return arr
+        return check_values_numpy(arr)
+
     def dec(v: Any) -> np.ndarray:
         if type(v) is not msgpack.ExtType or v.code != EXT_NDARRAY:
             raise ProtocolError(f"must be an array (msgpack ext type {EXT_NDARRAY}), got {_describe(v)}", name)
+        data = v.data
+        if data == empty_wire:
+            return empty_arr
+        fast = parse_canonical(data)
+        if fast is not None:
+            shape_t, raw = fast
+            check_shape(shape_t)
+            count = math.prod(shape_t)
+            if count > MAX_ARRAY_ELEMENTS:
+                raise ProtocolError(f"array of {count} elements exceeds {MAX_ARRAY_ELEMENTS}", name)
+            if len(raw) != count * itemsize:
+                raise ProtocolError(f"array data has {len(raw)} bytes, shape {shape_t} needs {count * itemsize}", name)
+            if is_bool and count and np.frombuffer(raw, dtype=np.uint8).max() > 1:
+                raise ProtocolError("boolean array bytes must be 0 or 1", name)
+            return check_values(np.frombuffer(raw, dtype=dt).reshape(shape_t))
         try:
             payload = msgpack.unpackb(v.data, raw=False, strict_map_key=True, use_list=True, **_ARRAY_LIMITS)
         except Exception as exc:

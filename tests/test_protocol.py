@@ -653,6 +653,95 @@ def test_bool_specs():
     assert isinstance(spec_of(ErrorReply, "reason"), Str)
 
 
+def _noncanonical_ext(dtype: str, shape: list[int], data: bytes) -> msgpack.ExtType:
+    """The same [dtype, shape, bytes] with every dimension as a uint16 and the bytes as bin32.
+
+    msgpack reads it as the same values, but the codec's fast path for its
+    own canonical form does not recognise it, so it takes the general path.
+    """
+    head = b"\x93" + msgpack.packb(dtype) + bytes([0x90 | len(shape)])
+    dims = b"".join(b"\xcd" + int(d).to_bytes(2, "big") for d in shape)
+    return msgpack.ExtType(1, head + dims + b"\xc6" + len(data).to_bytes(4, "big") + data)
+
+
+def _outcome(dec, ext):
+    try:
+        arr = dec(ext)
+    except ProtocolError as e:
+        return ("error", str(e))
+    return ("ok", arr.dtype.str, arr.shape, arr.tobytes(), arr.flags.writeable)
+
+
+def _general_outcome(dec, dtype: str, shape: list[int], raw: bytes):
+    """The decoder's result with both shortcuts off: non-canonical bytes, numpy value checks only."""
+    small = codec._SMALL_ARRAY
+    codec._SMALL_ARRAY = 0
+    try:
+        return _outcome(dec, _noncanonical_ext(dtype, shape, raw))
+    finally:
+        codec._SMALL_ARRAY = small
+
+
+_ARRAY_SPECS = sorted({(s.dtype, s.shape, s.finite, s.min, s.max, s.exclusive_min): s
+                       for cls in MESSAGE_TYPES.values() for f in dataclasses.fields(cls)
+                       for s in [f.metadata[SPEC_KEY]] if isinstance(s, Arr)}.items(), key=repr)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_array_fast_path_decodes_like_the_general_path(data):
+    """The canonical-form and small-array shortcuts of the array decoder change speed, never the result.
+
+    Every array spec of every message kind; values include NaN, infinities,
+    out-of-bounds and extreme numbers; sizes on both sides of the
+    small-array limit; wrong shapes too. The same array in canonical and
+    non-canonical form must give the same array or the same error.
+    """
+    _, spec = data.draw(st.sampled_from(_ARRAY_SPECS))
+    dec, _, _ = codec._array_codec(spec, "x")
+    dt = np.dtype(spec.dtype)
+    n = data.draw(st.integers(0, 3 * codec._SMALL_ARRAY))
+    shape = [n if w is None else w for w in spec.shape]
+    if data.draw(st.booleans()) and len(shape) > 1:
+        shape[-1] += 1  # a wrong fixed dimension
+    count = math.prod(shape)
+    if dt.kind == "f":
+        elems = st.floats(allow_nan=True, allow_infinity=True, width=64)
+        picks = st.one_of(elems, st.sampled_from([0.0, -0.0, -1e-300, 1e308, -1e308, spec.min or 0.0]))
+    elif dt.kind in "iu":
+        info = np.iinfo(dt)
+        picks = st.integers(int(info.min), int(info.max))
+    else:
+        picks = st.booleans()
+    values = data.draw(st.lists(picks, min_size=count, max_size=count))
+    raw = np.array(values, dtype=dt).reshape(shape).tobytes()
+    fast = _outcome(dec, ext_raw(spec.dtype, shape, raw))
+    assert fast == _general_outcome(dec, spec.dtype, shape, raw)
+    if fast[0] == "ok":
+        assert not fast[4]  # read-only, as the general path gives
+
+
+def test_array_fast_path_rejects_what_the_general_path_rejects():
+    dec, _, _ = codec._array_codec(Arr("<f8", (None, 2), finite=True), "p")
+    cases = [
+        ext_raw("<f8", [1, 2], b"\0" * 15),  # one byte short
+        ext_raw("<f8", [1, 2], b"\0" * 17),
+        ext_raw("<f8", [2], b"\0" * 16),  # wrong number of dimensions
+        ext_raw("<f4", [1, 2], b"\0" * 8),  # wrong dtype
+        ext_raw("<f8", [1, 2], np.array([1.0, np.nan]).tobytes()),
+        ext_raw("<f8", [1, 2], np.array([1.0, np.inf]).tobytes()),
+        ext_raw("<f8", [1, 2], np.array([1e308, 1e308]).tobytes()),  # finite, but the sum overflows
+    ]
+    for i, ext in enumerate(cases):
+        shape = msgpack.unpackb(ext.data)[1]
+        raw = msgpack.unpackb(ext.data)[2]
+        assert _outcome(dec, ext) == _general_outcome(dec, msgpack.unpackb(ext.data)[0], shape, raw), i
+    assert _outcome(dec, cases[-1])[0] == "ok"
+    assert [_outcome(dec, c)[0] for c in cases[:-1]] == ["error"] * (len(cases) - 1)
+    empty = dec(ext_raw("<f8", [0, 2], b""))
+    assert empty.shape == (0, 2) and empty.dtype == np.dtype("<f8") and not empty.flags.writeable
+
+
 # --------------------------------------------------------------------------
 # Fuzzing: decode raises ProtocolError or returns a valid message
 # --------------------------------------------------------------------------
