@@ -156,7 +156,8 @@ def cmd_run(args) -> int:
     sc = scen.with_overrides(
         sc,
         mission=dict(map=args.map, resolution_m=args.resolution, robots=args.robots, targets=args.targets,
-                     duration_s=args.duration, seed=args.seed, agents_per_process=args.agents_per_process),
+                     duration_s=args.duration, seed=args.seed, agents_per_process=args.agents_per_process,
+                     neighbour_audit=args.audit),
         robot=dict(partition=args.partition, d_f_m=args.d_f, strategy=args.strategy))
     if sc.mission.map.endswith((".yaml", ".yml")):
         from deploy.maps import load_map
@@ -241,6 +242,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--d-f", type=float, default=None, help="frontier distance threshold d_f [m] (inf allowed)")
     p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None)
     p.add_argument("--agents-per-process", type=int, default=None)
+    p.add_argument("--audit", choices=["full", "sampled"], default=None,
+                   help="neighbour-traffic audit: every message, or 10 steps in every 100 (default; "
+                        "the full audit sends all traffic to the supervisor too)")
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
     p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer (rerun+http://...)")
     p.add_argument("--router", default=None, metavar="ENDPOINT",

@@ -8,9 +8,16 @@ their liveliness tokens, and then watches the run as a monitor:
 - it evaluates every step (OSPA of the union of the robots' estimates
   against the ground truth, explored fraction, robots per strategy) and
   writes ``metrics.csv`` and ``targets.csv`` as it goes;
-- it checks that every neighbour message a robot sends is addressed to one
-  of that robot's links of that step (from the robots' status messages);
-- it counts messages and bytes per robot.
+- it audits the neighbour traffic: a neighbour message it sees must be
+  addressed to one of its sender's links of that step (from the robots'
+  status messages). The full audit (``neighbour_audit = "full"``, what the
+  tests use) subscribes to every message and also counts them per robot;
+  the default sampled audit subscribes to the neighbour traffic in 10
+  steps of every 100 only, since every message the supervisor receives is
+  one more the router forwards (the full audit made a 300-step run 12%
+  slower);
+- it reports the messages and bytes each robot says it sent (RobotStatus
+  counters; with the full audit the counts it saw are reported too).
 
 When the world finishes (or on Ctrl-C, or when the world dies) it stops
 every process, killing those that hang, merges the processes' Rerun files
@@ -75,6 +82,9 @@ class Monitor:
     violations: list[str] = field(default_factory=list)
     messages: dict[int, int] = field(default_factory=dict)
     nbytes: dict[int, int] = field(default_factory=dict)
+    reported: dict[int, tuple[int, int]] = field(default_factory=dict)  # robot -> its (messages, bytes) sent
+    audited_messages: int = 0  # neighbour messages checked against their sender's links
+    audited_steps: set[int] = field(default_factory=set)
     bad: int = 0
     done_step: int = -1
     killed: list = field(default_factory=list)  # (robot process index, step) killed by fault injection
@@ -129,8 +139,13 @@ class Monitor:
             self._bad(key, e)
             return
         self.statuses.setdefault(s.step, {})[s.sender] = s
+        self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
         links = set(s.links.tolist())
-        for to, kind in self.pending_nbr.pop(s.sender, []):
+        pending = self.pending_nbr.pop(s.sender, [])
+        if pending:
+            self.audited_messages += len(pending)
+            self.audited_steps.add(s.step)
+        for to, kind in pending:
             if to not in links:
                 self.violations.append(f"step {s.step}: robot {s.sender} sent {kind} to {to}, "
                                        f"not one of its links {sorted(links)}")
@@ -211,13 +226,30 @@ class Monitor:
                 "steps_evaluated": len(recs),
             }
         out["ospa"] = {"c_m": m.ospa_c_m, "p": m.ospa_p}
-        robots = sorted(set(self.messages) | set(range(m.robots)))
-        out["messages_per_robot"] = {str(i): self.messages.get(i, 0) for i in robots}
-        out["bytes_per_robot"] = {str(i): self.nbytes.get(i, 0) for i in robots}
+        robots = sorted(set(self.reported) | set(range(m.robots)))
+        # The robots' own counters (every neighbour message they sent), from their last status.
+        out["messages_per_robot"] = {str(i): self.reported.get(i, (0, 0))[0] for i in robots}
+        out["bytes_per_robot"] = {str(i): self.reported.get(i, (0, 0))[1] for i in robots}
+        audit = {"mode": m.neighbour_audit, "messages_checked": self.audited_messages,
+                 "steps_checked": len(self.audited_steps)}
+        if m.neighbour_audit == "full":  # every message was seen: the robots' counters must agree
+            audit["messages_seen_per_robot"] = {str(i): self.messages.get(i, 0) for i in robots}
+            audit["bytes_seen_per_robot"] = {str(i): self.nbytes.get(i, 0) for i in robots}
+        out["neighbour_audit"] = audit
         out["neighbour_violations"] = len(self.violations)
         out["neighbour_violation_examples"] = self.violations[:10]
         out["bad_messages_seen"] = self.bad
         return out
+
+
+#: The sampled neighbour audit watches AUDIT_WINDOW_STEPS steps in every AUDIT_PERIOD_STEPS, from step 0.
+AUDIT_PERIOD_STEPS = 100
+AUDIT_WINDOW_STEPS = 10
+
+
+def audit_window(step: int) -> bool:
+    """Is ``step`` in a window of the sampled audit?"""
+    return step % AUDIT_PERIOD_STEPS < AUDIT_WINDOW_STEPS
 
 
 async def _pump(queue: asyncio.Queue, handler) -> None:
@@ -231,9 +263,18 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                    kill_at: tuple[int, int] | None = None) -> None:
     with open_session(settings) as session:
         bus = Bus(session, asyncio.get_running_loop())
-        # One subscriber for everything: a sender's messages then arrive in the order it sent them
-        # (separate subscribers run on separate zenoh threads and could interleave differently).
-        pumps = [asyncio.ensure_future(_pump(bus.subscribe(keys.run_all(run_id)), mon.dispatch))]
+        # One queue for everything: a sender's messages then reach the monitor in the order it sent them.
+        # The sampled audit subscribes to neighbour traffic only in its windows (every message the
+        # supervisor receives is also one more the router forwards: the full audit costs ~12% of a run).
+        full = mon.sc.mission.neighbour_audit == "full"
+        if full:
+            inbox = bus.subscribe(keys.run_all(run_id))
+        else:
+            inbox = bus.subscribe(keys.status_all(run_id))
+            bus.subscribe(keys.est_all(run_id), into=inbox)
+            bus.subscribe(keys.truth_key(run_id), into=inbox)
+        auditing = full
+        pumps = [asyncio.ensure_future(_pump(inbox, mon.dispatch))]
         bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
         t0 = time.monotonic()
         tty = sys.stdout.isatty()
@@ -242,6 +283,13 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
         try:
             while world.poll() is None and not stop_event.is_set():
                 await asyncio.sleep(0.2)
+                if not full:
+                    want = audit_window(mon.done_step + 1)
+                    if want and not auditing:
+                        bus.subscribe(keys.nbr_all(run_id), into=inbox)
+                    elif auditing and not want:
+                        bus.unsubscribe(keys.nbr_all(run_id))
+                    auditing = want
                 if kill_at is not None and mon.records and mon.records[-1].step >= kill_at[1]:
                     log.warning("fault injection: killing robot process %d at step %d", kill_at[0], mon.records[-1].step)
                     robots[kill_at[0]].send_signal(signal.SIGKILL)

@@ -14,6 +14,7 @@ the paper's scenario (Sec. IV)::
     ospa_c_m = 10.0           # OSPA cut-off c [m]
     ospa_p = 1.0              # OSPA order p
     log_every_steps = 20      # heavy Rerun layers (view, cell, PHD, path) every this many steps
+    neighbour_audit = "sampled"  # full | sampled: the monitor checks every message, or 10 steps in 100
 
     [world]                   # world.sim.WorldConfig, sensor and targets
     dt_s = 1.0
@@ -55,6 +56,10 @@ from world.sim import WorldConfig
 from world.targets import TargetModel
 
 
+#: How much neighbour traffic the supervisor's monitor checks (see ``deploy.run``).
+NEIGHBOUR_AUDITS = ("full", "sampled")
+
+
 @dataclass(frozen=True)
 class MissionSettings:
     map: str = "paper"
@@ -67,8 +72,12 @@ class MissionSettings:
     ospa_c_m: float = 10.0
     ospa_p: float = 1.0
     log_every_steps: int = 20
+    neighbour_audit: str = "sampled"
 
     def __post_init__(self) -> None:
+        if self.neighbour_audit not in NEIGHBOUR_AUDITS:
+            raise ConfigError(f"must be one of {NEIGHBOUR_AUDITS}, got {self.neighbour_audit!r}",
+                              "mission.neighbour_audit")
         for name in ("robots", "agents_per_process", "log_every_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):

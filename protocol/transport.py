@@ -178,16 +178,34 @@ class Bus:
     loop: asyncio.AbstractEventLoop
     _keep: list = field(default_factory=list)
     _publishers: dict = field(default_factory=dict)
+    _subscribers: dict = field(default_factory=dict)  # key -> [zenoh subscriber]
+    _inboxes: dict = field(default_factory=dict)  # id(queue) -> _Inbox
 
-    def subscribe(self, key: str) -> asyncio.Queue:
-        queue: asyncio.Queue = asyncio.Queue()
-        push = _Inbox(self.loop, queue).push
+    def subscribe(self, key: str, into: asyncio.Queue | None = None) -> asyncio.Queue:
+        """Samples on ``key`` as ``(key, payload)`` in a queue: a new one, or ``into`` (from an earlier call).
+
+        Subscriptions that share a queue share its buffer, so samples that
+        arrive on one link keep their order across the subscriptions.
+        """
+        queue: asyncio.Queue = asyncio.Queue() if into is None else into
+        inbox = self._inboxes.get(id(queue))
+        if inbox is None:
+            inbox = self._inboxes[id(queue)] = _Inbox(self.loop, queue)
+        push = inbox.push
 
         def on_sample(sample: zenoh.Sample) -> None:
             push((str(sample.key_expr), sample.payload.to_bytes()))
 
-        self._keep.append(self.session.declare_subscriber(key, _direct(on_sample)))
+        sub = self.session.declare_subscriber(key, _direct(on_sample))
+        self._keep.append(sub)
+        self._subscribers.setdefault(key, []).append(sub)
         return queue
+
+    def unsubscribe(self, key: str) -> None:
+        """Undeclare every subscription on ``key`` (samples already queued stay queued)."""
+        for sub in self._subscribers.pop(key, []):
+            self._keep.remove(sub)
+            sub.undeclare()
 
     def watch_liveliness(self, key: str) -> asyncio.Queue:
         """Liveliness tokens under ``key``: present ones first (history), then changes."""

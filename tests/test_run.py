@@ -31,13 +31,18 @@ def _scenario(**mission):
 
 
 def test_run_is_the_same_whatever_the_placement_and_only_neighbours_talk(tmp_path):
-    one = run_mission(_scenario(), tmp_path / "one", run_id="p1")
-    two = run_mission(_scenario(agents_per_process=2), tmp_path / "two", run_id="p2")
+    one = run_mission(_scenario(neighbour_audit="full"), tmp_path / "one", run_id="p1")
+    two = run_mission(_scenario(agents_per_process=2, neighbour_audit="full"), tmp_path / "two", run_id="p2")
     for s in (one, two):
         assert s["world_exit_code"] == 0 and all(c == 0 for c in s["robot_exit_codes"])
         assert s["steps_evaluated"] == 120
         assert s["neighbour_violations"] == 0, s["neighbour_violation_examples"]
         assert sum(s["messages_per_robot"].values()) > 1000
+        # The full audit saw every message the robots say they sent, and checked each one.
+        audit = s["neighbour_audit"]
+        assert audit["messages_seen_per_robot"] == s["messages_per_robot"]
+        assert audit["bytes_seen_per_robot"] == s["bytes_per_robot"]
+        assert audit["messages_checked"] == sum(s["messages_per_robot"].values())
     assert len(two["robot_exit_codes"]) == 2
     assert {k: one[k] for k in DETERMINISTIC} == {k: two[k] for k in DETERMINISTIC}
     # Output files: metrics per step, targets per step, scenario copy, merged recording.
@@ -200,6 +205,41 @@ def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
     assert s["robot_exit_codes"][3] != 0 and all(c == 0 for c in s["robot_exit_codes"][:3])
     assert "robot 3 died" in (tmp_path / "world.log").read_text()
     assert s["neighbour_violations"] == 0
+    # The default sampled audit checked the traffic of its first window (steps 0-9) only.
+    audit = s["neighbour_audit"]
+    assert audit["mode"] == "sampled" and "messages_seen_per_robot" not in audit
+    assert 5 <= audit["steps_checked"] <= 15
+    assert 0 < audit["messages_checked"] < sum(s["messages_per_robot"].values())
+
+
+def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_path):
+    import numpy as np
+
+    from deploy.run import Monitor, audit_window
+    from protocol import codec, keys
+    from protocol.messages import RobotStatus
+
+    def status(step, links):
+        return codec.encode(RobotStatus(step=step, sender=1, pose_m=np.zeros(2), goal_m=np.zeros(2), strategy=1,
+                                        beta_m=1.0, nusc_U=0.0, links=np.array(links, dtype=np.int32),
+                                        neighbours=np.array(links, dtype=np.int32), messages_sent=3,
+                                        bytes_sent=30))
+
+    mon = Monitor(_scenario(neighbour_audit="full"), tmp_path)
+    try:
+        mon.dispatch(keys.nbr_key("m1", 2, 1, "robot_state"), b"x" * 10)
+        mon.dispatch(keys.nbr_key("m1", 5, 1, "robot_state"), b"x" * 10)
+        mon.dispatch(keys.status_key("m1", 1), status(0, [2, 3]))
+        mon.dispatch(keys.nbr_key("m1", 3, 1, "link_update"), b"x" * 10)
+        mon.dispatch(keys.status_key("m1", 1), status(1, [2, 3]))
+        out = mon.summary()
+    finally:
+        mon.close()
+    assert out["neighbour_violations"] == 1
+    assert "robot 1 sent robot_state to 5" in out["neighbour_violation_examples"][0]
+    assert out["neighbour_audit"]["messages_checked"] == 3 and out["neighbour_audit"]["steps_checked"] == 2
+    assert out["messages_per_robot"]["1"] == 3 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 3
+    assert [audit_window(k) for k in (0, 9, 10, 99, 100, 109, 110)] == [True, True, False, False, True, True, False]
 
 
 def test_bad_scenario_fails_before_anything_starts(tmp_path):
@@ -209,6 +249,8 @@ def test_bad_scenario_fails_before_anything_starts(tmp_path):
         scen.from_dict({"robot": {"partition": "hexagons"}})
     with pytest.raises(ConfigError, match="mission.bogus"):
         scen.from_dict({"mission": {"bogus": 1}})
+    with pytest.raises(ConfigError, match="mission.neighbour_audit"):
+        scen.from_dict({"mission": {"neighbour_audit": "some"}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[mission\nrobots = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
