@@ -92,6 +92,15 @@ Decoder = Callable[[Any], Any]
 Encoder = Callable[[Any], Any]
 
 
+class _Ext:
+    """A msgpack ext value as :func:`decode` unpacks it (msgpack's own ExtType costs a Python ``__new__``)."""
+
+    __slots__ = ("code", "data")
+
+    def __init__(self, code: int, data: bytes) -> None:
+        self.code, self.data = code, data
+
+
 def _describe(value: Any) -> str:
     """A short description of a received value for error messages (never huge)."""
     if value is None or isinstance(value, (bool, int, float)):
@@ -99,7 +108,7 @@ def _describe(value: Any) -> str:
         return text if len(text) <= 40 else text[:37] + "..."
     if isinstance(value, str):
         return repr(value[:32]) + ("..." if len(value) > 32 else "")
-    if isinstance(value, msgpack.ExtType):
+    if isinstance(value, (msgpack.ExtType, _Ext)):
         return f"ExtType(code={value.code})"
     return type(value).__name__
 
@@ -328,7 +337,8 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
         return check_values_numpy(arr)
 
     def dec(v: Any) -> np.ndarray:
-        if type(v) is not msgpack.ExtType or v.code != EXT_NDARRAY:
+        t = type(v)
+        if (t is not _Ext and t is not msgpack.ExtType) or v.code != EXT_NDARRAY:
             raise ProtocolError(f"must be an array (msgpack ext type {EXT_NDARRAY}), got {_describe(v)}", name)
         data = v.data
         if data == empty_wire:
@@ -554,7 +564,7 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Mess
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **_OUTER_LIMITS)
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
     except Exception as exc:
         raise ProtocolError(f"not a valid msgpack payload ({type(exc).__name__})") from None
     try:

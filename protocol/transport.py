@@ -1,11 +1,18 @@
 """Zenoh sessions for scout processes: loopback-safe configuration and an asyncio bridge.
 
 Zenoh 1.10's Python API has no asyncio interface: subscriber and reply
-callbacks run on zenoh threads (here directly on the receiving thread,
-``indirect=False``, not on a Python thread of their own). :class:`Bus`
-copies each payload to ``bytes`` in the callback and hands it to the event
-loop with ``call_soon_threadsafe`` (REFERENCE.md section 6), one loop
-wake-up per burst of samples, never blocking a zenoh thread.
+callbacks run on zenoh's Python callback threads (one per subscriber and
+per query). :class:`Bus` copies each payload to ``bytes`` in the callback
+and hands it to the event loop with ``call_soon_threadsafe`` (REFERENCE.md
+section 6), one loop wake-up per burst of samples, never blocking a zenoh
+thread.
+
+Callbacks stay on those threads (zenoh-python's default ``indirect=True``).
+Running them directly on zenoh's receiving threads (``indirect=False``)
+saved about 3% of a run's time, but a full mission then stalled for good
+at step 1103: no robot received anything more, while the world, which is
+also the router, kept ticking. A receiving thread that waits for the GIL
+while the interpreter waits on zenoh is the likely cycle.
 
 Defaults stay on this machine: explicit endpoints only, multicast
 scouting off. ``open_session`` must always be used as a context manager:
@@ -19,8 +26,8 @@ import asyncio
 import json
 import os
 import tempfile
+import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -128,42 +135,41 @@ def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
         pass
 
 
-def _direct(fn: Callable) -> "zenoh.handlers.Callback":
-    """A zenoh callback handler that runs ``fn`` on the zenoh thread that received the item.
-
-    Zenoh-python's default (``indirect=True``) hands every item to a Python
-    thread of its own, one per subscriber and a new one per ``get``: an extra
-    thread wake-up per message and a thread start per query. Every callback
-    here only copies the payload and posts it to the event loop, so running
-    it in place is safe and saves that hop.
-    """
-    return zenoh.handlers.Callback(fn, indirect=False)
-
-
 class _Inbox:
-    """Samples from a zenoh thread into an ``asyncio.Queue``, one loop wake-up per burst.
+    """Samples from zenoh threads into an ``asyncio.Queue``, one loop wake-up per burst.
 
     ``call_soon_threadsafe`` writes to the loop's wake-up pipe on every call;
-    here only the sample that finds the buffer empty schedules a drain, and
-    the drain moves everything that arrived meanwhile (appends and pops of a
-    ``deque`` are atomic). Order is kept.
+    here only the sample that finds no drain pending schedules one, and the
+    drain moves everything that arrived meanwhile. Zenoh may run callbacks
+    of one subscriber on several of its threads at once, so the buffer and
+    the pending flag change together under a lock (without it, two pushes
+    could both see the other's item and neither schedule the drain). Order
+    of arrival is kept.
     """
 
-    __slots__ = ("loop", "queue", "buffer")
+    __slots__ = ("loop", "queue", "buffer", "lock", "pending")
 
     def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
-        self.loop, self.queue, self.buffer = loop, queue, deque()
+        self.loop, self.queue = loop, queue
+        self.buffer: list = []
+        self.lock = threading.Lock()
+        self.pending = False
 
     def push(self, item) -> None:
-        buf = self.buffer
-        buf.append(item)
-        if len(buf) == 1:
-            _post(self.loop, self._drain)
+        with self.lock:
+            self.buffer.append(item)
+            if self.pending:
+                return
+            self.pending = True
+        _post(self.loop, self._drain)
 
     def _drain(self) -> None:
-        buf, put = self.buffer, self.queue.put_nowait
-        while buf:
-            put(buf.popleft())
+        with self.lock:
+            items, self.buffer = self.buffer, []
+            self.pending = False
+        put = self.queue.put_nowait
+        for item in items:
+            put(item)
 
 
 @dataclass
@@ -196,7 +202,7 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             push((str(sample.key_expr), sample.payload.to_bytes()))
 
-        sub = self.session.declare_subscriber(key, _direct(on_sample))
+        sub = self.session.declare_subscriber(key, on_sample)
         self._keep.append(sub)
         self._subscribers.setdefault(key, []).append(sub)
         return queue
@@ -216,7 +222,7 @@ class Bus:
             kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
             _post(loop, queue.put_nowait, (str(sample.key_expr), kind))
 
-        self._keep.append(self.session.liveliness().declare_subscriber(key, _direct(on_sample), history=True))
+        self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
         return queue
 
     def declare_token(self, key: str) -> None:
@@ -237,7 +243,7 @@ class Bus:
             else:
                 query.reply_err(data)
 
-        self._keep.append(self.session.declare_queryable(key, _direct(on_query)))
+        self._keep.append(self.session.declare_queryable(key, on_query))
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish reliably: congestion control BLOCK (the default DROP loses messages)."""
@@ -262,8 +268,7 @@ class Bus:
         def on_done() -> None:
             _post(loop, lambda: done.done() or done.set_result(None))
 
-        handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)  # see _direct
-        self.session.get(key, handler, payload=payload, timeout=timeout_s)
+        self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout_s)
         await done
         return replies
 
