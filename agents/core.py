@@ -41,7 +41,9 @@ wait for one from every link):
    computes its share of sensor ``s``'s normalisers only after applying
    every sensor ``< s`` that touches its cells, so the result equals the
    centralised iterated corrector. A sensor with no detection needs no
-   normaliser, so none is exchanged for it.
+   normaliser, so none is exchanged for it, and the sensing robot sends its
+   total only to the links that hold cells of its field of view (each
+   partial says whether its sender does): the others would not use it.
 4. Locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
    1, Eqs. 9-12), the next waypoint along the geodesic path, estimates.
 
@@ -448,7 +450,8 @@ class RobotCore:
             elif sid != self.id:
                 if sid not in cur.partials_sent:
                     part = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
-                    out.append((sid, PartialNormaliser(step=cur.step, sender=self.id, sensor=sid, eta_partial=part)))
+                    out.append((sid, PartialNormaliser(step=cur.step, sender=self.id, sensor=sid, eta_partial=part,
+                                                       holds_fov_cells=self._touches(s))))
                     cur.partials_sent.add(sid)
                 if not self._touches(s):
                     cur.cursor += 1
@@ -469,7 +472,7 @@ class RobotCore:
                     eta = phdlib.total_normalisers(model, s.area_m2, s.Z, summed)
                     cur.own_eta = eta
                     total = TotalNormaliser(step=cur.step, sender=self.id, eta=eta)
-                    out += [(j, total) for j in sorted(self.links)]
+                    out += [(j, total) for j in sorted(self.links) if cur.partials_in[j].holds_fov_cells]
                     cur.own_total_sent = True
                 eta = cur.own_eta
             if cells.size:
@@ -485,7 +488,7 @@ class RobotCore:
         own = cur.sensors.get(self.id)
         if own is not None and len(own.Z) and not cur.own_total_sent:
             return False
-        return all(j in cur.totals_in for j in self.links if len(cur.sensors[j].Z))
+        return all(j in cur.totals_in for j in self.links if len(cur.sensors[j].Z) and self._touches(cur.sensors[j]))
 
     # -------------------------------------------------------------- planner
     def _finish(self) -> None:

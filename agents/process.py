@@ -158,8 +158,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             for i in ids:
                 task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every)
                 tasks[i] = task
-                inbox = bus.subscribe(keys.nbr_inbox(run_id, i))
-                pumps.append(asyncio.ensure_future(_pump(inbox, task.on_message)))
+                bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
                 bus.declare_token(keys.alive_key(run_id, "robot", i))
             pumps.append(asyncio.ensure_future(_watch_peers(lives, tasks)))
@@ -182,15 +181,6 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              bad_messages=t.bad_messages, rejected=len(t.core.rejected))
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
     return {i: t.steps_done for i, t in tasks.items()}
-
-
-async def _pump(queue: asyncio.Queue, handler) -> None:
-    while True:
-        key, data = await queue.get()
-        try:
-            handler(key, data)
-        except Exception:  # a peer's message must never kill the robot
-            log.exception("robot: error while handling a message on %s (ignored)", key)
 
 
 async def _watch_peers(queue: asyncio.Queue, tasks: dict[int, RobotTask]) -> None:

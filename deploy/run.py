@@ -77,7 +77,8 @@ class Monitor:
     truths: dict[int, GroundTruth] = field(default_factory=dict)
     estimates: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
     statuses: dict[int, dict[int, RobotStatus]] = field(default_factory=dict)
-    pending_nbr: dict[int, list[tuple[int, str]]] = field(default_factory=dict)  # sender -> [(to, kind)]
+    pending_nbr: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)  # (sender, step) -> [(to, kind)]
+    links_at: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> its links then
     records: list[StepRecord] = field(default_factory=list)
     violations: list[str] = field(default_factory=list)
     messages: dict[int, int] = field(default_factory=dict)
@@ -140,26 +141,43 @@ class Monitor:
             return
         self.statuses.setdefault(s.step, {})[s.sender] = s
         self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
-        links = set(s.links.tolist())
-        pending = self.pending_nbr.pop(s.sender, [])
-        if pending:
-            self.audited_messages += len(pending)
-            self.audited_steps.add(s.step)
-        for to, kind in pending:
-            if to not in links:
-                self.violations.append(f"step {s.step}: robot {s.sender} sent {kind} to {to}, "
-                                       f"not one of its links {sorted(links)}")
+        links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
+        self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
         self._try_finalise()
 
     def on_nbr(self, key: str, data: bytes) -> None:
+        """A neighbour message: checked against its sender's links of the step it carries.
+
+        The step comes from the payload, not from the order of arrival, so a
+        status that overtakes its sender's last messages (separate
+        subscriptions arrive on separate threads) cannot misattribute them.
+        """
         try:
             k = keys.parse_key(key)
         except ProtocolError as e:
             self._bad(key, e)
             return
-        self.pending_nbr.setdefault(k.frm, []).append((k.to, k.kind))
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
+        step = codec.peek_step(data)
+        if step is None:
+            self._bad(key, ProtocolError("no step in the message"))
+            return
+        links = self.links_at.get((k.frm, step))
+        if links is None:
+            self.pending_nbr.setdefault((k.frm, step), []).append((k.to, k.kind))
+        else:
+            self._audit(k.frm, step, links, [(k.to, k.kind)])
+
+    def _audit(self, sender: int, step: int, links: set[int], sent: list[tuple[int, str]]) -> None:
+        if not sent:
+            return
+        self.audited_messages += len(sent)
+        self.audited_steps.add(step)
+        for to, kind in sent:
+            if to not in links:
+                self.violations.append(f"step {step}: robot {sender} sent {kind} to {to}, "
+                                       f"not one of its links {sorted(links)}")
 
     def _bad(self, key: str, e: Exception) -> None:
         self.bad += 1
@@ -203,6 +221,10 @@ class Monitor:
         self.done_step = k
         for store in (self.truths, self.estimates, self.statuses):
             for old in [s for s in store if s < k - 2]:
+                del store[old]
+        # Messages of a step whose status never came (a robot that died) stay unchecked.
+        for store in (self.links_at, self.pending_nbr):
+            for old in [sk for sk in store if sk[1] < k - 5]:
                 del store[old]
 
     def summary(self) -> dict:

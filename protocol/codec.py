@@ -522,6 +522,20 @@ def _normalise(msg: Any) -> tuple[_KindCodec, dict[str, Any]]:
     return codec, values
 
 
+def peek_step(data: bytes) -> int | None:
+    """The ``step`` field of an encoded message without validating the rest; None if there is none.
+
+    For monitors that only need to know which step a message belongs to
+    (the message itself is never used). Never raises.
+    """
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
+        step = obj["f"]["step"]
+    except Exception:
+        return None
+    return step if type(step) is int and step >= 0 else None
+
+
 def check_message(msg: Any) -> None:
     """Raise ProtocolError (naming the field) unless ``msg`` would encode."""
     _normalise(msg)
@@ -624,4 +638,5 @@ __all__ = [
     "check_message",
     "decode",
     "encode",
+    "peek_step",
 ]

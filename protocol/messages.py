@@ -435,6 +435,8 @@ class PartialNormaliser(MessageBase):
 
     ``eta_partial[j]`` sums detection-likelihood times PHD weight over the
     sender's cells for measurement ``j`` of the sensing robot.
+    ``holds_fov_cells``: whether the sender holds any cell of the sensor's
+    field of view; only then does it need the TotalNormaliser back.
     """
 
     KIND: ClassVar[str] = "partial_normaliser"
@@ -442,6 +444,7 @@ class PartialNormaliser(MessageBase):
     sender: int = wire(ROBOT_ID)
     sensor: int = wire(ROBOT_ID)
     eta_partial: np.ndarray = wire(WEIGHTS)
+    holds_fov_cells: bool = wire(Bool())
 
 
 @register

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 import tempfile
 import threading
@@ -35,6 +36,8 @@ from dataclasses import dataclass, field
 import zenoh
 
 from protocol.errors import ConfigError
+
+log = logging.getLogger("scout.transport")
 
 MODES = ("peer", "client", "router")
 
@@ -136,21 +139,21 @@ def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
 
 
 class _Inbox:
-    """Samples from zenoh threads into an ``asyncio.Queue``, one loop wake-up per burst.
+    """Samples from zenoh threads into the event loop, one loop wake-up per burst.
 
     ``call_soon_threadsafe`` writes to the loop's wake-up pipe on every call;
     here only the sample that finds no drain pending schedules one, and the
-    drain moves everything that arrived meanwhile. Zenoh may run callbacks
-    of one subscriber on several of its threads at once, so the buffer and
+    drain hands everything that arrived meanwhile to ``deliver``, in the
+    loop's thread and in order of arrival. Callbacks of subscriptions that
+    share an inbox run on several zenoh threads at once, so the buffer and
     the pending flag change together under a lock (without it, two pushes
-    could both see the other's item and neither schedule the drain). Order
-    of arrival is kept.
+    could both see the other's item and neither schedule the drain).
     """
 
-    __slots__ = ("loop", "queue", "buffer", "lock", "pending")
+    __slots__ = ("loop", "deliver", "buffer", "lock", "pending")
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> None:
-        self.loop, self.queue = loop, queue
+    def __init__(self, loop: asyncio.AbstractEventLoop, deliver: Callable) -> None:
+        self.loop, self.deliver = loop, deliver
         self.buffer: list = []
         self.lock = threading.Lock()
         self.pending = False
@@ -167,9 +170,19 @@ class _Inbox:
         with self.lock:
             items, self.buffer = self.buffer, []
             self.pending = False
-        put = self.queue.put_nowait
+        deliver = self.deliver
         for item in items:
-            put(item)
+            deliver(item)
+
+
+def _guarded(handler: Callable[[str, bytes], None]) -> Callable[[tuple[str, bytes]], None]:
+    def deliver(item: tuple[str, bytes]) -> None:
+        try:
+            handler(*item)
+        except Exception:  # a peer's message must never kill the process
+            log.exception("error while handling a message on %s (ignored)", item[0])
+
+    return deliver
 
 
 @dataclass
@@ -190,13 +203,26 @@ class Bus:
     def subscribe(self, key: str, into: asyncio.Queue | None = None) -> asyncio.Queue:
         """Samples on ``key`` as ``(key, payload)`` in a queue: a new one, or ``into`` (from an earlier call).
 
-        Subscriptions that share a queue share its buffer, so samples that
+        Subscriptions that share a queue share its inbox, so samples that
         arrive on one link keep their order across the subscriptions.
         """
         queue: asyncio.Queue = asyncio.Queue() if into is None else into
         inbox = self._inboxes.get(id(queue))
         if inbox is None:
-            inbox = self._inboxes[id(queue)] = _Inbox(self.loop, queue)
+            inbox = self._inboxes[id(queue)] = _Inbox(self.loop, queue.put_nowait)
+        self._declare(key, inbox)
+        return queue
+
+    def subscribe_handler(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+        """Call ``handler(key, payload)`` in the event loop for each sample on ``key``, in order.
+
+        No queue and no task in between (a burst of samples is handled in
+        one loop callback). An exception in ``handler`` is logged, never
+        raised.
+        """
+        self._declare(key, _Inbox(self.loop, _guarded(handler)))
+
+    def _declare(self, key: str, inbox: _Inbox) -> None:
         push = inbox.push
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -205,7 +231,6 @@ class Bus:
         sub = self.session.declare_subscriber(key, on_sample)
         self._keep.append(sub)
         self._subscribers.setdefault(key, []).append(sub)
-        return queue
 
     def unsubscribe(self, key: str) -> None:
         """Undeclare every subscription on ``key`` (samples already queued stay queued)."""

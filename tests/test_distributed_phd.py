@@ -83,3 +83,7 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
         world.advance({})  # robots stay put: only the NUSC radii can move the borders
         assert results
     assert spans >= 5, "too few measurements spanned several robots' cells"
+    # Each link with a share sent a partial normaliser; the total went back only to those holding
+    # cells of the sensor's field of view, and still the union equals the centralised filter.
+    kinds = [d.kind for d in run.router.deliveries]
+    assert 0 < kinds.count("total_normaliser") < kinds.count("partial_normaliser")

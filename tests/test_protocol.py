@@ -205,6 +205,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         sender=robot_ids,
         sensor=robot_ids,
         eta_partial=lengths.flatmap(lambda m: f8(m, nonneg)),
+        holds_fov_cells=st.booleans(),
     ),
     TotalNormaliser: st.builds(
         TotalNormaliser, step=steps, sender=robot_ids, eta=lengths.flatmap(lambda m: f8(m, nonneg))

@@ -21,7 +21,7 @@ def test_inbox_delivers_every_sample_pushed_from_several_threads_at_once_in_orde
     async def main() -> list:
         loop = asyncio.get_running_loop()
         queue: asyncio.Queue = asyncio.Queue()
-        inbox = _Inbox(loop, queue)
+        inbox = _Inbox(loop, queue.put_nowait)
         go = threading.Barrier(threads)
         consumed = [threading.Event() for _ in range(rounds)]
 
@@ -55,3 +55,24 @@ def test_inbox_delivers_every_sample_pushed_from_several_threads_at_once_in_orde
     assert sorted(got) == sorted((t, r) for t in range(threads) for r in range(rounds))
     for t in range(threads):
         assert [r for tt, r in got if tt == t] == list(range(rounds))  # each thread's order is kept
+
+
+def test_a_handler_that_raises_is_logged_and_the_next_samples_still_arrive(caplog):
+    from protocol.transport import _guarded
+
+    seen = []
+
+    def handler(key: str, data: bytes) -> None:
+        if data == b"bad":
+            raise ValueError("boom")
+        seen.append((key, data))
+
+    async def main() -> None:
+        inbox = _Inbox(asyncio.get_running_loop(), _guarded(handler))
+        for item in [("k/1", b"a"), ("k/2", b"bad"), ("k/3", b"c")]:
+            inbox.push(item)
+        await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+    assert seen == [("k/1", b"a"), ("k/3", b"c")]
+    assert "k/2" in caplog.text and "boom" in caplog.text

@@ -165,21 +165,21 @@ class WorldServer:
                     w.retire(i)
             t0 = time.perf_counter()
             clock_key, truth_key = keys.clock_key(run.run_id), keys.truth_key(run.run_id)
-            self._publish_truth()
             for _ in range(run.steps):
                 self.commands = {}
                 self._prepare_replies()
                 bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False)))
+                self._publish_truth()  # after the tick: the robots need not wait for it
                 done = await self._wait_for(lambda: set(w.robots) <= set(self.commands), run.step_timeout_s)
                 if not done:
                     log.warning("step %d: no command from robots %s, they keep their pose",
                                 w.step, sorted(set(w.robots) - set(self.commands)))
                 w.advance(self.commands)
-                self._publish_truth()
                 self.stats.steps_done += 1
             self.stats.wall_s = time.perf_counter() - t0
             self._prepare_replies()
             bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=True)))
+            self._publish_truth()
             return self.stats
         finally:
             for p in pumps:
