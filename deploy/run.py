@@ -160,8 +160,8 @@ class Monitor:
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
         step = codec.peek_step(data)
-        if step is None:
-            self._bad(key, ProtocolError("no step in the message"))
+        if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
+            self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
             return
         links = self.links_at.get((k.frm, step))
         if links is None:

@@ -48,7 +48,8 @@ from protocol.messages import (
 )
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes.
-PROTOCOL_VERSION = 1
+#: 2: PartialNormaliser carries ``holds_fov_cells``.
+PROTOCOL_VERSION = 2
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1
@@ -256,7 +257,7 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
     n_prefix = len(dt_prefix)
     # A zero-length array has one encoding per fixed shape; decode it to one shared read-only array.
     empty_wire, empty_arr = None, None
-    if ndim and all(w is not None for w in want_shape[1:]):
+    if ndim and want_shape[0] is None and all(w is not None for w in want_shape[1:]):
         empty_shape = (0, *want_shape[1:])
         empty_wire = msgpack.packb([dt_str, list(empty_shape), b""], use_bin_type=True)
         empty_arr = np.frombuffer(b"", dtype=dt).reshape(empty_shape)
@@ -314,6 +315,8 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
         reductions cost more than the message's other checks together. Only
         a pass is decided here; anything doubtful (a non-finite sum, a value
         out of bounds) goes to the numpy checks, which also word the error.
+        Inclusive bounds only: numpy compares a strict bound in the array's
+        dtype, which can differ from Python's exact comparison.
         """
         vals = arr.ravel().tolist()
         if is_float:
@@ -332,7 +335,7 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
         n = arr.size
         if n == 0 or not needs_values:
             return arr
-        if n <= _SMALL_ARRAY and small_ok(arr):
+        if n <= _SMALL_ARRAY and not excl and small_ok(arr):
             return arr
         return check_values_numpy(arr)
 

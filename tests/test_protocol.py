@@ -373,7 +373,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 1
+    assert obj["v"] == PROTOCOL_VERSION == 2
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -465,7 +465,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 2, -1, "1", 1.0, True, None):
+    for bad in (0, 1, 3, -1, "2", 2.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -703,8 +703,9 @@ def test_array_fast_path_decodes_like_the_general_path(data):
     dt = np.dtype(spec.dtype)
     n = data.draw(st.integers(0, 3 * codec._SMALL_ARRAY))
     shape = [n if w is None else w for w in spec.shape]
-    if data.draw(st.booleans()) and len(shape) > 1:
-        shape[-1] += 1  # a wrong fixed dimension
+    fixed = [i for i, w in enumerate(spec.shape) if w is not None]
+    if fixed and data.draw(st.booleans()):
+        shape[data.draw(st.sampled_from(fixed))] = data.draw(st.sampled_from([0, 1, 3]))  # maybe a wrong size
     count = math.prod(shape)
     if dt.kind == "f":
         elems = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -741,6 +742,10 @@ def test_array_fast_path_rejects_what_the_general_path_rejects():
     assert [_outcome(dec, c)[0] for c in cases[:-1]] == ["error"] * (len(cases) - 1)
     empty = dec(ext_raw("<f8", [0, 2], b""))
     assert empty.shape == (0, 2) and empty.dtype == np.dtype("<f8") and not empty.flags.writeable
+    # A fixed-size field (a position) must not take the shared empty array.
+    pos, _, _ = codec._array_codec(Arr("<f8", (2,), finite=True), "pose_m")
+    with pytest.raises(ProtocolError, match=r"pose_m.*shape \(2,\)"):
+        pos(ext_raw("<f8", [0], b""))
 
 
 # --------------------------------------------------------------------------

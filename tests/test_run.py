@@ -238,14 +238,15 @@ def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_pat
         mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))
         mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(1))  # fine at step 1
         mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), b"\x93garbage")  # no step: a bad message
+        mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), total(5000))  # far ahead: bad, not kept
         out = mon.summary()
     finally:
         mon.close()
     assert out["neighbour_violations"] == 2
     assert all("step 0: robot 1 sent total_normaliser to 5" in v for v in out["neighbour_violation_examples"])
     assert out["neighbour_audit"]["messages_checked"] == 4 and out["neighbour_audit"]["steps_checked"] == 2
-    assert out["bad_messages_seen"] == 1
-    assert out["messages_per_robot"]["1"] == 4 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 5
+    assert out["bad_messages_seen"] == 2 and not mon.pending_nbr
+    assert out["messages_per_robot"]["1"] == 4 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 6
     assert [audit_window(k) for k in (0, 9, 10, 99, 100, 109, 110)] == [True, True, False, False, True, True, False]
 
 
