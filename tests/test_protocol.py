@@ -475,8 +475,8 @@ def test_kind_and_top_level_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
     assert error_field(repack({**obj, "k": "no_such_kind"})) == "k"
     assert error_field(repack({**obj, "k": 3})) == "k"
-    assert error_field(repack({"v": 1, "f": obj["f"]})) == "k"
-    assert error_field(repack({"v": 1, "k": "clock_tick"})) == "f"
+    assert error_field(repack({"v": PROTOCOL_VERSION, "f": obj["f"]})) == "k"
+    assert error_field(repack({"v": PROTOCOL_VERSION, "k": "clock_tick"})) == "f"
     assert error_field(repack({**obj, "f": [1, 2]})) == "f"
     assert error_field(repack({**obj, "extra": 1})) == "extra"
 
@@ -810,7 +810,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 2, 255, -1, "1", 1.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 3, 255, -1, "2", 2.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))
