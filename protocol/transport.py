@@ -11,8 +11,10 @@ Callbacks stay on those threads (zenoh-python's default ``indirect=True``).
 Running them directly on zenoh's receiving threads (``indirect=False``)
 saved about 3% of a run's time, but a full mission then stalled for good
 at step 1103: no robot received anything more, while the world, which is
-also the router, kept ticking. A receiving thread that waits for the GIL
-while the interpreter waits on zenoh is the likely cycle.
+also the router, kept ticking. Either a receiving thread waiting for the
+GIL while the interpreter waited on zenoh, or the inbox as it was then
+(no lock: two receiving threads could each see the other's sample and
+neither schedule the drain) explains it; it was not reproduced.
 
 Defaults stay on this machine: explicit endpoints only, multicast
 scouting off. ``open_session`` must always be used as a context manager:
