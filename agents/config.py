@@ -66,6 +66,11 @@ class RobotConfig:
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
     kde_bandwidth_m: float = 3.0  # h_x = h_y of the frontier KDE, Eq. (10) [m]
     centre_sources: int = 6  # farthest-point sources used for the geodesic centre, Eq. (11)
+    # Send this robot's own geodesic distance field to its links in RobotState, and use a link's
+    # field instead of computing it when both know the same free space (the field is then
+    # bit-identical: results do not change). Trades ~68 KB per link and step on the paper map for
+    # the Dijkstra runs each robot would repeat for every link; off, every robot computes them all.
+    share_fields: bool = True
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -89,5 +94,7 @@ class RobotConfig:
             raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
         if self.strategy not in STRATEGY_MODES:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
+        if not isinstance(self.share_fields, bool):
+            raise ConfigError(f"must be true or false, got {self.share_fields!r}", "robot.share_fields")
         if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):
             raise ConfigError(f"must be an integer >= 2, got {self.centre_sources!r}", "robot.centre_sources")

@@ -88,6 +88,9 @@ from protocol.messages import (
 
 log = logging.getLogger("scout.robot")
 
+_NO_FIELD = np.zeros(0)
+_NO_FIELD.flags.writeable = False
+
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
 _PHASE_KINDS = {
@@ -135,6 +138,7 @@ class _StepState:
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
     result: StepResult | None = None
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
+    fields_from: set = field(default_factory=set)  # links whose distance field was used (no own Dijkstra)
 
 
 class RobotCore:
@@ -174,6 +178,7 @@ class RobotCore:
         self._graph: FreeSpaceGraph | None = None
         self._dist_self: np.ndarray | None = None
         self._started = False
+        self.fields_adopted = 0  # over the run (see _StepState.fields_from)
 
     # ------------------------------------------------------------------ inputs
     def start_step(self, reading: SensorReading) -> list[Outgoing]:
@@ -299,6 +304,7 @@ class RobotCore:
         Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
         cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
         fov_wire = fov.astype(np.int32)
+        digest, node, field_m = self._own_field()
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
             cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
@@ -308,8 +314,24 @@ class RobotCore:
                 beta_m=float(self.beta_m), strategy=int(self.strategy),
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
                 neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
-                fov_cells=fov_wire, measurements_m=Z)))
+                fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_m=field_m)))
         return out
+
+    def _own_field(self) -> tuple[int, int, np.ndarray]:
+        """This robot's geodesic field for its links, when its known map is unchanged since the last diagram.
+
+        ``(digest, node, field)`` of the graph of the last power diagram, or
+        ``(0, -1, empty)`` when this step's reading changed the map (the graph
+        is rebuilt later; while exploring, maps change every step). The field
+        is the one the power diagram of this step uses for this robot, so
+        computing it here costs nothing extra unless a link's map delta
+        changes the map again.
+        """
+        graph = self._graph
+        if graph is None or graph.n_nodes == 0 or not self.config.share_fields:
+            return 0, -1, _NO_FIELD
+        node = int(graph.snap(self.pose_m)[0])
+        return graph.digest, node, graph.field(node)
 
     def _phase_complete(self, phase: int) -> bool:
         got = self.cur.got
@@ -350,6 +372,13 @@ class RobotCore:
         radii = np.array([planner.power_radius_m(u, cfg.nusc_radius_scale_m, cfg.partition) for u in us])
         graph = self._graph or FreeSpaceGraph(self.states, g)
         self._graph = graph
+        # A link's own field, computed on the same known free space, is the one this robot would compute.
+        for j, pose in zip(links, poses[1:]):
+            st = cur.got[(RobotState, j)]
+            if st.field_node >= 0 and st.map_digest == graph.digest \
+                    and int(graph.snap(pose)[0]) == st.field_node and graph.adopt(st.field_node, st.field_m):
+                cur.fields_from.add(j)
+                self.fields_adopted += 1
         diagram = power_diagram(graph, poses, radii, ids)
         self._dist_self = diagram.dist_m[0]
         owner = diagram.owner.reshape(-1).copy()

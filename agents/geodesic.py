@@ -26,6 +26,7 @@ rebuild every step as the known map grows (under 1 ms on 100 x 100).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import OrderedDict
 
@@ -54,7 +55,7 @@ class FreeSpaceGraph:
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees")
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees", "_digest")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100.
     MAX_TREES = 64
@@ -99,7 +100,9 @@ class FreeSpaceGraph:
         data = np.broadcast_to(lengths_m, (n, 8))[valid]
         self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
         self._centres_m: np.ndarray | None = None
-        self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt).
+        self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
+        self._digest: int | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -114,6 +117,62 @@ class FreeSpaceGraph:
             self._centres_m = centres
         return self._centres_m
 
+    @property
+    def digest(self) -> int:
+        """A 63-bit fingerprint of the graph: BLAKE2b of the grid shape and the free mask.
+
+        Two graphs with the same digest were built from the same free cells on
+        the same grid (up to a 2**-63 chance of collision), so they are the
+        same graph and Dijkstra gives them bit-identical trees. Robots use it
+        to decide whether a peer's distance field is the one they would compute
+        themselves (:meth:`adopt`).
+        """
+        if self._digest is None:
+            h = hashlib.blake2b(digest_size=8)
+            h.update(np.asarray(self.free.shape, dtype="<i8").tobytes())
+            h.update(np.packbits(self.free).tobytes())
+            self._digest = int.from_bytes(h.digest(), "little") >> 1
+        return self._digest
+
+    def _compute(self, nodes: list[int]) -> None:
+        dist, pred = dijkstra(self.csr, directed=True, indices=nodes, return_predecessors=True)
+        for row, node in enumerate(nodes):
+            d, p = dist[row].copy(), pred[row].copy()
+            d.flags.writeable = False
+            p.flags.writeable = False
+            self._trees[node] = (d, p)
+
+    def _trim(self, keep: int) -> None:
+        while len(self._trees) > max(self.MAX_TREES, keep):
+            self._trees.popitem(last=False)
+
+    def field(self, node: int) -> np.ndarray:
+        """The read-only distance field ``(n_nodes,)`` [m] from node ``node`` (computed or kept)."""
+        node = int(node)
+        if node not in self._trees:
+            self._compute([node])
+        self._trees.move_to_end(node)
+        d = self._trees[node][0]
+        self._trim(1)
+        return d
+
+    def fields(self, sources: np.ndarray) -> np.ndarray:
+        """Unlimited single-source distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``.
+
+        ``inf`` at unreachable nodes. Kept trees and adopted fields are reused
+        (see :meth:`trees`); a reused field is the very array computed before.
+        """
+        src = np.asarray(sources, dtype=np.int64).reshape(-1)
+        missing = sorted({int(s) for s in src} - self._trees.keys())
+        if missing:
+            self._compute(missing)
+        out = np.empty((src.size, self.n_nodes))
+        for row, node in enumerate(src.tolist()):
+            self._trees.move_to_end(node)
+            out[row] = self._trees[node][0]
+        self._trim(src.size)
+        return out
+
     def trees(self, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unlimited single-source shortest paths from each node of ``sources`` ``(k,)``.
 
@@ -124,26 +183,46 @@ class FreeSpaceGraph:
         tree depends only on its source: the last :attr:`MAX_TREES` trees are
         kept and reused (a robot that stays on its cell, or a neighbour that
         does, costs no new Dijkstra). A reused tree is the very array computed
-        before, so results never depend on what was cached.
+        before, so results never depend on what was cached. A source whose
+        field was adopted has no predecessors yet: its tree is computed.
         """
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
-        missing = sorted({int(s) for s in src} - self._trees.keys())
+        missing = sorted({int(s) for s in src if int(s) not in self._trees or self._trees[int(s)][1] is None})
         if missing:
-            dist, pred = dijkstra(self.csr, directed=True, indices=missing, return_predecessors=True)
-            for row, node in enumerate(missing):
-                d, p = dist[row].copy(), pred[row].copy()
-                d.flags.writeable = False
-                p.flags.writeable = False
-                self._trees[node] = (d, p)
+            self._compute(missing)
         out_d = np.empty((src.size, self.n_nodes))
         out_p = np.empty((src.size, self.n_nodes), dtype=np.int32)
         for row, node in enumerate(src.tolist()):
             d, p = self._trees[node]
             self._trees.move_to_end(node)
             out_d[row], out_p[row] = d, p
-        while len(self._trees) > max(self.MAX_TREES, src.size):
-            self._trees.popitem(last=False)
+        self._trim(src.size)
         return out_d, out_p
+
+    def adopt(self, node: int, dist_m: np.ndarray) -> bool:
+        """Keep ``dist_m`` ``(n_nodes,)`` [m] as the distance field from ``node``, computed elsewhere.
+
+        Meant for a field a peer computed on a graph with the same
+        :attr:`digest` (it is then bit-identical to :meth:`fields`' own
+        result). Checked: ``node`` is a node, the field has one finite-or-inf
+        value ``>= 0`` per node (NaN rejected) and is 0 at ``node``. Returns
+        False (and keeps nothing) when a check fails; True when the field is
+        kept or that node's field already was.
+        """
+        node = int(node)
+        if not 0 <= node < self.n_nodes:
+            return False
+        d = np.asarray(dist_m)
+        if d.dtype != np.float64 or d.shape != (self.n_nodes,) or d[node] != 0.0 or not bool(np.all(d >= 0.0)):
+            return False
+        if node in self._trees:
+            return True
+        if d.flags.writeable:
+            d = d.copy()
+            d.flags.writeable = False
+        self._trees[node] = (d, None)  # the newest entry: it is about to be used
+        self._trim(1)
+        return True
 
     def snap(self, points_m: np.ndarray) -> np.ndarray:
         """Node index of each point ``(k, 2)`` [m]; ``-1`` only if the graph is empty.
@@ -207,7 +286,7 @@ def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray, limit_m: float |
         return np.full((k, *graph.geometry.shape), np.inf)
     sources = graph.snap(pts)
     if np.all(np.isinf(limits)):
-        return graph.to_field(graph.trees(sources)[0])
+        return graph.to_field(graph.fields(sources))
     out = np.empty((k, graph.n_nodes))
     for lim in np.unique(limits):
         rows = np.flatnonzero(limits == lim)

@@ -165,6 +165,7 @@ CELL_STATES = Arr("|i1", (None,), min=0, max=1)
 WEIGHTS = Arr("<f8", (None,), finite=True, min=0.0)
 POINTS_M = Arr("<f8", (None, 2), finite=True)
 ROBOT_IDS = Arr("<i4", (None,), min=0)
+DISTANCES_M = Arr("<f8", (None,), min=0.0)  # >= 0, inf allowed, NaN never
 
 # Strategy codes carried by RobotState.strategy.
 STRATEGY_NONE = 0
@@ -336,6 +337,14 @@ class RobotState(MessageBase):
       ``pose_m``), for the distributed PHD update: every robot holding cells
       in the field of view computes its share of the normalisers
       (PartialNormaliser).
+    - ``map_digest``/``field_node``/``field_m``: the sender's geodesic
+      distance field (Sec. III-A) from its own cell, when it has one for this
+      step: the digest of the known free space it was computed on
+      (``FreeSpaceGraph.digest``), the graph node of the sender's cell, and
+      the distance [m] to every node (``inf`` where unreachable). A receiver
+      whose own known free space has the same digest uses it instead of
+      running the same Dijkstra itself (it is bit-identical). No field:
+      ``field_node = -1``, ``field_m`` empty, ``map_digest`` 0.
 
     One message per link per step carries all of this (it used to be three).
     """
@@ -355,10 +364,18 @@ class RobotState(MessageBase):
     map_states: np.ndarray = wire(CELL_STATES)
     fov_cells: np.ndarray = wire(CELLS)
     measurements_m: np.ndarray = wire(POINTS_M)
+    map_digest: int = wire(Int(min=0))
+    field_node: int = wire(Int(min=-1, max=2**31 - 1))
+    field_m: np.ndarray = wire(DISTANCES_M)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
         _same_length(self, "map_cells", "map_states")
+        if self.field_node < 0:
+            if self.field_m.size:
+                raise ProtocolError("has values but field_node is -1", "field_m")
+        elif not (self.field_node < self.field_m.size and self.field_m[self.field_node] == 0.0):
+            raise ProtocolError(f"is not a distance field from node {self.field_node}", "field_m")
 
 
 @register

@@ -401,3 +401,51 @@ def test_a_stale_distance_field_only_costs_time():
     poly = shortest_path_m(graph_now, [1.5, 1.5], [8.5, 1.5], dist_from_start_m=stale)
     assert poly is not None
     assert path_length_m(poly) == pytest.approx(distances_from(graph_now, [[1.5, 1.5]])[0][1, 8], abs=1e-9)
+
+
+# ---------------------------------------------------------------- shared fields
+
+
+@settings(max_examples=40, deadline=None)
+@given(states=maps, data=st.data())
+def test_digest_names_the_free_space_and_an_adopted_field_is_the_computed_one(states, data):
+    g = _geom(states, 1.0)
+    a, b = FreeSpaceGraph(states, g), FreeSpaceGraph(states.copy(), g)
+    assert a.digest == b.digest and 0 <= a.digest < 2**63
+    if a.n_nodes == 0:
+        return
+    node = data.draw(st.integers(0, a.n_nodes - 1))
+    field = a.field(node)
+    assert b.adopt(node, field)
+    np.testing.assert_array_equal(b.fields(np.array([node]))[0], field)
+    free_iy, free_ix = np.unravel_index(a.flat_of_node[node], states.shape)
+    np.testing.assert_array_equal(a.to_field(field), oracle_distances(states, 1.0, (free_iy, free_ix)))
+    # The adopted field has no tree: asking for the path computes one, with the same distances.
+    d, pred = b.trees(np.array([node]))
+    np.testing.assert_array_equal(d[0], field)
+    assert pred[0][node] < 0
+    changed = states.copy()
+    changed.reshape(-1)[a.flat_of_node[node]] = OCCUPIED  # one free cell less: another graph
+    assert FreeSpaceGraph(changed, g).digest != a.digest
+
+
+def test_adopt_rejects_what_cannot_be_a_field_from_that_node():
+    g = GridGeometry(1.0, (0.0, 0.0), (4, 5))
+    graph = FreeSpaceGraph(np.zeros((4, 5), np.int8), g)
+    good = FreeSpaceGraph(np.zeros((4, 5), np.int8), g).field(3)
+    bad = {
+        "node out of range": (graph.n_nodes, good),
+        "negative node": (-1, good),
+        "too short": (3, good[:-1]),
+        "float32": (3, good.astype(np.float32)),
+        "not 0 at the node": (4, good),
+        "NaN": (3, np.where(np.arange(good.size) == 7, np.nan, good)),
+        "negative": (3, np.where(np.arange(good.size) == 7, -1.0, good)),
+    }
+    for reason, (node, field) in bad.items():
+        assert not graph.adopt(node, field), reason
+        assert node not in graph._trees, reason
+    writable = good.copy()
+    assert graph.adopt(3, writable)
+    writable[0] = 99.0  # the graph kept its own read-only copy
+    assert graph.field(3)[0] == good[0] and not graph.field(3).flags.writeable

@@ -117,7 +117,20 @@ def robot_states(draw):
         map_states=draw(i1(n)),
         fov_cells=draw(lengths.flatmap(i4)),
         measurements_m=draw(lengths.flatmap(lambda m: f8((m, 2)))),
+        **draw(distance_fields()),
     )
+
+
+@st.composite
+def distance_fields(draw):
+    """RobotState's field part: none, or a field (inf allowed) that is 0 at its node."""
+    n = draw(lengths)
+    if n == 0:
+        return dict(map_digest=0, field_node=-1, field_m=np.zeros(0))
+    field_m = draw(f8(n, st.one_of(nonneg, st.just(math.inf))))
+    node = draw(st.integers(0, n - 1))
+    field_m[node] = 0.0
+    return dict(map_digest=draw(st.integers(0, 2**63 - 1)), field_node=node, field_m=field_m)
 
 
 @st.composite
@@ -286,6 +299,9 @@ def good_robot_state(k: int = 3) -> RobotState:
         map_states=np.array([0, 1, 0, 0, 1], dtype=np.int8),
         fov_cells=np.arange(3, dtype=np.int32),
         measurements_m=np.zeros((1, 2)),
+        map_digest=12345,
+        field_node=1,
+        field_m=np.array([1.5, 0.0, math.inf]),
     )
 
 
@@ -565,6 +581,11 @@ def test_cross_field_checks_are_named():
     rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_U": np.ones(2)})) == "neighbour_U"
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_poses_m": np.ones((4, 2))})) == "neighbour_poses_m"
+    # A distance field is 0 at its node, has none without a node, never NaN or negative.
+    for bad in ({"field_node": 0}, {"field_node": 3}, {"field_node": -1},
+                {"field_m": np.array([1.0, 0.0, np.nan])}, {"field_m": np.array([-1.0, 0.0, 1.0])}):
+        assert error_field(raw_payload("robot_state", {**rs, **bad})) == "field_m", bad
+    assert error_field(raw_payload("robot_state", {**rs, "field_node": -2})) == "field_node"
     gt = GroundTruth(
         step=0,
         time_s=0.0,

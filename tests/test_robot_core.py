@@ -78,7 +78,8 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
                       sensor_range_m=12.0, neighbour_ids=np.zeros(0, np.int32),
                       neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0),
                       map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8),
-                      fov_cells=np.zeros(0, np.int32), measurements_m=np.zeros((0, 2)))
+                      fov_cells=np.zeros(0, np.int32), measurements_m=np.zeros((0, 2)),
+                      map_digest=0, field_node=-1, field_m=np.zeros(0))
     # Start the step for robot 0 only, then feed it faults before the real traffic flows.
     outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
     before = len(core.rejected)
@@ -169,3 +170,52 @@ def test_paper_mission_explores_and_switches_strategies():
         seen |= set(m.strategies)
     assert m.explored >= 0.95, m.explored
     assert {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK} <= seen
+
+
+def _known_map_run(config):
+    run = _run(robots=5, config=config)
+    for c in run.router.cores.values():
+        c.states[:] = run.world.grid.cells  # the map is known: every robot has the same free space
+    return run
+
+
+def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras():
+    """With share_fields a robot uses its links' own fields; the run is bit-identical to computing them."""
+    shared, alone = _known_map_run(RobotConfig()), _known_map_run(RobotConfig(share_fields=False))
+    link_steps = 0
+    for _ in range(30):
+        rs, ra = shared.router.run_step({i: shared.world.reading(i) for i in shared.router.cores}), \
+            alone.router.run_step({i: alone.world.reading(i) for i in alone.router.cores})
+        link_steps += sum(len(r.links) for r in rs.values())
+        for i in rs:
+            np.testing.assert_array_equal(rs[i].command.waypoint_m, ra[i].command.waypoint_m)
+            np.testing.assert_array_equal(rs[i].estimates.positions_m, ra[i].estimates.positions_m)
+            assert rs[i].links == ra[i].links and rs[i].neighbours == ra[i].neighbours
+            np.testing.assert_array_equal(shared.router.cores[i].weights, alone.router.cores[i].weights)
+            np.testing.assert_array_equal(shared.router.cores[i].owner, alone.router.cores[i].owner)
+        shared.world.advance({i: r.command.waypoint_m for i, r in rs.items()})
+        alone.world.advance({i: r.command.waypoint_m for i, r in ra.items()})
+    adopted = sum(c.fields_adopted for c in shared.router.cores.values())
+    assert sum(c.fields_adopted for c in alone.router.cores.values()) == 0
+    # Step 0 has no graph yet to take a field from; from step 1 on every link's field is used.
+    assert adopted >= 0.9 * link_steps * 29 / 30 and adopted > 0, (adopted, link_steps)
+
+
+def test_a_field_from_another_map_is_not_used():
+    """A link that knows different free space sends a field with another digest: it is computed, not taken."""
+    run = _known_map_run(RobotConfig())
+    run.step()
+    run.step()
+    core = run.router.cores[0]
+    assert len(core.links) >= 2 and core.cur.fields_from == set(core.cur.links_at_start)
+    other = run.router.cores[sorted(core.links)[0]]
+    flat = other.states.reshape(-1)
+    flat[np.flatnonzero(flat == 0)[-1]] = UNKNOWN  # the link forgets one free cell: another graph
+    other._graph = None
+    run.step()  # the link rebuilds its graph at this step's diagram; meanwhile it sends no field
+    assert core.cur.got[(RobotState, other.id)].field_node == -1 and other.id not in core.cur.fields_from
+    run.step()  # now it sends a field of its own (different) free space
+    sent = core.cur.got[(RobotState, other.id)]
+    assert sent.field_node >= 0 and sent.map_digest == other._graph.digest != core._graph.digest
+    assert other.id not in core.cur.fields_from
+    assert core.cur.fields_from == set(core.cur.links_at_start) - {other.id}
