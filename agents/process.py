@@ -57,6 +57,7 @@ class RobotTask:
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
         self.trajectory: list[np.ndarray] = []
+        self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
 
     @property
     def id(self) -> int:
@@ -126,12 +127,12 @@ class RobotTask:
         self.steps_done += 1
         t2 = time.thread_time()
         self.cpu_s["publish"] += t2 - t
-        if self.rec is not None:
+        if self.log is not None:
             heavy = r.step % self.log_every == 0
             self.trajectory.append(self.core.pose_m.copy())
-            rec_mod.log_robot(self.rec, self.core.geometry, self.id, self.core.pose_m, r, tick.time_s,
-                              self.core.layers() if heavy else None)
-            if heavy:  # the path so far, thinned to at most ~500 points (it is re-logged each time)
+            self.log.add(self.core.pose_m, r, tick.time_s, self.core.layers() if heavy else None)
+            if heavy:  # the steps so far; the path so far, thinned to at most ~500 points (re-logged each time)
+                self.log.flush()
                 path = np.array(self.trajectory)
                 rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, path[:: max(1, len(path) // 500)])
         self.cpu_s["rerun"] += time.thread_time() - t2
@@ -170,6 +171,11 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                     p.cancel()
     finally:
         if rec is not None:
+            for t in tasks.values():
+                try:
+                    t.log.flush()
+                except Exception:  # never lose the rest of the recording over the last few rows
+                    log.exception("robot %d: could not log its last steps", t.id)
             rec_mod.close_recording(rec)
         if stats_dir:
             for i, t in tasks.items():

@@ -111,9 +111,54 @@ def log_truth(rec: rr.RecordingStream, geometry: GridGeometry, truth) -> None:
     rec.log("world/robots", rr.Points2D(to_px(geometry, truth.robot_poses_m), radii=0.6, colors=[0, 0, 0]))
 
 
-def log_robot(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, pose_m: np.ndarray, result,
-              time_s: float, layers: dict | None = None) -> None:
-    """One robot's step: pose, goal and strategy, estimates; the heavy ``layers`` when given.
+class RobotLog:
+    """One robot's layers in the recording; the per-step ones are sent in columns, every few steps.
+
+    Each step adds the robot's pose, goal (labelled with the strategy), target
+    estimates and strategy code to a buffer; :meth:`flush` sends the buffer
+    with ``send_columns`` (one call per entity, however many steps), on both
+    timelines. The recording holds the same rows as one ``log`` per step would
+    write, at a fraction of the cost; a live viewer sees them up to one flush
+    late. Colours, radii and the pose label do not change over a run: they are
+    logged once, static. The heavy ``layers`` are logged at once when given.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, geometry: GridGeometry, robot: int) -> None:
+        self.rec, self.geometry, self.robot = rec, geometry, int(robot)
+        self.base = base = f"robots/{robot}"
+        colour = robot_colour(robot)
+        rec.log(f"{base}/pose", rr.Points2D.from_fields(radii=1.0, colors=colour, labels=[str(robot)]), static=True)
+        rec.log(f"{base}/goal", rr.Points2D.from_fields(radii=0.7, colors=colour), static=True)
+        rec.log(f"{base}/estimates", rr.Points2D.from_fields(radii=0.9, colors=[255, 0, 0]), static=True)
+        self._rows: list[tuple] = []
+
+    def add(self, pose_m: np.ndarray, result, time_s: float, layers: dict | None = None) -> None:
+        """Buffer one step of ``result`` (a ``StepResult``); log ``layers`` (see :func:`log_layers`) now."""
+        g = self.geometry
+        self._rows.append((int(result.step), float(time_s), to_px(g, pose_m).reshape(2), to_px(g, result.goal_m).reshape(2),
+                           STRATEGY_NAMES.get(result.strategy, "?"), to_px(g, result.estimates.positions_m).reshape(-1, 2),
+                           float(result.strategy)))
+        if layers is not None:
+            set_time(self.rec, result.step, time_s)
+            log_layers(self.rec, g, self.robot, layers)
+
+    def flush(self) -> None:
+        """Send the buffered steps (nothing when empty)."""
+        rows, self._rows = self._rows, []
+        if not rows:
+            return
+        steps, times, poses, goals, labels, estimates, strategies = zip(*rows)
+        idx = [rr.TimeColumn("step", sequence=list(steps)), rr.TimeColumn("sim_time", duration=list(times))]
+        base, send = self.base, self.rec.send_columns
+        send(f"{base}/pose", idx, rr.Points2D.columns(positions=np.array(poses)))
+        send(f"{base}/goal", idx, rr.Points2D.columns(positions=np.array(goals), labels=list(labels)))
+        send(f"{base}/estimates", idx, rr.Points2D.columns(positions=np.concatenate(estimates)).partition(
+            [len(e) for e in estimates]))
+        send(f"{base}/strategy", idx, rr.Scalars.columns(scalars=np.array(strategies)))
+
+
+def log_layers(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, layers: dict) -> None:
+    """A robot's heavy layers at the current time: frontiers, the edge of its cell, field of view, PHD.
 
     ``layers`` (see ``RobotCore.layers``): ``own`` (bool grid of P_i),
     ``frontier`` and ``fov`` (flat cells), ``phd`` (grid of held PHD mass).
@@ -121,15 +166,6 @@ def log_robot(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, pose_
     g = geometry
     base = f"robots/{robot}"
     colour = robot_colour(robot)
-    set_time(rec, result.step, time_s)
-    rec.log(f"{base}/pose", rr.Points2D(to_px(g, pose_m), radii=1.0, colors=colour, labels=[str(robot)]))
-    rec.log(f"{base}/goal", rr.Points2D(to_px(g, result.goal_m), radii=0.7, colors=colour,
-                                        labels=[STRATEGY_NAMES.get(result.strategy, "?")]))
-    rec.log(f"{base}/estimates", rr.Points2D(to_px(g, result.estimates.positions_m), radii=0.9,
-                                             colors=[255, 0, 0]))
-    rec.log(f"{base}/strategy", rr.Scalars(float(result.strategy)))
-    if layers is None:
-        return
     own = layers["own"]
     rec.log(f"{base}/frontiers", rr.Points2D(_cells_px(g, layers["frontier"]), radii=0.5, colors=[255, 200, 0]))
     edge = own & ~_eroded(own)
