@@ -49,7 +49,7 @@ from protocol.messages import (
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes.
 #: 2: PartialNormaliser carries ``holds_fov_cells``.
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1
