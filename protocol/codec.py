@@ -48,7 +48,7 @@ from protocol.messages import (
 )
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes.
-#: 2: PartialNormaliser carries ``holds_fov_cells``.
+#: 2: PartialNormaliser carries ``holds_fov_cells``; 3: RobotState carries a distance field.
 PROTOCOL_VERSION = 3
 
 #: msgpack ExtType code of a numpy array.

@@ -481,7 +481,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 3, -1, "2", 2.0, True, None):
+    for bad in (0, 1, 2, 4, -1, "3", 3.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -831,7 +831,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 3, 255, -1, "2", 2.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 2, 4, 255, -1, "3", 3.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))
