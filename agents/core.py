@@ -305,16 +305,25 @@ class RobotCore:
         cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
         fov_wire = fov.astype(np.int32)
         digest, node, field_m = self._own_field()
-        for j in sorted(self.links):
-            # Everything learned since the last delta this peer got (all of the map for a new peer).
-            cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
-            self.sent_seq[j] = self.seq
-            out.append((j, RobotState(
+
+        def state(cells: np.ndarray) -> RobotState:
+            return RobotState(
                 step=cur.step, sender=self.id, pose_m=self.pose_m.copy(), nusc_U=float(self.nusc_U),
                 beta_m=float(self.beta_m), strategy=int(self.strategy),
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
                 neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
-                fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_m=field_m)))
+                fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_m=field_m)
+
+        no_delta: RobotState | None = None  # one message for every peer with nothing new: encoded once
+        for j in sorted(self.links):
+            # Everything learned since the last delta this peer got (all of the map for a new peer).
+            cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
+            self.sent_seq[j] = self.seq
+            if cells.size == 0:
+                no_delta = no_delta or state(cells)
+                out.append((j, no_delta))
+            else:
+                out.append((j, state(cells)))
         return out
 
     def _own_field(self) -> tuple[int, int, np.ndarray]:
@@ -361,7 +370,7 @@ class RobotCore:
             st: RobotState = cur.got[(RobotState, j)]
             self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
-            fov = np.unique(np.asarray(st.fov_cells, dtype=np.int64))
+            fov = _sorted_unique(np.asarray(st.fov_cells, dtype=np.int64))
             cur.sensors[j] = _Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
                                      fov.size * g.resolution_m**2)
         cur.order = sorted(cur.sensors)
@@ -605,14 +614,23 @@ class RobotCore:
 def _adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
     """Ordered pairs (a, b), a != b, of owners whose cells share an edge."""
     pairs = set()
+    base = int(owner.max()) + 1 if owner.size else 1
     for a, b in ((owner[:, :-1], owner[:, 1:]), (owner[:-1, :], owner[1:, :])):
         m = (a != b) & (a >= 0) & (b >= 0)
         if m.any():
-            ab = np.unique(np.stack([a[m], b[m]], axis=1), axis=0)
-            for x, y in ab.tolist():
+            lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
+            for code in np.unique(lo * base + hi).tolist():
+                x, y = divmod(code, base)
                 pairs.add((x, y))
                 pairs.add((y, x))
     return pairs
+
+
+def _sorted_unique(cells: np.ndarray) -> np.ndarray:
+    """``np.unique(cells)``, without the sort when ``cells`` is already strictly increasing (as sent)."""
+    if cells.size < 2 or bool(np.all(cells[1:] > cells[:-1])):
+        return cells
+    return np.unique(cells)
 
 
 def _field_at(field_grid: np.ndarray, g: GridGeometry, p_m: np.ndarray) -> float:

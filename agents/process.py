@@ -58,6 +58,7 @@ class RobotTask:
         self.done = asyncio.Event()
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
+        self._parsed: dict[str, keys.ParsedKey] = {}  # inbox keys seen (a few per link), parsed once
 
     @property
     def id(self) -> int:
@@ -86,7 +87,12 @@ class RobotTask:
     def on_message(self, key: str, data: bytes) -> None:
         t0 = time.thread_time()
         try:
-            k = keys.parse_key(key)
+            k = self._parsed.get(key)
+            if k is None:
+                k = keys.parse_key(key)
+                if len(self._parsed) >= 4096:
+                    self._parsed.clear()
+                self._parsed[key] = k
             msg = codec.decode(data)
             if k.to != self.id or getattr(msg, "sender", None) != k.frm or type(msg).KIND != k.kind:
                 raise ProtocolError(f"key {key} does not match the message it carries", "key")

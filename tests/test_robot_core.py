@@ -219,3 +219,23 @@ def test_a_field_from_another_map_is_not_used():
     assert sent.field_node >= 0 and sent.map_digest == other._graph.digest != core._graph.digest
     assert other.id not in core.cur.fields_from
     assert core.cur.fields_from == set(core.cur.links_at_start) - {other.id}
+
+
+def test_adjacent_pairs_and_sorted_unique_match_plain_python():
+    from agents.core import _adjacent_pairs, _sorted_unique
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        ny, nx = rng.integers(1, 9, 2)
+        owner = rng.choice(np.array([-1, 0, 2, 7, 2**31 - 1]), size=(ny, nx))
+        want = set()
+        for y in range(ny):
+            for x in range(nx):
+                for dy, dx in ((0, 1), (1, 0)):
+                    if y + dy < ny and x + dx < nx:
+                        a, b = int(owner[y, x]), int(owner[y + dy, x + dx])
+                        if a != b and a >= 0 and b >= 0:
+                            want |= {(a, b), (b, a)}
+        assert _adjacent_pairs(owner) == want
+        cells = rng.integers(0, 20, rng.integers(0, 12))
+        np.testing.assert_array_equal(_sorted_unique(cells), np.unique(cells))
+        np.testing.assert_array_equal(_sorted_unique(np.unique(cells)), np.unique(cells))
