@@ -1,8 +1,8 @@
 """Zenoh sessions for scout processes: loopback-safe configuration and an asyncio bridge.
 
-Zenoh 1.10's Python API has no asyncio interface: subscriber and reply
-callbacks run on zenoh's Python callback threads (one per subscriber and
-per query). :class:`Bus` copies each payload to ``bytes`` in the callback
+Zenoh 1.10's Python API has no asyncio interface: subscriber callbacks run
+on zenoh's Python callback threads (one per subscriber; one per query too,
+which is why :meth:`Bus.get` reads its replies from a channel instead). :class:`Bus` copies each payload to ``bytes`` in the callback
 and hands it to the event loop with ``call_soon_threadsafe`` (REFERENCE.md
 section 6), one loop wake-up per burst of samples, never blocking a zenoh
 thread.
@@ -281,21 +281,20 @@ class Bus:
         pub.put(payload)
 
     async def get(self, key: str, payload: bytes, timeout_s: float = 5.0) -> list[tuple[bool, bytes]]:
-        """Query ``key``; the replies as ``(ok, payload)`` once the query completes."""
-        loop = self.loop
-        done: asyncio.Future = loop.create_future()
-        replies: list[tuple[bool, bytes]] = []
+        """Query ``key``; the replies as ``(ok, payload)`` once the query completes.
 
-        def on_reply(reply: zenoh.Reply) -> None:
+        The replies are awaited in the loop's own thread, from zenoh's FIFO
+        channel, so the loop is blocked for the round trip (about 0.3 ms to a
+        live world): a callback handler would start one Python thread per
+        query (zenoh-python runs each callback handler on its own thread),
+        which cost three times the CPU and five times the latency here. Samples
+        that arrive meanwhile wait in their inboxes. The wait ends at the
+        timeout, or at once when the queried process (or the router) is gone.
+        """
+        replies: list[tuple[bool, bytes]] = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is not None:
                 replies.append((True, reply.ok.payload.to_bytes()))
             else:
                 replies.append((False, reply.err.payload.to_bytes()))
-
-        def on_done() -> None:
-            _post(loop, lambda: done.done() or done.set_result(None))
-
-        self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout_s)
-        await done
         return replies
-
