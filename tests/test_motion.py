@@ -93,3 +93,39 @@ def test_static_targets_birth_and_death():
 def test_target_model_rejects_impossible_values(kw):
     with pytest.raises(ConfigError):
         TargetModel(**kw)
+
+
+def test_moves_one_robot_at_a_time_equal_the_batch():
+    g, blocked = _walled()
+    rng = np.random.default_rng(5)
+    poses = rng.uniform(1.2, 18.8, (40, 2))
+    goals = poses + rng.normal(0, 4, (40, 2))
+    batch = step_towards(blocked, g, poses, goals, 2.0)
+    one = np.array([step_towards(blocked, g, p[None], q[None], 2.0)[0] for p, q in zip(poses, goals)])
+    np.testing.assert_array_equal(batch, one)
+
+
+def test_world_prepare_only_saves_time():
+    """Moves and views worked out early (some for a waypoint that then changes) give the same run."""
+    from deploy.maps import fleet_starts, load_map
+    from world.sim import World, WorldConfig
+
+    grid = load_map("procedural:2")
+    early, late = (World(grid, fleet_starts(grid, 5), WorldConfig(targets=TargetModel(count=4)), seed=3)
+                   for _ in range(2))
+    rng = np.random.default_rng(0)
+    for step in range(25):
+        wps = {i: early.poses_m[i] + rng.normal(0, 3, 2) for i in early.robots}
+        for i in early.robots:
+            if rng.random() < 0.3:
+                early.prepare(i, wps[i] + 1.0)  # a waypoint that is not the one finally sent
+            if rng.random() < 0.7:
+                early.prepare(i, wps[i])
+        early.prepare(99, np.zeros(2))  # no such robot: ignored
+        early.advance(wps)
+        late.advance(wps)
+        for i in late.robots:
+            a, b = early.reading(i), late.reading(i)
+            np.testing.assert_array_equal(a.pose_m, b.pose_m)
+            np.testing.assert_array_equal(a.seen_cells, b.seen_cells)
+            np.testing.assert_array_equal(a.detections_m, b.detections_m)

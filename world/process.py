@@ -96,6 +96,7 @@ class WorldServer:
             if cmd.robot not in self.world.poses_m:
                 raise ProtocolError(f"robot {cmd.robot} is not a live robot of this world", "robot")
             self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
+            self.world.prepare(cmd.robot, self.commands[cmd.robot])  # while the others still compute
             self._changed.set()
         except ScoutError as e:
             log.warning("dropped bad command on %s: %s", key, e)

@@ -92,6 +92,8 @@ class World:
                                      np.flatnonzero(self.reachable.ravel()))
         self.step = 0
         self.scans: dict[int, Scan] = {}
+        # robot -> (waypoint, new pose, field of view there): the step's motion worked out early (prepare).
+        self._prepared: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._sense_all()
 
     # --- queries -------------------------------------------------------
@@ -144,31 +146,57 @@ class World:
         self.poses_m.pop(robot, None)
         self.scans.pop(robot, None)
 
+    def _move(self, robot: int, waypoint_m: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        return step_towards(self.blocked, self.geometry, self.poses_m[robot][None], waypoint_m[None],
+                            cfg.robot_max_speed_mps * cfg.dt_s)[0]
+
+    def prepare(self, robot: int, waypoint_m: np.ndarray) -> None:
+        """Work out robot ``robot``'s move and its next field of view now, before :meth:`advance`.
+
+        Only saves time: a world process calls it as each command arrives,
+        while other robots still compute, so that little is left to do
+        between the last command and the next step. Neither the move nor the
+        field of view draws random numbers, and :meth:`advance` uses the
+        prepared ones only for the same waypoint, so the run is the same with
+        or without it. Unknown robots are ignored.
+        """
+        if robot not in self.poses_m:
+            return
+        wp = np.array(waypoint_m, dtype=float).reshape(2)
+        pose = self._move(robot, wp)
+        fov = field_of_view(self.occupied, self.geometry, pose, self.config.sensor_range_m(robot))
+        self._prepared[robot] = (wp, pose, fov)
+
     def advance(self, waypoints_m: dict[int, np.ndarray]) -> None:
         """Apply the step's motion commands, move the targets, start the next step.
 
         Robots without a command stay where they are. Unknown robot ids are
-        ignored (the process layer rejects them before they get here).
+        ignored (the process layer rejects them before they get here). Each
+        robot moves on its own (walls stop it, other robots do not), so the
+        moves are worked out one robot at a time, as :meth:`prepare` does.
         """
-        cfg = self.config
-        ids = [i for i in self.robots if i in waypoints_m]
-        if ids:
-            poses = np.array([self.poses_m[i] for i in ids])
-            goals = np.array([np.asarray(waypoints_m[i], dtype=float) for i in ids])
-            new = step_towards(self.blocked, self.geometry, poses, goals, cfg.robot_max_speed_mps * cfg.dt_s)
-            for i, p in zip(ids, new):
-                self.poses_m[i] = p
-        self.targets.step(self.rng, cfg.dt_s)
+        prepared, self._prepared = self._prepared, {}
+        fovs: dict[int, np.ndarray] = {}
+        for i in [i for i in self.robots if i in waypoints_m]:
+            wp = np.asarray(waypoints_m[i], dtype=float).reshape(2)
+            early = prepared.get(i)
+            if early is not None and np.array_equal(early[0], wp):
+                self.poses_m[i], fovs[i] = early[1], early[2]
+            else:
+                self.poses_m[i] = self._move(i, wp)
+        self.targets.step(self.rng, self.config.dt_s)
         self.step += 1
-        self._sense_all()
+        self._sense_all(fovs)
 
-    def _sense_all(self) -> None:
+    def _sense_all(self, fovs: dict[int, np.ndarray] | None = None) -> None:
         cfg = self.config
         cells = self.grid.cells
         self.scans = {}
         for i in self.robots:
-            r = cfg.sensor_range_m(i)
-            fov = field_of_view(self.occupied, self.geometry, self.poses_m[i], r)
+            fov = (fovs or {}).get(i)
+            if fov is None:
+                fov = field_of_view(self.occupied, self.geometry, self.poses_m[i], cfg.sensor_range_m(i))
             z = detect(self.rng, cfg.sensor, self.geometry, cells, fov, self.targets.positions_m)
             states = cells.ravel()[fov]
             self.scans[i] = Scan(fov, states, z)
