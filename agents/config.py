@@ -69,7 +69,8 @@ class RobotConfig:
     # Send this robot's own geodesic distance field to its links in RobotState, and use a link's
     # field instead of computing it when both know the same free space (the field is then
     # bit-identical: results do not change). Trades ~68 KB per link and step on the paper map for
-    # the Dijkstra runs each robot would repeat for every link; off, every robot computes them all.
+    # the Dijkstra runs each robot would repeat for every link; off, this robot neither sends nor
+    # takes fields and computes them all.
     share_fields: bool = True
 
     def __post_init__(self) -> None:

@@ -30,8 +30,10 @@ wait for one from every link):
 
 1. ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
    cells learned since the last delta that peer got (all of the known map
-   for a peer never linked before), and this step's field of view and
-   detections (the sensor of the corrector).
+   for a peer never linked before), this step's field of view and
+   detections (the sensor of the corrector), and, when its map did not change
+   since its last diagram, its own geodesic distance field: a link with the
+   same known free space (same graph digest) takes it instead of computing it.
    Then the power diagram (Eq. 8, geodesic) over self and links.
 2. ``LinkUpdate``: the sender's cell neighbours and introductions, and the
    predicted PHD (Eq. 1) of every cell it held that the receiver now owns
@@ -138,7 +140,8 @@ class _StepState:
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
     result: StepResult | None = None
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
-    fields_from: set = field(default_factory=set)  # links whose distance field was used (no own Dijkstra)
+    fields_from: set = field(default_factory=set)  # links whose distance field was taken (a Dijkstra saved)
+    fields_kept: set = field(default_factory=set)  # links whose usable field this robot already had
 
 
 class RobotCore:
@@ -382,10 +385,13 @@ class RobotCore:
         graph = self._graph or FreeSpaceGraph(self.states, g)
         self._graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
-        for j, pose in zip(links, poses[1:]):
+        for j, pose in zip(links, poses[1:] if cfg.share_fields else ()):
             st = cur.got[(RobotState, j)]
-            if st.field_node >= 0 and st.map_digest == graph.digest \
-                    and int(graph.snap(pose)[0]) == st.field_node and graph.adopt(st.field_node, st.field_m):
+            if st.field_node < 0 or st.map_digest != graph.digest or int(graph.snap(pose)[0]) != st.field_node:
+                continue
+            if graph.has_field(st.field_node):
+                cur.fields_kept.add(j)  # already here (the link did not move, or another link was there)
+            elif graph.adopt(st.field_node, st.field_m):
                 cur.fields_from.add(j)
                 self.fields_adopted += 1
         diagram = power_diagram(graph, poses, radii, ids)
@@ -614,6 +620,7 @@ class RobotCore:
 def _adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
     """Ordered pairs (a, b), a != b, of owners whose cells share an edge."""
     pairs = set()
+    owner = np.asarray(owner, dtype=np.int64)  # codes up to (2**31)**2 need 64 bits
     base = int(owner.max()) + 1 if owner.size else 1
     for a, b in ((owner[:, :-1], owner[:, 1:]), (owner[:-1, :], owner[1:, :])):
         m = (a != b) & (a >= 0) & (b >= 0)

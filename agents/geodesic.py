@@ -60,6 +60,10 @@ class FreeSpaceGraph:
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100.
     MAX_TREES = 64
 
+    #: How the graph is built from the free mask (neighbours, corner rule, edge lengths); part of
+    #: :attr:`digest`, so change it with any change to ``__init__`` that changes distances.
+    GRAPH_FORMAT = 1
+
     def __init__(self, states: np.ndarray, geometry: GridGeometry) -> None:
         states = np.asarray(states)
         if states.shape != geometry.shape:
@@ -119,17 +123,19 @@ class FreeSpaceGraph:
 
     @property
     def digest(self) -> int:
-        """A 63-bit fingerprint of the graph: BLAKE2b of the grid shape and the free mask.
+        """A 63-bit fingerprint of the graph: BLAKE2b of :attr:`GRAPH_FORMAT`, the grid's shape and
+        resolution, and the free mask.
 
-        Two graphs with the same digest were built from the same free cells on
-        the same grid (up to a 2**-63 chance of collision), so they are the
-        same graph and Dijkstra gives them bit-identical trees. Robots use it
-        to decide whether a peer's distance field is the one they would compute
-        themselves (:meth:`adopt`).
+        Two graphs with the same digest were built the same way from the same
+        free cells at the same resolution (up to a 2**-63 chance of
+        collision), so they are the same graph and Dijkstra gives them
+        bit-identical trees. Robots use it to decide whether a peer's distance
+        field is the one they would compute themselves (:meth:`adopt`).
         """
         if self._digest is None:
             h = hashlib.blake2b(digest_size=8)
-            h.update(np.asarray(self.free.shape, dtype="<i8").tobytes())
+            h.update(np.asarray([self.GRAPH_FORMAT, *self.free.shape], dtype="<i8").tobytes())
+            h.update(np.asarray([self.geometry.resolution_m], dtype="<f8").tobytes())
             h.update(np.packbits(self.free).tobytes())
             self._digest = int.from_bytes(h.digest(), "little") >> 1
         return self._digest
@@ -146,10 +152,18 @@ class FreeSpaceGraph:
         while len(self._trees) > max(self.MAX_TREES, keep):
             self._trees.popitem(last=False)
 
+    def has_field(self, node: int) -> bool:
+        """Is a field from ``node`` kept (computed here or adopted)?"""
+        return int(node) in self._trees
+
     def field(self, node: int) -> np.ndarray:
-        """The read-only distance field ``(n_nodes,)`` [m] from node ``node`` (computed or kept)."""
+        """The read-only distance field ``(n_nodes,)`` [m] from node ``node``, computed on this graph.
+
+        A kept tree is reused; a field adopted from a peer is not (it is
+        recomputed), so what this returns never rests on another robot's word.
+        """
         node = int(node)
-        if node not in self._trees:
+        if node not in self._trees or self._trees[node][1] is None:
             self._compute([node])
         self._trees.move_to_end(node)
         d = self._trees[node][0]
@@ -160,7 +174,8 @@ class FreeSpaceGraph:
         """Unlimited single-source distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``.
 
         ``inf`` at unreachable nodes. Kept trees and adopted fields are reused
-        (see :meth:`trees`); a reused field is the very array computed before.
+        (see :meth:`trees`): a reused field is the very array computed before,
+        here or, for an adopted one, by a peer on a graph of the same digest.
         """
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         missing = sorted({int(s) for s in src} - self._trees.keys())
@@ -184,7 +199,8 @@ class FreeSpaceGraph:
         kept and reused (a robot that stays on its cell, or a neighbour that
         does, costs no new Dijkstra). A reused tree is the very array computed
         before, so results never depend on what was cached. A source whose
-        field was adopted has no predecessors yet: its tree is computed.
+        field was adopted (:meth:`adopt`) has no predecessors: its tree is
+        computed here.
         """
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         missing = sorted({int(s) for s in src if int(s) not in self._trees or self._trees[int(s)][1] is None})

@@ -449,3 +449,15 @@ def test_adopt_rejects_what_cannot_be_a_field_from_that_node():
     assert graph.adopt(3, writable)
     writable[0] = 99.0  # the graph kept its own read-only copy
     assert graph.field(3)[0] == good[0] and not graph.field(3).flags.writeable
+
+
+def test_own_field_is_never_an_adopted_one_and_the_digest_knows_the_resolution():
+    states = np.zeros((6, 7), np.int8)
+    g = GridGeometry(1.0, (0.0, 0.0), states.shape)
+    graph = FreeSpaceGraph(states, g)
+    true = FreeSpaceGraph(states, g).field(2)
+    fake = true * 2.0  # passes adopt's checks (0 at the node, >= 0) but is not this graph's field
+    assert graph.adopt(2, fake) and graph.has_field(2)
+    np.testing.assert_array_equal(graph.fields(np.array([2]))[0], fake)  # taken on the peer's word...
+    np.testing.assert_array_equal(graph.field(2), true)  # ...but what it sends on is its own
+    assert FreeSpaceGraph(states, GridGeometry(0.5, (0.0, 0.0), states.shape)).digest != graph.digest

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from agents.config import RobotConfig
+from agents.core import RobotCore
 from agents.planner import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
@@ -182,11 +183,12 @@ def _known_map_run(config):
 def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras():
     """With share_fields a robot uses its links' own fields; the run is bit-identical to computing them."""
     shared, alone = _known_map_run(RobotConfig()), _known_map_run(RobotConfig(share_fields=False))
-    link_steps = 0
+    link_steps = kept = 0
     for _ in range(30):
         rs, ra = shared.router.run_step({i: shared.world.reading(i) for i in shared.router.cores}), \
             alone.router.run_step({i: alone.world.reading(i) for i in alone.router.cores})
         link_steps += sum(len(r.links) for r in rs.values())
+        kept += sum(len(c.cur.fields_kept) for c in shared.router.cores.values())
         for i in rs:
             np.testing.assert_array_equal(rs[i].command.waypoint_m, ra[i].command.waypoint_m)
             np.testing.assert_array_equal(rs[i].estimates.positions_m, ra[i].estimates.positions_m)
@@ -198,7 +200,7 @@ def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras()
     adopted = sum(c.fields_adopted for c in shared.router.cores.values())
     assert sum(c.fields_adopted for c in alone.router.cores.values()) == 0
     # Step 0 has no graph yet to take a field from; from step 1 on every link's field is used.
-    assert adopted >= 0.9 * link_steps * 29 / 30 and adopted > 0, (adopted, link_steps)
+    assert adopted + kept >= 0.9 * link_steps * 29 / 30 and adopted > kept, (adopted, kept, link_steps)
 
 
 def test_a_field_from_another_map_is_not_used():
@@ -207,7 +209,7 @@ def test_a_field_from_another_map_is_not_used():
     run.step()
     run.step()
     core = run.router.cores[0]
-    assert len(core.links) >= 2 and core.cur.fields_from == set(core.cur.links_at_start)
+    assert len(core.links) >= 2 and core.cur.fields_from | core.cur.fields_kept == set(core.cur.links_at_start)
     other = run.router.cores[sorted(core.links)[0]]
     flat = other.states.reshape(-1)
     flat[np.flatnonzero(flat == 0)[-1]] = UNKNOWN  # the link forgets one free cell: another graph
@@ -217,8 +219,24 @@ def test_a_field_from_another_map_is_not_used():
     run.step()  # now it sends a field of its own (different) free space
     sent = core.cur.got[(RobotState, other.id)]
     assert sent.field_node >= 0 and sent.map_digest == other._graph.digest != core._graph.digest
-    assert other.id not in core.cur.fields_from
-    assert core.cur.fields_from == set(core.cur.links_at_start) - {other.id}
+    assert other.id not in core.cur.fields_from | core.cur.fields_kept
+    assert core.cur.fields_from | core.cur.fields_kept == set(core.cur.links_at_start) - {other.id}
+
+
+def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
+    """share_fields is per robot: off, a robot computes every field itself even when its links send theirs."""
+    run = _run(robots=5)
+    off = RobotConfig(share_fields=False)
+    run.router.cores[0] = RobotCore(0, run.world.geometry, off)
+    for c in run.router.cores.values():
+        c.states[:] = run.world.grid.cells
+    for _ in range(6):
+        run.step()
+    core = run.router.cores[0]
+    assert core.fields_adopted == 0 and not core.cur.fields_from and not core.cur.fields_kept
+    assert all(core.cur.got[(RobotState, j)].field_node >= 0 for j in core.links)  # the others did send
+    other = run.router.cores[sorted(core.links)[0]]
+    assert other.cur.got[(RobotState, 0)].field_node == -1 and other.fields_adopted > 0
 
 
 def test_adjacent_pairs_and_sorted_unique_match_plain_python():
