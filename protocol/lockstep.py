@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections.abc import AsyncIterator
 
 from protocol import codec, keys
@@ -18,6 +19,9 @@ from protocol.messages import ClockTick, ErrorReply, SensorQuery, SensorReading
 from protocol.transport import Bus
 
 log = logging.getLogger("scout.lockstep")
+
+#: Longest the event loop is blocked by one sensor query [s] (see ``query_reading``).
+QUERY_SLICE_S = 1.0
 
 
 async def until_deleted(queue: asyncio.Queue) -> None:
@@ -66,9 +70,19 @@ class Clock:
 
 async def query_reading(bus: Bus, run_id: str, robot: int, step: int,
                         timeout_s: float) -> tuple[SensorReading | None, bytes]:
-    """Robot ``robot``'s reading of ``step`` and its encoded bytes; ``(None, b"")`` if refused or bad."""
-    replies = await bus.get(keys.sensor_key(run_id, robot), codec.encode(SensorQuery(robot=robot, step=step)),
-                            timeout_s)
+    """Robot ``robot``'s reading of ``step`` and its encoded bytes; ``(None, b"")`` if refused or bad.
+
+    :meth:`Bus.get` blocks the event loop while it waits, so a world that is
+    alive but silent is asked again every :data:`QUERY_SLICE_S` at most (the
+    loop runs in between: inboxes, liveliness) until ``timeout_s`` is spent.
+    """
+    deadline = time.monotonic() + timeout_s
+    key, query = keys.sensor_key(run_id, robot), codec.encode(SensorQuery(robot=robot, step=step))
+    while True:
+        replies = await bus.get(key, query, max(0.001, min(QUERY_SLICE_S, deadline - time.monotonic())))
+        if replies or time.monotonic() >= deadline:
+            break
+        await asyncio.sleep(0)
     for ok, data in replies:
         try:
             msg = codec.decode(data, SensorReading if ok else ErrorReply)

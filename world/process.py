@@ -96,11 +96,15 @@ class WorldServer:
             if cmd.robot not in self.world.poses_m:
                 raise ProtocolError(f"robot {cmd.robot} is not a live robot of this world", "robot")
             self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
-            self.world.prepare(cmd.robot, self.commands[cmd.robot])  # while the others still compute
             self._changed.set()
         except ScoutError as e:
             log.warning("dropped bad command on %s: %s", key, e)
             self.stats.bad_messages += 1
+            return
+        try:  # only saves time (advance works it out anyway): never let it drop the command
+            self.world.prepare(cmd.robot, self.commands[cmd.robot])  # while the others still compute
+        except Exception:
+            log.exception("could not prepare the move of robot %d (advance will)", cmd.robot)
 
     def on_liveliness(self, key: str, kind: str) -> None:
         try:

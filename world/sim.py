@@ -145,6 +145,7 @@ class World:
         """Remove a robot that died: it no longer senses, moves or appears in the truth."""
         self.poses_m.pop(robot, None)
         self.scans.pop(robot, None)
+        self._prepared.pop(robot, None)
 
     def _move(self, robot: int, waypoint_m: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -164,6 +165,9 @@ class World:
         if robot not in self.poses_m:
             return
         wp = np.array(waypoint_m, dtype=float).reshape(2)
+        early = self._prepared.get(robot)
+        if early is not None and np.array_equal(early[0], wp):
+            return  # a repeated command
         pose = self._move(robot, wp)
         fov = field_of_view(self.occupied, self.geometry, pose, self.config.sensor_range_m(robot))
         self._prepared[robot] = (wp, pose, fov)
