@@ -385,9 +385,10 @@ class RobotCore:
         graph = self._graph or FreeSpaceGraph(self.states, g)
         self._graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
-        for j, pose in zip(links, poses[1:] if cfg.share_fields else ()):
+        link_nodes = graph.snap(poses[1:]).tolist() if cfg.share_fields and links else []  # one call for all
+        for j, node in zip(links, link_nodes):
             st = cur.got[(RobotState, j)]
-            if st.field_node < 0 or st.map_digest != graph.digest or int(graph.snap(pose)[0]) != st.field_node:
+            if st.field_node < 0 or st.map_digest != graph.digest or node != st.field_node:
                 continue
             if graph.has_field(st.field_node):
                 cur.fields_kept.add(j)  # already here (the link did not move, or another link was there)

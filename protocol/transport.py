@@ -2,10 +2,10 @@
 
 Zenoh 1.10's Python API has no asyncio interface: subscriber callbacks run
 on zenoh's Python callback threads (one per subscriber; one per query too,
-which is why :meth:`Bus.get` reads its replies from a channel instead). :class:`Bus` copies each payload to ``bytes`` in the callback
-and hands it to the event loop with ``call_soon_threadsafe`` (REFERENCE.md
-section 6), one loop wake-up per burst of samples, never blocking a zenoh
-thread.
+which is why :meth:`Bus.get` reads its replies from a channel instead).
+:class:`Bus` copies each payload to ``bytes`` in the callback and hands it
+to the event loop with ``call_soon_threadsafe`` (REFERENCE.md section 6),
+one loop wake-up per burst of samples, never blocking a zenoh thread.
 
 Callbacks stay on those threads (zenoh-python's default ``indirect=True``).
 Running them directly on zenoh's receiving threads (``indirect=False``)
