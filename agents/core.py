@@ -23,7 +23,11 @@ symmetric so each robot knows whose messages to wait for:
   when their cells share an edge in ``j``'s diagram or they are within
   ``link_range_m`` (neighbours of neighbours); it tells both, so the new
   link is symmetric too;
-- a link whose robot dies (liveliness) is dropped at once.
+- a link whose robot dies (liveliness) is dropped at once;
+- links can only disagree when the robot that introduced two robots dies
+  before both heard it: the one that counts the other as a link sends it
+  its ``RobotState``, and the other answers :class:`Unlink` ("not linked
+  this step"), so neither waits for the other.
 
 One step, in phases (phases 1 and 2 send one message to every link and
 wait for one from every link):
@@ -86,6 +90,7 @@ from protocol.messages import (
     SensorReading,
     TargetEstimates,
     TotalNormaliser,
+    Unlink,
 )
 
 log = logging.getLogger("scout.robot")
@@ -217,8 +222,14 @@ class RobotCore:
             return self._reject(msg, "too many early messages")
         if step != cur.step:
             return self._reject(msg, f"stale or future step {step} (now {cur.step})")
+        if isinstance(msg, Unlink):
+            return self._unlinked(msg)
         if sender not in self.links:
-            return self._reject(msg, f"sender {sender} is not a linked neighbour")
+            out = self._reject(msg, f"sender {sender} is not a linked neighbour")
+            if isinstance(msg, RobotState) and sender not in self.dead:
+                # It counts us as a link (its introducer died before telling us): release it.
+                out.append((sender, Unlink(step=cur.step, sender=self.id)))
+            return out
         bad = self._check_content(msg)
         if bad:
             return self._reject(msg, bad)
@@ -237,6 +248,38 @@ class RobotCore:
             cur.got[key] = msg
         return self._advance()
 
+    def _unlinked(self, msg: Unlink) -> list[Outgoing]:
+        """Robot ``msg.sender`` is not linked to us this step: stop waiting for it (links stay symmetric)."""
+        j, cur = msg.sender, self.cur
+        if j not in self.links or (RobotState, j) in cur.got:
+            return self._reject(msg, "unlink from a robot that is not a link, or that sent its state")
+        log.info("robot %d: robot %d is not linked to it in step %d", self.id, j, cur.step)
+        self.links.discard(j)
+        self.peers.pop(j, None)
+        return self._advance()
+
+    def waiting_for(self) -> list[tuple[int, str]]:
+        """What this robot waits for in its current step: ``(robot, message kind)`` pairs, sorted.
+
+        Empty when the step is done (or not begun). For recovery (ask those
+        robots to send again) and for reporting a stall.
+        """
+        cur = self.cur
+        if cur is None or cur.result is not None:
+            return []
+        if cur.phase in _PHASE_KINDS:
+            return sorted((j, k.KIND) for j in self.links for k in _PHASE_KINDS[cur.phase]
+                          if (k, j) not in cur.got)
+        out = set()
+        own = cur.sensors.get(self.id)
+        if own is not None and len(own.Z) and not cur.own_total_sent:
+            out |= {(j, PartialNormaliser.KIND) for j in self.links if j not in cur.partials_in}
+        for j in self.links:
+            s = cur.sensors.get(j)
+            if s is not None and len(s.Z) and self._touches(s) and j not in cur.totals_in:
+                out.add((j, TotalNormaliser.KIND))
+        return sorted(out)
+
     def peer_lost(self, robot: int) -> list[Outgoing]:
         """A linked robot died (its liveliness token vanished): stop waiting for it."""
         self.dead.add(robot)
@@ -248,6 +291,11 @@ class RobotCore:
         if self.cur is not None and self.cur.result is None:
             return self._advance()  # the corrector skips the sensors of lost robots
         return []
+
+    @property
+    def phd_mass(self) -> float:
+        """The PHD mass this robot holds (its expected number of targets, unknown cells included)."""
+        return float(self.weights.sum())
 
     @property
     def result(self) -> StepResult | None:

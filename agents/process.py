@@ -12,6 +12,16 @@ A thin shell. Each robot task
   status and then its motion command;
 - tells the core when a linked robot's liveliness token vanishes.
 
+Nothing here is decided by a clock. A step lasts until the core has
+everything it needs; a linked robot is given up only when its liveliness
+token vanishes. Lost or corrupted neighbour messages are recovered: every
+neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
+robot that makes no progress for ``resend_after_s`` sends a :class:`Resend`
+to each robot it waits for, which sends again what it sent it in that
+step (duplicates are ignored by the core). A robot whose world moves past
+its unfinished step, or refuses its reading, has been retired (it was
+frozen past the lease): it stops, without rejoining with stale state.
+
 Several tasks in one process (``--agents-per-process``) use the same code
 and the same Zenoh keys, so placement does not change what is computed.
 """
@@ -34,10 +44,15 @@ from protocol import codec, keys, lockstep
 from protocol import recording as rec_mod
 from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
-from protocol.messages import ClockTick, RobotStatus
+from protocol.faults import MessageFaults
+from protocol.messages import ClockTick, Resend, RobotStatus, WaitReport
 from protocol.transport import Bus, ZenohSettings, open_session
 
 log = logging.getLogger("scout.robot")
+
+
+class Retired(Exception):
+    """The world has moved on without this robot (it was frozen or too long gone): it must not rejoin."""
 
 
 @dataclass
@@ -47,32 +62,55 @@ class RobotTask:
     run_id: str
     rec: object | None = None
     log_every: int = 10
+    faults: MessageFaults | None = None  # injected on the neighbour messages it sends
+    resend_after_s: float = 0.5  # ask the awaited links again after this long without progress [s]
     messages_sent: int = 0
     bytes_sent: int = 0
     bad_messages: int = 0
     steps_done: int = 0
+    resend_requests: int = 0  # Resend messages it sent (recovery of lost messages)
+    resent: int = 0  # messages it sent again on request
 
     def __post_init__(self) -> None:
         # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
+        self.progress = asyncio.Event()  # set whenever a message is taken in
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
         self._parsed: dict[str, keys.ParsedKey] = {}  # inbox keys seen (a few per link), parsed once
+        self._outbox: tuple[int, dict[int, list[tuple[str, bytes]]]] = (-1, {})  # step, to -> [(key, frame)]
 
     @property
     def id(self) -> int:
         return self.core.id
 
+    def _put(self, key: str, frame: bytes) -> None:
+        if self.faults is None or not self.faults.active:
+            self.bus.put(key, frame)
+            return
+        for delay_s, data in self.faults.apply(frame):
+            if delay_s:
+                self.bus.loop.call_later(delay_s, self.bus.put, key, data)
+            else:
+                self.bus.put(key, data)
+
     def send(self, out) -> None:
         encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
+        step = self.core.cur.step if self.core.cur is not None else -1
+        if self._outbox[0] != step:
+            self._outbox = (step, {})
+        box = self._outbox[1]
         for to, msg in out:
             t = time.thread_time()
             data = encoded.get(id(msg))
             if data is None:
-                data = encoded[id(msg)] = codec.encode(msg)
+                data = encoded[id(msg)] = codec.seal(codec.encode(msg))
             t2 = time.thread_time()
-            self.bus.put(keys.nbr_key(self.run_id, to, self.id, type(msg).KIND), data)
+            key = keys.nbr_key(self.run_id, to, self.id, type(msg).KIND)
+            self._put(key, data)
+            if getattr(msg, "step", None) == step:
+                box.setdefault(to, []).append((key, data))
             self.cpu_s["encode"] += t2 - t
             self.cpu_s["put"] += time.thread_time() - t2
             self.messages_sent += 1
@@ -84,7 +122,7 @@ class RobotTask:
         if r is not None and not self.done.is_set() and self.core.cur is not None and r.step == self.core.cur.step:
             self.done.set()
 
-    def on_message(self, key: str, data: bytes) -> None:
+    def on_message(self, key: str, frame: bytes) -> None:
         t0 = time.thread_time()
         try:
             k = self._parsed.get(key)
@@ -93,7 +131,7 @@ class RobotTask:
                 if len(self._parsed) >= 4096:
                     self._parsed.clear()
                 self._parsed[key] = k
-            msg = codec.decode(data)
+            msg = codec.decode(codec.unseal(frame))
             if k.to != self.id or getattr(msg, "sender", None) != k.frm or type(msg).KIND != k.kind:
                 raise ProtocolError(f"key {key} does not match the message it carries", "key")
         except ProtocolError as e:
@@ -102,24 +140,73 @@ class RobotTask:
             return
         t = time.thread_time()
         self.cpu_s["decode"] += t - t0
+        if isinstance(msg, Resend):
+            self._resend(msg)
+            return
         out = self.core.receive(msg)
         self.cpu_s["core"] += time.thread_time() - t
+        self.progress.set()
         self.send(out)
 
-    async def step(self, tick: ClockTick, timeout_s: float) -> bool:
-        reading, _ = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, timeout_s)
+    def _resend(self, req: Resend) -> None:
+        """Send robot ``req.sender`` again what it was sent in step ``req.step`` (it ignores duplicates)."""
+        step, box = self._outbox
+        if req.step != step:
+            return
+        for key, data in box.get(req.sender, []):
+            self._put(key, data)
+            self.resent += 1
+
+    def _ask_again(self, step: int) -> str:
+        """Ask every robot this one waits for to send again; what it waits for, as text."""
+        waiting = self.core.waiting_for()
+        for j in sorted({j for j, _kind in waiting}):
+            data = codec.seal(codec.encode(Resend(step=step, sender=self.id)))
+            self.bus.put(keys.nbr_key(self.run_id, j, self.id, Resend.KIND), data)
+            self.resend_requests += 1
+        return ", ".join(f"{kind} from {j}" for j, kind in waiting) or "nothing (step not begun)"
+
+    async def step(self, tick: ClockTick, clock: lockstep.Clock) -> bool:
+        """Run step ``tick.step`` to the end, however long it takes; False if the world is gone.
+
+        Raises :class:`Retired` when the world refuses this robot or moves
+        past the step before it is done (it only does that for a robot it has
+        retired). While the step waits, the robots awaited are asked again
+        every ``resend_after_s`` and a :class:`WaitReport` is published.
+        """
+        reading, _, refused = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, clock)
         if reading is None:
-            return False
+            if not clock.world_alive:
+                return False
+            raise Retired(f"robot {self.id}: the world refused its reading of step {tick.step}: {refused}")
         self.done.clear()
         t = time.thread_time()
         out = self.core.start_step(reading)
         self.cpu_s["core"] += time.thread_time() - t
         self.send(out)
-        try:
-            await asyncio.wait_for(self.done.wait(), timeout_s)
-        except TimeoutError:
-            log.warning("robot %d: step %d did not complete in %.0f s", self.id, tick.step, timeout_s)
-            return False
+        waited_s = 0.0
+        report_s = 5.0
+        while not self.done.is_set():
+            if clock.latest_step > tick.step:
+                raise Retired(f"robot {self.id}: the world is at step {clock.latest_step} while it is in step "
+                              f"{tick.step}: it was retired")
+            if not clock.world_alive:
+                return False
+            self.progress.clear()
+            clock.changed.clear()
+            waits = [asyncio.ensure_future(e.wait()) for e in (self.done, self.progress, clock.changed)]
+            done, pending = await asyncio.wait(waits, timeout=self.resend_after_s, return_when=asyncio.FIRST_COMPLETED)
+            for w in pending:
+                w.cancel()
+            if not done:  # no progress for resend_after_s: ask again (recovery, never a decision)
+                waited_s += self.resend_after_s
+                what = self._ask_again(tick.step)
+                if waited_s >= report_s:
+                    report_s *= 2
+                    log.info("robot %d: step %d waits for %s (%.0f s)", self.id, tick.step, what, waited_s)
+                    self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
+                        WaitReport(step=tick.step, role="robot", id=self.id,
+                                   waiting_for=f"{what} (waited {waited_s:.0f} s)")))
         r = self.core.result
         t = time.thread_time()
         self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))
@@ -127,7 +214,8 @@ class RobotTask:
                              strategy=r.strategy, beta_m=r.beta_m if not math.isnan(r.beta_m) else math.inf,
                              nusc_U=r.nusc_U, links=np.array(r.links, dtype=np.int32),
                              neighbours=np.array(r.neighbours, dtype=np.int32),
-                             messages_sent=self.messages_sent, bytes_sent=self.bytes_sent)
+                             messages_sent=self.messages_sent, bytes_sent=self.bytes_sent,
+                             phd_mass=self.core.phd_mass)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
         self.steps_done += 1
@@ -146,15 +234,17 @@ class RobotTask:
 
 
 async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config: RobotConfig,
-                     zenoh_settings: ZenohSettings, step_timeout_s: float = 60.0, rrd_path: str | None = None,
+                     zenoh_settings: ZenohSettings, rrd_path: str | None = None,
                      connect_url: str | None = None, recording_id: str | None = None, log_every: int = 10,
-                     stats_dir: str | None = None) -> dict[int, int]:
-    """Run robot tasks ``ids`` until the world's final tick or the world's death; steps done per robot."""
+                     stats_dir: str | None = None, faults: MessageFaults | None = None,
+                     fault_seed: int = 0) -> dict[int, int]:
+    """Run robot tasks ``ids`` until the world's final tick, the world's death or retirement; steps per robot."""
     startup_cpu_s = time.process_time()  # interpreter and imports, before any robot work
     rec = None
     if rrd_path or connect_url:
         rec = rec_mod.open_recording(recording_id or run_id, rrd_path, connect_url)
     tasks: dict[int, RobotTask] = {}
+    retired = ""
     try:
         with open_session(zenoh_settings) as session:
             loop = asyncio.get_running_loop()
@@ -163,7 +253,8 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             clock = lockstep.Clock(bus, run_id, f"robots {ids}")  # before the tokens: no tick is missed
             pumps = []
             for i in ids:
-                task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every)
+                mf = faults.seeded(fault_seed, i) if faults is not None else None
+                task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every, faults=mf)
                 tasks[i] = task
                 bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
@@ -171,10 +262,16 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             pumps.append(asyncio.ensure_future(_watch_peers(lives, tasks)))
             try:
                 async for tick in clock:
-                    await asyncio.gather(*(t.step(tick, step_timeout_s) for t in tasks.values()))
+                    done = await asyncio.gather(*(t.step(tick, clock) for t in tasks.values()))
+                    if not all(done):
+                        break
+            except Retired as e:
+                retired = str(e)
+                log.warning("%s: stopping without rejoining", e)
             finally:
                 for p in pumps:
                     p.cancel()
+                clock.close()
     finally:
         if rec is not None:
             for t in tasks.values():
@@ -190,7 +287,10 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              process_cpu_s=round(time.process_time(), 3),
                              main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
                              robots_in_process=len(tasks),
-                             bad_messages=t.bad_messages, rejected=len(t.core.rejected))
+                             bad_messages=t.bad_messages, rejected=len(t.core.rejected),
+                             resend_requests=t.resend_requests, resent=t.resent,
+                             faults=dict(t.faults.counts) if t.faults is not None else {},
+                             retired=retired)
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
     return {i: t.steps_done for i, t in tasks.items()}
 
@@ -207,3 +307,4 @@ async def _watch_peers(queue: asyncio.Queue, tasks: dict[int, RobotTask]) -> Non
         for t in tasks.values():
             if robot != t.id:
                 t.send(t.core.peer_lost(robot))
+                t.progress.set()

@@ -37,8 +37,6 @@ def _world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clutter-rate", type=float, default=None, help="expected false alarms per scan")
-    p.add_argument("--start-timeout", type=float, default=60.0, help="wait this long for robots [s]")
-    p.add_argument("--step-timeout", type=float, default=10.0, help="wait this long for a silent robot [s]")
 
 
 def build_world(args):
@@ -73,8 +71,7 @@ def cmd_world(args) -> int:
 
         sc = scen.load(args.scenario)
         steps, robots = sc.steps, sc.mission.robots
-    run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
-                           start_timeout_s=args.start_timeout, step_timeout_s=args.step_timeout)
+    run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots)
     stats = asyncio.run(run_world(world, run, settings_from_args(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "
@@ -100,8 +97,8 @@ def cmd_robot(args) -> int:
     # The robots know the extent of the grid they map into, never its contents.
     geometry = load_map(sc.mission.map, sc.mission.resolution_m).geometry
     steps = asyncio.run(run_robots(args.run, ids, geometry, sc.robot_config(), settings_from_args(args),
-                                   args.step_timeout, args.rrd, args.connect_url, args.run,
-                                   sc.mission.log_every_steps, args.stats_dir))
+                                   args.rrd, args.connect_url, args.run, sc.mission.log_every_steps,
+                                   args.stats_dir, sc.faults.messages, sc.faults_seed))
     logging.getLogger("scout.robot").info("robots %s done: %s steps", ids, steps)
     return 0
 
@@ -157,8 +154,8 @@ def cmd_run(args) -> int:
         sc,
         mission=dict(map=args.map, resolution_m=args.resolution, robots=args.robots, targets=args.targets,
                      duration_s=args.duration, seed=args.seed, agents_per_process=args.agents_per_process,
-                     neighbour_audit=args.audit),
-        robot=dict(partition=args.partition, d_f_m=args.d_f, strategy=args.strategy))
+                     neighbour_audit=args.audit, stall_timeout_s=args.stall_timeout),
+        robot=dict(partition=args.partition, d_f_m=args.d_f, strategy=args.strategy), faults=args.fault)
     if sc.mission.map.endswith((".yaml", ".yml")):
         from deploy.maps import load_map
 
@@ -171,6 +168,10 @@ def cmd_run(args) -> int:
     keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
                   "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
     print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
+    if summary.get("stalled"):
+        print(f"scout run: STALLED: {summary['stalled']}\nwhat was recorded so far: {out}/summary.json, "
+              "metrics.csv, targets.csv, recording.rrd", file=sys.stderr)
+        return 3
     print(f"results: {out}/summary.json, metrics.csv, targets.csv, recording.rrd, scenario.toml")
     if summary.get("interrupted"):
         return 130
@@ -204,7 +205,6 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", default="run0")
     p.add_argument("--ids", required=True, help="comma-separated robot ids, e.g. 0,1,2")
     p.add_argument("--scenario", required=True, help="scenario TOML (written by scout run)")
-    p.add_argument("--step-timeout", type=float, default=60.0)
     p.add_argument("--stats-dir", default=None, help="write robot-<id>.json message counts here")
     _recording_args(p)
     add_zenoh_args(p)
@@ -245,6 +245,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--audit", choices=["full", "sampled"], default=None,
                    help="neighbour-traffic audit: every message, or 10 steps in every 100 (default; "
                         "the full audit sends all traffic to the supervisor too)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable): kill:ROBOT@STEP, kill-random:FRACTION, "
+                        "freeze:ROBOT@STEP:SECONDS, drop:P, delay:MAX_MS, duplicate:P, corrupt:P")
+    p.add_argument("--stall-timeout", type=float, default=None,
+                   help="end the run as stalled when no step completes for this long [s]")
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
     p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer (rerun+http://...)")
     p.add_argument("--router", default=None, metavar="ENDPOINT",

@@ -23,8 +23,7 @@ from protocol.transport import Bus, ZenohSettings, open_session, unix_endpoint
 
 def _world_args(args) -> list[str]:
     out = ["--run", args.run, "--map", args.map, "--resolution", str(args.resolution), "--robots", str(args.robots),
-           "--targets", str(args.targets), "--steps", str(args.steps), "--seed", str(args.seed),
-           "--start-timeout", str(args.start_timeout), "--step-timeout", str(args.step_timeout)]
+           "--targets", str(args.targets), "--steps", str(args.steps), "--seed", str(args.seed)]
     if args.clutter_rate is not None:
         out += ["--clutter-rate", str(args.clutter_rate)]
     return out

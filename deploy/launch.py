@@ -27,7 +27,13 @@ def spawn(args: Sequence[str], log_path: str | None = None, env: dict | None = N
 
 
 def stop(procs: Sequence[subprocess.Popen], grace_s: float = 3.0) -> None:
-    """SIGINT, then SIGTERM, then SIGKILL each child's process group until all are gone."""
+    """SIGINT, then SIGTERM, then SIGKILL each child's process group until all are gone (frozen ones resumed)."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGCONT)  # a stopped process would not act on the signals below
+            except ProcessLookupError:
+                pass
     for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
         live = [p for p in procs if p.poll() is None]
         if not live:

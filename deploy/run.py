@@ -49,7 +49,7 @@ from deploy import scenario as scen
 from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError
-from protocol.messages import GroundTruth, RobotStatus, TargetEstimates
+from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, WaitReport
 from protocol.transport import Bus, ZenohSettings, open_session
 from world.metrics import ospa
 
@@ -88,7 +88,10 @@ class Monitor:
     audited_steps: set[int] = field(default_factory=set)
     bad: int = 0
     done_step: int = -1
-    killed: list = field(default_factory=list)  # (robot process index, step) killed by fault injection
+    stalled: str | None = None  # what the watchdog found when the run stopped making progress
+    waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
+    robots_lost: list = field(default_factory=list)  # (robot, step): gone from the ground truth of that step
+    _alive_before: set | None = None
 
     def __post_init__(self) -> None:
         self._metrics_f = open(self.out / "metrics.csv", "w", newline="")
@@ -96,7 +99,8 @@ class Monitor:
         self.metrics_csv = csv.writer(self._metrics_f)
         self.targets_csv = csv.writer(self._targets_f)
         self.metrics_csv.writerow(["time_s", "step", "ospa_m", "explored_fraction", "true_targets",
-                                   "estimated_targets", "robots_explore", "robots_cover", "robots_track"])
+                                   "estimated_targets", "robots_explore", "robots_cover", "robots_track",
+                                   "phd_mass"])
         self.targets_csv.writerow(["time_s", "kind", "id", "x_m", "y_m"])
 
     def close(self) -> None:
@@ -114,6 +118,24 @@ class Monitor:
             self.on_estimates(key, data)
         elif key.endswith("/world/truth"):
             self.on_truth(key, data)
+        elif family == "wait":
+            self.on_wait(key, data)
+
+    def on_wait(self, key: str, data: bytes) -> None:
+        try:
+            w = codec.decode(data, WaitReport)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.waits[(w.role, w.id)] = w
+
+    def describe_waits(self) -> str:
+        """The latest wait reports of the step after the last completed one, world first."""
+        now = [w for w in self.waits.values() if w.step > self.done_step]
+        if not now:
+            return "no process reported what it waits for"
+        now.sort(key=lambda w: (w.role != "world", w.id))
+        return "; ".join(f"{w.role} {w.id} at step {w.step} waits for {w.waiting_for}" for w in now)
 
     def on_truth(self, key: str, data: bytes) -> None:
         try:
@@ -207,8 +229,15 @@ class Monitor:
             strategies[s.strategy] = strategies.get(s.strategy, 0) + 1
         r = StepRecord(k, t.time_s, d, t.explored_fraction, len(t.target_ids), len(est), strategies)
         self.records.append(r)
+        step_statuses = self.statuses.get(k, {})
+        mass = sum(step_statuses[i].phd_mass for i in sorted(step_statuses))
+        alive = set(t.robot_ids.tolist())
+        if self._alive_before is not None:
+            self.robots_lost += [(i, k) for i in sorted(self._alive_before - alive)]
+        self._alive_before = alive
         self.metrics_csv.writerow([f"{t.time_s:.3f}", k, f"{d:.6f}", f"{t.explored_fraction:.6f}", len(t.target_ids),
-                                   len(est), strategies.get(1, 0), strategies.get(2, 0), strategies.get(3, 0)])
+                                   len(est), strategies.get(1, 0), strategies.get(2, 0), strategies.get(3, 0),
+                                   f"{mass:.9f}"])
         for tid, p in zip(t.target_ids.tolist(), t.target_positions_m):
             self.targets_csv.writerow([f"{t.time_s:.3f}", "truth", tid, f"{p[0]:.4f}", f"{p[1]:.4f}"])
         n = 0
@@ -280,11 +309,67 @@ async def _pump(queue: asyncio.Queue, handler) -> None:
         handler(key, data)
 
 
+@dataclass
+class FaultInjector:
+    """Carries out the process faults of a run (kill, freeze) at a random moment inside their step.
+
+    The moment is drawn, from the faults' own seeded generator, uniformly
+    inside the wall time the previous step took; a robot's faults act on the
+    process that holds it. What was done is listed in ``done``.
+    """
+
+    faults: list  # (kind, robot, step, seconds), by step
+    robots: list  # robot processes
+    per_process: int
+    seed: int
+    done: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 0x5EED])
+        self._step_started: dict[int, float] = {}
+
+    def on_step(self, step: int, loop: asyncio.AbstractEventLoop, t0: float) -> None:
+        """Step ``step`` has begun (its ground truth arrived): schedule its faults."""
+        if step in self._step_started:
+            return
+        now = time.monotonic()
+        self._step_started[step] = now
+        last = self._step_started.get(step - 1)
+        span_s = max(0.01, now - last) if last is not None else 0.05
+        for kind, robot, at, seconds in self.faults:
+            if at == step:
+                delay = float(self._rng.uniform(0.0, span_s))
+                loop.call_later(delay, self._act, kind, robot, step, seconds, loop, t0)
+
+    def _act(self, kind: str, robot: int, step: int, seconds: float, loop, t0: float) -> None:
+        index = robot // self.per_process
+        proc = self.robots[index]
+        if proc.poll() is not None:
+            self.done.append(dict(kind=kind, robot=robot, step=step, process=index, result="already exited"))
+            return
+        wall = round(time.monotonic() - t0, 3)
+        if kind == "kill":
+            proc.send_signal(signal.SIGKILL)
+        else:
+            proc.send_signal(signal.SIGSTOP)
+            loop.call_later(seconds, self._resume, proc)
+        log.warning("fault injection: %s of robot %d (process %d) in step %d", kind, robot, index, step)
+        self.done.append(dict(kind=kind, robot=robot, step=step, process=index, wall_s=wall,
+                              **({"seconds": seconds} if kind == "freeze" else {})))
+
+    @staticmethod
+    def _resume(proc) -> None:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+
+
 async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: subprocess.Popen,
                    robots: list[subprocess.Popen], steps: int, dt_s: float, stop_event: asyncio.Event,
-                   kill_at: tuple[int, int] | None = None) -> None:
+                   injector: FaultInjector) -> None:
     with open_session(settings) as session:
-        bus = Bus(session, asyncio.get_running_loop())
+        loop = asyncio.get_running_loop()
+        bus = Bus(session, loop)
+        t0 = time.monotonic()
         # One queue for everything: a sender's messages then reach the monitor in the order it sent them.
         # The sampled audit subscribes to neighbour traffic only in its windows (every message the
         # supervisor receives is also one more the router forwards: the full audit costs ~12% of a run).
@@ -295,13 +380,23 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
             inbox = bus.subscribe(keys.status_all(run_id))
             bus.subscribe(keys.est_all(run_id), into=inbox)
             bus.subscribe(keys.truth_key(run_id), into=inbox)
+            bus.subscribe(keys.wait_all(run_id), into=inbox)
+
+        def dispatch(key: str, data: bytes) -> None:
+            if key.endswith("/world/truth"):
+                step = codec.peek_step(data)
+                if step is not None:
+                    injector.on_step(step, loop, t0)
+            mon.dispatch(key, data)
+
         auditing = full
-        pumps = [asyncio.ensure_future(_pump(inbox, mon.dispatch))]
+        pumps = [asyncio.ensure_future(_pump(inbox, dispatch))]
         bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
-        t0 = time.monotonic()
         tty = sys.stdout.isatty()
         last_print = 0.0
         dead_reported: set[int] = set()
+        stall_s = mon.sc.mission.stall_timeout_s
+        progress_step, progress_t = mon.done_step, time.monotonic()
         try:
             while world.poll() is None and not stop_event.is_set():
                 await asyncio.sleep(0.2)
@@ -312,16 +407,20 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                     elif auditing and not want:
                         bus.unsubscribe(keys.nbr_all(run_id))
                     auditing = want
-                if kill_at is not None and mon.records and mon.records[-1].step >= kill_at[1]:
-                    log.warning("fault injection: killing robot process %d at step %d", kill_at[0], mon.records[-1].step)
-                    robots[kill_at[0]].send_signal(signal.SIGKILL)
-                    mon.killed.append((kill_at[0], mon.records[-1].step))
-                    kill_at = None
                 for i, p in enumerate(robots):
                     if p.poll() is not None and p.returncode != 0 and i not in dead_reported:
                         dead_reported.add(i)
                         log.warning("robot process %d exited (code %s): the mission goes on without it", i, p.returncode)
                 now = time.monotonic()
+                if mon.done_step != progress_step:
+                    progress_step, progress_t = mon.done_step, now
+                idle_s = now - progress_t
+                if idle_s > stall_s:
+                    mon.stalled = (f"no step completed for {idle_s:.0f} s after step {mon.done_step}; "
+                                   f"waiting: {mon.describe_waits()}")
+                    log.error("watchdog: %s", mon.stalled)
+                    print(f"\nscout run: stalled: {mon.stalled}", file=sys.stderr, flush=True)
+                    break
                 if mon.records and (now - last_print > (0.5 if tty else 10.0)):
                     last_print = now
                     r = mon.records[-1]
@@ -330,10 +429,13 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                             f"x{r.time_s / max(wall, 1e-9):5.1f} real time  explored {r.explored:6.1%}  "
                             f"OSPA {r.ospa_m:5.2f} m  S1/S2/S3 {r.strategies.get(1, 0)}/{r.strategies.get(2, 0)}/"
                             f"{r.strategies.get(3, 0)}")
+                    if idle_s > 10.0:
+                        line += f"  (no step for {idle_s:.0f} s)"
                     print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
             # Let the last estimates arrive.
             deadline = time.monotonic() + 2.0
-            while mon.done_step < steps - 1 and time.monotonic() < deadline and not stop_event.is_set():
+            while (mon.done_step < steps - 1 and time.monotonic() < deadline and not stop_event.is_set()
+                   and mon.stalled is None):
                 await asyncio.sleep(0.05)
         finally:
             if tty:
@@ -375,8 +477,7 @@ VIEWERS: list[subprocess.Popen] = []
 
 
 def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
-                run_id: str | None = None, kill_robot_process_at: tuple[int, int] | None = None,
-                router_endpoint: str | None = None, viewer_command: list[str] | None = None,
+                run_id: str | None = None, router_endpoint: str | None = None, viewer_command: list[str] | None = None,
                 viewer_port: int = 9876) -> dict:
     """Run the whole mission as separate processes; returns the summary (also written to summary.json).
 
@@ -388,8 +489,10 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     Tests pass a headless collector (``rerun --serve-grpc --save FILE``) as
     ``viewer_command``.
 
-    ``kill_robot_process_at = (index, step)`` is fault injection for tests: the
-    supervisor SIGKILLs that robot process once the run reaches that step.
+    The scenario's process faults (``[faults]``: kill, kill-random, freeze)
+    are carried out by a :class:`FaultInjector`; the watchdog ends a run in
+    which no step completes for ``mission.stall_timeout_s``, with
+    ``"stalled"`` in the summary naming who waits for what.
     ``router_endpoint``: join a Zenoh router that already runs (``scout router``,
     possibly on another host) instead of making the world process the router;
     the world, the robots and the supervisor then all connect to it as clients.
@@ -432,6 +535,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
                                 *router.as_args()), str(out / "world.log"))
     procs.append(world)
     stop_event = asyncio.Event()
+    injector = None
     old_int = signal.getsignal(signal.SIGINT)
     old_term = signal.getsignal(signal.SIGTERM)
     try:
@@ -457,11 +561,13 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
         try:
+            injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), robots,
+                                     m.agents_per_process, sc.faults_seed)
             loop.run_until_complete(_monitor(run_id, client, mon, world, robots, sc.steps, sc.world.dt_s, stop_event,
-                                             kill_robot_process_at))
+                                             injector))
         finally:
             loop.close()
-        if not interrupted:
+        if not interrupted and mon.stalled is None:
             for p in procs:
                 try:
                     p.wait(15.0)
@@ -486,7 +592,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "interrupted": interrupted,
             "world_exit_code": world.returncode,
             "robot_exit_codes": [p.returncode for p in robots],
-            "killed_by_fault_injection": mon.killed,
+            "stalled": mon.stalled,
+            "faults": _faults_summary(sc, injector, mon, parts),
             **mon.summary(),
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
@@ -501,6 +608,23 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))
         shutil.rmtree(sock_dir, ignore_errors=True)
     return summary
+
+
+def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Monitor, parts: Path) -> dict:
+    """Every fault injected and what it did: processes killed or frozen, robots lost, messages faulted."""
+    counts: dict[str, int] = {}
+    recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0}
+    for d in _robot_stats(parts).values():
+        for k, v in d.get("faults", {}).items():
+            counts[k] = counts.get(k, 0) + v
+        for k in recovery:
+            recovery[k] += d.get(k, 0)
+    return {"specs": list(sc.faults.specs), "seed": sc.faults_seed,
+            "process_faults": injector.done if injector is not None else [],
+            "robots_lost": [{"robot": r, "step": k} for r, k in mon.robots_lost],
+            "messages": counts, "recovery": recovery,
+            "retired_robots_said": {str(d["robot"]): d["retired"] for d in _robot_stats(parts).values()
+                                    if d.get("retired")}}
 
 
 def _robot_stats(parts: Path) -> dict:

@@ -15,6 +15,7 @@ the paper's scenario (Sec. IV)::
     ospa_p = 1.0              # OSPA order p
     log_every_steps = 20      # heavy Rerun layers (view, cell, PHD, path) every this many steps
     neighbour_audit = "sampled"  # full | sampled: the monitor checks every message, or 10 steps in 100
+    stall_timeout_s = 300.0   # the watchdog ends a run in which no step completes for this long [s]
 
     [world]                   # world.sim.WorldConfig, sensor and targets
     dt_s = 1.0
@@ -35,6 +36,10 @@ the paper's scenario (Sec. IV)::
     d_f_m = 50.0              # "inf" for the d_f = infinity ablation
     strategy = "full"
 
+    [faults]                  # fault injection (protocol.faults); --fault adds to it
+    inject = ["kill:3@100", "drop:0.1"]
+    seed = 0                  # the faults' own generator (default: the mission's seed)
+
 The robots' sensing and motion settings (p_d, noise, clutter, speeds, dt)
 follow the world's unless the [robot] table sets them. A bad value fails
 before anything starts, with a :class:`ConfigError` naming the setting.
@@ -50,7 +55,9 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import RobotConfig
+from protocol import faults as faults_mod
 from protocol.errors import ConfigError
+from protocol.faults import FaultPlan
 from world.sensing import SensorModel
 from world.sim import WorldConfig
 from world.targets import TargetModel
@@ -73,6 +80,7 @@ class MissionSettings:
     ospa_p: float = 1.0
     log_every_steps: int = 20
     neighbour_audit: str = "sampled"
+    stall_timeout_s: float = 300.0
 
     def __post_init__(self) -> None:
         if self.neighbour_audit not in NEIGHBOUR_AUDITS:
@@ -86,7 +94,7 @@ class MissionSettings:
             raise ConfigError(f"must be an integer >= 0, got {self.targets!r}", "mission.targets")
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
             raise ConfigError(f"must be an integer >= 0, got {self.seed!r}", "mission.seed")
-        for name in ("resolution_m", "duration_s", "ospa_c_m"):
+        for name in ("resolution_m", "duration_s", "ospa_c_m", "stall_timeout_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"must be a positive number, got {v!r}", f"mission.{name}")
@@ -117,6 +125,12 @@ class Scenario:
     mission: MissionSettings = field(default_factory=MissionSettings)
     world: WorldSettings = field(default_factory=WorldSettings)
     robot: dict[str, Any] = field(default_factory=dict)  # overrides of RobotConfig fields
+    faults: FaultPlan = field(default_factory=FaultPlan)
+    fault_seed: int | None = None  # None: the mission's seed
+
+    @property
+    def faults_seed(self) -> int:
+        return self.mission.seed if self.fault_seed is None else self.fault_seed
 
     # --- derived configurations -------------------------------------------
     @property
@@ -147,6 +161,7 @@ class Scenario:
         self.robot_config()
         if self.steps < 1:
             raise ConfigError("must last at least one step", "mission.duration_s")
+        self.faults.process_faults(self.mission.robots, self.steps, self.faults_seed)
         return self
 
     # --- files -------------------------------------------------------------
@@ -158,6 +173,9 @@ class Scenario:
         lines += ["", "[robot]"]
         rc = self.robot_config()
         lines += [f"{f.name} = {_toml_value(getattr(rc, f.name))}" for f in fields(rc)]
+        lines += ["", "[faults]", "inject = [" + ", ".join(_toml_value(x) for x in self.faults.specs) + "]"]
+        if self.fault_seed is not None:
+            lines.append(f"seed = {self.fault_seed}")
         return "\n".join(lines) + "\n"
 
 
@@ -200,16 +218,27 @@ def _coerce(table: str, cls, raw: dict[str, Any]) -> dict[str, Any]:
 
 def from_dict(data: dict[str, Any]) -> Scenario:
     """A validated scenario from the tables of a TOML document."""
-    unknown = set(data) - {"mission", "world", "robot"}
+    unknown = set(data) - {"mission", "world", "robot", "faults"}
     if unknown:
-        raise ConfigError(f"unknown table(s) {sorted(unknown)}; use [mission], [world], [robot]", "scenario")
-    for t in ("mission", "world", "robot"):
+        raise ConfigError(f"unknown table(s) {sorted(unknown)}; use [mission], [world], [robot], [faults]",
+                          "scenario")
+    for t in ("mission", "world", "robot", "faults"):
         if t in data and not isinstance(data[t], dict):
             raise ConfigError("must be a table", t)
     mission = MissionSettings(**_coerce("mission", MissionSettings, data.get("mission", {})))
     world = WorldSettings(**_coerce("world", WorldSettings, data.get("world", {})))
     robot = _coerce("robot", RobotConfig, data.get("robot", {}))
-    return Scenario(mission, world, robot).validate()
+    f = dict(data.get("faults", {}))
+    extra = set(f) - {"inject", "seed"}
+    if extra:
+        raise ConfigError(f"unknown setting(s) {sorted(extra)} (known: inject, seed)", "faults")
+    inject = f.get("inject", [])
+    if not isinstance(inject, list):
+        raise ConfigError(f"must be a list of fault strings, got {inject!r}", "faults.inject")
+    seed = f.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        raise ConfigError(f"must be an integer >= 0, got {seed!r}", "faults.seed")
+    return Scenario(mission, world, robot, faults_mod.parse(inject), seed).validate()
 
 
 def load(path: str | Path) -> Scenario:
@@ -226,13 +255,14 @@ def load(path: str | Path) -> Scenario:
 
 
 def with_overrides(sc: Scenario, mission: dict[str, Any] | None = None, world: dict[str, Any] | None = None,
-                   robot: dict[str, Any] | None = None) -> Scenario:
-    """The scenario with command-line overrides (None values are ignored), validated."""
+                   robot: dict[str, Any] | None = None, faults: list[str] | None = None) -> Scenario:
+    """The scenario with command-line overrides (None values are ignored; faults add up), validated."""
     m = {k: v for k, v in (mission or {}).items() if v is not None}
     w = {k: v for k, v in (world or {}).items() if v is not None}
     r = {k: v for k, v in (robot or {}).items() if v is not None}
     m = _coerce("mission", MissionSettings, m)
     w = _coerce("world", WorldSettings, w)
     r = _coerce("robot", RobotConfig, r)
+    plan = faults_mod.parse([*sc.faults.specs, *(faults or [])])
     return Scenario(dataclasses.replace(sc.mission, **m), dataclasses.replace(sc.world, **w),
-                    {**sc.robot, **r}).validate()
+                    {**sc.robot, **r}, plan, sc.fault_seed).validate()

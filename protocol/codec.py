@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from typing import Any, Callable
 
 import msgpack
@@ -48,8 +49,9 @@ from protocol.messages import (
 )
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes.
-#: 2: PartialNormaliser carries ``holds_fov_cells``; 3: RobotState carries a distance field.
-PROTOCOL_VERSION = 3
+#: 2: PartialNormaliser carries ``holds_fov_cells``; 3: RobotState carries a distance field;
+#: 4: Unlink, Resend and WaitReport.
+PROTOCOL_VERSION = 4
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1
@@ -539,6 +541,21 @@ def peek_step(data: bytes) -> int | None:
     return step if type(step) is int and step >= 0 else None
 
 
+def seal(data: bytes) -> bytes:
+    """``data`` with its CRC-32 appended: how neighbour messages travel, so corruption is detected."""
+    return data + zlib.crc32(data).to_bytes(4, "little")
+
+
+def unseal(frame: bytes) -> bytes:
+    """The message bytes of a sealed frame; ProtocolError if the checksum does not match."""
+    if len(frame) < 5:
+        raise ProtocolError(f"a sealed frame of {len(frame)} bytes is too short", "checksum")
+    data = frame[:-4]
+    if zlib.crc32(data).to_bytes(4, "little") != frame[-4:]:
+        raise ProtocolError("checksum mismatch (corrupted in transit)", "checksum")
+    return data
+
+
 def check_message(msg: Any) -> None:
     """Raise ProtocolError (naming the field) unless ``msg`` would encode."""
     _normalise(msg)
@@ -642,4 +659,6 @@ __all__ = [
     "decode",
     "encode",
     "peek_step",
+    "seal",
+    "unseal",
 ]

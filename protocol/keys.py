@@ -15,6 +15,7 @@ key                                                what
 ``scout/<run>/world/map``                          WorldMap (evaluation only)
 ``scout/<run>/est/<robot>``                        TargetEstimates of a robot
 ``scout/<run>/status/<robot>``                     RobotStatus of a robot (monitoring)
+``scout/<run>/wait/<role>/<id>``                   WaitReport of a process that waits
 ``scout/<run>/alive/<role>/<id>``                  liveliness token of a process
 =================================================  ===========================
 
@@ -41,7 +42,7 @@ PREFIX = "scout"
 ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor")
 
 #: Families :func:`parse_key` reports.
-FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive")
+FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive", "wait")
 
 #: Largest id in a key (robot ids also travel as int32).
 MAX_ID = MAX_ROBOT_ID
@@ -56,7 +57,7 @@ class ParsedKey(NamedTuple):
     - ``nbr``: ``to``, ``frm``, ``kind``
     - ``sensor``, ``cmd``, ``est``: ``robot``
     - ``clock``, ``truth``, ``map``: nothing else
-    - ``alive``: ``role``, ``id`` (and ``robot = id`` when ``role == "robot"``)
+    - ``alive``, ``wait``: ``role``, ``id`` (and ``robot = id`` when ``role == "robot"``)
     """
 
     run: str
@@ -201,6 +202,16 @@ def alive_key(run: str, role: str, id: int) -> str:
     return f"{run_prefix(run)}/alive/{_check_role(role)}/{_check_id(id, 'id')}"
 
 
+def wait_key(run: str, role: str, id: int) -> str:
+    """``scout/<run>/wait/<role>/<id>``: WaitReports of a process whose step makes no progress."""
+    return f"{run_prefix(run)}/wait/{_check_role(role)}/{_check_id(id, 'id')}"
+
+
+def wait_all(run: str) -> str:
+    """``scout/<run>/wait/**``: the WaitReports of every process (the supervisor's watchdog)."""
+    return f"{run_prefix(run)}/wait/**"
+
+
 def alive_all(run: str, role: str | None = None) -> str:
     """Liveliness tokens of a run: ``scout/<run>/alive/**``, or ``.../alive/<role>/*`` for one role."""
     if role is None:
@@ -258,11 +269,11 @@ def parse_key(key: str) -> ParsedKey:
     if family in ("est", "status"):
         _expect_len(chunks, 4, key)
         return ParsedKey(run, family, robot=_parse_id(chunks[3], "robot"))
-    if family == "alive":
+    if family in ("alive", "wait"):
         _expect_len(chunks, 5, key)
         role = _check_role(chunks[3])
         ident = _parse_id(chunks[4], "id")
-        return ParsedKey(run, "alive", role=role, id=ident, robot=ident if role == "robot" else None)
+        return ParsedKey(run, family, role=role, id=ident, robot=ident if role == "robot" else None)
     raise ProtocolError(f"unknown key family {family!r:.80}", "family")
 
 
@@ -291,4 +302,6 @@ __all__ = [
     "status_all",
     "status_key",
     "truth_key",
+    "wait_all",
+    "wait_key",
 ]

@@ -1,16 +1,20 @@
 """The robot side of the world's lock-step protocol, shared by every robot client.
 
-:class:`Clock` yields the world's clock ticks until its final tick or until
-the world's liveliness token vanishes; ``query_reading`` asks the world for a
-robot's sensor reading of a step. Used by the real robot process
+:class:`Clock` collects the world's clock ticks (and notices the world's
+death) in the background; robots iterate over the ticks in order and can
+ask, while a step runs, whether the world has already moved past it (then
+the world has retired them: it only advances once every live robot has
+commanded). ``query_reading`` asks the world for a robot's sensor reading
+of a step, as long as the world lives. Used by the real robot process
 (``agents.process``) and the scripted fleet (``world.scripted_fleet``).
+No timeout here decides anything: a query that gets no answer is asked
+again, a world that is gone ends the iteration.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from collections.abc import AsyncIterator
 
 from protocol import codec, keys
@@ -20,16 +24,8 @@ from protocol.transport import Bus
 
 log = logging.getLogger("scout.lockstep")
 
-#: Longest the event loop is blocked by one sensor query [s] (see ``query_reading``).
+#: Longest one sensor query blocks the event loop [s] before it is asked again (see ``query_reading``).
 QUERY_SLICE_S = 1.0
-
-
-async def until_deleted(queue: asyncio.Queue) -> None:
-    """Return when a liveliness queue reports a deletion."""
-    while True:
-        _key, kind = await queue.get()
-        if kind == "delete":
-            return
 
 
 class Clock:
@@ -42,54 +38,78 @@ class Clock:
 
     def __init__(self, bus: Bus, run_id: str, who: str) -> None:
         self.who = who
-        self._queue = bus.subscribe(keys.clock_key(run_id))
+        self.latest_step = -1  # the newest step the world has announced
+        self.world_alive = True
+        self.changed = asyncio.Event()  # set at every new tick and at the world's death
+        self._ticks: asyncio.Queue = asyncio.Queue()
+        self._raw = bus.subscribe(keys.clock_key(run_id))
         self._world = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
+        self._tasks = [asyncio.ensure_future(self._read_ticks()), asyncio.ensure_future(self._watch_world())]
+
+    async def _read_ticks(self) -> None:
+        while True:
+            _key, data = await self._raw.get()
+            try:
+                tick = codec.decode(data, ClockTick)
+            except ProtocolError as e:
+                log.warning("%s: bad clock tick: %s", self.who, e)
+                continue
+            self.latest_step = max(self.latest_step, tick.step)
+            self._ticks.put_nowait(tick)
+            self.changed.set()
+
+    async def _watch_world(self) -> None:
+        while True:
+            _key, kind = await self._world.get()
+            if kind == "delete":
+                self.world_alive = False
+                self._ticks.put_nowait(None)
+                self.changed.set()
+                return
+
+    def close(self) -> None:
+        for t in self._tasks:
+            t.cancel()
 
     async def __aiter__(self) -> AsyncIterator[ClockTick]:
-        world_gone = asyncio.ensure_future(until_deleted(self._world))
         try:
             while True:
-                nxt = asyncio.ensure_future(self._queue.get())
-                done, _ = await asyncio.wait({nxt, world_gone}, return_when=asyncio.FIRST_COMPLETED)
-                if world_gone in done:
-                    nxt.cancel()
+                tick = await self._ticks.get()
+                if tick is None:
                     log.info("%s: the world is gone, stopping", self.who)
                     return
-                _key, data = nxt.result()
-                try:
-                    tick = codec.decode(data, ClockTick)
-                except ProtocolError as e:
-                    log.warning("%s: bad clock tick: %s", self.who, e)
-                    continue
                 if tick.final:
                     return
                 yield tick
         finally:
-            world_gone.cancel()
+            self.close()
 
 
 async def query_reading(bus: Bus, run_id: str, robot: int, step: int,
-                        timeout_s: float) -> tuple[SensorReading | None, bytes]:
-    """Robot ``robot``'s reading of ``step`` and its encoded bytes; ``(None, b"")`` if refused or bad.
+                        clock: Clock) -> tuple[SensorReading | None, bytes, str]:
+    """Robot ``robot``'s reading of ``step``, its encoded bytes and ``""``; or ``(None, b"", why)``.
 
     :meth:`Bus.get` blocks the event loop while it waits, so a world that is
-    alive but silent is asked again every :data:`QUERY_SLICE_S` at most (the
-    loop runs in between: inboxes, liveliness) until ``timeout_s`` is spent.
+    alive but slow to answer is asked again every :data:`QUERY_SLICE_S` at
+    most (the loop runs in between: inboxes, liveliness), for as long as the
+    world lives. ``why`` is the world's reason for refusing (for example: this
+    robot has been retired), or says that the world is gone.
     """
-    deadline = time.monotonic() + timeout_s
     key, query = keys.sensor_key(run_id, robot), codec.encode(SensorQuery(robot=robot, step=step))
     while True:
-        replies = await bus.get(key, query, max(0.001, min(QUERY_SLICE_S, deadline - time.monotonic())))
-        if replies or time.monotonic() >= deadline:
-            break
-        await asyncio.sleep(0)
-    for ok, data in replies:
-        try:
-            msg = codec.decode(data, SensorReading if ok else ErrorReply)
-        except ProtocolError as e:
-            log.warning("robot %d: bad sensor reply: %s", robot, e)
-            continue
-        if ok:
-            return msg, data
-        log.warning("robot %d: the world refused the query: %s", robot, msg.reason)
-    return None, b""
+        if not clock.world_alive:
+            return None, b"", "the world is gone"
+        replies = await bus.get(key, query, QUERY_SLICE_S)
+        reasons = []
+        for ok, data in replies:
+            try:
+                msg = codec.decode(data, SensorReading if ok else ErrorReply)
+            except ProtocolError as e:
+                log.warning("robot %d: bad sensor reply: %s", robot, e)
+                continue
+            if ok:
+                return msg, data, ""
+            reasons.append(msg.reason)
+        if reasons:
+            return None, b"", "; ".join(reasons)
+        await asyncio.sleep(0.01 if not replies else 0)  # no answer yet: the loop runs, then ask again

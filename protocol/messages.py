@@ -480,6 +480,37 @@ class TotalNormaliser(MessageBase):
     eta: np.ndarray = wire(WEIGHTS)
 
 
+@register
+@dataclass(frozen=True, eq=False)
+class Unlink(MessageBase):
+    """The sender is not linked to the receiver in step ``step``: do not wait for it this step.
+
+    Links are symmetric by construction, except when the robot that
+    introduced two robots dies before both heard the introduction. A robot
+    that gets a RobotState from a robot it is not linked to answers with
+    this, so the other stops waiting for it (``agents.core``).
+    """
+
+    KIND: ClassVar[str] = "unlink"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Resend(MessageBase):
+    """The sender still waits for messages of step ``step``: send again what you sent it in that step.
+
+    Recovery of lost or corrupted neighbour messages: the receiver of a
+    message never decides a step by a timeout, it asks again (duplicates
+    are ignored), so a lost message costs time, never a different result.
+    """
+
+    KIND: ClassVar[str] = "resend"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+
+
 # --------------------------------------------------------------------------
 # Evaluation and monitoring
 # --------------------------------------------------------------------------
@@ -507,6 +538,7 @@ class RobotStatus(MessageBase):
     neighbours: np.ndarray = wire(ROBOT_IDS)
     messages_sent: int = wire(Int(min=0))
     bytes_sent: int = wire(Int(min=0))
+    phd_mass: float = wire(Float(min=0.0), default=0.0)  # PHD mass it holds after the step (expected targets)
 
 
 
@@ -573,6 +605,22 @@ class WorldMap(MessageBase):
             raise ProtocolError(f"must have at least one row and column, got shape {self.cells.shape}", "cells")
 
 
+@register
+@dataclass(frozen=True, eq=False)
+class WaitReport(MessageBase):
+    """A process (``role`` ``id``) has been waiting in step ``step``; ``waiting_for`` says for what.
+
+    Published by robots and the world while a step makes no progress, so
+    that a supervisor whose watchdog fires can name who waits for what.
+    """
+
+    KIND: ClassVar[str] = "wait_report"
+    step: int = wire(STEP)
+    role: str = wire(Str(max_len=32, min_len=1))
+    id: int = wire(ROBOT_ID)
+    waiting_for: str = wire(Str(max_len=4096))
+
+
 #: Any message kind.
 Message = Union[
     RobotStatus,
@@ -587,9 +635,12 @@ Message = Union[
     HaloReply,
     PartialNormaliser,
     TotalNormaliser,
+    Unlink,
+    Resend,
     TargetEstimates,
     GroundTruth,
     WorldMap,
+    WaitReport,
 ]
 
 
@@ -650,6 +701,9 @@ __all__ = [
     "Str",
     "TargetEstimates",
     "TotalNormaliser",
+    "Resend",
+    "Unlink",
+    "WaitReport",
     "WorldMap",
     "messages_equal",
     "register",

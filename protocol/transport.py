@@ -79,6 +79,10 @@ class ZenohSettings:
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         c.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
         c.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+        # No shared-memory transport: a chunk whose receiver is descheduled for more than ~100 ms is
+        # invalidated by zenoh's SHM watchdog and the message is silently dropped (eclipse-zenoh/zenoh#2628),
+        # which stalled loaded runs; it also leaves files in /dev/shm when a process is killed.
+        c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
         return c
 
     def as_args(self) -> list[str]:

@@ -96,6 +96,7 @@ def test_families_are_all_reachable():
         keys.est_key("r", 0),
         keys.status_key("r", 0),
         keys.alive_key("r", "world", 0),
+        keys.wait_key("r", "robot", 3),
     ]
     assert sorted(parse_key(k).family for k in built) == sorted(keys.FAMILIES)
 

@@ -45,6 +45,9 @@ from protocol.messages import (
     Str,
     TargetEstimates,
     TotalNormaliser,
+    Unlink,
+    Resend,
+    WaitReport,
     WorldMap,
     messages_equal,
     register,
@@ -203,6 +206,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         neighbours=lengths.flatmap(i4),
         messages_sent=st.integers(0, 2**40),
         bytes_sent=st.integers(0, 2**50),
+        phd_mass=nonneg,
     ),
     ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
     SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
@@ -223,6 +227,10 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     TotalNormaliser: st.builds(
         TotalNormaliser, step=steps, sender=robot_ids, eta=lengths.flatmap(lambda m: f8(m, nonneg))
     ),
+    Unlink: st.builds(Unlink, step=steps, sender=robot_ids),
+    Resend: st.builds(Resend, step=steps, sender=robot_ids),
+    WaitReport: st.builds(WaitReport, step=steps, role=st.sampled_from(["world", "robot"]), id=robot_ids,
+                          waiting_for=st.text(max_size=60)),
     TargetEstimates: target_estimates(),
     GroundTruth: ground_truths(),
     WorldMap: world_maps(),
@@ -389,7 +397,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 3
+    assert obj["v"] == PROTOCOL_VERSION == 4
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -481,7 +489,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 2, 4, -1, "3", 3.0, True, None):
+    for bad in (0, 1, 2, 3, 5, -1, "4", 4.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -831,7 +839,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 2, 4, 255, -1, "3", 3.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 5, 255, -1, "4", 4.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))

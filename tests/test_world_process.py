@@ -22,8 +22,7 @@ RUN = "t1"
 
 def world_args(robots: int, steps: int, seed: int = 5, game_map: str = "procedural:1") -> list[str]:
     return ["world", "--run", RUN, "--map", game_map, "--robots", str(robots), "--steps", str(steps),
-            "--seed", str(seed), "--targets", "8", "--clutter-rate", "0.5", "--start-timeout", "30",
-            "--step-timeout", "20"]
+            "--seed", str(seed), "--targets", "8", "--clutter-rate", "0.5"]
 
 
 def test_world_and_fleet_readings_match_the_pure_world(procs):
@@ -74,7 +73,7 @@ async def _follow_truth_and_poke(procs, until_step: int, kill=None, timeout_s=60
 
 def test_world_survives_bad_messages_and_a_killed_robot(procs):
     n, steps = 3, 40
-    world = procs.start("world", *world_args(n, steps), "--step-timeout", "20", *procs.router.as_args())
+    world = procs.start("world", *world_args(n, steps), *procs.router.as_args())
     procs.wait_for_endpoint(world)
     robots = [procs.start(f"robot-{i}", "fake-robot", "--run", RUN, "--id", str(i), *procs.client.as_args())
               for i in range(n)]

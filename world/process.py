@@ -1,34 +1,38 @@
 """The world process: serves sensor readings over Zenoh and advances lock-step time.
 
-A thin asyncio shell around :class:`world.sim.World`:
+A thin asyncio shell around :class:`world.sim.World` and the lock-step
+rules of :class:`world.lockstep.LockStep`:
 
-1. Wait until the expected robots' liveliness tokens are present (or
-   ``start_timeout_s`` passes; robots still missing are retired).
+1. Wait until every expected robot's liveliness token is present (a robot
+   whose token vanished is retired; nothing is decided by a timeout).
 2. For each step: the readings are ready, a :class:`ClockTick` is
    published; each robot queries its :class:`SensorReading` on its sensor
    key and answers with a :class:`MotionCommand` on its command key. When
-   every live robot has commanded (robots whose token vanished are retired,
-   robots that stay silent past ``step_timeout_s`` keep their pose), the
-   world moves robots and targets and publishes :class:`GroundTruth`.
+   every live robot has commanded (a robot is dead only when its token
+   vanishes: it is retired for good), the world moves robots and targets
+   and publishes :class:`GroundTruth`.
 3. After the last step a final tick (``final=True``) is published.
+
+While a step waits, the world publishes a :class:`WaitReport` naming the
+robots it waits for every ``report_every_s`` (for the supervisor's
+watchdog; the report never changes what the step contains).
 
 A malformed query or command never stops the world: it is logged and
 answered with an :class:`ErrorReply` (queries) or dropped (commands).
-"""
-
 from __future__ import annotations
 
 import asyncio
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError, ScoutError
-from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery
+from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery, WaitReport
 from protocol.transport import Bus, ZenohSettings, open_session
+from world.lockstep import RUNNING, STARTING, LockStep
 from world.sim import World
 
 log = logging.getLogger("scout.world")
@@ -41,8 +45,7 @@ class WorldRunSettings:
     run_id: str
     steps: int  # number of lock-steps to simulate
     expected_robots: int  # robots 0..n-1 the world waits for at start-up
-    start_timeout_s: float = 60.0  # wall time to wait for robots to come alive
-    step_timeout_s: float = 10.0  # wall time to wait for a silent live robot's command
+    report_every_s: float = 5.0  # while a step waits, publish a WaitReport this often [s] (never decides)
 
 
 @dataclass
@@ -50,6 +53,7 @@ class StepStats:
     steps_done: int = 0
     wall_s: float = 0.0
     bad_messages: int = 0
+    retired: list = field(default_factory=list)  # (robot, step) in the order they died
 
 
 class WorldServer:
@@ -60,7 +64,7 @@ class WorldServer:
         self.rec = rec
         self.run = run
         self.bus = bus
-        self.alive: set[int] = set()
+        self.gate = LockStep(frozenset(range(run.expected_robots)), run.steps)
         self.commands: dict[int, np.ndarray] = {}
         self.stats = StepStats()
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
@@ -74,11 +78,11 @@ class WorldServer:
             if k.robot != q.robot:
                 raise ProtocolError(f"query for robot {q.robot} on the key of robot {k.robot}", "robot")
             step, replies = self._served
-            if q.step != step:
-                raise ProtocolError(f"step {q.step} is not the current step {step}", "step")
             data = replies.get(q.robot)
             if data is None:
                 raise ProtocolError(f"robot {q.robot} is not a live robot of this world", "robot")
+            if q.step != step:
+                raise ProtocolError(f"step {q.step} is not the current step {step}", "step")
             return True, data
         except ScoutError as e:
             log.warning("bad sensor query on %s: %s", key, e)
@@ -91,10 +95,9 @@ class WorldServer:
             k = keys.parse_key(key)
             if k.robot != cmd.robot:
                 raise ProtocolError(f"command of robot {cmd.robot} on the key of robot {k.robot}", "robot")
-            if cmd.step != self.world.step:
-                raise ProtocolError(f"command for step {cmd.step}, world is at step {self.world.step}", "step")
-            if cmd.robot not in self.world.poses_m:
-                raise ProtocolError(f"robot {cmd.robot} is not a live robot of this world", "robot")
+            refused = self.gate.command(cmd.robot, cmd.step)
+            if refused:
+                raise ProtocolError(refused, "step")
             self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
             self._changed.set()
         except ScoutError as e:
@@ -113,11 +116,13 @@ class WorldServer:
             log.warning("ignored liveliness key %s: %s", key, e)
             return
         if kind == "put":
-            self.alive.add(k.id)
-        else:
-            self.alive.discard(k.id)
+            if not self.gate.alive(k.id) and k.id in self.gate.retired:
+                log.warning("robot %d is back after it was retired: ignored (it must not rejoin)", k.id)
+        elif self.gate.dead(k.id):
+            log.warning("robot %d died at step %d: the world carries on without it", k.id, self.world.step)
+            self.stats.retired.append((k.id, self.world.step))
+            self.commands.pop(k.id, None)
             if k.id in self.world.poses_m:
-                log.warning("robot %d died at step %d: the world carries on without it", k.id, self.world.step)
                 self.world.retire(k.id)
                 self._prepare_replies()
         self._changed.set()
@@ -139,21 +144,24 @@ class WorldServer:
             key, item = await queue.get()
             handler(key, item)
 
-    async def _wait_for(self, predicate, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
+    async def _wait_until(self, predicate) -> None:
+        """Wait, however long, until ``predicate()``; report what is awaited every ``report_every_s``."""
+        waited_s = 0.0
         while not predicate():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
             self._changed.clear()
             try:
-                await asyncio.wait_for(self._changed.wait(), remaining)
+                await asyncio.wait_for(self._changed.wait(), self.run.report_every_s)
             except TimeoutError:
-                pass
-        return True
+                waited_s += self.run.report_every_s
+                what = self.gate.waiting_for()
+                verb = "to come alive" if self.gate.state == STARTING else "to command"
+                text = f"robots {what} {verb} (waited {waited_s:.0f} s)"
+                log.info("step %d: waiting for %s", self.gate.step, text)
+                self.bus.put(keys.wait_key(self.run.run_id, "world", 0), codec.encode(
+                    WaitReport(step=self.gate.step, role="world", id=0, waiting_for=text)))
 
     async def serve(self) -> StepStats:
-        bus, run, w = self.bus, self.run, self.world
+        bus, run, w, gate = self.bus, self.run, self.world, self.gate
         pumps = [
             asyncio.ensure_future(self._pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
             asyncio.ensure_future(self._pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
@@ -162,24 +170,20 @@ class WorldServer:
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
         bus.declare_token(keys.alive_key(run.run_id, "world", 0))
         try:
-            expected = set(range(run.expected_robots))
-            if not await self._wait_for(lambda: expected <= self.alive, run.start_timeout_s):
-                log.warning("robots %s never came alive: starting without them", sorted(expected - self.alive))
+            await self._wait_until(lambda: gate.state != STARTING)
             for i in w.robots:
-                if i not in self.alive:
+                if i not in gate.live:
                     w.retire(i)
             t0 = time.perf_counter()
-            clock_key, truth_key = keys.clock_key(run.run_id), keys.truth_key(run.run_id)
-            for _ in range(run.steps):
+            clock_key = keys.clock_key(run.run_id)
+            while gate.state == RUNNING:
                 self.commands = {}
                 self._prepare_replies()
                 bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False)))
                 self._publish_truth()  # after the tick: the robots need not wait for it
-                done = await self._wait_for(lambda: set(w.robots) <= set(self.commands), run.step_timeout_s)
-                if not done:
-                    log.warning("step %d: no command from robots %s, they keep their pose",
-                                w.step, sorted(set(w.robots) - set(self.commands)))
-                w.advance(self.commands)
+                await self._wait_until(lambda: gate.ready)
+                w.advance({i: self.commands[i] for i in sorted(self.commands) if i in gate.live})
+                gate.advance()
                 self.stats.steps_done += 1
             self.stats.wall_s = time.perf_counter() - t0
             self._prepare_replies()

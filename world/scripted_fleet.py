@@ -44,7 +44,7 @@ class FixedPath:
 
 
 async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
-                         record_path: str | None = None, query_timeout_s: float = 10.0) -> int:
+                         record_path: str | None = None) -> int:
     """Run one fake robot until the world's final tick or the world's death; returns steps done."""
     path = FixedPath.for_robot(robot)
     record = open(record_path, "wb") if record_path else None
@@ -56,9 +56,10 @@ async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
             bus.declare_token(keys.alive_key(run_id, "robot", robot))
             start: np.ndarray | None = None
             async for tick in clock:
-                reading, reading_bytes = await lockstep.query_reading(bus, run_id, robot, tick.step, query_timeout_s)
+                reading, reading_bytes, refused = await lockstep.query_reading(bus, run_id, robot, tick.step, clock)
                 if reading is None:
-                    continue
+                    log.warning("robot %d: no reading for step %d (%s): stopping", robot, tick.step, refused)
+                    break
                 if start is None:
                     start = np.array(reading.pose_m)
                 cmd = MotionCommand(step=tick.step, robot=robot, waypoint_m=path.waypoint(start, tick.step))
