@@ -255,6 +255,7 @@ class RobotCore:
             return self._reject(msg, "unlink from a robot that is not a link, or that sent its state")
         log.info("robot %d: robot %d is not linked to it in step %d", self.id, j, cur.step)
         self.links.discard(j)
+        self.neighbours.discard(j)
         self.peers.pop(j, None)
         return self._advance()
 
@@ -287,6 +288,7 @@ class RobotCore:
             return []
         log.warning("robot %d: neighbour %d lost", self.id, robot)
         self.links.discard(robot)
+        self.neighbours.discard(robot)  # (a cell neighbour of this step's diagram, which it may already have)
         self.peers.pop(robot, None)
         if self.cur is not None and self.cur.result is None:
             return self._advance()  # the corrector skips the sensors of lost robots

@@ -36,16 +36,57 @@ class Delivery:
 
 @dataclass
 class InMemoryRouter:
+    """Delivers messages between cores; fault injection for tests: deaths at any moment, learned late.
+
+    ``on_delivery(router, count)`` (optional) is called after each delivered
+    message, with the number delivered so far in this router's life: a test
+    kills a robot there, in the middle of a step. A death can be learned by
+    each robot at its own moment (``kill(robot, notify=False)`` and
+    ``notify``), as liveliness reaches processes at different times; a robot
+    still waiting for a dead robot learns it at the latest when nothing else
+    is left to deliver (the lease has run out).
+    """
+
     cores: dict[int, RobotCore]
     deliveries: list[Delivery] = field(default_factory=list)
     record: bool = True
     max_messages_per_step: int = 1_000_000
+    on_delivery: object = None
+    delivered: int = 0
+    unknown_deaths: dict[int, set[int]] = field(default_factory=dict)  # dead robot -> robots not told yet
+    _queue: deque = field(default_factory=deque)  # (from, to, message) still to deliver
 
-    def kill(self, robot: int) -> None:
-        """Robot ``robot`` dies: it is gone, and its links learn it (as from liveliness)."""
+    def kill(self, robot: int, notify: bool = True, unsent_to: set[int] | None = None) -> None:
+        """Robot ``robot`` dies: it is gone; its links learn it now, or each at its own ``notify``.
+
+        ``unsent_to``: its messages to these robots that are still queued are lost (it died while
+        sending); the rest of what it sent still arrives.
+        """
         self.cores.pop(robot, None)
-        for i in sorted(self.cores):
-            self.cores[i].peer_lost(robot)
+        if unsent_to:
+            kept = [m for m in self._queue if not (m[0] == robot and m[1] in unsent_to)]
+            self._queue.clear()
+            self._queue.extend(kept)
+        self.unknown_deaths[robot] = set(self.cores)
+        if notify:
+            for i in sorted(self.cores):
+                self.notify(robot, i)
+
+    def notify(self, dead: int, to: int) -> None:
+        """Robot ``to`` learns that ``dead`` died (its liveliness token vanished); what it sends is queued."""
+        waiting = self.unknown_deaths.get(dead, set())
+        if to not in waiting or to not in self.cores:
+            return
+        waiting.discard(to)
+        for nxt_to, nxt in self.cores[to].peer_lost(dead):
+            self._queue.append((to, nxt_to, nxt))
+
+    def _notify_someone(self) -> bool:
+        for dead in sorted(self.unknown_deaths):
+            for to in sorted(self.unknown_deaths[dead] & set(self.cores)):
+                self.notify(dead, to)
+                return True
+        return False
 
     def inject(self, to: int, data: bytes) -> list:
         """Hand raw bytes to a core as if they came off the wire (for fault injection)."""
@@ -60,12 +101,15 @@ class InMemoryRouter:
 
     def run_step(self, readings: dict[int, SensorReading]) -> dict[int, StepResult]:
         """Run one lock-step of every live core; returns each core's result."""
-        queue: deque = deque()
+        queue = self._queue
         for i in sorted(self.cores):
-            for to, msg in self.cores[i].start_step(readings[i]):
-                queue.append((i, to, msg))
+            if i in self.cores:  # (an on_delivery hook may have killed it)
+                for to, msg in self.cores[i].start_step(readings[i]):
+                    queue.append((i, to, msg))
         count = 0
-        while queue:
+        while queue or self._notify_someone():
+            if not queue:
+                continue
             frm, to, msg = queue.popleft()
             count += 1
             if count > self.max_messages_per_step:
@@ -73,13 +117,15 @@ class InMemoryRouter:
             data = codec.encode(msg)
             if self.record:
                 self.deliveries.append(Delivery(getattr(msg, "step", -1), frm, to, type(msg).KIND, len(data)))
-            if to not in self.cores:
-                continue  # addressee is dead: the message is lost, as on a network
-            for nxt_to, nxt in self.inject(to, data):
-                queue.append((to, nxt_to, nxt))
+            if to in self.cores:  # else the addressee is dead: the message is lost, as on a network
+                for nxt_to, nxt in self.inject(to, data):
+                    queue.append((to, nxt_to, nxt))
+            self.delivered += 1
+            if self.on_delivery is not None:
+                self.on_delivery(self, self.delivered)
         missing = [i for i in sorted(self.cores) if self.cores[i].result is None
                    or self.cores[i].result.step != readings[i].step]
         if missing:
-            detail = {i: (self.cores[i].cur.phase if self.cores[i].cur else None) for i in missing}
-            raise Deadlock(f"robots {missing} did not finish step (phase per robot: {detail})")
+            detail = {i: self.cores[i].waiting_for() for i in missing}
+            raise Deadlock(f"robots {missing} did not finish step (waiting for: {detail})")
         return {i: self.cores[i].result for i in sorted(self.cores)}

@@ -43,6 +43,9 @@ class InMemoryRun:
 
     def step(self, ospa_c_m: float = 10.0, ospa_p: float = 1.0) -> StepMetrics:
         w, r = self.world, self.router
+        for i in w.robots:
+            if i not in r.cores:
+                w.retire(i)  # died (router.kill): it no longer senses or moves
         readings = {i: w.reading(i) for i in r.cores}
         t = time.perf_counter()
         results = r.run_step(readings)

@@ -213,10 +213,15 @@ class Monitor:
             if t is None:
                 return
             got = self.estimates.get(k, {})
-            later = (k + 2) in self.truths
-            alive = set(t.robot_ids.tolist())
-            # Each robot publishes its estimates, then its status: wait for both (strategy counts).
-            if not (alive <= set(got) and alive <= set(self.statuses.get(k, {}))) and not later:
+            # Each robot publishes its estimates, then its status: wait for both (strategy counts) from
+            # every robot alive in step k, however late they come (estimates, statuses and truths arrive
+            # on separate zenoh threads, so a later truth can overtake them). Only a robot missing from
+            # the next step's truth (it died during step k) is not waited for.
+            nxt = self.truths.get(k + 1)
+            awaited = set(t.robot_ids.tolist())
+            if nxt is not None:
+                awaited &= set(nxt.robot_ids.tolist())
+            if not (awaited <= set(got) and awaited <= set(self.statuses.get(k, {}))):
                 return
             self._finalise(k, t, got)
 
@@ -432,11 +437,17 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                     if idle_s > 10.0:
                         line += f"  (no step for {idle_s:.0f} s)"
                     print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
-            # Let the last estimates arrive.
-            deadline = time.monotonic() + 2.0
-            while (mon.done_step < steps - 1 and time.monotonic() < deadline and not stop_event.is_set()
+            # Let the last estimates arrive: as long as steps keep being completed (a loaded machine
+            # delivers them late), until none has been for 10 s.
+            last_done, idle_since = mon.done_step, time.monotonic()
+            while (mon.done_step < steps - 1 and time.monotonic() - idle_since < 10.0 and not stop_event.is_set()
                    and mon.stalled is None):
                 await asyncio.sleep(0.05)
+                if mon.done_step != last_done:
+                    last_done, idle_since = mon.done_step, time.monotonic()
+            if mon.done_step < steps - 1 and mon.stalled is None and not stop_event.is_set():
+                log.warning("monitor: the world finished, but steps after %d were never complete "
+                            "(estimates or statuses missing)", mon.done_step)
         finally:
             if tty:
                 print()
@@ -466,6 +477,8 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
         res = subprocess.run(cmd, env=env, capture_output=True, timeout=600, start_new_session=True)
     except (OSError, subprocess.TimeoutExpired) as e:
         return f"merge failed: {e}"
+    finally:
+        shutil.rmtree(cfg, ignore_errors=True)
     if res.returncode != 0:
         return f"merge failed: {res.stderr.decode(errors='replace')[-500:]}"
     return None

@@ -19,6 +19,8 @@ watchdog; the report never changes what the step contains).
 
 A malformed query or command never stops the world: it is logged and
 answered with an :class:`ErrorReply` (queries) or dropped (commands).
+"""
+
 from __future__ import annotations
 
 import asyncio

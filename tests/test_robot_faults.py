@@ -1,0 +1,109 @@
+"""Robots that die at any moment of a step, learned by each neighbour at its own time (in memory).
+
+The process tests (``test_faults_process.py``) kill real processes at random
+wall times; here every moment of a step is reached deterministically.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.inmemory import InMemoryRun
+from deploy.maps import fleet_starts, load_map
+from world.sim import World, WorldConfig
+from world.targets import TargetModel
+
+
+def _run(robots=6, seed=3, map_name="paper", targets=8):
+    grid = load_map(map_name)
+    world = World(grid, fleet_starts(grid, robots), WorldConfig(targets=TargetModel(count=targets)), seed=seed)
+    return InMemoryRun.create(world)
+
+
+def _kill_when(run, victim: int, step: int, phase, notify=True):
+    """Kill ``victim`` at the first delivery of ``step`` at which its core is in ``phase``."""
+    done = []
+
+    def hook(router, _count):
+        core = router.cores.get(victim)
+        if done or core is None or core.cur is None or core.cur.step != step:
+            return
+        if phase == "finished" and core.result is not None and core.result.step == step or \
+                core.result is None and core.cur.phase == phase:
+            router.kill(victim, notify=notify)
+            done.append(phase)
+
+    run.router.on_delivery = hook
+    return done
+
+
+@pytest.mark.parametrize("phase", [1, 2, 3, "finished"])
+def test_a_robot_killed_in_any_phase_does_not_stop_its_neighbours(phase):
+    run = _run()
+    for _ in range(6):
+        run.step()
+    victim = max(run.router.cores, key=lambda i: len(run.router.cores[i].links))
+    done = _kill_when(run, victim, 6, phase)
+    for _ in range(6):  # Deadlock if any live robot cannot finish a step
+        run.step()
+    assert done == [phase], "the kill never happened: the test proves nothing"
+    assert victim not in run.router.cores and len(run.router.cores) == 5
+    assert all(victim not in c.links for c in run.router.cores.values())
+
+
+def test_a_robot_killed_before_it_senses_is_not_waited_for():
+    run = _run()
+    for _ in range(4):
+        run.step()
+    run.router.kill(2)
+    for _ in range(4):
+        run.step()
+    assert 2 not in run.world.robots
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_deaths_learned_late_and_in_any_order_never_deadlock(seed):
+    """A robot dies at a random delivery; each other robot learns it at its own random later delivery."""
+    rng = np.random.default_rng(seed)
+    run = _run(robots=7, seed=seed)
+    for _ in range(5):
+        run.step()
+    victims = [int(v) for v in rng.choice(sorted(run.router.cores), size=2, replace=False)]
+    at = run.router.delivered + int(rng.integers(1, 400))
+    at2 = at + int(rng.integers(0, 300))
+    notices: dict[int, list[tuple[int, int]]] = {}
+
+    def hook(router, count):
+        for k, victim in ((at, victims[0]), (at2, victims[1])):
+            if count == k and victim in router.cores:
+                router.kill(victim, notify=False)
+                for i in sorted(router.cores):
+                    notices.setdefault(count + int(rng.integers(0, 120)), []).append((victim, i))
+        for dead, to in notices.pop(count, []):
+            router.notify(dead, to)
+
+    run.router.on_delivery = hook
+    for _ in range(8):
+        run.step()
+    assert not any(v in run.router.cores for v in victims), "a kill never happened"
+    for c in run.router.cores.values():
+        assert not set(victims) & c.links
+
+
+def test_unlink_resolves_a_one_sided_link():
+    """Robot a counts b as a link, b does not (their introducer died after telling only a, once a had
+    everything it needed from it): b answers a's RobotState with Unlink, and neither waits for the other."""
+    run = _run(robots=10, seed=2)
+    for _ in range(30):
+        run.step()
+    cores = run.router.cores
+    a, b = next((i, j) for i in sorted(cores) for j in sorted(cores) if i != j and j not in cores[i].links)
+    cores[a].links.add(b)  # what a's _update_links does with an introduction
+    cores[a].peers[b] = (cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
+    start = len(run.router.deliveries)
+    run.step()  # Deadlock if a waited for b
+    unlinks = [(d.sender, d.to) for d in run.router.deliveries[start:] if d.kind == "unlink"]
+    assert unlinks == [(b, a)]
+    assert b not in cores[a].links and a not in cores[b].links
+    run.step()
