@@ -268,6 +268,9 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             except Retired as e:
                 retired = str(e)
                 log.warning("%s: stopping without rejoining", e)
+            else:
+                if not clock.final_seen:
+                    retired = "the world vanished before its final tick (or this process was cut off from it)"
             finally:
                 for p in pumps:
                     p.cancel()

@@ -181,7 +181,11 @@ class Monitor:
             return
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
-        step = codec.peek_step(data)
+        try:
+            step = codec.peek_step(codec.unseal(data))
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
         if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
             self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
             return

@@ -40,6 +40,7 @@ class Clock:
         self.who = who
         self.latest_step = -1  # the newest step the world has announced
         self.world_alive = True
+        self.final_seen = False  # the world's last tick arrived (else it vanished, or we were cut off)
         self.changed = asyncio.Event()  # set at every new tick and at the world's death
         self._ticks: asyncio.Queue = asyncio.Queue()
         self._raw = bus.subscribe(keys.clock_key(run_id))
@@ -76,9 +77,11 @@ class Clock:
             while True:
                 tick = await self._ticks.get()
                 if tick is None:
-                    log.info("%s: the world is gone, stopping", self.who)
+                    log.warning("%s: the world's liveliness token vanished before its final tick (the world "
+                                "died, or this process was cut off, e.g. frozen past the lease): stopping", self.who)
                     return
                 if tick.final:
+                    self.final_seen = True
                     return
                 yield tick
         finally:

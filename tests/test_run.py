@@ -16,6 +16,7 @@ import pytest
 from deploy import scenario as scen
 from deploy.launch import spawn, stop
 from deploy.run import run_mission
+from helpers import assert_nothing_left, pids_of_role, processes_mentioning, start_cli_run, stop_all, wait_for_steps
 from protocol.errors import ConfigError
 
 pytestmark = pytest.mark.process
@@ -301,83 +302,17 @@ def test_mission_through_a_separate_router_process(tmp_path):
     assert "router listening" in (tmp_path / "router.log").read_text()
 
 
-def _run_processes(text: str) -> dict[int, str]:
-    """Live processes whose command line contains ``text`` (every child of a run names its folder): pid -> line."""
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = next((ln for ln in (entry / "status").read_text().splitlines() if ln.startswith("State:")), "")
-        except OSError:
-            continue
-        if text in cmdline and "zombie" not in state:
-            found[int(entry.name)] = cmdline
-    return found
-
-
-def _processes_mentioning(text: str) -> list[int]:
-    return sorted(_run_processes(text))
-
-
-def _pids_of_role(out: Path, role: str) -> list[int]:
-    """Pids of the run's ``scout <role>`` processes (role: world, robot)."""
-    return [pid for pid, line in _run_processes(str(out)).items() if f" deploy.cli {role} " in line]
-
-
-def _start_cli_run(out: Path) -> subprocess.Popen:
-    args = [sys.executable, "-m", "deploy.cli", "run", "--map", "procedural:3", "--robots", "3", "--targets", "4",
-            "--duration", "5000", "--seed", "1", "--out", str(out)]
-    log = open(out.parent / "supervisor.log", "wb")
-    try:
-        return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)
-    finally:
-        log.close()
-
-
-def _wait_for_steps(out: Path, proc: subprocess.Popen, n: int, timeout_s: float = 180.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    metrics = out / "metrics.csv"
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "the run ended early"
-        if metrics.exists() and len(metrics.read_text().splitlines()) > n:
-            return
-        time.sleep(0.5)
-    raise AssertionError(f"fewer than {n} steps after {timeout_s} s")
-
-
-def _stop_all(proc: subprocess.Popen, out: Path) -> None:
-    """Test cleanup: nothing of this run may outlive the test, whatever happened."""
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(10)
-    for pid in _processes_mentioning(str(out)):
-        try:
-            os.killpg(pid, 9)
-        except OSError:
-            pass
-
-
-def _assert_nothing_left(out: Path, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while _processes_mentioning(str(out)) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert _processes_mentioning(str(out)) == []
-
-
 def test_ctrl_c_stops_every_process_even_a_hung_one_and_keeps_what_was_recorded(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
-    proc = _start_cli_run(out)
+    proc = start_cli_run(out)
     try:
-        _wait_for_steps(out, proc, 15)
-        assert len(_processes_mentioning(str(out))) == 5  # the supervisor, the world and 3 robots
-        os.kill(_pids_of_role(out, "robot")[0], 19)  # SIGSTOP: a robot that hangs must be killed too
+        wait_for_steps(out, proc, 15)
+        assert len(processes_mentioning(str(out))) == 5  # the supervisor, the world and 3 robots
+        os.kill(pids_of_role(out, "robot")[0], 19)  # SIGSTOP: a robot that hangs must be killed too
         proc.send_signal(2)  # SIGINT, as Ctrl-C in a terminal
         assert proc.wait(60) == 130
-        _assert_nothing_left(out)
+        assert_nothing_left(out)
         summary = json.loads((out / "summary.json").read_text())
         assert summary["interrupted"] is True
         assert 15 <= summary["steps_evaluated"] < 5000
@@ -385,26 +320,26 @@ def test_ctrl_c_stops_every_process_even_a_hung_one_and_keeps_what_was_recorded(
         assert len(rows) - 1 == summary["steps_evaluated"]
         assert (out / "recording.rrd").stat().st_size > 0 and summary["recording_error"] is None
     finally:
-        _stop_all(proc, out)
+        stop_all(proc, out)
 
 
 def test_a_crashed_world_stops_the_run_cleanly(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
-    proc = _start_cli_run(out)
+    proc = start_cli_run(out)
     try:
-        _wait_for_steps(out, proc, 10)
-        world = _pids_of_role(out, "world")
+        wait_for_steps(out, proc, 10)
+        world = pids_of_role(out, "world")
         assert len(world) == 1
         os.kill(world[0], 9)
         assert proc.wait(60) == 1  # the world did not exit 0
-        _assert_nothing_left(out)
+        assert_nothing_left(out)
         summary = json.loads((out / "summary.json").read_text())
         assert summary["world_exit_code"] == -9
         assert summary["steps_evaluated"] >= 10
         assert summary["recording_error"] is None
     finally:
-        _stop_all(proc, out)
+        stop_all(proc, out)
 
 
 def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):

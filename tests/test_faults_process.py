@@ -1,0 +1,161 @@
+"""Fault injection on real processes: kills and freezes at random moments, message faults, load, stalls.
+
+The bar: the fleet carries on without the dead, a frozen robot is retired
+and leaves, message faults and machine load change only the wall time, and a
+run that stops making progress is reported as stalled, never waited out.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy import scenario as scen
+from deploy.run import run_mission
+from helpers import assert_nothing_left, pids_of_role, run_processes, stop_all, wait_for_steps
+
+pytestmark = pytest.mark.process
+
+
+def _scenario(faults=(), **mission):
+    base = dict(map="procedural:3", robots=4, targets=6, duration_s=60.0, seed=2, log_every_steps=20)
+    base.update(mission)
+    return scen.from_dict({"mission": base, "faults": {"inject": list(faults)}})
+
+
+def _rows(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def _robot_steps(out: Path) -> dict[int, int]:
+    return {int(p.stem.split("-")[1]): json.loads(p.read_text())["steps"] for p in (out / "parts").glob("robot-*.json")}
+
+
+def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_path):
+    s = run_mission(_scenario(["kill:3@12", "kill:1@25"], robots=5, duration_s=50.0), tmp_path, run_id="kills")
+    assert s["stalled"] is None and s["world_exit_code"] == 0
+    assert s["steps_evaluated"] == 50
+    done = {(f["robot"], f["step"]) for f in s["faults"]["process_faults"]}
+    assert done == {(3, 12), (1, 25)}
+    lost = {d["robot"]: d["step"] for d in s["faults"]["robots_lost"]}
+    assert set(lost) == {1, 3} and 12 <= lost[3] <= 13 and 25 <= lost[1] <= 26
+    assert [c for i, c in enumerate(s["robot_exit_codes"]) if i not in (1, 3)] == [0, 0, 0]
+    # Every survivor did every step: the world never went on without a live robot's command.
+    steps = _robot_steps(tmp_path)
+    assert {i: steps[i] for i in (0, 2, 4)} == {0: 50, 2: 50, 4: 50}
+    assert "no command" not in (tmp_path / "world.log").read_text()
+    rows = _rows(tmp_path / "metrics.csv")
+    assert len(rows) == 51 and all(float(r[-1]) > 0 for r in rows[1:])  # the PHD mass column is there
+
+
+def test_message_faults_change_only_the_wall_time(tmp_path):
+    sc = dict(robots=4, duration_s=40.0)
+    clean = run_mission(_scenario(**sc), tmp_path / "clean", run_id="clean")
+    faulty = run_mission(_scenario(["drop:0.1", "delay:200", "duplicate:0.05", "corrupt:0.05"], **sc),
+                         tmp_path / "faulty", run_id="faulty")
+    for s in (clean, faulty):
+        assert s["stalled"] is None and s["steps_evaluated"] == 40
+    m = faulty["faults"]["messages"]
+    assert m["dropped"] > 10 and m["delayed"] > 100 and m["duplicated"] > 5 and m["corrupted"] > 5
+    rec = faulty["faults"]["recovery"]
+    assert rec["resend_requests"] > 0 and rec["resent"] > 0 and rec["bad_messages"] >= m["corrupted"] // 2
+    for name in ("metrics.csv", "targets.csv"):
+        assert (tmp_path / "clean" / name).read_bytes() == (tmp_path / "faulty" / name).read_bytes(), name
+
+
+def test_a_robot_frozen_past_the_lease_is_retired_and_exits_cleanly_when_it_wakes(tmp_path):
+    # The lease is 3 s: frozen for 5 s, robot 2 is declared dead, then resumed while the run goes on.
+    s = run_mission(_scenario(["freeze:2@10:5"], robots=4, duration_s=500.0), tmp_path, run_id="freeze")
+    assert s["stalled"] is None and s["steps_evaluated"] == 500
+    assert s["wall_time_s"] > 8.0, "the run ended before the robot woke: the test proves nothing"
+    assert [f["kind"] for f in s["faults"]["process_faults"]] == ["freeze"]
+    assert [d["robot"] for d in s["faults"]["robots_lost"]] == [2]
+    assert s["robot_exit_codes"] == [0, 0, 0, 0]  # the frozen one too: it found out and left
+    said = s["faults"]["retired_robots_said"]
+    assert list(said) == ["2"]
+    assert "retired" in said["2"] or "refused" in said["2"] or "cut off" in said["2"]
+    log = (tmp_path / "world.log").read_text()
+    assert "robot 2 died" in log
+    steps = _robot_steps(tmp_path)
+    assert steps[0] == steps[1] == steps[3] == 500 and steps[2] < 20
+
+
+def test_a_run_that_stops_making_progress_is_reported_as_stalled(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    from helpers import start_cli_run
+
+    proc = start_cli_run(out, "--stall-timeout", "6")
+    try:
+        wait_for_steps(out, proc, 8)
+        world = pids_of_role(out, "world")
+        os.kill(world[0], signal.SIGSTOP)  # the world (and router) hangs: nothing can move
+        assert proc.wait(90) == 3
+        assert_nothing_left(out)
+        summary = json.loads((out / "summary.json").read_text())
+        assert "no step completed" in summary["stalled"]
+        assert summary["steps_evaluated"] >= 8
+        rows = _rows(out / "metrics.csv")
+        assert len(rows) - 1 == summary["steps_evaluated"]  # what was recorded is kept
+        assert summary["recording_error"] is None
+        assert "STALLED" in (tmp_path / "supervisor.log").read_text()
+    finally:
+        stop_all(proc, out)
+
+
+def _load(out: Path, after_s: float, hogs: list) -> None:
+    """After ``after_s``, renice every process of the run to 19 (and its session's autogroup to 10, or
+    the kernel's autogroups would ignore it) and start four CPU-bound processes beside it."""
+    time.sleep(after_s)
+    for pid in run_processes(str(out)):
+        try:
+            os.setpriority(os.PRIO_PROCESS, pid, 19)
+            Path(f"/proc/{pid}/autogroup").write_text("10")
+        except OSError:
+            pass
+    for _ in range(4):
+        hogs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True))
+
+
+def test_a_loaded_machine_changes_only_the_wall_time(tmp_path):
+    sc = dict(map="paper", robots=8, targets=8, duration_s=40.0, seed=1)
+    quiet = run_mission(_scenario(**sc), tmp_path / "quiet", run_id="quiet")
+    hogs: list = []
+    loader = threading.Thread(target=_load, args=(tmp_path / "loaded", 6.0, hogs))
+    loader.start()
+    try:
+        loaded = run_mission(_scenario(**sc), tmp_path / "loaded", run_id="loaded")
+    finally:
+        loader.join()
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert hogs, "the load never started"
+    for s in (quiet, loaded):
+        assert s["stalled"] is None and s["steps_evaluated"] == 40
+    for name in ("metrics.csv", "targets.csv"):
+        assert (tmp_path / "quiet" / name).read_bytes() == (tmp_path / "loaded" / name).read_bytes(), name
+    print(f"wall time: quiet {quiet['wall_time_s']:.1f} s, loaded {loaded['wall_time_s']:.1f} s")
+
+
+def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
+    import tempfile
+
+    before_shm = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    before_tmp = {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")}
+    s = run_mission(_scenario(["kill:1@5"], robots=3, duration_s=15.0), tmp_path, run_id="clean")
+    assert s["steps_evaluated"] == 15
+    after_shm = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    after_tmp = {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")}
+    assert after_shm - before_shm == set()
+    assert after_tmp - before_tmp == set()
