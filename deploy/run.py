@@ -90,7 +90,8 @@ class Monitor:
     done_step: int = -1
     stalled: str | None = None  # what the watchdog found when the run stopped making progress
     waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
-    robots_lost: list = field(default_factory=list)  # (robot, step): gone from the ground truth of that step
+    robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
+    last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
     _alive_before: set | None = None
 
     def __post_init__(self) -> None:
@@ -163,6 +164,8 @@ class Monitor:
             return
         self.statuses.setdefault(s.step, {})[s.sender] = s
         self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
+        if s.step >= self.last_mass.get(s.sender, (-1, 0.0))[0]:
+            self.last_mass[s.sender] = (s.step, s.phd_mass)
         links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
         self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
         self._try_finalise()
@@ -242,7 +245,7 @@ class Monitor:
         mass = sum(step_statuses[i].phd_mass for i in sorted(step_statuses))
         alive = set(t.robot_ids.tolist())
         if self._alive_before is not None:
-            self.robots_lost += [(i, k) for i in sorted(self._alive_before - alive)]
+            self.robots_lost += [(i, k, self.last_mass.get(i, (-1, 0.0))[1]) for i in sorted(self._alive_before - alive)]
         self._alive_before = alive
         self.metrics_csv.writerow([f"{t.time_s:.3f}", k, f"{d:.6f}", f"{t.explored_fraction:.6f}", len(t.target_ids),
                                    len(est), strategies.get(1, 0), strategies.get(2, 0), strategies.get(3, 0),
@@ -638,7 +641,7 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
             recovery[k] += d.get(k, 0)
     return {"specs": list(sc.faults.specs), "seed": sc.faults_seed,
             "process_faults": injector.done if injector is not None else [],
-            "robots_lost": [{"robot": r, "step": k} for r, k in mon.robots_lost],
+            "robots_lost": [{"robot": r, "step": k, "phd_mass_lost": m} for r, k, m in mon.robots_lost],
             "messages": counts, "recovery": recovery,
             "retired_robots_said": {str(d["robot"]): d["retired"] for d in _robot_stats(parts).values()
                                     if d.get("retired")}}

@@ -200,8 +200,9 @@ def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rer
 
 
 def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
-    s = run_mission(_scenario(robots=4, duration_s=80.0), tmp_path, run_id="kill1", kill_robot_process_at=(3, 20))
-    assert s["killed_by_fault_injection"] and s["world_exit_code"] == 0
+    sc = scen.with_overrides(_scenario(robots=4, duration_s=80.0), faults=["kill:3@20"])
+    s = run_mission(sc, tmp_path, run_id="kill1")
+    assert [f["robot"] for f in s["faults"]["process_faults"]] == [3] and s["world_exit_code"] == 0
     assert s["steps_evaluated"] == 80
     assert s["robot_exit_codes"][3] != 0 and all(c == 0 for c in s["robot_exit_codes"][:3])
     assert "robot 3 died" in (tmp_path / "world.log").read_text()
