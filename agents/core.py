@@ -27,7 +27,9 @@ symmetric so each robot knows whose messages to wait for:
 - links can only disagree when the robot that introduced two robots dies
   before both heard it: the one that counts the other as a link sends it
   its ``RobotState``, and the other answers :class:`Unlink` ("not linked
-  this step"), so neither waits for the other.
+  this step"), so neither waits for the other (should that ``RobotState`` be
+  lost, the other answers the same to the shell's ``Resend``, see
+  :meth:`RobotCore.not_linked`).
 
 One step, in phases (phases 1 and 2 send one message to every link and
 wait for one from every link):
@@ -145,6 +147,7 @@ class _StepState:
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
     result: StepResult | None = None
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
+    sent_seq_before: dict = field(default_factory=dict)  # peer -> its map-delta mark before this step's state
     fields_from: set = field(default_factory=set)  # links whose distance field was taken (a Dijkstra saved)
     fields_kept: set = field(default_factory=set)  # links whose usable field this robot already had
 
@@ -254,10 +257,19 @@ class RobotCore:
         if j not in self.links or (RobotState, j) in cur.got:
             return self._reject(msg, "unlink from a robot that is not a link, or that sent its state")
         log.info("robot %d: robot %d is not linked to it in step %d", self.id, j, cur.step)
+        self.sent_seq[j] = cur.sent_seq_before.get(j, -1)  # it dropped our state: its map delta is still due
         self.links.discard(j)
         self.neighbours.discard(j)
         self.peers.pop(j, None)
         return self._advance()
+
+    def not_linked(self, robot: int, step: int) -> list[Outgoing]:
+        """Robot ``robot`` asks us to send again what we sent it in ``step``, but we do not count it as a
+        link: tell it so (its RobotState to us was lost, so no Unlink went back yet)."""
+        cur = self.cur
+        if cur is None or step != cur.step or robot in self.links or robot in self.dead or robot == self.id:
+            return []
+        return [(robot, Unlink(step=cur.step, sender=self.id))]
 
     def waiting_for(self) -> list[tuple[int, str]]:
         """What this robot waits for in its current step: ``(robot, message kind)`` pairs, sorted.
@@ -371,6 +383,7 @@ class RobotCore:
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
             cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
+            cur.sent_seq_before[j] = self.sent_seq.get(j, -1)
             self.sent_seq[j] = self.seq
             if cells.size == 0:
                 no_delta = no_delta or state(cells)

@@ -85,15 +85,22 @@ class RobotTask:
     def id(self) -> int:
         return self.core.id
 
+    def _wire(self, key: str, frame: bytes) -> None:
+        """Put one frame on a neighbour key, counted (the counters are what goes on the wire)."""
+        self.bus.put(key, frame)
+        self.messages_sent += 1
+        self.bytes_sent += len(frame)
+
     def _put(self, key: str, frame: bytes) -> None:
+        """Send a neighbour frame through the injected message faults, if any."""
         if self.faults is None or not self.faults.active:
-            self.bus.put(key, frame)
+            self._wire(key, frame)
             return
         for delay_s, data in self.faults.apply(frame):
             if delay_s:
-                self.bus.loop.call_later(delay_s, self.bus.put, key, data)
+                self.bus.loop.call_later(delay_s, self._wire, key, data)
             else:
-                self.bus.put(key, data)
+                self._wire(key, data)
 
     def send(self, out) -> None:
         encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
@@ -113,8 +120,6 @@ class RobotTask:
                 box.setdefault(to, []).append((key, data))
             self.cpu_s["encode"] += t2 - t
             self.cpu_s["put"] += time.thread_time() - t2
-            self.messages_sent += 1
-            self.bytes_sent += len(data)
         self._check_done()
 
     def _check_done(self) -> None:
@@ -153,7 +158,10 @@ class RobotTask:
         step, box = self._outbox
         if req.step != step:
             return
-        for key, data in box.get(req.sender, []):
+        frames = box.get(req.sender, [])
+        if not frames:  # nothing sent to it: it counts us as a link and we do not (its state was lost)
+            self.send(self.core.not_linked(req.sender, req.step))
+        for key, data in frames:
             self._put(key, data)
             self.resent += 1
 
@@ -162,7 +170,7 @@ class RobotTask:
         waiting = self.core.waiting_for()
         for j in sorted({j for j, _kind in waiting}):
             data = codec.seal(codec.encode(Resend(step=step, sender=self.id)))
-            self.bus.put(keys.nbr_key(self.run_id, j, self.id, Resend.KIND), data)
+            self._wire(keys.nbr_key(self.run_id, j, self.id, Resend.KIND), data)
             self.resend_requests += 1
         return ", ".join(f"{kind} from {j}" for j, kind in waiting) or "nothing (step not begun)"
 
@@ -186,6 +194,7 @@ class RobotTask:
         self.send(out)
         waited_s = 0.0
         report_s = 5.0
+        quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
         while not self.done.is_set():
             if clock.latest_step > tick.step:
                 raise Retired(f"robot {self.id}: the world is at step {clock.latest_step} while it is in step "
@@ -195,18 +204,21 @@ class RobotTask:
             self.progress.clear()
             clock.changed.clear()
             waits = [asyncio.ensure_future(e.wait()) for e in (self.done, self.progress, clock.changed)]
-            done, pending = await asyncio.wait(waits, timeout=self.resend_after_s, return_when=asyncio.FIRST_COMPLETED)
+            done, pending = await asyncio.wait(waits, timeout=quiet_s, return_when=asyncio.FIRST_COMPLETED)
             for w in pending:
                 w.cancel()
-            if not done:  # no progress for resend_after_s: ask again (recovery, never a decision)
-                waited_s += self.resend_after_s
+            if done:
+                quiet_s = self.resend_after_s
+            else:  # no progress for quiet_s: ask again (recovery, never a decision)
+                waited_s += quiet_s
+                quiet_s = min(2 * quiet_s, 8 * self.resend_after_s)
                 what = self._ask_again(tick.step)
                 if waited_s >= report_s:
                     report_s *= 2
                     log.info("robot %d: step %d waits for %s (%.0f s)", self.id, tick.step, what, waited_s)
                     self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
                         WaitReport(step=tick.step, role="robot", id=self.id,
-                                   waiting_for=f"{what} (waited {waited_s:.0f} s)")))
+                                   waiting_for=f"{what[:3900]} (waited {waited_s:.0f} s)")))
         r = self.core.result
         t = time.thread_time()
         self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))

@@ -168,6 +168,10 @@ def cmd_run(args) -> int:
     keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
                   "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
     print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
+    if summary.get("failed"):
+        print(f"scout run: FAILED: {summary['failed']}\nwhat was recorded so far: {out}/summary.json",
+              file=sys.stderr)
+        return 1
     if summary.get("stalled"):
         print(f"scout run: STALLED: {summary['stalled']}\nwhat was recorded so far: {out}/summary.json, "
               "metrics.csv, targets.csv, recording.rrd", file=sys.stderr)

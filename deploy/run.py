@@ -49,7 +49,7 @@ from deploy import scenario as scen
 from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError
-from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, WaitReport
+from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
 from protocol.transport import Bus, ZenohSettings, open_session
 from world.metrics import ospa
 
@@ -89,6 +89,7 @@ class Monitor:
     bad: int = 0
     done_step: int = -1
     stalled: str | None = None  # what the watchdog found when the run stopped making progress
+    failed: dict = field(default_factory=dict)  # process -> why the run cannot go on without it
     waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
     robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
     last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
@@ -204,7 +205,7 @@ class Monitor:
         self.audited_messages += len(sent)
         self.audited_steps.add(step)
         for to, kind in sent:
-            if to not in links:
+            if to not in links and kind != Unlink.KIND:  # an Unlink answers a robot that is not a link
                 self.violations.append(f"step {step}: robot {sender} sent {kind} to {to}, "
                                        f"not one of its links {sorted(links)}")
 
@@ -230,18 +231,20 @@ class Monitor:
                 awaited &= set(nxt.robot_ids.tolist())
             if not (awaited <= set(got) and awaited <= set(self.statuses.get(k, {}))):
                 return
-            self._finalise(k, t, got)
+            self._finalise(k, t, {i: got[i] for i in sorted(awaited)}, awaited)
 
-    def _finalise(self, k: int, t: GroundTruth, got: dict[int, np.ndarray]) -> None:
+    def _finalise(self, k: int, t: GroundTruth, got: dict[int, np.ndarray], awaited: set[int]) -> None:
+        """Evaluate step ``k`` from the reports of the robots ``awaited`` (alive through the step), so that
+        a robot dying in the step counts the same however fast its last reports travelled."""
         m = self.sc.mission
         est = np.concatenate([got[i] for i in sorted(got)]) if got else np.zeros((0, 2))
         d = ospa(t.target_positions_m, est, m.ospa_c_m, m.ospa_p)
         strategies: dict[int, int] = {}
-        for s in self.statuses.get(k, {}).values():
-            strategies[s.strategy] = strategies.get(s.strategy, 0) + 1
+        step_statuses = {i: s for i, s in self.statuses.get(k, {}).items() if i in awaited}
+        for i in sorted(step_statuses):
+            strategies[step_statuses[i].strategy] = strategies.get(step_statuses[i].strategy, 0) + 1
         r = StepRecord(k, t.time_s, d, t.explored_fraction, len(t.target_ids), len(est), strategies)
         self.records.append(r)
-        step_statuses = self.statuses.get(k, {})
         mass = sum(step_statuses[i].phd_mass for i in sorted(step_statuses))
         alive = set(t.robot_ids.tolist())
         if self._alive_before is not None:
@@ -339,6 +342,7 @@ class FaultInjector:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng([self.seed, 0x5EED])
         self._step_started: dict[int, float] = {}
+        self._frozen: set = set()
 
     def on_step(self, step: int, loop: asyncio.AbstractEventLoop, t0: float) -> None:
         """Step ``step`` has begun (its ground truth arrived): schedule its faults."""
@@ -360,24 +364,31 @@ class FaultInjector:
             self.done.append(dict(kind=kind, robot=robot, step=step, process=index, result="already exited"))
             return
         wall = round(time.monotonic() - t0, 3)
+        now_step = max(self._step_started)  # the step in progress (a short step may be over already)
         if kind == "kill":
             proc.send_signal(signal.SIGKILL)
         else:
             proc.send_signal(signal.SIGSTOP)
+            self._frozen.add(proc)
             loop.call_later(seconds, self._resume, proc)
-        log.warning("fault injection: %s of robot %d (process %d) in step %d", kind, robot, index, step)
-        self.done.append(dict(kind=kind, robot=robot, step=step, process=index, wall_s=wall,
+        log.warning("fault injection: %s of robot %d (process %d) in step %d", kind, robot, index, now_step)
+        self.done.append(dict(kind=kind, robot=robot, step=now_step, planned_step=step, process=index, wall_s=wall,
                               **({"seconds": seconds} if kind == "freeze" else {})))
 
-    @staticmethod
-    def _resume(proc) -> None:
+    def _resume(self, proc) -> None:
+        self._frozen.discard(proc)
         if proc.poll() is None:
             proc.send_signal(signal.SIGCONT)
+
+    def resume_all(self) -> None:
+        """Wake every process still frozen (the run is over before its freeze is)."""
+        for proc in list(self._frozen):
+            self._resume(proc)
 
 
 async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: subprocess.Popen,
                    robots: list[subprocess.Popen], steps: int, dt_s: float, stop_event: asyncio.Event,
-                   injector: FaultInjector) -> None:
+                   injector: FaultInjector, robot_logs: list[Path]) -> None:
     with open_session(settings) as session:
         loop = asyncio.get_running_loop()
         bus = Bus(session, loop)
@@ -423,6 +434,13 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                     if p.poll() is not None and p.returncode != 0 and i not in dead_reported:
                         dead_reported.add(i)
                         log.warning("robot process %d exited (code %s): the mission goes on without it", i, p.returncode)
+                        killed = any(f["process"] == i for f in injector.done)
+                        if mon.done_step < 0 and not killed:  # the world would wait for it forever
+                            mon.failed[f"robot process {i}"] = (f"exited with code {p.returncode} before the first "
+                                                                f"step: {_last_line(robot_logs[i])}")
+                if mon.failed:
+                    print(f"\nscout run: failed: {mon.failed}", file=sys.stderr, flush=True)
+                    break
                 now = time.monotonic()
                 if mon.done_step != progress_step:
                     progress_step, progress_t = mon.done_step, now
@@ -460,6 +478,15 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                 print()
             for p in pumps:
                 p.cancel()
+
+
+def _last_line(path: Path) -> str:
+    """The last non-empty line of a process's log (its error, usually)."""
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no log)"
+    return lines[-1][-500:] if lines else "(empty log)"
 
 
 def _bar(frac: float, width: int = 24) -> str:
@@ -549,6 +576,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     mon = Monitor(sc, out, sup_rec)
     procs: list[subprocess.Popen] = []
     robots: list[subprocess.Popen] = []
+    robot_logs: list[Path] = []
     interrupted = False
     t_start = time.monotonic()
     world = spawn(scout_command("world", "--run", run_id, "--scenario", str(scenario_path), *rec_args("world"),
@@ -570,6 +598,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
                                     *client.as_args()), str(out / f"{name}.log"))
             procs.append(p)
             robots.append(p)
+            robot_logs.append(out / f"{name}.log")
         loop = asyncio.new_event_loop()
 
         def on_signal(*_):
@@ -584,10 +613,12 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), robots,
                                      m.agents_per_process, sc.faults_seed)
             loop.run_until_complete(_monitor(run_id, client, mon, world, robots, sc.steps, sc.world.dt_s, stop_event,
-                                             injector))
+                                             injector, robot_logs))
         finally:
             loop.close()
-        if not interrupted and mon.stalled is None:
+            if injector is not None:
+                injector.resume_all()
+        if not interrupted and mon.stalled is None and not mon.failed:
             for p in procs:
                 try:
                     p.wait(15.0)
@@ -613,6 +644,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "world_exit_code": world.returncode,
             "robot_exit_codes": [p.returncode for p in robots],
             "stalled": mon.stalled,
+            "failed": mon.failed or None,
             "faults": _faults_summary(sc, injector, mon, parts),
             **mon.summary(),
             "wall_time_s": wall,

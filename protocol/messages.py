@@ -488,7 +488,8 @@ class Unlink(MessageBase):
     Links are symmetric by construction, except when the robot that
     introduced two robots dies before both heard the introduction. A robot
     that gets a RobotState from a robot it is not linked to answers with
-    this, so the other stops waiting for it (``agents.core``).
+    this (also to a Resend from it, if its RobotState was lost), so the
+    other stops waiting for it (``agents.core``).
     """
 
     KIND: ClassVar[str] = "unlink"

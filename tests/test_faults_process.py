@@ -45,10 +45,12 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
     s = run_mission(_scenario(["kill:3@12", "kill:1@25"], robots=5, duration_s=50.0), tmp_path, run_id="kills")
     assert s["stalled"] is None and s["world_exit_code"] == 0
     assert s["steps_evaluated"] == 50
-    done = {(f["robot"], f["step"]) for f in s["faults"]["process_faults"]}
+    done = {(f["robot"], f["planned_step"]) for f in s["faults"]["process_faults"]}
     assert done == {(3, 12), (1, 25)}
+    for f in s["faults"]["process_faults"]:
+        assert f["step"] >= f["planned_step"]
     lost = {d["robot"]: d["step"] for d in s["faults"]["robots_lost"]}
-    assert set(lost) == {1, 3} and 12 <= lost[3] <= 13 and 25 <= lost[1] <= 26
+    assert set(lost) == {1, 3} and lost[3] >= 12 and lost[1] >= 25
     assert [c for i, c in enumerate(s["robot_exit_codes"]) if i not in (1, 3)] == [0, 0, 0]
     # Every survivor did every step: the world never went on without a live robot's command.
     steps = _robot_steps(tmp_path)
@@ -159,3 +161,16 @@ def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
     after_tmp = {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")}
     assert after_shm - before_shm == set()
     assert after_tmp - before_tmp == set()
+
+
+def test_the_audit_does_not_count_an_unlink_as_a_violation(tmp_path):
+    from deploy.run import Monitor
+
+    mon = Monitor(_scenario(), tmp_path)
+    try:
+        mon._audit(0, 5, {1}, [(2, "unlink")])
+        assert mon.violations == []
+        mon._audit(0, 5, {1}, [(2, "robot_state")])
+        assert len(mon.violations) == 1
+    finally:
+        mon.close()

@@ -101,9 +101,28 @@ def test_unlink_resolves_a_one_sided_link():
     a, b = next((i, j) for i in sorted(cores) for j in sorted(cores) if i != j and j not in cores[i].links)
     cores[a].links.add(b)  # what a's _update_links does with an introduction
     cores[a].peers[b] = (cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
+    mark = cores[a].sent_seq.get(b, -1)
     start = len(run.router.deliveries)
     run.step()  # Deadlock if a waited for b
     unlinks = [(d.sender, d.to) for d in run.router.deliveries[start:] if d.kind == "unlink"]
     assert unlinks == [(b, a)]
     assert b not in cores[a].links and a not in cores[b].links
+    assert cores[a].sent_seq.get(b, -1) == mark  # b dropped a's map delta: it is still due when they link
     run.step()
+
+
+def test_a_robot_asked_to_resend_by_a_robot_it_is_not_linked_to_answers_unlink():
+    """The other half of a one-sided link: a's RobotState to b was lost, so b only hears a's Resend."""
+    run = _run(robots=6, seed=1)
+    for _ in range(3):
+        run.step()
+    cores = run.router.cores
+    step = cores[0].cur.step
+    link = sorted(cores[0].links)[0]
+    stranger = 99
+    out = cores[0].not_linked(stranger, step)
+    assert [(to, type(m).KIND, m.step, m.sender) for to, m in out] == [(stranger, "unlink", step, 0)]
+    assert cores[0].not_linked(link, step) == []  # a link is answered with what was sent to it
+    assert cores[0].not_linked(stranger, step + 1) == []  # not a step it is in
+    cores[0].peer_lost(stranger)
+    assert cores[0].not_linked(stranger, step) == []  # the dead get nothing

@@ -157,7 +157,7 @@ class WorldServer:
                 waited_s += self.run.report_every_s
                 what = self.gate.waiting_for()
                 verb = "to come alive" if self.gate.state == STARTING else "to command"
-                text = f"robots {what} {verb} (waited {waited_s:.0f} s)"
+                text = f"robots {what} {verb}"[:3900] + f" (waited {waited_s:.0f} s)"
                 log.info("step %d: waiting for %s", self.gate.step, text)
                 self.bus.put(keys.wait_key(self.run.run_id, "world", 0), codec.encode(
                     WaitReport(step=self.gate.step, role="world", id=0, waiting_for=text)))
