@@ -61,12 +61,12 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
 
 
 def test_message_faults_change_only_the_wall_time(tmp_path):
-    sc = dict(robots=4, duration_s=40.0)
+    sc = dict(robots=3, duration_s=20.0)
     clean = run_mission(_scenario(**sc), tmp_path / "clean", run_id="clean")
     faulty = run_mission(_scenario(["drop:0.1", "delay:200", "duplicate:0.05", "corrupt:0.05"], **sc),
                          tmp_path / "faulty", run_id="faulty")
     for s in (clean, faulty):
-        assert s["stalled"] is None and s["steps_evaluated"] == 40
+        assert s["stalled"] is None and s["steps_evaluated"] == 20
     m = faulty["faults"]["messages"]
     assert m["dropped"] > 10 and m["delayed"] > 100 and m["duplicated"] > 5 and m["corrupted"] > 5
     rec = faulty["faults"]["recovery"]

@@ -227,8 +227,8 @@ def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_pat
                                         neighbours=np.array(links, dtype=np.int32), messages_sent=4,
                                         bytes_sent=40))
 
-    def total(step):
-        return codec.encode(TotalNormaliser(step=step, sender=1, eta=np.ones(1)))
+    def total(step):  # neighbour messages travel sealed (CRC-32)
+        return codec.seal(codec.encode(TotalNormaliser(step=step, sender=1, eta=np.ones(1))))
 
     mon = Monitor(_scenario(neighbour_audit="full"), tmp_path)
     try:
@@ -239,7 +239,7 @@ def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_pat
         # Arriving after the status of its step (and of the next one): still judged by step 0's links.
         mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))
         mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(1))  # fine at step 1
-        mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), b"\x93garbage")  # no step: a bad message
+        mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), codec.seal(b"\x93garbage"))  # no step: bad
         mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), total(5000))  # far ahead: bad, not kept
         out = mon.summary()
     finally:
