@@ -16,9 +16,10 @@ Nothing here is decided by a clock. A step lasts until the core has
 everything it needs; a linked robot is given up only when its liveliness
 token vanishes. Lost or corrupted neighbour messages are recovered: every
 neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
-robot that makes no progress for ``resend_after_s`` sends a :class:`Resend`
-to each robot it waits for, which sends again what it sent it in that
-step (duplicates are ignored by the core). A robot whose world moves past
+robot that makes no progress for ``resend_after_s`` (doubling, up to 8x,
+while nothing comes) sends a :class:`Resend` to each robot it waits for,
+which sends again what it sent it in that step (duplicates are ignored by
+the core; a robot that does not count the asker as a link answers Unlink). A robot whose world moves past
 its unfinished step, or refuses its reading, has been retired (it was
 frozen past the lease): it stops, without rejoining with stale state.
 
