@@ -174,3 +174,25 @@ def test_the_audit_does_not_count_an_unlink_as_a_violation(tmp_path):
         assert len(mon.violations) == 1
     finally:
         mon.close()
+
+
+def test_a_robot_process_that_dies_before_the_first_step_fails_the_run_at_once(tmp_path):
+    from helpers import start_cli_run
+
+    out = tmp_path / "run"
+    out.mkdir()
+    proc = start_cli_run(out)
+    try:
+        deadline = time.monotonic() + 60
+        while not pids_of_role(out, "robot") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(pids_of_role(out, "robot")[0], signal.SIGKILL)  # as a crash at start-up would
+        assert proc.wait(120) == 1
+        assert_nothing_left(out)
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["stalled"] is None
+        (name, why), = summary["failed"].items()
+        assert name.startswith("robot process") and "before the first step" in why
+        assert "FAILED" in (tmp_path / "supervisor.log").read_text()
+    finally:
+        stop_all(proc, out)
