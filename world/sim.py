@@ -19,7 +19,7 @@ import numpy as np
 
 from protocol.errors import ConfigError
 from protocol.messages import GroundTruth, SensorReading, WorldMap
-from protocol.grid import FREE
+from protocol.grid import FREE, OCCUPIED
 from world.grid import OccupancyGrid
 from world.metrics import explored_fraction
 from world.motion import step_towards
@@ -79,8 +79,11 @@ class World:
         self.seed = seed
         g = grid.geometry
         self.geometry = g
-        self.occupied = grid.occupied
-        self.blocked = grid.cells != FREE  # occupied and unknown cells stop motion
+        # Unknown cells of a map (a ROS map's grey: outside, or never seen by the mapper) are simulated
+        # as walls: they stop motion, block the lidar and are seen, and reported, as occupied.
+        self.blocked = grid.cells != FREE
+        self.occupied = self.blocked  # what blocks the view
+        self._sensed_states = np.where(grid.cells == FREE, FREE, OCCUPIED).astype(np.int8)
         self.reachable = grid.reachable_free() if grid.start_m is not None else grid.free
         self.known = np.zeros(g.shape, dtype=bool)
         starts = np.asarray(robot_starts_m, dtype=float).reshape(-1, 2)
@@ -196,12 +199,13 @@ class World:
     def _sense_all(self, fovs: dict[int, np.ndarray] | None = None) -> None:
         cfg = self.config
         cells = self.grid.cells
+        sensed = self._sensed_states.ravel()
         self.scans = {}
         for i in self.robots:
             fov = (fovs or {}).get(i)
             if fov is None:
                 fov = field_of_view(self.occupied, self.geometry, self.poses_m[i], cfg.sensor_range_m(i))
             z = detect(self.rng, cfg.sensor, self.geometry, cells, fov, self.targets.positions_m)
-            states = cells.ravel()[fov]
+            states = sensed[fov]
             self.scans[i] = Scan(fov, states, z)
             self.known.ravel()[fov] = True
