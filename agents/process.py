@@ -19,9 +19,10 @@ neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
 robot that makes no progress for ``resend_after_s`` (doubling, up to 8x,
 while nothing comes) sends a :class:`Resend` to each robot it waits for,
 which sends again what it sent it in that step (duplicates are ignored by
-the core; a robot that does not count the asker as a link answers Unlink). A robot whose world moves past
-its unfinished step, or refuses its reading, has been retired (it was
-frozen past the lease): it stops, without rejoining with stale state.
+the core; a robot that does not count the asker as a link answers Unlink).
+A robot whose world moves past its unfinished step, or refuses its reading,
+has been retired (it was frozen past the lease): it stops, without
+rejoining with stale state.
 
 Several tasks in one process (``--agents-per-process``) use the same code
 and the same Zenoh keys, so placement does not change what is computed.
@@ -169,8 +170,8 @@ class RobotTask:
     def _ask_again(self, step: int) -> str:
         """Ask every robot this one waits for to send again; what it waits for, as text."""
         waiting = self.core.waiting_for()
+        data = codec.seal(codec.encode(Resend(step=step, sender=self.id)))
         for j in sorted({j for j, _kind in waiting}):
-            data = codec.seal(codec.encode(Resend(step=step, sender=self.id)))
             self._wire(keys.nbr_key(self.run_id, j, self.id, Resend.KIND), data)
             self.resend_requests += 1
         return ", ".join(f"{kind} from {j}" for j, kind in waiting) or "nothing (step not begun)"

@@ -666,7 +666,8 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
     """Every fault injected and what it did: processes killed or frozen, robots lost, messages faulted."""
     counts: dict[str, int] = {}
     recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0}
-    for d in _robot_stats(parts).values():
+    stats = _robot_stats(parts)
+    for d in stats.values():
         for k, v in d.get("faults", {}).items():
             counts[k] = counts.get(k, 0) + v
         for k in recovery:
@@ -675,7 +676,7 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
             "process_faults": injector.done if injector is not None else [],
             "robots_lost": [{"robot": r, "step": k, "phd_mass_lost": m} for r, k, m in mon.robots_lost],
             "messages": counts, "recovery": recovery,
-            "retired_robots_said": {str(d["robot"]): d["retired"] for d in _robot_stats(parts).values()
+            "retired_robots_said": {str(d["robot"]): d["retired"] for d in stats.values()
                                     if d.get("retired")}}
 
 
