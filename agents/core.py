@@ -58,8 +58,8 @@ wait for one from every link):
 PHD storage
 -----------
 Each robot *holds* a set of cells with their PHD mass. Cells only ever move
-between robots by hand-off, so mass is never duplicated or lost (except
-with a robot that dies). The whole grid is held from the start: the
+between robots by hand-off, so mass is never duplicated or lost (a robot
+that dies: below). The whole grid is held from the start: the
 initial, uniform PHD (``prior_targets`` over the grid) sits on unknown
 cells too, where it is neither predicted nor updated, and unknown cells are
 owned by the Euclidean power distance. So a newly explored cell carries
@@ -68,6 +68,31 @@ a cell found to be occupied drops its mass. The initial holdings are the
 cells each robot owns in its step-0 diagram; they partition the grid when
 the start-up radio graph links every pair of robots whose cells touch (all
 robots start together in the paper's scenario).
+
+PHD mass of a robot that dies
+-----------------------------
+Every link of robot ``d`` keeps a *mirror* of the mass ``d`` holds: the
+``Checkpoint`` ``d`` sends its links for step ``k`` when it finishes step
+``k - 1`` (all it holds as it begins step ``k``), replaced during step ``k``
+by the kept cells of its ``LinkUpdate`` (all it holds after its hand-offs).
+Each link also remembers what it handed ``d`` since that mirror. When ``d``
+dies (liveliness), every robot
+
+- takes back what it handed ``d`` after ``d``'s latest mirror (``d`` never
+  passed that on: it is in no mirror);
+- if it is the lowest-id live robot of the links ``d`` announced with the
+  mirror, adds the mirrored mass to what it holds. That cell's mass is then
+  predicted, routed to its new owner and updated like its own.
+
+So the mass ``d`` held is neither lost nor counted twice. What ``d``
+computed after its latest mirror is lost: its birth and corrector update
+of that step, and the prediction of the step it died in when the adopter
+learns of the death after its own prediction. A death learned before the
+adopter's prediction (``d`` dies between steps, or before its state reached
+anyone) gives exactly the mass of a hand-over of ``d``'s cells to the
+adopter. Not covered: a robot that dies in step 0 (no mirror yet), and
+links that saw different mirrors because ``d`` died between the puts of one
+message to several links.
 """
 
 from __future__ import annotations
@@ -85,6 +110,7 @@ from agents.geodesic import FreeSpaceGraph, next_waypoint
 from agents.partition import cell_neighbours, power_diagram
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
+    Checkpoint,
     LinkUpdate,
     MotionCommand,
     PartialNormaliser,
@@ -128,6 +154,18 @@ class _Sensor:
     fov: np.ndarray  # sorted flat indices of the free cells the sensor saw
     Z: np.ndarray  # (M, 2) measurements [m]
     area_m2: float
+
+
+@dataclass
+class _Mirror:
+    """A link's PHD mass as last announced: at the start of ``step`` (stage 0, its Checkpoint) or after
+    the hand-offs of ``step`` (stage 1, its LinkUpdate), and the links it announced it to."""
+
+    step: int
+    stage: int
+    links: tuple[int, ...]
+    cells: np.ndarray
+    weights: np.ndarray
 
 
 @dataclass
@@ -190,6 +228,12 @@ class RobotCore:
         self._dist_self: np.ndarray | None = None
         self._started = False
         self.fields_adopted = 0  # over the run (see _StepState.fields_from)
+        # PHD mass of a robot that dies (module docstring): each link's mirror, and the hand-offs
+        # this robot sent each link that the link's latest mirror does not include yet (step -> mass).
+        self.mirrors: dict[int, _Mirror] = {}
+        self.handed: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+        self.mass_adopted = 0.0  # over the run: mass taken over from dead robots' mirrors
+        self.mass_taken_back = 0.0  # over the run: own hand-offs to robots that died before keeping them
 
     # ------------------------------------------------------------------ inputs
     def start_step(self, reading: SensorReading) -> list[Outgoing]:
@@ -205,6 +249,11 @@ class RobotCore:
             self._started = True
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
+        for j in [j for j in set(self.mirrors) | set(self.handed) if j not in self.links]:
+            # Not linked this step: its mirror is kept by its links now (its Checkpoint went to them,
+            # with what this robot handed it; it was sent before this step could begin).
+            self.mirrors.pop(j, None)
+            self.handed.pop(j, None)
         out = self._send_phase1()
         early, self.early = self.early, []
         for msg in early:
@@ -216,6 +265,8 @@ class RobotCore:
         """A message addressed to this robot; bad or unexpected ones are ignored with a logged reason."""
         sender = getattr(msg, "sender", None)
         step = getattr(msg, "step", None)
+        if isinstance(msg, Checkpoint):
+            return self._checkpoint(msg)
         cur = self.cur
         if cur is None or step == cur.step + 1:
             # A neighbour already in the next step (or before our first): keep it for then.
@@ -249,7 +300,49 @@ class RobotCore:
             if key in cur.got:
                 return self._reject(msg, f"duplicate {type(msg).KIND}")
             cur.got[key] = msg
+            if isinstance(msg, LinkUpdate):
+                self._mirror(sender, _Mirror(cur.step, 1, tuple(msg.link_ids.tolist()), msg.kept_cells,
+                                             msg.kept_weights))
         return self._advance()
+
+    def _checkpoint(self, msg: Checkpoint) -> list[Outgoing]:
+        """A link's mass as it begins step ``msg.step``: keep it as its mirror (whatever our own step)."""
+        if msg.sender == self.id or msg.sender in self.dead:
+            return self._reject(msg, "checkpoint from itself or from a robot that died")
+        bad = self._check_content(msg)
+        if bad:
+            return self._reject(msg, bad)
+        self._mirror(msg.sender, _Mirror(msg.step, 0, tuple(msg.link_ids.tolist()), msg.cells, msg.weights))
+        handed = self.handed.get(msg.sender)
+        if handed:  # what it was handed before this step is in its checkpoint now
+            for k in [k for k in handed if k < msg.step]:
+                del handed[k]
+        return []
+
+    def _mirror(self, j: int, m: _Mirror) -> None:
+        old = self.mirrors.get(j)
+        if old is None or (m.step, m.stage) > (old.step, old.stage):
+            self.mirrors[j] = m
+
+    def _recover(self, dead: int) -> None:
+        """Robot ``dead`` died: take back what it was handed after its latest mirror, and, if this robot
+        is the lowest-id live robot it announced that mirror to, take its mirrored mass over."""
+        for k, (cells, w) in sorted(self.handed.pop(dead, {}).items()):
+            self._hold(np.asarray(cells, dtype=np.int64), np.asarray(w))
+            self.mass_taken_back += float(np.sum(w))
+        m = self.mirrors.pop(dead, None)
+        if m is None:
+            return
+        live = sorted(j for j in m.links if j != dead and j not in self.dead)
+        if live and live[0] == self.id:
+            self._hold(np.asarray(m.cells, dtype=np.int64), np.asarray(m.weights))
+            self.mass_adopted += float(np.sum(m.weights))
+            log.info("robot %d: took over the PHD mass %.3f of robot %d (its mirror of step %d)",
+                     self.id, float(np.sum(m.weights)), dead, m.step)
+
+    def _hold(self, cells: np.ndarray, w: np.ndarray) -> None:
+        np.add.at(self.weights, cells, w)
+        self.held[cells] = True
 
     def _unlinked(self, msg: Unlink) -> list[Outgoing]:
         """Robot ``msg.sender`` is not linked to us this step: stop waiting for it (links stay symmetric)."""
@@ -294,8 +387,11 @@ class RobotCore:
         return sorted(out)
 
     def peer_lost(self, robot: int) -> list[Outgoing]:
-        """A linked robot died (its liveliness token vanished): stop waiting for it."""
+        """A robot died (its liveliness token vanished): recover its PHD mass, stop waiting for it."""
+        if robot in self.dead or robot == self.id:
+            return []
         self.dead.add(robot)
+        self._recover(robot)
         if robot not in self.links:
             return []
         log.warning("robot %d: neighbour %d lost", self.id, robot)
@@ -325,7 +421,7 @@ class RobotCore:
 
     def _check_content(self, msg) -> str:
         n = self.geometry.size
-        for name in ("map_cells", "handoff_cells", "fov_cells"):
+        for name in ("map_cells", "handoff_cells", "fov_cells", "kept_cells", "cells"):
             cells = getattr(msg, name, None)
             if cells is not None and cells.size and int(cells.max()) >= n:
                 return f"{name} outside the grid"
@@ -426,7 +522,7 @@ class RobotCore:
         if cur.phase == 3:
             out += self._corrector()
             if self._corrector_done():
-                self._finish()
+                out += self._finish()
         return out
 
     def _after_phase1(self) -> list[Outgoing]:
@@ -501,15 +597,21 @@ class RobotCore:
         # Route: keep what this robot owns (or nobody else does), hand the rest to its owner.
         out: list[Outgoing] = []
         route = new_held & (owner != self.id) & (owner >= 0)
+        keep = new_held & ~route
+        kept = np.flatnonzero(keep)
+        kept_cells, kept_weights = kept.astype(np.int32), new_w[kept]
+        link_ids = np.array(links, dtype=np.int32)
         for j in links:
             cells = np.flatnonzero(route & (owner == j))
+            if cells.size:
+                self.handed.setdefault(j, {})[cur.step] = (cells, new_w[cells])
             out.append((j, LinkUpdate(
                 step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
                 introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
                 introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
-                handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells])))
-        keep = new_held & ~route
+                handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
+                link_ids=link_ids, kept_cells=kept_cells, kept_weights=kept_weights)))
         self.held = keep
         self.weights = np.where(keep, new_w, 0.0)
         return out
@@ -599,7 +701,7 @@ class RobotCore:
         return all(j in cur.totals_in for j in self.links if len(cur.sensors[j].Z) and self._touches(cur.sensors[j]))
 
     # -------------------------------------------------------------- planner
-    def _finish(self) -> None:
+    def _finish(self) -> list[Outgoing]:
         cur, cfg, g = self.cur, self.config, self.geometry
         flat_states = self.states.reshape(-1)
         free_held = self.held & (flat_states == FREE)
@@ -642,6 +744,12 @@ class RobotCore:
             strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
             links=cur.links_at_start, neighbours=tuple(sorted(self.neighbours)))
         self._update_links()
+        # The mirror for the next step's links: the mass this robot begins the next step with.
+        held = np.flatnonzero(self.held)
+        links = sorted(self.links)
+        cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(links, dtype=np.int32),
+                        cells=held.astype(np.int32), weights=self.weights[held])
+        return [(j, cp) for j in links]
 
     def _update_links(self) -> None:
         """Links for the next step (module docstring): keep cell neighbours either way, add introductions."""

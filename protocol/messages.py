@@ -398,6 +398,11 @@ class LinkUpdate(MessageBase):
       receiver, the predicted mass (expected number of targets per cell) of
       the cells that left the sender's power cell for the receiver's; the
       receiver adds it to its own PHD, so no mass is lost when cells move.
+    - ``link_ids``/``kept_cells``/``kept_weights``: the sender's mirror
+      (``agents.core``, "PHD mass of a robot that dies"): its links of this
+      step, and the predicted mass of every cell it keeps after the
+      hand-offs. Every link gets the same, so should the sender die, the
+      lowest-id live robot of ``link_ids`` takes that mass over.
     """
 
     KIND: ClassVar[str] = "link_update"
@@ -409,10 +414,38 @@ class LinkUpdate(MessageBase):
     introduce_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
     handoff_cells: np.ndarray = wire(CELLS)
     handoff_weights: np.ndarray = wire(WEIGHTS)
+    link_ids: np.ndarray = wire(ROBOT_IDS)
+    kept_cells: np.ndarray = wire(CELLS)
+    kept_weights: np.ndarray = wire(WEIGHTS)
 
     def validate(self) -> None:
         _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
         _same_length(self, "handoff_cells", "handoff_weights")
+        _same_length(self, "kept_cells", "kept_weights")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Checkpoint(MessageBase):
+    """The PHD mass the sender holds as it begins step ``step`` (it has finished ``step - 1``).
+
+    Sent when the sender finishes a step to each of its links for the next
+    one (``link_ids``); a link keeps the latest one as the sender's mirror,
+    and should the sender die, the lowest-id live robot of ``link_ids``
+    takes the mass over (``agents.core``). ``cells`` are sorted flat cell
+    indices, ``weights`` the mass (expected targets) on each. No one waits
+    for it: it changes nothing unless the sender dies.
+    """
+
+    KIND: ClassVar[str] = "checkpoint"
+    step: int = wire(STEP)
+    sender: int = wire(ROBOT_ID)
+    link_ids: np.ndarray = wire(ROBOT_IDS)
+    cells: np.ndarray = wire(CELLS)
+    weights: np.ndarray = wire(WEIGHTS)
+
+    def validate(self) -> None:
+        _same_length(self, "cells", "weights")
 
 
 @register
@@ -626,6 +659,7 @@ class WaitReport(MessageBase):
 Message = Union[
     RobotStatus,
     LinkUpdate,
+    Checkpoint,
     ClockTick,
     SensorQuery,
     SensorReading,
@@ -677,6 +711,7 @@ __all__ = [
     "ALLOWED_DTYPES",
     "Arr",
     "Bool",
+    "Checkpoint",
     "ClockTick",
     "ErrorReply",
     "Float",

@@ -37,6 +37,7 @@ from protocol.messages import (
     MessageBase,
     MotionCommand,
     PartialNormaliser,
+    Checkpoint,
     LinkUpdate,
     RobotStatus,
     RobotState,
@@ -188,11 +189,22 @@ def link_updates(draw):
         introduce_U=draw(f8(k, any_finite)),
         handoff_cells=draw(i4(n)),
         handoff_weights=draw(f8(n, nonneg)),
+        link_ids=draw(lengths.flatmap(i4)),
+        kept_cells=draw(i4(k)),
+        kept_weights=draw(f8(k, nonneg)),
     )
+
+
+@st.composite
+def checkpoints(draw):
+    n = draw(lengths)
+    return Checkpoint(step=draw(steps), sender=draw(robot_ids), link_ids=draw(lengths.flatmap(i4)),
+                      cells=draw(i4(n)), weights=draw(f8(n, nonneg)))
 
 
 STRATEGIES: dict[type, st.SearchStrategy] = {
     LinkUpdate: link_updates(),
+    Checkpoint: checkpoints(),
     RobotStatus: st.builds(
         RobotStatus,
         step=steps,
@@ -397,7 +409,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 4
+    assert obj["v"] == PROTOCOL_VERSION == 5
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -489,7 +501,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 2, 3, 5, -1, "4", 4.0, True, None):
+    for bad in (0, 1, 2, 3, 4, 6, -1, "5", 5.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -638,7 +650,10 @@ INVALID_MESSAGES = [
     ("handoff_weights", LinkUpdate(step=0, sender=0, neighbour_ids=np.zeros(0, np.int32),
                                  introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
                                  introduce_U=np.zeros(0), handoff_cells=np.zeros(2, np.int32),
-                                 handoff_weights=np.ones(1))),
+                                 handoff_weights=np.ones(1), link_ids=np.zeros(0, np.int32),
+                                 kept_cells=np.zeros(0, np.int32), kept_weights=np.zeros(0))),
+    ("weights", Checkpoint(step=1, sender=0, link_ids=np.zeros(1, np.int32), cells=np.zeros(1, np.int32),
+                           weights=np.array([-0.5]))),
     ("map_states", dataclasses.replace(good_robot_state(), map_states=np.zeros(4, np.int8))),
     ("eta", TotalNormaliser(step=0, sender=0, eta=np.array([math.nan]))),
     ("cells", WorldMap(resolution_m=1.0, origin_m=np.zeros(2), cells=np.zeros(4, np.int8), start_m=np.zeros(2))),
@@ -839,7 +854,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 5, 255, -1, "4", 4.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 6, 255, -1, "5", 5.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))

@@ -34,6 +34,7 @@ def test_neighbour_only_traffic_and_information_flow():
     n = len(run.router.cores)
     links_hist, reach = [], {i: {i} for i in run.router.cores}
     seen_by = {i: set() for i in run.router.cores}
+    checkpoints = []
     for k in range(60):
         readings = {i: run.world.reading(i) for i in run.router.cores}
         for i, r in readings.items():
@@ -42,8 +43,14 @@ def test_neighbour_only_traffic_and_information_flow():
         results = run.router.run_step(readings)
         links = {i: set(res.links) for i, res in results.items()}
         nbrs = {i: set(res.neighbours) for i, res in results.items()}
+        # A checkpoint (the mass a robot begins the next step with) goes to its links of the next step.
+        assert all(d.step == k for d in checkpoints)
+        if k:
+            assert {(d.sender, d.to) for d in checkpoints} == {(i, j) for i in links for j in links[i]}
+        checkpoints = [d for d in run.router.deliveries[start:] if d.kind == "checkpoint"]
         for d in run.router.deliveries[start:]:
-            assert d.step == k and d.to in links[d.sender], f"step {k}: {d.sender}->{d.to} {d.kind} not a link"
+            if d.kind != "checkpoint":
+                assert d.step == k and d.to in links[d.sender], f"step {k}: {d.sender}->{d.to} {d.kind} not a link"
         for i in links:
             for j in links[i]:
                 assert i in links[j], f"step {k}: link {i}-{j} is not symmetric"
