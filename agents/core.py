@@ -232,6 +232,7 @@ class RobotCore:
         # this robot sent each link that the link's latest mirror does not include yet (step -> mass).
         self.mirrors: dict[int, _Mirror] = {}
         self.handed: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+        self.adopt_at_start: list[_Mirror] = []  # mirrors of steps this robot has not begun yet
         self.mass_adopted = 0.0  # over the run: mass taken over from dead robots' mirrors
         self.mass_taken_back = 0.0  # over the run: own hand-offs to robots that died before keeping them
 
@@ -249,6 +250,9 @@ class RobotCore:
             self._started = True
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
+        for m in [m for m in self.adopt_at_start if m.step <= reading.step]:
+            self.adopt_at_start.remove(m)
+            self._adopt(m)
         for j in [j for j in set(self.mirrors) | set(self.handed) if j not in self.links]:
             # Not linked this step: its mirror is kept by its links now (its Checkpoint went to them,
             # with what this robot handed it; it was sent before this step could begin).
@@ -334,11 +338,18 @@ class RobotCore:
         if m is None:
             return
         live = sorted(j for j in m.links if j != dead and j not in self.dead)
-        if live and live[0] == self.id:
-            self._hold(np.asarray(m.cells, dtype=np.int64), np.asarray(m.weights))
-            self.mass_adopted += float(np.sum(m.weights))
-            log.info("robot %d: took over the PHD mass %.3f of robot %d (its mirror of step %d)",
-                     self.id, float(np.sum(m.weights)), dead, m.step)
+        if not live or live[0] != self.id:
+            return
+        log.info("robot %d: takes over the PHD mass %.3f of robot %d (its mirror of step %d)",
+                 self.id, float(np.sum(m.weights)), dead, m.step)
+        if self.cur is not None and m.step > self.cur.step:
+            self.adopt_at_start.append(m)  # the mass it begins a step with that this robot has not begun
+        else:
+            self._adopt(m)
+
+    def _adopt(self, m: _Mirror) -> None:
+        self._hold(np.asarray(m.cells, dtype=np.int64), np.asarray(m.weights))
+        self.mass_adopted += float(np.sum(m.weights))
 
     def _hold(self, cells: np.ndarray, w: np.ndarray) -> None:
         np.add.at(self.weights, cells, w)
@@ -399,7 +410,7 @@ class RobotCore:
         self.neighbours.discard(robot)  # (a cell neighbour of this step's diagram, which it may already have)
         self.peers.pop(robot, None)
         if self.cur is not None and self.cur.result is None:
-            return self._advance()  # the corrector skips the sensors of lost robots
+            return self._advance()  # the corrector skips a lost sensor whose total never came
         return []
 
     @property
@@ -650,12 +661,13 @@ class RobotCore:
         while cur.cursor < len(cur.order):
             sid = cur.order[cur.cursor]
             s = cur.sensors[sid]
-            lost = sid != self.id and sid not in self.links
-            if lost:
-                cur.cursor += 1
-                continue
             cells = self._held_cells()
-            if len(s.Z) == 0:
+            if sid != self.id and sid not in self.links:  # lost: its sensor counts if nothing is missing
+                if len(s.Z) and sid not in cur.totals_in:
+                    cur.cursor += 1
+                    continue
+                eta = np.asarray(cur.totals_in[sid].eta) if len(s.Z) else np.zeros(0)
+            elif len(s.Z) == 0:
                 eta = np.zeros(0)
             elif sid != self.id:
                 if sid not in cur.partials_sent:

@@ -306,6 +306,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              robots_in_process=len(tasks),
                              bad_messages=t.bad_messages, rejected=len(t.core.rejected),
                              resend_requests=t.resend_requests, resent=t.resent,
+                             phd_mass_adopted=t.core.mass_adopted, phd_mass_taken_back=t.core.mass_taken_back,
                              faults=dict(t.faults.counts) if t.faults is not None else {},
                              retired=retired)
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))

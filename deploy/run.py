@@ -665,7 +665,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
 def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Monitor, parts: Path) -> dict:
     """Every fault injected and what it did: processes killed or frozen, robots lost, messages faulted."""
     counts: dict[str, int] = {}
-    recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0}
+    recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0, "phd_mass_adopted": 0.0,
+                "phd_mass_taken_back": 0.0}
     stats = _robot_stats(parts)
     for d in stats.values():
         for k, v in d.get("faults", {}).items():
@@ -674,7 +675,7 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
             recovery[k] += d.get(k, 0)
     return {"specs": list(sc.faults.specs), "seed": sc.faults_seed,
             "process_faults": injector.done if injector is not None else [],
-            "robots_lost": [{"robot": r, "step": k, "phd_mass_lost": m} for r, k, m in mon.robots_lost],
+            "robots_lost": [{"robot": r, "step": k, "phd_mass_held": m} for r, k, m in mon.robots_lost],
             "messages": counts, "recovery": recovery,
             "retired_robots_said": {str(d["robot"]): d["retired"] for d in stats.values()
                                     if d.get("retired")}}

@@ -6,6 +6,8 @@ wall times; here every moment of a step is reached deterministically.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -126,3 +128,98 @@ def test_a_robot_asked_to_resend_by_a_robot_it_is_not_linked_to_answers_unlink()
     assert cores[0].not_linked(stranger, step + 1) == []  # not a step it is in
     cores[0].peer_lost(stranger)
     assert cores[0].not_linked(stranger, step) == []  # the dead get nothing
+
+
+# ----------------------------------------------------------------- PHD mass of a robot that dies
+def _fleet_mass(run) -> float:
+    return sum(c.phd_mass for c in run.router.cores.values())
+
+
+def _handed_over(run, victim: int) -> None:
+    """The reference: the victim's cells handed over to one live link before the step, by hand, and the
+    victim gone without any recovery (its mirrors and the hand-offs to it forgotten)."""
+    cores = run.router.cores
+    v = cores[victim]
+    heir = cores[min(v.links)]
+    heir.weights += v.weights
+    heir.held |= v.held
+    for c in cores.values():
+        c.mirrors.pop(victim, None)
+        c.handed.pop(victim, None)
+    run.router.kill(victim)
+
+
+@pytest.fixture(scope="module")
+def six_steps():
+    run = _run()
+    for _ in range(6):
+        run.step()
+    victim = max(run.router.cores, key=lambda i: run.router.cores[i].phd_mass)  # most to lose
+    return run, victim
+
+
+def _mass_after_step_6(base, victim, how) -> float:
+    run = copy.deepcopy(base)
+    if how == "between steps":
+        run.router.kill(victim)
+    elif how == "before its state reached anyone":
+        def hook(router, _count):
+            if victim in router.cores:
+                router.kill(victim, unsent_to=set(router.cores))
+
+        run.router.on_delivery = hook
+    else:
+        done = _kill_when(run, victim, 6, how)
+    run.step()
+    assert victim not in run.router.cores
+    if how not in ("between steps", "before its state reached anyone"):
+        assert done == [how]
+    return _fleet_mass(run)
+
+
+@pytest.mark.parametrize("how", ["between steps", "before its state reached anyone"])
+def test_a_dead_robots_phd_mass_is_taken_over_exactly(six_steps, how):
+    """Killed between steps or before its step-6 state reached anyone: the team's PHD mass after step 6
+    equals that of a run where its cells were handed over to a live link before the step (1e-9)."""
+    base, victim = six_steps
+    ref = copy.deepcopy(base)
+    _handed_over(ref, victim)
+    ref.step()
+    lost = copy.deepcopy(base)
+    for c in lost.router.cores.values():  # the control: nothing recovered
+        c.mirrors.pop(victim, None)
+        c.handed.pop(victim, None)
+    lost.router.kill(victim)
+    lost.step()
+    assert _fleet_mass(ref) - _fleet_mass(lost) > 5.0, "the victim held little mass: the test proves nothing"
+    assert _mass_after_step_6(base, victim, how) == pytest.approx(_fleet_mass(ref), abs=1e-9)
+
+
+@pytest.mark.parametrize("phase", [2, 3])
+def test_a_robot_dying_mid_step_loses_only_that_steps_update_of_its_mass(six_steps, phase):
+    """Killed after its state went out: the mirror of its kept cells is adopted and the hand-offs to it
+    taken back; only its step-6 corrector update is missing (here under 0.1 % of the team's mass)."""
+    base, victim = six_steps
+    ref = copy.deepcopy(base)
+    _handed_over(ref, victim)
+    ref.step()
+    got = _mass_after_step_6(base, victim, phase)
+    assert got == pytest.approx(_fleet_mass(ref), rel=1e-3)
+    assert got != pytest.approx(_fleet_mass(ref), abs=1e-9)  # (the update it missed: not exact)
+
+
+def test_a_robot_killed_after_finishing_a_step_has_its_checkpoint_adopted(six_steps):
+    """Killed after step 6 ended for it, its checkpoint of step 7 sent (and delivered before the death is
+    learned, as on the network): same mass after step 7 as a hand-over of its cells before step 7."""
+    base, victim = six_steps
+    killed = copy.deepcopy(base)
+    done = _kill_when(killed, victim, 6, "finished", notify=False)
+    killed.step()
+    killed.step()
+    assert done == ["finished"]
+    ref = copy.deepcopy(base)
+    ref.router.on_delivery = None
+    ref.step()
+    _handed_over(ref, victim)
+    ref.step()
+    assert _fleet_mass(killed) == pytest.approx(_fleet_mass(ref), abs=1e-9)
