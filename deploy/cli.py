@@ -31,7 +31,7 @@ def _world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
     p.add_argument("--scenario", default=None, help="scenario TOML (its values win over the options below)")
     p.add_argument("--map", default="paper", help="paper | procedural:SEED | FILE.yaml (ROS map)")
-    p.add_argument("--resolution", type=float, default=1.0, help="cell size of built-in maps [m]")
+    p.add_argument("--resolution", type=float, default=None, help="mission cell size [m] (default: 1 for built-in maps; for a ROS map, the coarsest multiple of its resolution that keeps its building connected)")
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--targets", type=int, default=20)
     p.add_argument("--steps", type=int, default=200)
@@ -52,7 +52,7 @@ def build_world(args):
 
         sc = scen.load(args.scenario)
         m = sc.mission
-        grid = load_map(m.map, m.resolution_m)
+        grid = load_map(m.map, m.resolution_m, m.start_m)
         return World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     grid = load_map(args.map, args.resolution)
     cfg = WorldConfig(targets=TargetModel(count=args.targets))
@@ -95,7 +95,7 @@ def cmd_robot(args) -> int:
     except ValueError:
         raise ScoutError(f"--ids must be comma-separated integers, got {args.ids!r}") from None
     # The robots know the extent of the grid they map into, never its contents.
-    geometry = load_map(sc.mission.map, sc.mission.resolution_m).geometry
+    geometry = load_map(sc.mission.map, sc.mission.resolution_m, sc.mission.start_m).geometry
     steps = asyncio.run(run_robots(args.run, ids, geometry, sc.robot_config(), settings_from_args(args),
                                    args.rrd, args.connect_url, args.run, sc.mission.log_every_steps,
                                    args.stats_dir, sc.faults.messages, sc.faults_seed))
@@ -152,14 +152,14 @@ def cmd_run(args) -> int:
     sc = scen.load(args.scenario) if args.scenario else scen.Scenario()
     sc = scen.with_overrides(
         sc,
-        mission=dict(map=args.map, resolution_m=args.resolution, robots=args.robots, targets=args.targets,
+        mission=dict(map=args.map, resolution_m=args.resolution, start_m=args.start, robots=args.robots,
+                     targets=args.targets,
                      duration_s=args.duration, seed=args.seed, agents_per_process=args.agents_per_process,
                      neighbour_audit=args.audit, stall_timeout_s=args.stall_timeout),
         robot=dict(partition=args.partition, d_f_m=args.d_f, strategy=args.strategy), faults=args.fault)
-    if sc.mission.map.endswith((".yaml", ".yml")):
-        from deploy.maps import load_map
-
-        load_map(sc.mission.map)  # a broken map fails now, before anything starts
+    sc, mission_map = scen.resolve_map(sc)  # a broken map or start fails now, before anything starts
+    if mission_map.warning():
+        print(f"scout run: warning: {mission_map.warning()}", file=sys.stderr, flush=True)
     out = Path(args.out) if args.out else Path("runs") / time.strftime(f"%Y%m%d-%H%M%S-seed{sc.mission.seed}")
     m = sc.mission
     print(f"scout run: {m.robots} robots, {m.targets} targets, map {m.map}, {m.duration_s:.0f} s, seed {m.seed}, "
@@ -167,11 +167,12 @@ def cmd_run(args) -> int:
     summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect, router_endpoint=args.router)
     keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
                   "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
-    print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
     if summary.get("failed"):
-        print(f"scout run: FAILED: {summary['failed']}\nwhat was recorded so far: {out}/summary.json",
-              file=sys.stderr)
+        for who, why in summary["failed"].items():
+            print(f"scout run: FAILED: {who} {why}", file=sys.stderr)
+        print(f"what was recorded so far: {out}/summary.json, metrics.csv, targets.csv", file=sys.stderr)
         return 1
+    print(json.dumps({k: summary.get(k) for k in keys_shown}, indent=2))
     if summary.get("stalled"):
         print(f"scout run: STALLED: {summary['stalled']}\nwhat was recorded so far: {out}/summary.json, "
               "metrics.csv, targets.csv, recording.rrd", file=sys.stderr)
@@ -236,7 +237,10 @@ def make_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the mission: world + one process per robot over Zenoh")
     p.add_argument("--scenario", default=None, help="scenario TOML file (options below override it)")
     p.add_argument("--map", default=None, help="paper | procedural:SEED | FILE.yaml (ROS map)")
-    p.add_argument("--resolution", type=float, default=None, help="cell size of built-in maps [m]")
+    p.add_argument("--resolution", type=float, default=None, help="mission cell size [m] (default: 1 for built-in maps; for a ROS map, the coarsest multiple of its resolution that keeps its building connected)")
+    p.add_argument("--start", default=None, metavar="X,Y",
+                   help="where the team enters [m] (default: the map's start, or the most open free cell of "
+                        "its largest free region)")
     p.add_argument("--robots", type=int, default=None)
     p.add_argument("--targets", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="simulated seconds")

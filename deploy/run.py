@@ -90,6 +90,7 @@ class Monitor:
     done_step: int = -1
     stalled: str | None = None  # what the watchdog found when the run stopped making progress
     failed: dict = field(default_factory=dict)  # process -> why the run cannot go on without it
+    errors: dict = field(default_factory=dict)  # robot process -> its error (the team went on without it)
     waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
     robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
     last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
@@ -388,7 +389,7 @@ class FaultInjector:
 
 async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: subprocess.Popen,
                    robots: list[subprocess.Popen], steps: int, dt_s: float, stop_event: asyncio.Event,
-                   injector: FaultInjector, robot_logs: list[Path]) -> None:
+                   injector: FaultInjector, robot_logs: list[Path], world_log: Path) -> None:
     with open_session(settings) as session:
         loop = asyncio.get_running_loop()
         bus = Bus(session, loop)
@@ -435,9 +436,12 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                         dead_reported.add(i)
                         log.warning("robot process %d exited (code %s): the mission goes on without it", i, p.returncode)
                         killed = any(f["process"] == i for f in injector.done)
+                        why = f"exited with code {p.returncode}: {_last_line(robot_logs[i])}"
                         if mon.done_step < 0 and not killed:  # the world would wait for it forever
-                            mon.failed[f"robot process {i}"] = (f"exited with code {p.returncode} before the first "
-                                                                f"step: {_last_line(robot_logs[i])}")
+                            mon.failed[f"robot process {i}"] = f"{why} (before the first step)"
+                        elif p.returncode > 0:  # an error, not a kill: the team goes on, the run has failed
+                            mon.errors[f"robot process {i}"] = why
+                            print(f"\nscout run: robot process {i} died: {why}", file=sys.stderr, flush=True)
                 if mon.failed:
                     print(f"\nscout run: failed: {mon.failed}", file=sys.stderr, flush=True)
                     break
@@ -470,7 +474,10 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
                 await asyncio.sleep(0.05)
                 if mon.done_step != last_done:
                     last_done, idle_since = mon.done_step, time.monotonic()
-            if mon.done_step < steps - 1 and mon.stalled is None and not stop_event.is_set():
+            if world.poll() is not None and world.returncode != 0 and not stop_event.is_set():
+                mon.failed["world"] = f"exited with code {world.returncode}: {_last_line(world_log)}"
+                print(f"\nscout run: the world process died: {mon.failed['world']}", file=sys.stderr, flush=True)
+            elif mon.done_step < steps - 1 and mon.stalled is None and not stop_event.is_set():
                 log.warning("monitor: the world finished, but steps after %d were never complete "
                             "(estimates or statuses missing)", mon.done_step)
         finally:
@@ -481,11 +488,15 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
 
 
 def _last_line(path: Path) -> str:
-    """The last non-empty line of a process's log (its error, usually)."""
+    """The last error line of a process's log (a traceback's last line, or an ERROR line), else its last line."""
     try:
-        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return "(no log)"
+    for ln in reversed(lines):
+        head = ln.split(":", 1)[0]
+        if (head.endswith(("Error", "Exception", "Interrupt")) and " " not in head) or " ERROR " in f" {ln} ":
+            return ln[-500:]
     return lines[-1][-500:] if lines else "(empty log)"
 
 
@@ -544,6 +555,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     possibly on another host) instead of making the world process the router;
     the world, the robots and the supervisor then all connect to it as clients.
     """
+    sc, mission_map = scen.resolve_map(sc)  # the map's resolution and start, explicit for every process
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
     parts.mkdir(exist_ok=True)
@@ -613,7 +625,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), robots,
                                      m.agents_per_process, sc.faults_seed)
             loop.run_until_complete(_monitor(run_id, client, mon, world, robots, sc.steps, sc.world.dt_s, stop_event,
-                                             injector, robot_logs))
+                                             injector, robot_logs, out / "world.log"))
         finally:
             loop.close()
             if injector is not None:
@@ -644,8 +656,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "world_exit_code": world.returncode,
             "robot_exit_codes": [p.returncode for p in robots],
             "stalled": mon.stalled,
-            "failed": mon.failed or None,
+            "failed": {**mon.errors, **mon.failed} or None,
             "faults": _faults_summary(sc, injector, mon, parts),
+            "map": mission_map.report(),
             **mon.summary(),
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,

@@ -5,7 +5,11 @@ the paper's scenario (Sec. IV)::
 
     [mission]                 # what is run
     map = "paper"             # paper | procedural:SEED | path/to/map.yaml (ROS)
-    resolution_m = 1.0        # cell size of built-in maps [m]
+    resolution_m = 0.25       # mission cell size [m]; default 1.0 for built-in maps, and for a ROS map
+                              # the coarsest multiple of its resolution that keeps its building
+                              # (world.resolution)
+    start_m = [14.5, 12.0]    # where the team enters [m]; default: the most open free cell of the
+                              # largest free region (the map's own start for built-in maps)
     robots = 20
     targets = 20
     duration_s = 4000.0
@@ -70,7 +74,8 @@ NEIGHBOUR_AUDITS = ("full", "sampled")
 @dataclass(frozen=True)
 class MissionSettings:
     map: str = "paper"
-    resolution_m: float = 1.0
+    resolution_m: float | None = None  # None: 1.0 m for built-in maps, the coarsest that keeps a ROS map's building
+    start_m: tuple[float, float] | None = None  # None: the map's own start, or the default (deploy.maps)
     robots: int = 20
     targets: int = 20
     duration_s: float = 4000.0
@@ -96,12 +101,20 @@ class MissionSettings:
             raise ConfigError(f"must be an integer >= 0, got {self.seed!r}", "mission.seed")
         for name in ("resolution_m", "duration_s", "ospa_c_m", "stall_timeout_s"):
             v = getattr(self, name)
+            if v is None and name == "resolution_m":
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"must be a positive number, got {v!r}", f"mission.{name}")
         if not (isinstance(self.ospa_p, (int, float)) and self.ospa_p >= 1):
             raise ConfigError(f"must be >= 1, got {self.ospa_p!r}", "mission.ospa_p")
         if not isinstance(self.map, str) or not self.map:
             raise ConfigError(f"must be a map name or a .yaml path, got {self.map!r}", "mission.map")
+        if self.start_m is not None:
+            v = self.start_m
+            if isinstance(v, str) or not hasattr(v, "__len__") or len(v) != 2 or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+                raise ConfigError(f"must be two finite numbers [x, y] in metres, got {v!r}", "mission.start_m")
+            object.__setattr__(self, "start_m", (float(v[0]), float(v[1])))
 
 
 @dataclass(frozen=True)
@@ -167,7 +180,8 @@ class Scenario:
     # --- files -------------------------------------------------------------
     def to_toml(self) -> str:
         lines = ["# scout scenario (written by scout run; reload with --scenario)", "", "[mission]"]
-        lines += [f"{f.name} = {_toml_value(getattr(self.mission, f.name))}" for f in fields(self.mission)]
+        lines += [f"{f.name} = {_toml_value(getattr(self.mission, f.name))}" for f in fields(self.mission)
+                  if getattr(self.mission, f.name) is not None]  # (None: the default, which TOML cannot say)
         lines += ["", "[world]"]
         lines += [f"{f.name} = {_toml_value(getattr(self.world, f.name))}" for f in fields(self.world)]
         lines += ["", "[robot]"]
@@ -180,6 +194,8 @@ class Scenario:
 
 
 def _toml_value(v: Any) -> str:
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -198,6 +214,16 @@ def _coerce(table: str, cls, raw: dict[str, Any]) -> dict[str, Any]:
         if k not in known:
             raise ConfigError(f"unknown setting (known: {', '.join(sorted(known))})", f"{table}.{k}")
         default = known[k].default
+        if default is None and k == "resolution_m":
+            default = 1.0  # a number (None is only the default)
+        if default is None and k == "start_m":
+            if isinstance(v, str):  # "X,Y" from the command line
+                try:
+                    v = [float(x) for x in v.split(",")]
+                except ValueError:
+                    raise ConfigError(f"must be X,Y in metres, got {v!r}", f"{table}.{k}") from None
+            out[k] = v  # checked by MissionSettings
+            continue
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise ConfigError(f"must be true or false, got {v!r}", f"{table}.{k}")
@@ -239,6 +265,20 @@ def from_dict(data: dict[str, Any]) -> Scenario:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise ConfigError(f"must be an integer >= 0, got {seed!r}", "faults.seed")
     return Scenario(mission, world, robot, faults_mod.parse(inject), seed).validate()
+
+
+def resolve_map(sc: Scenario):
+    """The scenario with its map's resolution and start made explicit, and the mission map (deploy.maps).
+
+    Every process of a run loads the map from the resolved values, so all
+    simulate and map the same grid.
+    """
+    from deploy.maps import load_mission_map
+
+    m = sc.mission
+    mm = load_mission_map(m.map, m.resolution_m, m.start_m)
+    mission = dataclasses.replace(m, resolution_m=mm.grid.resolution_m, start_m=mm.grid.start_m)
+    return dataclasses.replace(sc, mission=mission), mm
 
 
 def load(path: str | Path) -> Scenario:
