@@ -147,6 +147,7 @@ class StepResult:
     nusc_U: float
     links: tuple[int, ...]  # the robots it was linked to when the step began (a lost one included)
     neighbours: tuple[int, ...]
+    next_links: tuple[int, ...] = ()  # its links for the next step (where its Checkpoint goes)
 
 
 @dataclass
@@ -759,6 +760,7 @@ class RobotCore:
         # The mirror for the next step's links: the mass this robot begins the next step with.
         held = np.flatnonzero(self.held)
         links = sorted(self.links)
+        cur.result.next_links = tuple(links)
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(links, dtype=np.int32),
                         cells=held.astype(np.int32), weights=self.weights[held])
         return [(j, cp) for j in links]

@@ -228,6 +228,7 @@ class RobotTask:
                              strategy=r.strategy, beta_m=r.beta_m if not math.isnan(r.beta_m) else math.inf,
                              nusc_U=r.nusc_U, links=np.array(r.links, dtype=np.int32),
                              neighbours=np.array(r.neighbours, dtype=np.int32),
+                             next_links=np.array(r.next_links, dtype=np.int32),
                              messages_sent=self.messages_sent, bytes_sent=self.bytes_sent,
                              phd_mass=self.core.phd_mass)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))

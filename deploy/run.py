@@ -49,7 +49,7 @@ from deploy import scenario as scen
 from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError
-from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
+from protocol.messages import Checkpoint, GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
 from protocol.transport import Bus, ZenohSettings, open_session
 from world.metrics import ospa
 
@@ -79,6 +79,8 @@ class Monitor:
     statuses: dict[int, dict[int, RobotStatus]] = field(default_factory=dict)
     pending_nbr: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)  # (sender, step) -> [(to, kind)]
     links_at: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> its links then
+    checkpoint_links: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> next links
+    pending_checkpoints: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)
     records: list[StepRecord] = field(default_factory=list)
     violations: list[str] = field(default_factory=list)
     messages: dict[int, int] = field(default_factory=dict)
@@ -170,6 +172,9 @@ class Monitor:
             self.last_mass[s.sender] = (s.step, s.phd_mass)
         links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
         self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
+        # Its checkpoint for the next step went to its next links (after the last step, no status says so).
+        self.checkpoint_links[(s.sender, s.step + 1)] = nxt = set(s.next_links.tolist())
+        self._audit(s.sender, s.step + 1, nxt, self.pending_checkpoints.pop((s.sender, s.step + 1), []))
         self._try_finalise()
 
     def on_nbr(self, key: str, data: bytes) -> None:
@@ -194,9 +199,12 @@ class Monitor:
         if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
             self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
             return
-        links = self.links_at.get((k.frm, step))
+        if k.kind == Checkpoint.KIND:
+            links, pending = self.checkpoint_links.get((k.frm, step)), self.pending_checkpoints
+        else:
+            links, pending = self.links_at.get((k.frm, step)), self.pending_nbr
         if links is None:
-            self.pending_nbr.setdefault((k.frm, step), []).append((k.to, k.kind))
+            pending.setdefault((k.frm, step), []).append((k.to, k.kind))
         else:
             self._audit(k.frm, step, links, [(k.to, k.kind)])
 
@@ -268,7 +276,7 @@ class Monitor:
             for old in [s for s in store if s < k - 2]:
                 del store[old]
         # Messages of a step whose status never came (a robot that died) stay unchecked.
-        for store in (self.links_at, self.pending_nbr):
+        for store in (self.links_at, self.pending_nbr, self.checkpoint_links, self.pending_checkpoints):
             for old in [sk for sk in store if sk[1] < k - 5]:
                 del store[old]
 

@@ -557,7 +557,8 @@ class RobotStatus(MessageBase):
 
     ``strategy`` (1 explore, 2 cover, 3 track), its temporary goal, its frontier
     distance ``beta_m`` (may be +inf), NUSC ``U``, the robots it exchanged
-    messages with this step (``links``) and its power-cell neighbours.
+    messages with this step (``links``), its power-cell neighbours, and its
+    links for the next step (``next_links``, where its Checkpoint went).
     """
 
     KIND: ClassVar[str] = "robot_status"
@@ -570,6 +571,7 @@ class RobotStatus(MessageBase):
     nusc_U: float = wire(Float())
     links: np.ndarray = wire(ROBOT_IDS)
     neighbours: np.ndarray = wire(ROBOT_IDS)
+    next_links: np.ndarray = wire(ROBOT_IDS)
     messages_sent: int = wire(Int(min=0))
     bytes_sent: int = wire(Int(min=0))
     phd_mass: float = wire(Float(min=0.0), default=0.0)  # PHD mass it holds after the step (expected targets)

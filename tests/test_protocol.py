@@ -216,6 +216,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         nusc_U=any_finite,
         links=lengths.flatmap(i4),
         neighbours=lengths.flatmap(i4),
+        next_links=lengths.flatmap(i4),
         messages_sent=st.integers(0, 2**40),
         bytes_sent=st.integers(0, 2**50),
         phd_mass=nonneg,

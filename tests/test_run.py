@@ -224,7 +224,8 @@ def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_pat
     def status(step, links):
         return codec.encode(RobotStatus(step=step, sender=1, pose_m=np.zeros(2), goal_m=np.zeros(2), strategy=1,
                                         beta_m=1.0, nusc_U=0.0, links=np.array(links, dtype=np.int32),
-                                        neighbours=np.array(links, dtype=np.int32), messages_sent=4,
+                                        neighbours=np.array(links, dtype=np.int32),
+                                        next_links=np.array(links, dtype=np.int32), messages_sent=4,
                                         bytes_sent=40))
 
     def total(step):  # neighbour messages travel sealed (CRC-32)
