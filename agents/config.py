@@ -14,6 +14,7 @@ from dataclasses import dataclass, fields
 from protocol.errors import ConfigError
 
 PARTITIONS = ("power", "voronoi")
+EXPLORE_GOALS = ("cell", "frontier")
 STRATEGY_MODES = ("full", "coverage", "tracking")
 
 
@@ -65,6 +66,11 @@ class RobotConfig:
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
     kde_bandwidth_m: float = 3.0  # h_x = h_y of the frontier KDE, Eq. (10) [m]
+    # Where Strategy 1 looks for the frontier density's maximum, Eq. (9): "cell" (the paper: over the
+    # whole power cell) or "frontier" (over the cell's frontier points only, so the robot ends on a
+    # frontier and sees past it). On a cluttered SLAM map the cell's peak can lie where no frontier is
+    # in view: the robot reaches it, its map stops changing, and it stays (docs/benchmarks.md).
+    explore_goal: str = "cell"
     centre_sources: int = 6  # farthest-point sources used for the geodesic centre, Eq. (11)
     # Send this robot's own geodesic distance field to its links in RobotState, and use a link's
     # field instead of computing it when both know the same free space (the field is then
@@ -93,6 +99,8 @@ class RobotConfig:
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"robot.{name}")
         if self.partition not in PARTITIONS:
             raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
+        if self.explore_goal not in EXPLORE_GOALS:
+            raise ConfigError(f"must be one of {EXPLORE_GOALS}, got {self.explore_goal!r}", "robot.explore_goal")
         if self.strategy not in STRATEGY_MODES:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
         if not isinstance(self.share_fields, bool):

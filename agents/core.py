@@ -738,7 +738,8 @@ class RobotCore:
         self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
         weights_grid = np.where(free_held, self.weights, 0.0).reshape(g.shape)
         if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
-            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m)
+            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
+                                         on_frontier=cfg.explore_goal == "frontier")
         elif self.strategy == planner.STRATEGY_TRACK:
             goal = planner.weighted_centroid(own, weights_grid, g)
             if goal is None:

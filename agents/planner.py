@@ -68,10 +68,13 @@ def frontier_density(frontier_in_cell: np.ndarray, geometry: GridGeometry, bandw
 
 
 def frontier_goal(own: np.ndarray, frontier_in_cell: np.ndarray, geometry: GridGeometry,
-                  bandwidth_m: float) -> np.ndarray:
-    """Eq. (9): the cell centre [m] of P_i where the frontier density is highest (lowest flat index on ties)."""
+                  bandwidth_m: float, on_frontier: bool = False) -> np.ndarray:
+    """Eq. (9): the cell centre [m] of P_i where the frontier density is highest (lowest flat index on ties).
+
+    ``on_frontier``: the maximum over the frontier points of P_i only (``RobotConfig.explore_goal``).
+    """
     rho = frontier_density(frontier_in_cell, geometry, bandwidth_m)
-    rho = np.where(own, rho, -np.inf)
+    rho = np.where(own & frontier_in_cell if on_frontier else own, rho, -np.inf)
     flat = int(np.argmax(rho))
     return geometry.cell_to_world(geometry.unflat(flat))
 

@@ -191,6 +191,27 @@ def test_frontier_goal_is_argmax_of_eq10_near_the_bigger_cluster():
     assert own[iy, ix]
 
 
+def test_frontier_goal_on_frontier_is_the_densest_frontier_point_of_the_cell():
+    g, states = _frontier_world()
+    h = 1.5
+    own = states == FREE
+    fr = frontier_mask(states) & own
+    goal = frontier_goal(own, fr, g, h, on_frontier=True)
+    want, _ = _direct_argmax(fr, fr, g, h)  # Eq. (10) evaluated on the frontier points only
+    np.testing.assert_allclose(goal, want, atol=1e-12)
+    ix, iy = g.world_to_cell(goal)
+    assert fr[iy, ix]
+    # A corridor between two unknown strips: the cell's peak is in the middle, off both frontiers.
+    g2 = GridGeometry(1.0, (0.0, 0.0), (10, 8))
+    corridor = np.full(g2.shape, FREE, np.int8)
+    corridor[:, [0, 7]] = UNKNOWN
+    own2 = corridor == FREE
+    fr2 = frontier_mask(corridor) & own2
+    mid = frontier_goal(own2, fr2, g2, 3.0)
+    edge = frontier_goal(own2, fr2, g2, 3.0, on_frontier=True)
+    assert 3.0 <= mid[0] <= 5.0 and edge[0] in (1.5, 6.5)
+
+
 def test_frontier_goal_only_looks_at_own_cells():
     g, states = _frontier_world()
     h = 1.5
