@@ -230,7 +230,8 @@ class RobotTask:
                              neighbours=np.array(r.neighbours, dtype=np.int32),
                              next_links=np.array(r.next_links, dtype=np.int32),
                              messages_sent=self.messages_sent, bytes_sent=self.bytes_sent,
-                             phd_mass=self.core.phd_mass)
+                             phd_mass=self.core.phd_mass, phd_mass_adopted=self.core.mass_adopted,
+                             phd_mass_taken_back=self.core.mass_taken_back)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
         self.steps_done += 1
@@ -307,7 +308,6 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              robots_in_process=len(tasks),
                              bad_messages=t.bad_messages, rejected=len(t.core.rejected),
                              resend_requests=t.resend_requests, resent=t.resent,
-                             phd_mass_adopted=t.core.mass_adopted, phd_mass_taken_back=t.core.mass_taken_back,
                              faults=dict(t.faults.counts) if t.faults is not None else {},
                              retired=retired)
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))

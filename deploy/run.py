@@ -96,6 +96,7 @@ class Monitor:
     waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
     robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
     last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
+    recovered: dict = field(default_factory=dict)  # robot -> (mass adopted, taken back) over the run, latest
     _alive_before: set | None = None
 
     def __post_init__(self) -> None:
@@ -170,6 +171,7 @@ class Monitor:
         self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
         if s.step >= self.last_mass.get(s.sender, (-1, 0.0))[0]:
             self.last_mass[s.sender] = (s.step, s.phd_mass)
+            self.recovered[s.sender] = (s.phd_mass_adopted, s.phd_mass_taken_back)
         links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
         self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
         # Its checkpoint for the next step went to its next links (after the last step, no status says so).
@@ -686,14 +688,16 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
 def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Monitor, parts: Path) -> dict:
     """Every fault injected and what it did: processes killed or frozen, robots lost, messages faulted."""
     counts: dict[str, int] = {}
-    recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0, "phd_mass_adopted": 0.0,
-                "phd_mass_taken_back": 0.0}
+    recovery = {"resend_requests": 0, "resent": 0, "bad_messages": 0}
     stats = _robot_stats(parts)
     for d in stats.values():
         for k, v in d.get("faults", {}).items():
             counts[k] = counts.get(k, 0) + v
         for k in recovery:
             recovery[k] += d.get(k, 0)
+    # From the robots' statuses: a killed robot writes no stats, but may have adopted mass before it died.
+    recovery["phd_mass_adopted"] = sum(a for a, _ in mon.recovered.values())
+    recovery["phd_mass_taken_back"] = sum(b for _, b in mon.recovered.values())
     return {"specs": list(sc.faults.specs), "seed": sc.faults_seed,
             "process_faults": injector.done if injector is not None else [],
             "robots_lost": [{"robot": r, "step": k, "phd_mass_held": m} for r, k, m in mon.robots_lost],

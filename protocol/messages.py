@@ -575,6 +575,9 @@ class RobotStatus(MessageBase):
     messages_sent: int = wire(Int(min=0))
     bytes_sent: int = wire(Int(min=0))
     phd_mass: float = wire(Float(min=0.0), default=0.0)  # PHD mass it holds after the step (expected targets)
+    # Over the run: the mass it took over from dead robots' mirrors, and took back from its hand-offs to them.
+    phd_mass_adopted: float = wire(Float(min=0.0), default=0.0)
+    phd_mass_taken_back: float = wire(Float(min=0.0), default=0.0)
 
 
 

@@ -58,6 +58,9 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
     assert "no command" not in (tmp_path / "world.log").read_text()
     rows = _rows(tmp_path / "metrics.csv")
     assert len(rows) == 51 and all(float(r[-1]) > 0 for r in rows[1:])  # the PHD mass column is there
+    # Their PHD mass was taken over by a live link (what each held at its last status, about).
+    held = sum(d["phd_mass_held"] for d in s["faults"]["robots_lost"])
+    assert s["faults"]["recovery"]["phd_mass_adopted"] == pytest.approx(held, rel=0.5)
 
 
 def test_message_faults_change_only_the_wall_time(tmp_path):

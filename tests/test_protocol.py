@@ -220,6 +220,8 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         messages_sent=st.integers(0, 2**40),
         bytes_sent=st.integers(0, 2**50),
         phd_mass=nonneg,
+        phd_mass_adopted=nonneg,
+        phd_mass_taken_back=nonneg,
     ),
     ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
     SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
