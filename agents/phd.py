@@ -74,55 +74,38 @@ non-free cells in it are ignored) and measurements ``Z`` (positions [m])::
 - Several sensors in one step: iterated corrector, sensors applied one after
   another in increasing robot id.
 
-Distributed decomposition (Dames 2020, Algorithms 1-3)
-------------------------------------------------------
-Each robot owns the cells of its (power) cell and stores only their weights.
+Distributed decomposition (Dames 2020; the robot is ``agents.core``)
+-------------------------------------------------------------------
+Each robot holds the mass of a set of cells (its power cell, and the
+unknown cells it was given at the start).
 
-Prediction. :func:`halo_cells_needed` lists the cells outside the owned set
-whose mass can move into it in one step (the "halo"); the robot pulls their
-weights from their owners (the owners' weights after this step's hand-off,
-before their own prediction), calls :func:`predict_local`, and keeps only its
-own cells. The result equals :func:`predict_grid` restricted to the owned
-cells. The halo depends only on (known map, owned cells); build a
-:class:`LocalKernel` once per change of either (:class:`KernelCache`).
+Prediction, in push form: each robot applies ``K`` (:class:`MotionKernel`
+of its known map, from its :class:`KernelCache`) to the mass it holds and
+sends the mass that lands in another robot's cell to that robot (the
+hand-off of ``LinkUpdate``). ``K`` is linear, so the sum over robots of what
+lands in a cell equals :func:`predict_grid` there: no halo of neighbours'
+weights is needed, and mass is never duplicated (``sum_x K(x | xi) = 1``).
 
 Update of sensor ``i``:
 
-1. the sensing robot computes the support of its measurements
-   (:func:`measurement_support`) and sends ``(F_i, Z)`` to the owners of the
-   support cells;
-2. each such owner returns ``eta_z^j`` (:func:`partial_normalisers`) over
-   its own cells (an owner without support cells would return zeros);
+1. every robot linked to the sensing robot knows ``(F_i, Z)`` from its
+   ``RobotState``;
+2. each returns ``eta_z^j`` (:func:`partial_normalisers`) over the cells it
+   holds (zeros when it holds none of the measurements' support,
+   :func:`measurement_support`);
 3. the sensing robot sums them and adds the clutter term
-   (:func:`total_normalisers`) and sends ``eta`` to every owner whose cells
+   (:func:`total_normalisers`) and sends ``eta`` to every robot whose cells
    meet ``F_i`` (they need it even without support cells: their
    ``(1 - p_d)`` factor still applies);
-4. each owner applies :func:`apply_update` to its own cells.
+4. each applies :func:`apply_update` to the cells it holds.
 
 Sensors are processed in increasing robot id; sensor ``k``'s partial
 normalisers are computed on the weights after sensors ``< k``.
+:func:`centralised_step` is the reference the distributed filter is tested
+against (``tests/test_distributed_phd.py``).
 
-Hand-off when the partition changes
------------------------------------
-A step runs: (map/partition change) -> hand-off -> predict -> update. At the
-hand-off every robot splits what it holds by the new owner
-(:func:`split_by_owner`), keeps its part and sends the rest; the new owner
-of a newly known free cell creates it with the prior (:func:`new_cells`);
-each robot then merges what it kept, what it received and its new cells
-(:func:`redistribute`). A hand-off message carries the weights as of the
-end of the step it was sent after (the sender predicted and updated them as
-their owner up to then). If it arrives late (say one step), those weights
-are *in flight* for that step: they are neither predicted nor updated; the
-receiver, who already owns the cells, holds whatever its own predict/update
-produced there (it starts from 0) and *adds* the late weights on arrival
-(:func:`merge` sums duplicate cells; :func:`redistribute` forwards cells it
-no longer owns). Mass is therefore never lost or duplicated: with
-``p_s = 1`` and no sensing, owners' total + in-flight total equals the
-centralised total exactly; only the predict/update of the in-flight mass
-during its flight is skipped.
-
-Estimates (:func:`extract_estimates`) and NUSC (:func:`nusc`, Eqs. 5-7)
-are described in their docstrings.
+Estimates (:func:`extract_estimates`) are described in its docstring; NUSC
+(Eqs. 5-7) is ``agents.planner.nusc``.
 """
 
 from __future__ import annotations
@@ -145,29 +128,18 @@ __all__ = [
     "DEFAULT_PRIOR_DENSITY_M2",
     "KERNEL_WEIGHTINGS",
     "KernelCache",
-    "LocalKernel",
     "MotionKernel",
     "PhdModel",
     "apply_update",
-    "cells_of",
     "centralised_step",
     "displacement_weights",
     "extract_estimates",
     "fov_free_area",
-    "grow_known",
-    "halo_cells_needed",
-    "local_kernel",
     "measurement_support",
-    "merge",
     "motion_kernel",
-    "new_cells",
-    "nusc",
     "partial_normalisers",
     "predict_grid",
-    "predict_local",
     "prior_grid",
-    "redistribute",
-    "split_by_owner",
     "total_normalisers",
     "update_grid",
 ]
@@ -492,64 +464,12 @@ def motion_kernel(model: PhdModel, free_mask) -> MotionKernel:
     return MotionKernel(cells, mat)
 
 
-@dataclass(frozen=True, eq=False)
-class LocalKernel:
-    """The rows of K for a robot's own cells.
-
-    ``matrix`` is ``(n_own, n_own + n_halo)``; its columns are ``own_cells``
-    then ``halo_cells``: ``nu_bar_own = b + p_s * matrix @ [nu_own, nu_halo]``.
-    """
-
-    own_cells: np.ndarray
-    halo_cells: np.ndarray  # sorted flat indices of the cells to pull from neighbours
-    matrix: sparse.csr_matrix
-
-
-def local_kernel(model: PhdModel, free_mask, own_cells) -> LocalKernel:
-    """Build the :class:`LocalKernel` of ``own_cells`` (sorted known free flat indices)."""
-    free = _free_mask(model, free_mask)
-    own = _cells(own_cells, "own_cells")
-    n_own = own.size
-    size = model.geometry.size
-    if n_own and (own[0] < 0 or own[-1] >= size or not free.reshape(-1)[own].all()):
-        raise ConfigError("must be known free cells of the grid", "own_cells")
-    # candidate halo: free cells within the motion radius of an own cell
-    r, disc = _disc(model)
-    pad = r + 1
-    mark = np.zeros((model.geometry.ny + 2 * pad, model.geometry.nx + 2 * pad), bool)
-    iy, ix = np.divmod(own, model.geometry.nx)
-    for dy, dx in np.argwhere(disc) - pad:
-        mark[iy + pad + dy, ix + pad + dx] = True
-    mark = mark[pad:-pad, pad:-pad] & free
-    flat_mark = mark.reshape(-1)
-    flat_mark[own] = False
-    cand = np.flatnonzero(flat_mark).astype(np.int64)
-    src = np.concatenate([own, cand])
-    s, tgt, vals = _kernel_entries(model, free, src)
-    row_of = np.full(size, -1, np.int64)
-    row_of[own] = np.arange(n_own)
-    rows = row_of[tgt]
-    keep = rows >= 0
-    s, rows, vals = s[keep], rows[keep], vals[keep]
-    used = np.unique(s[s >= n_own]) - n_own  # halo candidates that reach an own cell
-    col_of = np.full(src.size, -1, np.int64)
-    col_of[:n_own] = np.arange(n_own)
-    col_of[n_own + used] = n_own + np.arange(used.size)
-    mat = sparse.csr_matrix((vals, (rows, col_of[s])), shape=(n_own, n_own + used.size))
-    return LocalKernel(own, cand[used], mat)
-
-
-def halo_cells_needed(model: PhdModel, free_mask, own_cells) -> np.ndarray:
-    """Cells outside ``own_cells`` whose PHD a robot must pull to predict its own cells."""
-    return local_kernel(model, free_mask, own_cells).halo_cells
-
-
 def _mask_key(free: np.ndarray) -> bytes:
     return hashlib.blake2b(np.packbits(free).tobytes() + repr(free.shape).encode(), digest_size=16).digest()
 
 
 class KernelCache:
-    """A small LRU of kernels keyed by (model, known free mask[, own cells]); the caller owns it."""
+    """A small LRU of motion kernels keyed by (model, known free mask); the caller owns it."""
 
     def __init__(self, max_entries: int = 8) -> None:
         self._max = int(max_entries)
@@ -570,51 +490,7 @@ class KernelCache:
         free = _free_mask(model, free_mask)
         return self._get(("full", model, _mask_key(free)), lambda: motion_kernel(model, free))
 
-    def local(self, model: PhdModel, free_mask, own_cells) -> LocalKernel:
-        free = _free_mask(model, free_mask)
-        own = _cells(own_cells, "own_cells")
-        key = ("local", model, _mask_key(free), hashlib.blake2b(own.tobytes(), digest_size=16).digest())
-        return self._get(key, lambda: local_kernel(model, free, own))
-
-
 # -- prediction (Eq. 1) -----------------------------------------------------------
-
-
-def predict_local(
-    model: PhdModel,
-    free_mask,
-    own_cells,
-    own_weights,
-    halo_cells,
-    halo_weights,
-    *,
-    kernel: LocalKernel | None = None,
-) -> np.ndarray:
-    """Eq. (1) on a robot's own cells: ``b + p_s * K (nu over own + halo)``.
-
-    ``halo_cells``/``halo_weights`` must cover :func:`halo_cells_needed`
-    (extra cells are ignored). ``kernel`` (from :func:`local_kernel` or a
-    :class:`KernelCache`) skips the rebuild; it must be for ``own_cells``.
-    Returns the predicted weights of ``own_cells``; equals
-    :func:`predict_grid` there.
-    """
-    own = _cells(own_cells, "own_cells")
-    w_own = _weights(own_weights, own.size, "own_weights")
-    if kernel is None:
-        kernel = local_kernel(model, free_mask, own)
-    elif not np.array_equal(kernel.own_cells, own):
-        raise ConfigError("kernel was built for other cells", "kernel")
-    h_cells = np.asarray(halo_cells, dtype=np.int64).reshape(-1)
-    h_w = _weights(halo_weights, h_cells.size, "halo_weights")
-    need = kernel.halo_cells
-    if not np.array_equal(h_cells, need):
-        order = np.argsort(h_cells, kind="stable")
-        pos, ok = _in_sorted(h_cells[order], need)
-        if not ok.all():
-            raise ConfigError(f"misses {int((~ok).sum())} halo cells, e.g. {int(need[~ok][0])}", "halo_cells")
-        h_w = h_w[order[pos]]
-    src = np.concatenate([w_own, h_w])
-    return model.birth_per_step + model.survival_prob * (kernel.matrix @ src)
 
 
 def predict_grid(model: PhdModel, free_mask, weights_grid, *, kernel: MotionKernel | None = None) -> np.ndarray:
@@ -632,23 +508,6 @@ def predict_grid(model: PhdModel, free_mask, weights_grid, *, kernel: MotionKern
 def prior_grid(model: PhdModel, free_mask) -> np.ndarray:
     """The initial PHD: ``prior_per_cell`` on every known free cell."""
     return np.where(_free_mask(model, free_mask), model.prior_per_cell, 0.0)
-
-
-def grow_known(model: PhdModel, prev_free_mask, free_mask, weights_grid) -> np.ndarray:
-    """Centralised map change: new free cells get the prior, cells no longer free lose their mass."""
-    prev = _free_mask(model, prev_free_mask)
-    free = _free_mask(model, free_mask)
-    w = _grid_weights(model, weights_grid)
-    return np.where(free, np.where(prev, w, model.prior_per_cell), 0.0)
-
-
-def new_cells(model: PhdModel, prev_free_mask, free_mask, own_cells) -> tuple[np.ndarray, np.ndarray]:
-    """The own cells that just became known free, with the prior: a part for :func:`redistribute`."""
-    prev = _free_mask(model, prev_free_mask).reshape(-1)
-    free = _free_mask(model, free_mask).reshape(-1)
-    own = _cells(own_cells, "own_cells")
-    cells = own[free[own] & ~prev[own]]
-    return cells, np.full(cells.size, model.prior_per_cell)
 
 
 # -- update (Eq. 2) ---------------------------------------------------------------
@@ -769,74 +628,6 @@ def centralised_step(
     return w
 
 
-# -- hand-off ---------------------------------------------------------------------
-
-
-def cells_of(owner_grid, robot_id: int) -> np.ndarray:
-    """Sorted flat indices of the cells ``owner_grid`` gives to ``robot_id``."""
-    return np.flatnonzero(np.asarray(owner_grid).reshape(-1) == robot_id).astype(np.int64)
-
-
-def split_by_owner(cells, weights, owner_grid) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Split a PHD by cell owner (``owner_grid``: owner id per cell, -1 for none).
-
-    Returns ``{owner: (cells, weights)}``; key -1 collects cells nobody owns
-    (they are no longer known free: their mass is dropped by the caller).
-    """
-    c = np.asarray(cells, dtype=np.int64).reshape(-1)
-    w = _weights(weights, c.size, "weights")
-    owners = np.asarray(owner_grid).reshape(-1)[c].astype(np.int64)
-    order = np.argsort(owners, kind="stable")
-    uniq, start = np.unique(owners[order], return_index=True)
-    bounds = list(start[1:]) + [c.size]
-    out = {}
-    for o, a, b in zip(uniq.tolist(), start.tolist(), bounds):
-        sel = order[a:b]
-        sel = sel[np.argsort(c[sel], kind="stable")]
-        out[int(o)] = (c[sel], w[sel])
-    return out
-
-
-def merge(*parts: tuple[np.ndarray, np.ndarray], cells=None) -> tuple[np.ndarray, np.ndarray]:
-    """Union of PHD parts; weights of a cell present in several parts are *added*.
-
-    (Adding is right for a late hand-off: the receiver's own weights plus
-    the in-flight mass.) With ``cells`` (sorted) the result is aligned to
-    them: zero where no part has weight; a part holding a cell outside
-    ``cells`` is an error (its mass would be lost).
-    """
-    cs = [np.asarray(p[0], dtype=np.int64).reshape(-1) for p in parts]
-    ws = [_weights(p[1], c.size, "weights") for p, c in zip(parts, cs)]
-    allc = np.concatenate(cs) if cs else np.zeros(0, np.int64)
-    allw = np.concatenate(ws) if ws else np.zeros(0)
-    if cells is None:
-        uniq, inv = np.unique(allc, return_inverse=True)
-        return uniq, np.bincount(inv, weights=allw, minlength=uniq.size).astype(np.float64)
-    target = _cells(cells, "cells")
-    pos, ok = _in_sorted(target, allc)
-    if not ok.all():
-        raise ConfigError(f"{int((~ok).sum())} cells are outside the target cells", "parts")
-    return target.copy(), np.bincount(pos, weights=allw, minlength=target.size).astype(np.float64)
-
-
-def redistribute(
-    robot_id: int, owner_grid, *parts: tuple[np.ndarray, np.ndarray]
-) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]:
-    """A robot's hand-off: merge what it holds/received, keep its cells, route the rest.
-
-    Returns ``(own_cells, own_weights, outgoing)``: ``own_cells`` are all the
-    cells ``owner_grid`` gives to ``robot_id`` (weight 0 where nothing is
-    held yet, e.g. mass still in flight), ``outgoing`` maps every other
-    owner to the part to send it (key -1: unowned cells, mass to drop).
-    """
-    held_c, held_w = merge(*parts)
-    split = split_by_owner(held_c, held_w, owner_grid)
-    mine = split.pop(int(robot_id), (np.zeros(0, np.int64), np.zeros(0)))
-    own = cells_of(owner_grid, robot_id)
-    own_c, own_w = merge(mine, cells=own)
-    return own_c, own_w, split
-
-
 # -- estimates --------------------------------------------------------------------
 
 
@@ -931,38 +722,3 @@ def extract_estimates(
     if not pos:
         return empty
     return np.asarray(pos), np.asarray(masses)
-
-
-# -- NUSC (Eqs. 5-7) --------------------------------------------------------------
-
-
-def nusc(model: PhdModel, cells, weights, sensor_fov, mu: float) -> tuple[float, float, float]:
-    """Normalized unused sensing capacity ``(C_max, C_exp, U)`` of one sensor.
-
-    Over the cells of the FOV ``F`` present in ``(cells, weights)`` (the
-    robot's own cells plus any visible cells it received):
-
-    - ``C_max = mu * max_{x in F} p_d(x) nu(x)`` (Eq. 5), with ``nu`` the PHD
-      *density* [targets / m^2] = weight / cell area, so ``mu`` [m^2] does
-      not depend on the resolution (``mu = 1 / nu_max`` puts ``C_max`` in
-      ``[0, p_d]``);
-    - ``C_exp = sum_F p_d nu / sum_F nu`` (Eq. 6); with ``p_d`` constant in
-      the FOV this is ``p_d`` whenever the FOV holds mass; when it holds no
-      mass it is defined as its limit, the plain mean of ``p_d`` over ``F``
-      (= ``p_d``);
-    - ``U = C_max - C_exp`` (Eq. 7).
-
-    A FOV with no known free cell in ``cells`` gives ``(0, 0, 0)``.
-    """
-    c = np.asarray(cells, dtype=np.int64).reshape(-1)
-    w = _weights(weights, c.size, "weights")
-    order = np.argsort(c, kind="stable")
-    pos, ok = _in_sorted(c[order], _fov(sensor_fov))
-    if not ok.any():
-        return 0.0, 0.0, 0.0
-    nu = w[order[pos[ok]]] / model.cell_area_m2
-    pd = np.full(nu.size, model.p_d)
-    c_max = float(mu) * float(np.max(pd * nu))
-    total = float(np.sum(nu))
-    c_exp = float(np.sum(pd * nu)) / total if total > 0 else float(np.mean(pd))
-    return c_max, c_exp, c_max - c_exp

@@ -50,7 +50,8 @@ from protocol.messages import (
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes.
 #: 2: PartialNormaliser carries ``holds_fov_cells``; 3: RobotState carries a distance field;
-#: 4: Unlink, Resend and WaitReport; 5: Checkpoint, and LinkUpdate carries the sender's mirror.
+#: 4: Unlink, Resend and WaitReport; 5: Checkpoint, LinkUpdate carries the sender's mirror, no
+#: HaloRequest/HaloReply (never sent).
 PROTOCOL_VERSION = 5
 
 #: msgpack ExtType code of a numpy array.

@@ -450,36 +450,6 @@ class Checkpoint(MessageBase):
 
 @register
 @dataclass(frozen=True, eq=False)
-class HaloRequest(MessageBase):
-    """The sender asks a neighbour for the PHD weights of cells it owns (the sender's halo).
-
-    Used where the sender's sensor footprint reaches into the neighbour's
-    power cell.
-    """
-
-    KIND: ClassVar[str] = "halo_request"
-    step: int = wire(STEP)
-    sender: int = wire(ROBOT_ID)
-    cells: np.ndarray = wire(CELLS)
-
-
-@register
-@dataclass(frozen=True, eq=False)
-class HaloReply(MessageBase):
-    """The PHD weights (expected target counts) of the cells asked for in a HaloRequest."""
-
-    KIND: ClassVar[str] = "halo_reply"
-    step: int = wire(STEP)
-    sender: int = wire(ROBOT_ID)
-    cells: np.ndarray = wire(CELLS)
-    weights: np.ndarray = wire(WEIGHTS)
-
-    def validate(self) -> None:
-        _same_length(self, "cells", "weights")
-
-
-@register
-@dataclass(frozen=True, eq=False)
 class PartialNormaliser(MessageBase):
     """The sender's share of the PHD update normaliser for the measurements of robot ``sensor``.
 
@@ -671,8 +641,6 @@ Message = Union[
     ErrorReply,
     MotionCommand,
     RobotState,
-    HaloRequest,
-    HaloReply,
     PartialNormaliser,
     TotalNormaliser,
     Unlink,
@@ -721,8 +689,6 @@ __all__ = [
     "ErrorReply",
     "Float",
     "GroundTruth",
-    "HaloReply",
-    "HaloRequest",
     "Int",
     "MESSAGE_TYPES",
     "MAX_ROBOT_ID",

@@ -1,4 +1,4 @@
-"""Grid PHD filter: brute-force references, mass identities, distributed == centralised, hand-offs."""
+"""Grid PHD filter: brute-force references, mass identities, the distributed corrector == centralised, estimates."""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def scripted_measurements(rng, g, owner, fov, n: int) -> np.ndarray:
 def split_grid(owner: np.ndarray, w_grid: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     out = {}
     for o in np.unique(owner[owner >= 0]):
-        cells = phd.cells_of(owner, int(o))
+        cells = np.flatnonzero(owner.reshape(-1) == o)
         out[int(o)] = (cells, w_grid.reshape(-1)[cells].copy())
     return out
 
@@ -101,27 +101,6 @@ def union_grid(g: GridGeometry, parts: dict) -> np.ndarray:
         seen[cells] = True
         out[cells] = w
     return out.reshape(g.shape)
-
-
-def lookup(parts: dict, owner: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """What the owners of ``cells`` would answer to a halo request."""
-    out = np.empty(cells.size)
-    own_of = owner.reshape(-1)[cells]
-    for o in np.unique(own_of):
-        sel = own_of == o
-        oc, ow = parts[int(o)]
-        pos = np.searchsorted(oc, cells[sel])
-        assert np.array_equal(oc[pos], cells[sel])
-        out[sel] = ow[pos]
-    return out
-
-
-def distributed_predict(model, free, owner, parts):
-    new = {}
-    for o, (cells, w) in parts.items():
-        halo = phd.halo_cells_needed(model, free, cells)
-        new[o] = (cells, phd.predict_local(model, free, cells, w, halo, lookup(parts, owner, halo)))
-    return new
 
 
 def distributed_update(model, free, owner, parts, sensors):
@@ -437,75 +416,10 @@ def test_distributed_equals_centralised(seed, res, n_owners, n_sensors):
     assert max(spans) >= 2
 
     central = phd.centralised_step(model, free, w, sensors)
-    parts = distributed_predict(model, free, owner, split_grid(owner, w))
-    np.testing.assert_allclose(union_grid(g, parts), phd.predict_grid(model, free, w), rtol=0, atol=1e-12)
+    parts = split_grid(owner, phd.predict_grid(model, free, w))  # (the robot's push-form prediction: its own test)
     parts = distributed_update(model, free, owner, parts, sensors)
     np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-9)
     assert np.max(np.abs(union_grid(g, parts) - central)) <= 1e-12 * max(1.0, central.max())
-
-
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]))
-def test_distributed_equals_centralised_over_steps_with_map_growth_and_repartition(seed, res):
-    rng = np.random.default_rng(seed)
-    g, known, truth_free = random_map(rng, res)
-    model = PhdModel(g, birth_per_step=1e-3)
-    central = phd.prior_grid(model, known)
-    owner = nearest_seed_partition(rng, g, known, 4)
-    parts = split_grid(owner, central)
-    for step in range(3):
-        prev = known
-        if step == 1:
-            known = truth_free  # the unknown patch is explored
-        central = phd.grow_known(model, prev, known, central)
-        new_owner = nearest_seed_partition(rng, g, known, int(rng.integers(3, 6)))
-        outgoing = {}
-        held = {}
-        for o, (cells, w) in parts.items():
-            own_c, own_w, out = phd.redistribute(o, new_owner, (cells, w))
-            held[o] = (own_c, own_w)
-            for dest, part in out.items():
-                outgoing.setdefault(dest, []).append(part)
-        assert -1 not in outgoing  # known cells never vanish here
-        parts = {}
-        for o in np.unique(new_owner[new_owner >= 0]).tolist():
-            own = phd.cells_of(new_owner, o)
-            mine = [held[o]] if o in held else []
-            fresh = phd.new_cells(model, prev, known, own)
-            c, w = phd.merge(*mine, *outgoing.get(o, []), fresh, cells=own)
-            parts[o] = (c, w)
-        owner = new_owner
-        np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-12)
-        sensors = make_sensors(rng, g, known, owner, 3)
-        central = phd.centralised_step(model, known, central, sensors)
-        parts = distributed_update(model, known, owner, distributed_predict(model, known, owner, parts), sensors)
-        np.testing.assert_allclose(union_grid(g, parts), central, rtol=0, atol=1e-9)
-
-
-def test_halo_is_outside_own_free_and_within_motion_radius():
-    rng = np.random.default_rng(3)
-    g, free, _ = random_map(rng, 0.5)
-    model = PhdModel(g)
-    owner = nearest_seed_partition(rng, g, free, 4)
-    for o in range(10, 14):
-        own = phd.cells_of(owner, o)
-        halo = phd.halo_cells_needed(model, free, own)
-        assert np.all(np.diff(halo) > 0)
-        assert not np.isin(halo, own).any()
-        assert free.reshape(-1)[halo].all()
-        ch = g.cell_to_world(g.unflat(halo))
-        co = g.cell_to_world(g.unflat(own))
-        d = np.sqrt(np.min(np.sum((ch[:, None] - co[None]) ** 2, axis=-1), axis=1))
-        assert np.all(d <= model.motion_radius_m + 1e-9)
-        # a missing halo cell is an error, extra or shuffled ones are fine
-        w = np.ones(own.size)
-        with pytest.raises(ConfigError):
-            phd.predict_local(model, free, own, w, halo[1:], np.ones(halo.size - 1))
-        extra = np.concatenate([halo, own[:3]])[::-1]
-        a = phd.predict_local(model, free, own, w, extra, np.ones(extra.size))
-        b = phd.predict_local(model, free, own, w, halo, np.ones(halo.size),
-                              kernel=phd.local_kernel(model, free, own))
-        np.testing.assert_array_equal(a, b)
 
 
 def test_kernel_cache_hits_and_misses():
@@ -513,119 +427,22 @@ def test_kernel_cache_hits_and_misses():
     g, free, truth = random_map(rng, 1.0)
     model = PhdModel(g)
     cache = phd.KernelCache(max_entries=2)
-    own = phd.cells_of(nearest_seed_partition(rng, g, free, 3), 10)
-    k1 = cache.local(model, free, own)
-    assert cache.local(model, free.copy(), own) is k1
-    assert cache.local(model, truth, own[free.reshape(-1)[own] & truth.reshape(-1)[own]]) is not k1
-    f1 = cache.full(model, free)
-    assert cache.full(model, free) is f1
-    assert cache.local(model, free, own) is not k1  # evicted (two entries max)
+    k1 = cache.full(model, free)
+    assert cache.full(model, free.copy()) is k1  # the same known map: a hit
+    k2 = cache.full(model, truth)
+    assert k2 is not k1 and cache.full(model, truth) is k2
+    cache.full(model, np.zeros_like(free))
+    assert cache.full(model, free) is not k1  # evicted (two entries max)
 
 
-# -- hand-offs --------------------------------------------------------------------------
-
-
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1))
-def test_repartition_hands_off_every_cell_once(seed):
-    rng = np.random.default_rng(seed)
-    g, free, _ = random_map(rng, 1.0)
-    w = np.where(free, rng.random(g.shape), 0.0)
-    before = nearest_seed_partition(rng, g, free, int(rng.integers(2, 6)))
-    after = nearest_seed_partition(rng, g, free, int(rng.integers(2, 6)))
-    parts = split_grid(before, w)
-    outgoing, held = {}, {}
-    for o, (c, ww) in parts.items():
-        own_c, own_w, out = phd.redistribute(o, after, (c, ww))
-        held[o] = (own_c, own_w)
-        for dest, part in out.items():
-            outgoing.setdefault(dest, []).append(part)
-    new = {}
-    for o in np.unique(after[after >= 0]).tolist():
-        own = phd.cells_of(after, o)
-        new[o] = phd.merge(*([held[o]] if o in held else []), *outgoing.get(o, []), cells=own)
-    total_before = sum(p[1].sum() for p in parts.values())
-    total_after = sum(p[1].sum() for p in new.values())
-    assert total_after == pytest.approx(total_before, rel=1e-12)
-    np.testing.assert_array_equal(union_grid(g, new), w)  # no cell lost or owned twice, weights intact
-
-
-def test_split_merge_basics():
-    owner = np.array([[0, 0, 1], [1, -1, 2]])
-    parts = phd.split_by_owner([5, 0, 2, 4, 3], [5.0, 0.5, 2.0, 4.0, 3.0], owner)
-    assert set(parts) == {0, 1, 2, -1}
-    np.testing.assert_array_equal(parts[1][0], [2, 3])
-    np.testing.assert_array_equal(parts[1][1], [2.0, 3.0])
-    np.testing.assert_array_equal(parts[-1][0], [4])
-    c, w = phd.merge(([1, 3], [1.0, 2.0]), ([3, 5], [0.5, 1.0]))
-    np.testing.assert_array_equal(c, [1, 3, 5])
-    np.testing.assert_array_equal(w, [1.0, 2.5, 1.0])
-    c, w = phd.merge(([3], [1.0]), cells=[1, 3, 4])
-    np.testing.assert_array_equal(w, [0.0, 1.0, 0.0])
-    with pytest.raises(ConfigError):
-        phd.merge(([2], [1.0]), cells=[1, 3])
-    with pytest.raises(ConfigError):
-        phd.predict_local(PhdModel(GridGeometry(1.0, (0, 0), (2, 2))), np.ones((2, 2), bool), [1, 0], [1, 1], [], [])
-
-
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]))
-def test_one_step_late_handoff_conserves_total_mass(seed, res):
-    """Owners' total + in-flight total equals the centralised total at every step (p_s = 1, no sensing)."""
-    rng = np.random.default_rng(seed)
-    g, free, _ = random_map(rng, res)
-    model = PhdModel(g, birth_per_step=2e-3)
-    central = np.where(free, rng.random(g.shape), 0.0)
-    owner = nearest_seed_partition(rng, g, free, 4)
-    parts = split_grid(owner, central)
-    late: dict[int, list] = {}  # messages that arrive at the next step
-    max_in_flight = 0.0
-    for step in range(4):
-        new_owner = nearest_seed_partition(rng, g, free, int(rng.integers(3, 6)))
-        arriving, late = late, {}
-        on_time: dict[int, list] = {}
-        held = {}
-        for o, (c, w) in parts.items():
-            own_c, own_w, out = phd.redistribute(o, new_owner, (c, w), *arriving.pop(o, []))
-            held[o] = (own_c, own_w)
-            for dest, part in out.items():
-                box = late if (step < 3 and rng.random() < 0.5) else on_time
-                box.setdefault(dest, []).append(part)
-        for dest, ps in arriving.items():  # late mail for a robot that owned nothing: route it on time
-            for dest2, part in phd.split_by_owner(*phd.merge(*ps), new_owner).items():
-                on_time.setdefault(dest2, []).append(part)
-        parts = {}
-        for o in np.unique(new_owner[new_owner >= 0]).tolist():
-            own = phd.cells_of(new_owner, o)
-            parts[o] = phd.merge(*([held[o]] if o in held else []), *on_time.get(o, []), cells=own)
-        owner = new_owner
-        union = union_grid(g, parts)  # asserts no cell is owned twice
-        in_flight = sum(p[1].sum() for ps in late.values() for p in ps)
-        max_in_flight = max(max_in_flight, in_flight)
-        assert union.sum() + in_flight == pytest.approx(central.sum(), rel=1e-12)
-        parts = distributed_predict(model, free, owner, parts)
-        central = phd.predict_grid(model, free, central)
-        assert sum(p[1].sum() for p in parts.values()) + in_flight == pytest.approx(central.sum(), rel=1e-12)
-    assert not late
-    assert max_in_flight > 0.0  # the test did exercise late hand-offs
-
-
-def test_single_owner_and_empty_owner():
+def test_a_robot_holding_no_cells_updates_nothing_and_contributes_nothing():
     rng = np.random.default_rng(5)
     g, free, _ = random_map(rng, 0.5)
     model = PhdModel(g)
-    w = np.where(free, rng.random(g.shape), 0.0)
     everything = np.flatnonzero(free.reshape(-1))
-    assert phd.halo_cells_needed(model, free, everything).size == 0
-    out = phd.predict_local(model, free, everything, w.reshape(-1)[everything], [], [])
-    np.testing.assert_allclose(out, phd.predict_grid(model, free, w).reshape(-1)[everything], rtol=0, atol=1e-14)
     none = np.zeros(0, np.int64)
-    assert phd.halo_cells_needed(model, free, none).size == 0
-    assert phd.predict_local(model, free, none, [], [], []).size == 0
     assert phd.apply_update(model, none, [], everything, [[1.0, 5.0]], [1.0]).size == 0
     assert phd.partial_normalisers(model, none, [], everything, [[1.0, 5.0]]).tolist() == [0.0]
-    with pytest.raises(ConfigError):  # own cells must be known free
-        phd.local_kernel(model, free, np.flatnonzero(~free.reshape(-1))[:3])
 
 
 # -- estimates ---------------------------------------------------------------------------
@@ -722,29 +539,6 @@ def test_extract_estimates_low_min_mass_rounds_up_and_ignores_flat_mass():
 
 
 # -- NUSC ------------------------------------------------------------------------------
-
-
-def test_nusc_limiting_cases():
-    g = GridGeometry(0.5, (0.0, 0.0), (20, 20))
-    model = PhdModel(g)
-    cells = np.arange(g.size)
-    fov = np.arange(50, 150)
-    uniform = np.full(g.size, 0.01)
-    c_max, c_exp, u = phd.nusc(model, cells, uniform, fov, mu=2.0)
-    assert c_exp == pytest.approx(model.p_d)
-    assert c_max == pytest.approx(2.0 * model.p_d * 0.01 / 0.25)
-    assert u == pytest.approx(c_max - c_exp)
-    c_max4, _, _ = phd.nusc(model, cells, uniform, fov, mu=4.0)
-    assert c_max4 == pytest.approx(2 * c_max)
-    peaked = uniform.copy()
-    peaked[77] = 0.5
-    assert phd.nusc(model, cells, peaked, fov, mu=1.0)[0] == pytest.approx(model.p_d * 0.5 / 0.25)
-    assert phd.nusc(model, cells, peaked, fov, mu=1.0)[1] == pytest.approx(model.p_d)
-    assert phd.nusc(model, cells, uniform, np.zeros(0, np.int64), mu=1.0) == (0.0, 0.0, 0.0)
-    assert phd.nusc(model, cells[:10], uniform[:10], fov, mu=1.0) == (0.0, 0.0, 0.0)  # FOV outside held cells
-    zero = phd.nusc(model, cells, np.zeros(g.size), fov, mu=1.0)
-    assert zero == pytest.approx((0.0, model.p_d, -model.p_d))
-    assert phd.nusc(model, cells, uniform, fov, mu=0.0) == pytest.approx((0.0, model.p_d, -model.p_d))
 
 
 # -- edge cases of the update pieces ----------------------------------------------------

@@ -30,8 +30,6 @@ from protocol.messages import (
     ErrorReply,
     Float,
     GroundTruth,
-    HaloReply,
-    HaloRequest,
     Int,
     Message,
     MessageBase,
@@ -138,12 +136,6 @@ def distance_fields(draw):
 
 
 @st.composite
-def halo_replies(draw):
-    n = draw(lengths)
-    return HaloReply(step=draw(steps), sender=draw(robot_ids), cells=draw(i4(n)), weights=draw(f8(n, nonneg)))
-
-
-@st.composite
 def target_estimates(draw):
     k = draw(lengths)
     return TargetEstimates(
@@ -229,8 +221,6 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     ErrorReply: st.builds(ErrorReply, reason=st.text(max_size=50)),
     MotionCommand: st.builds(MotionCommand, step=steps, robot=robot_ids, waypoint_m=pose),
     RobotState: robot_states(),
-    HaloRequest: st.builds(HaloRequest, step=steps, sender=robot_ids, cells=lengths.flatmap(i4)),
-    HaloReply: halo_replies(),
     PartialNormaliser: st.builds(
         PartialNormaliser,
         step=steps,
@@ -649,7 +639,6 @@ INVALID_MESSAGES = [
     ("neighbour_U", dataclasses.replace(good_robot_state(), neighbour_U=np.ones(5))),
     ("strategy", dataclasses.replace(good_robot_state(), strategy=4)),
     ("nusc_U", dataclasses.replace(good_robot_state(), nusc_U=math.inf)),
-    ("weights", HaloReply(step=0, sender=0, cells=np.zeros(1, np.int32), weights=np.array([-1.0]))),
     ("handoff_weights", LinkUpdate(step=0, sender=0, neighbour_ids=np.zeros(0, np.int32),
                                  introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
                                  introduce_U=np.zeros(0), handoff_cells=np.zeros(2, np.int32),
