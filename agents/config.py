@@ -30,18 +30,11 @@ class RobotConfig:
     target_max_speed_mps: float = 1.5  # bounds the random-walk motion model [m/s]
     p_s: float = 1.0  # survival probability per step
     # Birth per known free cell per step (scaled by the cell area: per m^2 at other resolutions).
-    # TempleRAIL's "1e-4 per step uniform over the map" read per 1 m cell would make an unobserved
-    # cell reach a detected target's density within a mission. 1e-6 (0.009 per step over the paper
-    # map, whose targets are never born): in Strategy 3 a robot heads for the PHD-weighted centroid
-    # of its cell, and the birth mass of its unobserved part (about 1e-5 * 425 cells * ~50 s = 0.2 at
-    # 1e-5) pulls trackers off their targets, the more so after a missed detection leaves a target
-    # 0.2 (seed 0, 300-600 s: the median distance from a tracker's goal to the nearest target it
-    # sees fell from 1.34 to 0.96 m at 1e-6). Paper map, 20 robots, seeds 0-2, mean OSPA over
-    # 300-800 s, 1e-5 -> 1e-6: 2.45 -> 2.24, 1.96 -> 1.61, 2.28 -> 2.19 m (0.3-0.9 more targets in
-    # view). The filter alone (same paths) is 0.03 m worse at 1e-6 (a target entering the view
-    # needs one more detection); an idle robot's goal, the centroid of birth mass alone, does not
-    # depend on the rate. At 1e-6 a nook left unobserved needs 20000 s to reach the estimator's
-    # peak density (0.02 per m^2), so birth never makes a false estimate within a mission.
+    # Lower than TempleRAIL's 1e-4 per 1 m cell, which would make an unobserved cell reach a detected
+    # target's density within a mission: in Strategy 3 a robot heads for the PHD-weighted centroid of
+    # its cell, and the birth mass of its unobserved part pulls trackers off their targets. At 1e-6 a
+    # nook left unobserved needs 20000 s to reach the estimator's peak density, so birth never makes
+    # a false estimate within a mission (measurements: docs/benchmarks.md, "Robot settings").
     birth_per_cell: float = 1e-6
     prior_targets: float = 20.0  # initial expected number of targets over the whole grid
     # PHD mass of a peak region needed to report a target (a region of at least this mass reports
@@ -49,10 +42,8 @@ class RobotConfig:
     # missed keeps (1 - p_d) = 0.2 of its mass for that step, which happens to 20 % of the targets in
     # view at every step (p_d = 0.8); at 0.5 they all vanish from the estimate and come back at the
     # next detection. 0.1 keeps them and stays above a one-step clutter spike on the background
-    # (about 0.02) and a target missed twice (0.04). Measured on the paper map, 20 robots, seeds 0
-    # and 1, mean OSPA (c = 10 m, p = 1) over 300-800 s: 0.5 -> 0.1 took 1.3-1.4 m off (e.g. 3.31 ->
-    # 1.96 m): the cardinality part fell by 1.7 m, the localisation part rose by 0.35 m (more matched
-    # estimates, each with its error). The estimates do not steer the robots: same runs, same paths.
+    # (about 0.02) and a target missed twice (0.04). The estimates do not steer the robots
+    # (measurements: docs/benchmarks.md, "Robot settings").
     estimate_min_mass: float = 0.1
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
     partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)

@@ -45,8 +45,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from agents.geodesic import FreeSpaceGraph
 from protocol.grid import FREE, UNKNOWN, GridGeometry
-
-STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK = 1, 2, 3
+from protocol.messages import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK  # the codes on the wire
 
 
 def frontier_mask(states: np.ndarray) -> np.ndarray:

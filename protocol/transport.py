@@ -4,17 +4,13 @@ Zenoh 1.10's Python API has no asyncio interface: subscriber callbacks run
 on zenoh's Python callback threads (one per subscriber; one per query too,
 which is why :meth:`Bus.get` reads its replies from a channel instead).
 :class:`Bus` copies each payload to ``bytes`` in the callback and hands it
-to the event loop with ``call_soon_threadsafe`` (REFERENCE.md section 6),
-one loop wake-up per burst of samples, never blocking a zenoh thread.
+to the event loop with ``call_soon_threadsafe``, one loop wake-up per
+burst of samples, never blocking a zenoh thread.
 
-Callbacks stay on those threads (zenoh-python's default ``indirect=True``).
-Running them directly on zenoh's receiving threads (``indirect=False``)
-saved about 3% of a run's time, but a full mission then stalled for good
-at step 1103: no robot received anything more, while the world, which is
-also the router, kept ticking. Either a receiving thread waiting for the
-GIL while the interpreter waited on zenoh, or the inbox as it was then
-(no lock: two receiving threads could each see the other's sample and
-neither schedule the drain) explains it; it was not reproduced.
+Callbacks stay on those threads (zenoh-python's default ``indirect=True``),
+not on zenoh's receiving threads (``indirect=False``): a receiving thread
+that waits for the GIL while the interpreter waits on zenoh can stop all
+delivery (docs/benchmarks.md, "Transport choices").
 
 Defaults stay on this machine: explicit endpoints only, multicast
 scouting off. ``open_session`` must always be used as a context manager:
