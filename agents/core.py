@@ -107,7 +107,7 @@ from agents import phd as phdlib
 from agents import planner
 from agents.config import RobotConfig
 from agents.geodesic import FreeSpaceGraph, next_waypoint
-from agents.partition import cell_neighbours, power_diagram
+from agents.partition import adjacent_pairs, power_diagram
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
     Checkpoint,
@@ -577,12 +577,12 @@ class RobotCore:
             power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
             owner[rest] = ids[np.argmin(power, axis=0)]  # first minimum: generator order, self first
         self.owner = owner.reshape(g.shape)
-        self.neighbours = cell_neighbours(diagram.owner, self.id) & self.links
+        pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
+        self.neighbours = {b for a, b in pairs if a == self.id} & self.links
         if cur.step == 0 and not self.held.any():
             self.held[:] = owner == self.id  # the initial partition (module docstring)
             self.weights[:] = np.where(self.held, self.model.prior_per_cell, 0.0)
         # Introductions: pairs of links whose cells share an edge in this diagram, or within link range.
-        pairs = _adjacent_pairs(diagram.owner)
         nbr_list = sorted(self.neighbours)
         for a in nbr_list:  # two cell neighbours of one robot are often neighbours (a Delaunay triangle)
             for b in nbr_list:
@@ -802,22 +802,6 @@ class RobotCore:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
         free_held = self.held & (self.states.reshape(-1) == FREE)
         return np.where(free_held, self.weights, 0.0).reshape(self.geometry.shape)
-
-
-def _adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
-    """Ordered pairs (a, b), a != b, of owners whose cells share an edge."""
-    pairs = set()
-    owner = np.asarray(owner, dtype=np.int64)  # codes up to (2**31)**2 need 64 bits
-    base = int(owner.max()) + 1 if owner.size else 1
-    for a, b in ((owner[:, :-1], owner[:, 1:]), (owner[:-1, :], owner[1:, :])):
-        m = (a != b) & (a >= 0) & (b >= 0)
-        if m.any():
-            lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
-            for code in np.unique(lo * base + hi).tolist():
-                x, y = divmod(code, base)
-                pairs.add((x, y))
-                pairs.add((y, x))
-    return pairs
 
 
 def _sorted_unique(cells: np.ndarray) -> np.ndarray:

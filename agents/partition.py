@@ -159,11 +159,20 @@ def certified_mask(
     return safe.all(axis=0) | ~free
 
 
-def _four_neighbour_pairs(owner: np.ndarray):
-    yield owner[:, :-1], owner[:, 1:]
-    yield owner[:, 1:], owner[:, :-1]
-    yield owner[:-1, :], owner[1:, :]
-    yield owner[1:, :], owner[:-1, :]
+def adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
+    """Ordered pairs ``(a, b)``, ``a != b``, of owners (>= 0) whose cells share a cell edge (4-adjacency)."""
+    pairs = set()
+    owner = np.asarray(owner, dtype=np.int64)  # codes up to (2**31)**2 need 64 bits
+    base = int(owner.max()) + 1 if owner.size else 1
+    for a, b in ((owner[:, :-1], owner[:, 1:]), (owner[:-1, :], owner[1:, :])):
+        m = (a != b) & (a >= 0) & (b >= 0)
+        if m.any():
+            lo, hi = np.minimum(a[m], b[m]), np.maximum(a[m], b[m])
+            for code in np.unique(lo * base + hi).tolist():
+                x, y = divmod(code, base)
+                pairs.add((x, y))
+                pairs.add((y, x))
+    return pairs
 
 
 def cell_neighbours(owner: np.ndarray, cell_id: int) -> set[int]:
@@ -171,12 +180,7 @@ def cell_neighbours(owner: np.ndarray, cell_id: int) -> set[int]:
 
     ``-1`` (unowned) is never a neighbour; an absent ``cell_id`` has none.
     """
-    owner = np.asarray(owner)
-    found: set[int] = set()
-    for a, b in _four_neighbour_pairs(owner):
-        other = b[(a == cell_id) & (b != cell_id) & (b >= 0)]
-        found.update(int(v) for v in np.unique(other))
-    return found
+    return {b for a, b in adjacent_pairs(owner) if a == cell_id}
 
 
 def cell_boundary(owner: np.ndarray, cell_id: int) -> np.ndarray:

@@ -48,7 +48,7 @@ from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
 from protocol.faults import MessageFaults
 from protocol.messages import ClockTick, Resend, RobotStatus, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session
+from protocol.transport import Bus, ZenohSettings, open_session, pump
 
 log = logging.getLogger("scout.robot")
 
@@ -275,7 +275,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                 bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
                 bus.declare_token(keys.alive_key(run_id, "robot", i))
-            pumps.append(asyncio.ensure_future(_watch_peers(lives, tasks)))
+            pumps.append(asyncio.ensure_future(pump(lives, _peer_watcher(tasks))))
             try:
                 async for tick in clock:
                     done = await asyncio.gather(*(t.step(tick, clock) for t in tasks.values()))
@@ -314,16 +314,18 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
     return {i: t.steps_done for i, t in tasks.items()}
 
 
-async def _watch_peers(queue: asyncio.Queue, tasks: dict[int, RobotTask]) -> None:
-    while True:
-        key, kind = await queue.get()
+def _peer_watcher(tasks: dict[int, RobotTask]):
+    """A liveliness handler: tell every robot task of this process that a robot's token vanished."""
+    def on_liveliness(key: str, kind: str) -> None:
         if kind != "delete":
-            continue
+            return
         try:
             robot = keys.parse_key(key).id
         except ProtocolError:
-            continue
+            return
         for t in tasks.values():
             if robot != t.id:
                 t.send(t.core.peer_lost(robot))
                 t.progress.set()
+
+    return on_liveliness

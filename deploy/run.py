@@ -50,7 +50,7 @@ from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError
 from protocol.messages import Checkpoint, GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session
+from protocol.transport import Bus, ZenohSettings, open_session, pump
 from world.metrics import ospa
 
 log = logging.getLogger("scout.run")
@@ -329,12 +329,6 @@ def audit_window(step: int) -> bool:
     return step % AUDIT_PERIOD_STEPS < AUDIT_WINDOW_STEPS
 
 
-async def _pump(queue: asyncio.Queue, handler) -> None:
-    while True:
-        key, data = await queue.get()
-        handler(key, data)
-
-
 @dataclass
 class FaultInjector:
     """Carries out the process faults of a run (kill, freeze) at a random moment inside their step.
@@ -424,7 +418,7 @@ async def _monitor(run_id: str, settings: ZenohSettings, mon: Monitor, world: su
             mon.dispatch(key, data)
 
         auditing = full
-        pumps = [asyncio.ensure_future(_pump(inbox, dispatch))]
+        pumps = [asyncio.ensure_future(pump(inbox, dispatch))]
         bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
         tty = sys.stdout.isatty()
         last_print = 0.0

@@ -187,6 +187,16 @@ def _guarded(handler: Callable[[str, bytes], None]) -> Callable[[tuple[str, byte
     return deliver
 
 
+async def pump(queue: asyncio.Queue, handler: Callable[[str, object], None]) -> None:
+    """Hand every ``(key, item)`` of ``queue`` to ``handler``, for ever (cancel the task to stop).
+
+    An exception in ``handler`` is logged and the pump goes on.
+    """
+    deliver = _guarded(handler)
+    while True:
+        deliver(await queue.get())
+
+
 @dataclass
 class Bus:
     """An asyncio view of a Zenoh session.

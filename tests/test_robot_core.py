@@ -247,7 +247,8 @@ def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
 
 
 def test_adjacent_pairs_and_sorted_unique_match_plain_python():
-    from agents.core import _adjacent_pairs, _sorted_unique
+    from agents.core import _sorted_unique
+    from agents.partition import adjacent_pairs as _adjacent_pairs
     rng = np.random.default_rng(3)
     for _ in range(50):
         ny, nx = rng.integers(1, 9, 2)

@@ -33,7 +33,7 @@ import numpy as np
 from protocol import codec, keys, recording
 from protocol.errors import ProtocolError, ScoutError
 from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session
+from protocol.transport import Bus, ZenohSettings, open_session, pump
 from world.lockstep import RUNNING, STARTING, LockStep
 from world.sim import World
 
@@ -141,11 +141,6 @@ class WorldServer:
         if self.rec is not None:
             recording.log_truth(self.rec, self.world.geometry, truth)
 
-    async def _pump(self, queue: asyncio.Queue, handler) -> None:
-        while True:
-            key, item = await queue.get()
-            handler(key, item)
-
     async def _wait_until(self, predicate) -> None:
         """Wait, however long, until ``predicate()``; report what is awaited every ``report_every_s``."""
         waited_s = 0.0
@@ -165,8 +160,8 @@ class WorldServer:
     async def serve(self) -> StepStats:
         bus, run, w, gate = self.bus, self.run, self.world, self.gate
         pumps = [
-            asyncio.ensure_future(self._pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
-            asyncio.ensure_future(self._pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
+            asyncio.ensure_future(pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
+            asyncio.ensure_future(pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
         ]
         bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
