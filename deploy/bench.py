@@ -20,7 +20,7 @@ import numpy as np
 
 from deploy.launch import scout_command, spawn, stop, wait_all, wait_for_endpoint
 from deploy.maps import fleet_starts, load_map
-from protocol.transport import ZenohSettings, unix_endpoint
+from protocol.io.transport import ZenohSettings, unix_endpoint
 
 
 def bench_visibility(repeats: int) -> None:

@@ -22,7 +22,7 @@ import os
 import sys
 
 from protocol.errors import ScoutError
-from protocol.transport import ZenohSettings, add_zenoh_args, settings_from_args
+from protocol.io.transport import ZenohSettings, add_zenoh_args, settings_from_args
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -62,7 +62,7 @@ def build_world(args):
 
 
 def cmd_world(args) -> int:
-    from world.process import WorldRunSettings, run_world
+    from world.io.process import WorldRunSettings, run_world
 
     world = build_world(args)
     steps, robots = args.steps, args.robots
@@ -85,7 +85,7 @@ def _recording_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_robot(args) -> int:
-    from agents.process import run_robots
+    from agents.io.process import run_robots
     from deploy import scenario as scen
     from deploy.maps import load_map
 
@@ -104,7 +104,7 @@ def cmd_robot(args) -> int:
 
 
 def cmd_fake_robot(args) -> int:
-    from world.scripted_fleet import run_fake_robot
+    from world.io.scripted_fleet import run_fake_robot
 
     steps = asyncio.run(run_fake_robot(args.run, args.id, settings_from_args(args), args.record))
     logging.getLogger("scout.fleet").info("robot %d done after %d steps", args.id, steps)
@@ -127,7 +127,7 @@ def cmd_router(args) -> int:
     import signal
     import threading
 
-    from protocol.transport import open_session
+    from protocol.io.transport import open_session
 
     settings = ZenohSettings(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect))
     stop_event = threading.Event()

@@ -18,7 +18,7 @@ from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from protocol import codec, keys
 from protocol.errors import ProtocolError
 from protocol.messages import GroundTruth
-from protocol.transport import Bus, ZenohSettings, open_session, unix_endpoint
+from protocol.io.transport import Bus, ZenohSettings, open_session, unix_endpoint
 
 
 def _world_args(args) -> list[str]:

@@ -47,10 +47,11 @@ import numpy as np
 
 from deploy import scenario as scen
 from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
-from protocol import codec, keys, recording
+from protocol import codec, keys
+from protocol.io import recording
 from protocol.errors import ProtocolError
 from protocol.messages import Checkpoint, GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session, pump
+from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 from world.metrics import ospa
 
 log = logging.getLogger("scout.run")

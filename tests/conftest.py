@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
-from protocol.transport import ZenohSettings, unix_endpoint
+from protocol.io.transport import ZenohSettings, unix_endpoint
 
 
 class Procs:

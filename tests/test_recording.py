@@ -7,7 +7,7 @@ import pyarrow as pa
 import rerun.chunk as rc
 
 from agents.core import StepResult
-from protocol import recording
+from protocol.io import recording
 from protocol.grid import GridGeometry
 from protocol.messages import MotionCommand, TargetEstimates
 

@@ -1,4 +1,4 @@
-"""The asyncio bridge of protocol.transport, without a Zenoh network."""
+"""The asyncio bridge of protocol.io.transport, without a Zenoh network."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import asyncio
 import sys
 import threading
 
-from protocol.transport import _Inbox
+from protocol.io.transport import _Inbox
 
 
 def test_inbox_delivers_every_sample_pushed_from_several_threads_at_once_in_order():
@@ -58,7 +58,7 @@ def test_inbox_delivers_every_sample_pushed_from_several_threads_at_once_in_orde
 
 
 def test_a_handler_that_raises_is_logged_and_the_next_samples_still_arrive(caplog):
-    from protocol.transport import _guarded
+    from protocol.io.transport import _guarded
 
     seen = []
 

@@ -12,8 +12,8 @@ import pytest
 from deploy.cli import build_world, make_parser
 from protocol import codec, keys
 from protocol.messages import ErrorReply, GroundTruth, SensorQuery, messages_equal
-from protocol.transport import Bus, open_session
-from world.scripted_fleet import read_record
+from protocol.io.transport import Bus, open_session
+from world.io.scripted_fleet import read_record
 
 pytestmark = pytest.mark.process
 

@@ -2,7 +2,7 @@
 
 :class:`World` owns the ground-truth map, the targets, the robots' true
 poses and the run's one seeded ``numpy.random.Generator``. It has no I/O:
-the world process (``world.process``) is a thin shell that serves
+the world process (``world.io.process``) is a thin shell that serves
 :meth:`World.reading` over Zenoh and feeds commands to :meth:`World.advance`.
 
 Determinism: at the start of each step all readings are computed eagerly

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from protocol import codec, keys, lockstep
+from protocol import codec, keys
+from protocol.io import lockstep
 from protocol.messages import MotionCommand, SensorReading
-from protocol.transport import Bus, ZenohSettings, open_session
+from protocol.io.transport import Bus, ZenohSettings, open_session
 
 log = logging.getLogger("scout.fleet")
 

@@ -42,13 +42,14 @@ import numpy as np
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
-from protocol import codec, keys, lockstep
-from protocol import recording as rec_mod
+from protocol import codec, keys
+from protocol.io import lockstep
+from protocol.io import recording as rec_mod
 from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
 from protocol.faults import MessageFaults
 from protocol.messages import ClockTick, Resend, RobotStatus, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session, pump
+from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 
 log = logging.getLogger("scout.robot")
 

@@ -6,7 +6,7 @@ ask, while a step runs, whether the world has already moved past it (then
 the world has retired them: it only advances once every live robot has
 commanded). ``query_reading`` asks the world for a robot's sensor reading
 of a step, as long as the world lives. Used by the real robot process
-(``agents.process``) and the scripted fleet (``world.scripted_fleet``).
+(``agents.io.process``) and the scripted fleet (``world.io.scripted_fleet``).
 No timeout here decides anything: a query that gets no answer is asked
 again, a world that is gone ends the iteration.
 """
@@ -20,7 +20,7 @@ from collections.abc import AsyncIterator
 from protocol import codec, keys
 from protocol.errors import ProtocolError
 from protocol.messages import ClockTick, ErrorReply, SensorQuery, SensorReading
-from protocol.transport import Bus
+from protocol.io.transport import Bus
 
 log = logging.getLogger("scout.lockstep")
 

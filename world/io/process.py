@@ -30,10 +30,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import codec, keys, recording
+from protocol import codec, keys
+from protocol.io import recording
 from protocol.errors import ProtocolError, ScoutError
 from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery, WaitReport
-from protocol.transport import Bus, ZenohSettings, open_session, pump
+from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 from world.lockstep import RUNNING, STARTING, LockStep
 from world.sim import World
 
