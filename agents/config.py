@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from protocol import paper
 from protocol.errors import ConfigError
 
 PARTITIONS = ("power", "voronoi")
@@ -21,13 +22,13 @@ STRATEGY_MODES = ("full", "coverage", "tracking")
 @dataclass(frozen=True)
 class RobotConfig:
     # Motion and sensing (paper Sec. IV).
-    max_speed_mps: float = 2.0  # v_max [m/s]
-    dt_s: float = 1.0  # lock-step length [s]
-    p_d: float = 0.8  # detection probability inside the field of view
-    noise_var_m2: float = 0.25  # measurement covariance sigma^2 per axis [m^2]
-    clutter_rate: float = 0.1  # expected false alarms per scan (paper: unstated; world default)
+    max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS  # v_max [m/s]
+    dt_s: float = paper.DT_S  # lock-step length [s]
+    p_d: float = paper.P_D  # detection probability inside the field of view
+    noise_var_m2: float = paper.NOISE_VAR_M2  # measurement covariance sigma^2 per axis [m^2]
+    clutter_rate: float = paper.CLUTTER_RATE  # expected false alarms per scan (paper: unstated)
     # PHD filter (Dames 2020 / TempleRAIL defaults).
-    target_max_speed_mps: float = 1.5  # bounds the random-walk motion model [m/s]
+    target_max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS  # bounds the random-walk motion model [m/s]
     p_s: float = 1.0  # survival probability per step
     # Birth per known free cell per step (scaled by the cell area: per m^2 at other resolutions).
     # Lower than TempleRAIL's 1e-4 per 1 m cell, which would make an unobserved cell reach a detected

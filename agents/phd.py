@@ -120,6 +120,7 @@ from typing import Iterable
 import numpy as np
 from scipy import sparse
 
+from protocol import paper
 from protocol.errors import ConfigError
 from protocol.grid import GridGeometry
 
@@ -174,13 +175,13 @@ class PhdModel:
 
     geometry: GridGeometry
     survival_prob: float = 1.0  # p_s per step
-    max_speed_mps: float = 1.5  # target speed bound [m/s]; kernel radius = max_speed_mps * dt_s
-    dt_s: float = 1.0  # prediction step [s]
+    max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS  # target speed bound [m/s]; kernel radius = max_speed_mps * dt_s
+    dt_s: float = paper.DT_S  # prediction step [s]
     birth_per_step: float | None = None  # b(x): expected new targets per known free cell per step
     prior_per_cell: float | None = None  # PHD given to a cell when it becomes known free
-    p_d: float = 0.8  # detection probability inside the field of view
-    noise_var_m2: float = 0.25  # sigma^2 of g(z|x) per axis [m^2]
-    clutter_rate: float = 0.1  # expected false alarms per scan
+    p_d: float = paper.P_D  # detection probability inside the field of view
+    noise_var_m2: float = paper.NOISE_VAR_M2  # sigma^2 of g(z|x) per axis [m^2]
+    clutter_rate: float = paper.CLUTTER_RATE  # expected false alarms per scan
     gate_sigmas: float = 4.0  # g(z|x) is 0 beyond gate_sigmas * sigma
     kernel_weighting: str = "speed"  # motion kernel weights on R(xi): "speed" or "uniform" (module docstring)
 

@@ -60,6 +60,7 @@ from typing import Any
 
 from agents.config import RobotConfig
 from protocol import faults as faults_mod
+from protocol import paper
 from protocol.errors import ConfigError
 from protocol.faults import FaultPlan
 from world.sensing import SensorModel
@@ -119,14 +120,14 @@ class MissionSettings:
 
 @dataclass(frozen=True)
 class WorldSettings:
-    dt_s: float = 1.0
-    robot_max_speed_mps: float = 2.0
+    dt_s: float = paper.DT_S
+    robot_max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS
     radio_range_m: float = 30.0
-    sensor_range_m: float = 12.0
-    p_d: float = 0.8
-    noise_var_m2: float = 0.25
-    clutter_rate: float = 0.1
-    target_max_speed_mps: float = 1.5
+    sensor_range_m: float = paper.SENSOR_RANGE_M
+    p_d: float = paper.P_D
+    noise_var_m2: float = paper.NOISE_VAR_M2
+    clutter_rate: float = paper.CLUTTER_RATE
+    target_max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS
     target_turn_rate_per_s: float = 0.1
     static_targets: bool = False
     birth_rate_per_s: float = 0.0

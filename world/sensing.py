@@ -21,23 +21,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol import paper
 from protocol.errors import ConfigError
 from protocol.grid import FREE, GridGeometry
 from world.raycast import segment_cells
 
-__all__ = ["SensorModel", "field_of_view", "detect", "DEFAULT_CLUTTER_RATE"]
-
-DEFAULT_CLUTTER_RATE = 0.1  # expected false alarms per scan
+__all__ = ["SensorModel", "field_of_view", "detect"]
 
 
 @dataclass(frozen=True)
 class SensorModel:
     """Parameters of the isotropic range sensor (paper Sec. IV)."""
 
-    range_m: float = 12.0  # sensing radius r [m]
-    p_d: float = 0.8  # detection probability inside the field of view
-    noise_var_m2: float = 0.25  # measurement covariance sigma^2 per axis [m^2]
-    clutter_rate: float = DEFAULT_CLUTTER_RATE  # expected false alarms per scan
+    range_m: float = paper.SENSOR_RANGE_M  # sensing radius r [m]
+    p_d: float = paper.P_D  # detection probability inside the field of view
+    noise_var_m2: float = paper.NOISE_VAR_M2  # measurement covariance sigma^2 per axis [m^2]
+    clutter_rate: float = paper.CLUTTER_RATE  # expected false alarms per scan
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.range_m) and self.range_m > 0):

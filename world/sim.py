@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol import paper
 from protocol.errors import ConfigError
 from protocol.messages import GroundTruth, SensorReading, WorldMap
 from protocol.grid import FREE, OCCUPIED
@@ -31,8 +32,8 @@ from world.targets import TargetModel, Targets
 class WorldConfig:
     """Settings of the simulated world (paper Sec. IV defaults)."""
 
-    dt_s: float = 1.0  # length of one lock-step [s]
-    robot_max_speed_mps: float = 2.0  # v_max of every robot [m/s]
+    dt_s: float = paper.DT_S  # length of one lock-step [s]
+    robot_max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS  # v_max of every robot [m/s]
     radio_range_m: float = 30.0  # robots within this Euclidean range are reported as radio neighbours [m]
     sensor: SensorModel = field(default_factory=SensorModel)
     targets: TargetModel = field(default_factory=TargetModel)

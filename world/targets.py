@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol import paper
 from protocol.errors import ConfigError
 from protocol.grid import GridGeometry
 from world.motion import clear_fraction
@@ -27,7 +28,7 @@ class TargetModel:
     """How the ground-truth targets behave."""
 
     count: int = 20  # initial number of targets
-    max_speed_mps: float = 1.5  # speeds are uniform in [0, max) [m/s]
+    max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS  # speeds are uniform in [0, max) [m/s]
     turn_rate_per_s: float = 0.1  # mean rate of random direction changes [1/s]
     static: bool = False  # targets never move
     birth_rate_per_s: float = 0.0  # expected new targets per second
