@@ -60,7 +60,6 @@ from typing import Any
 
 from agents.config import RobotConfig
 from protocol import faults as faults_mod
-from protocol import paper
 from protocol.errors import ConfigError
 from protocol.faults import FaultPlan
 from world.sensing import SensorModel
@@ -120,18 +119,20 @@ class MissionSettings:
 
 @dataclass(frozen=True)
 class WorldSettings:
-    dt_s: float = paper.DT_S
-    robot_max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS
-    radio_range_m: float = 30.0
-    sensor_range_m: float = paper.SENSOR_RANGE_M
-    p_d: float = paper.P_D
-    noise_var_m2: float = paper.NOISE_VAR_M2
-    clutter_rate: float = paper.CLUTTER_RATE
-    target_max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS
-    target_turn_rate_per_s: float = 0.1
-    static_targets: bool = False
-    birth_rate_per_s: float = 0.0
-    death_prob_per_s: float = 0.0
+    """The ``[world]`` table, flat: its defaults are those of ``WorldConfig``, ``SensorModel`` and ``TargetModel``."""
+
+    dt_s: float = WorldConfig.dt_s
+    robot_max_speed_mps: float = WorldConfig.robot_max_speed_mps
+    radio_range_m: float = WorldConfig.radio_range_m
+    sensor_range_m: float = SensorModel.range_m
+    p_d: float = SensorModel.p_d
+    noise_var_m2: float = SensorModel.noise_var_m2
+    clutter_rate: float = SensorModel.clutter_rate
+    target_max_speed_mps: float = TargetModel.max_speed_mps
+    target_turn_rate_per_s: float = TargetModel.turn_rate_per_s
+    static_targets: bool = TargetModel.static
+    birth_rate_per_s: float = TargetModel.birth_rate_per_s
+    death_prob_per_s: float = TargetModel.death_prob_per_s
 
 
 @dataclass(frozen=True)
