@@ -87,7 +87,10 @@ dies (liveliness), every robot
 So the mass ``d`` held is neither lost nor counted twice. What ``d``
 computed after its latest mirror is lost: its birth and corrector update
 of that step, and the prediction of the step it died in when the adopter
-learns of the death after its own prediction. A death learned before the
+learns of the death after its own prediction. A robot that learns of a
+death during its corrector holds what it recovers from its next step on:
+what it holds decides which normalisers it waits for, and it has told its
+links so in its partial normalisers. A death learned before the
 adopter's prediction (``d`` dies between steps, or before its state reached
 anyone) gives exactly the mass of a hand-over of ``d``'s cells to the
 adopter. Not covered: a robot that dies in step 0 (no mirror yet), and
@@ -234,6 +237,7 @@ class RobotCore:
         self.mirrors: dict[int, _Mirror] = {}
         self.handed: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
         self.adopt_at_start: list[_Mirror] = []  # mirrors of steps this robot has not begun yet
+        self.hold_at_start: list[tuple[np.ndarray, np.ndarray]] = []  # recovered during a corrector: next step
         self.mass_adopted = 0.0  # over the run: mass taken over from dead robots' mirrors
         self.mass_taken_back = 0.0  # over the run: own hand-offs to robots that died before keeping them
 
@@ -251,6 +255,9 @@ class RobotCore:
             self._started = True
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
+        for cells, w in self.hold_at_start:
+            self._hold(cells, w)
+        self.hold_at_start = []
         for m in [m for m in self.adopt_at_start if m.step <= reading.step]:
             self.adopt_at_start.remove(m)
             self._adopt(m)
@@ -353,6 +360,12 @@ class RobotCore:
         self.mass_adopted += float(np.sum(m.weights))
 
     def _hold(self, cells: np.ndarray, w: np.ndarray) -> None:
+        """Hold recovered mass: now, or, during this robot's corrector, when its next step begins (what
+        it holds then decides which normalisers it waits for, and its links were told already)."""
+        cur = self.cur
+        if cur is not None and cur.result is None and cur.phase >= 3:
+            self.hold_at_start.append((cells, w))
+            return
         np.add.at(self.weights, cells, w)
         self.held[cells] = True
 
@@ -417,7 +430,7 @@ class RobotCore:
     @property
     def phd_mass(self) -> float:
         """The PHD mass this robot holds (its expected number of targets, unknown cells included)."""
-        return float(self.weights.sum())
+        return float(self.weights.sum()) + sum(float(np.sum(w)) for _, w in self.hold_at_start)
 
     @property
     def result(self) -> StepResult | None:

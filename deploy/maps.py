@@ -27,7 +27,7 @@ DEFAULT_RESOLUTION_M = 1.0  # grid cell size of built-in maps, and the coarsest 
 class MissionMap:
     grid: OccupancyGrid  # at the mission resolution, with the start
     cut: CutOff | None = None  # a ROS map: what the mission resolution does to its building
-    keeping_resolution_m: float | None = None  # a ROS map: the coarsest resolution that keeps its building
+    keeping_resolution_m: float | None = None  # a ROS map: its resolution if it keeps the building, else the coarsest that does
 
     def report(self) -> dict:
         """For the run's summary: the resolution, the start, and what the resolution cut off."""
@@ -38,7 +38,7 @@ class MissionMap:
             c = self.cut
             out.update(map_resolution_m=c.map_resolution_m, building_m2=c.building_m2, kept_m2=c.kept_m2,
                        cut_off_m2=c.cut_off_m2, cut_off_fraction=c.cut_off_fraction,
-                       keeps_building=c.keeps_building, coarsest_keeping_resolution_m=self.keeping_resolution_m)
+                       keeps_building=c.keeps_building, keeping_resolution_m=self.keeping_resolution_m)
         return out
 
     def warning(self) -> str:
@@ -56,13 +56,15 @@ def load_mission_map(spec: str, resolution_m: float | None = None,
     """The ground-truth grid named by ``spec`` at the mission resolution, always with a start point."""
     if spec.endswith((".yaml", ".yml")):
         fine = load_ros_map(spec)
-        best, best_cut = coarsest_keeping(fine, DEFAULT_RESOLUTION_M)
         if resolution_m is None:
-            grid, cut = best, best_cut
+            grid, cut = coarsest_keeping(fine, DEFAULT_RESOLUTION_M)
+            keeping = grid.resolution_m
         else:
             grid = coarsen(fine, resolution_m)
             cut = cut_off(fine, grid)
-        keeping = best.resolution_m
+            # The resolution to name in the warning (only searched for when this one cuts the building).
+            keeping = grid.resolution_m if cut.keeps_building else \
+                coarsest_keeping(fine, DEFAULT_RESOLUTION_M)[0].resolution_m
     else:
         grid = builtin_map(spec, resolution_m=resolution_m or DEFAULT_RESOLUTION_M)
         cut = keeping = None

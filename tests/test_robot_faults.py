@@ -223,3 +223,43 @@ def test_a_robot_killed_after_finishing_a_step_has_its_checkpoint_adopted(six_st
     _handed_over(ref, victim)
     ref.step()
     assert _fleet_mass(killed) == pytest.approx(_fleet_mass(ref), abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [5, 11, 15, 16, 18, 20, 22, 23, 27])  # the runs with such a moment
+def test_mass_recovered_during_a_corrector_never_makes_a_robot_wait_for_a_normaliser(seed):
+    """The victim dies just as its adopter, in its corrector, has passed a sensor whose view it held no
+    cell of (so it told the sensing robot so, and gets no total) while the victim's mirror holds cells of
+    that view. Held at once, that mass would make the adopter wait for that total for ever (seen under
+    load); it is held from the adopter's next step on."""
+    run = _run(robots=8, seed=seed, targets=12)
+    for _ in range(3):
+        run.step()
+    hit = []
+
+    def hook(router, _count):
+        if hit:
+            return
+        for a, core in router.cores.items():
+            cur = core.cur
+            if cur is None or core.result is not None or cur.phase != 3:
+                continue
+            for victim, m in core.mirrors.items():
+                live = sorted(j for j in m.links if j in router.cores and j != victim)
+                if victim not in router.cores or not live or live[0] != a:
+                    continue
+                for sid in cur.order[:cur.cursor]:
+                    s = cur.sensors[sid]
+                    if sid not in (a, victim) and len(s.Z) and not core._touches(s) and \
+                            np.isin(np.asarray(m.cells), s.fov).any():
+                        hit.append((victim, a, sid))
+                        router.kill(victim)
+                        return
+
+    run.router.on_delivery = hook
+    for _ in range(6):  # Deadlock if a robot waits for what never comes
+        run.step()
+        if hit:
+            break
+    assert hit, "no such moment in this run: the test proves nothing"
+    run.step()
+    assert hit[0][0] not in run.router.cores
