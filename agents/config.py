@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from agents import phd
 from protocol import paper
 from protocol.errors import ConfigError
 
@@ -30,14 +31,10 @@ class RobotConfig:
     # PHD filter (Dames 2020 / TempleRAIL defaults).
     target_max_speed_mps: float = paper.TARGET_MAX_SPEED_MPS  # bounds the random-walk motion model [m/s]
     p_s: float = 1.0  # survival probability per step
-    # Birth per known free cell per step (scaled by the cell area: per m^2 at other resolutions).
-    # Lower than TempleRAIL's 1e-4 per 1 m cell, which would make an unobserved cell reach a detected
-    # target's density within a mission: in Strategy 3 a robot heads for the PHD-weighted centroid of
-    # its cell, and the birth mass of its unobserved part pulls trackers off their targets. At 1e-6 a
-    # nook left unobserved needs 20000 s to reach the estimator's peak density, so birth never makes
-    # a false estimate within a mission (measurements: docs/benchmarks.md, "Robot settings").
-    birth_per_cell: float = 1e-6
-    prior_targets: float = 20.0  # initial expected number of targets over the whole grid
+    birth_per_m2: float = phd.DEFAULT_BIRTH_DENSITY_M2  # b(x) of Eq. (1) [targets / m^2 / step]
+    # The initial, uniform PHD [targets / m^2] over the whole grid (the paper: "no prior knowledge of
+    # the target distribution"). A setting the team chooses before it enters, not a fact of the run.
+    prior_per_m2: float = phd.DEFAULT_PRIOR_DENSITY_M2
     # PHD mass of a peak region needed to report a target (a region of at least this mass reports
     # max(1, round(mass)) targets). Not 0.5: a target that the last sensor of the iterated corrector
     # missed keeps (1 - p_d) = 0.2 of its mass for that step, which happens to 20 % of the targets in
@@ -85,7 +82,7 @@ class RobotConfig:
         for name in ("p_d", "p_s"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", f"robot.{name}")
-        for name in ("clutter_rate", "birth_per_cell", "prior_targets", "estimate_min_mass"):
+        for name in ("clutter_rate", "birth_per_m2", "prior_per_m2", "estimate_min_mass"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"robot.{name}")

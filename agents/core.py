@@ -60,7 +60,7 @@ PHD storage
 Each robot *holds* a set of cells with their PHD mass. Cells only ever move
 between robots by hand-off, so mass is never duplicated or lost (a robot
 that dies: below). The whole grid is held from the start: the
-initial, uniform PHD (``prior_targets`` over the grid) sits on unknown
+initial, uniform PHD (``prior_per_m2`` over the grid) sits on unknown
 cells too, where it is neither predicted nor updated, and unknown cells are
 owned by the Euclidean power distance. So a newly explored cell carries
 the prior density, as the paper requires, without any robot creating mass;
@@ -203,8 +203,8 @@ class RobotCore:
         self.config = cfg = config or RobotConfig()
         self.model = phdlib.PhdModel(
             geometry=geometry, survival_prob=cfg.p_s, max_speed_mps=cfg.target_max_speed_mps, dt_s=cfg.dt_s,
-            birth_per_step=cfg.birth_per_cell * geometry.resolution_m**2,
-            prior_per_cell=cfg.prior_targets / geometry.size, p_d=cfg.p_d, noise_var_m2=cfg.noise_var_m2,
+            birth_per_step=cfg.birth_per_m2 * geometry.resolution_m**2,
+            prior_per_cell=cfg.prior_per_m2 * geometry.resolution_m**2, p_d=cfg.p_d, noise_var_m2=cfg.noise_var_m2,
             clutter_rate=cfg.clutter_rate)
         n = geometry.size
         self.states = np.full(geometry.shape, UNKNOWN, dtype=np.int8)  # the explored map

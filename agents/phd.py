@@ -145,10 +145,16 @@ __all__ = [
     "update_grid",
 ]
 
-#: Default initial PHD density [targets / m^2]: 20 targets over 100 m x 100 m.
+#: Default initial PHD density [targets / m^2]: 0.2 targets per 100 m^2 of the map, a team's guess
+#: before it enters (the paper's 20 targets in 100 m x 100 m), never the true count of a run.
 DEFAULT_PRIOR_DENSITY_M2 = 0.002
-#: Default birth density [targets / m^2 / step]: TempleRAIL's 1e-4 per step per 1 m cell.
-DEFAULT_BIRTH_DENSITY_M2 = 1e-4
+#: Default birth density [targets / m^2 / step]. Lower than TempleRAIL's 1e-4 per 1 m cell, which
+#: would make an unobserved cell reach a detected target's density within a mission: in Strategy 3 a
+#: robot heads for the PHD-weighted centroid of its cell, and the birth mass of its unobserved part
+#: pulls trackers off their targets. At 1e-6 a nook left unobserved needs 20000 s to reach the
+#: estimator's peak density, so birth never makes a false estimate within a mission
+#: (docs/benchmarks.md, "Robot settings").
+DEFAULT_BIRTH_DENSITY_M2 = 1e-6
 #: Weightings of the motion kernel over R(xi) (see the module docstring).
 KERNEL_WEIGHTINGS = ("speed", "uniform")
 

@@ -165,8 +165,7 @@ class Scenario:
     def robot_config(self) -> RobotConfig:
         w = self.world
         base = dict(max_speed_mps=w.robot_max_speed_mps, dt_s=w.dt_s, p_d=w.p_d, noise_var_m2=w.noise_var_m2,
-                    clutter_rate=w.clutter_rate, target_max_speed_mps=w.target_max_speed_mps,
-                    prior_targets=float(self.mission.targets) if self.mission.targets else 1.0)
+                    clutter_rate=w.clutter_rate, target_max_speed_mps=w.target_max_speed_mps)
         base.update(self.robot)
         return RobotConfig(**base)
 

@@ -55,7 +55,7 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
     # Radio range over the whole map: every robot is linked at start, so the initial cells partition it.
     world = World(grid, starts, WorldConfig(sensor=SensorModel(range_m=7.0), targets=TargetModel(count=0),
                                             radio_range_m=200.0), seed=3)
-    cfg = RobotConfig(partition=partition, birth_per_cell=1e-3, clutter_rate=0.3)
+    cfg = RobotConfig(partition=partition, birth_per_m2=1e-3, clutter_rate=0.3)
     run = InMemoryRun.create(world, cfg)
     for c in run.router.cores.values():
         c.states[:] = grid.cells

@@ -139,7 +139,7 @@ def test_same_seed_same_run():
 @pytest.mark.parametrize("partition", ["power", "voronoi"])
 def test_mass_is_conserved_across_hand_offs(partition):
     """p_s = 1, no birth, p_d = 0, map known: prediction and hand-offs only move mass; none is lost or doubled."""
-    cfg = RobotConfig(birth_per_cell=0.0, p_d=0.0, partition=partition)
+    cfg = RobotConfig(birth_per_m2=0.0, p_d=0.0, partition=partition)
     run = _run(robots=5, config=cfg)
     for c in run.router.cores.values():
         c.states[:] = run.world.grid.cells  # every robot knows the map: no cell is found occupied later

@@ -283,6 +283,16 @@ def test_scenario_round_trips_through_toml(tmp_path):
     json.dumps(back.mission.__dict__)
 
 
+def test_the_robots_know_nothing_of_the_true_target_count():
+    """The robots' configuration is what a team knows before it enters: the same whatever the truth."""
+    few = scen.from_dict({"mission": {"targets": 10, "seed": 0}})
+    many = scen.from_dict({"mission": {"targets": 40, "seed": 0}})
+    assert few.world_config().targets.count != many.world_config().targets.count
+    assert few.robot_config() == many.robot_config()
+    # The initial PHD is a density over the grid, so its expected count depends on the map, not the truth.
+    assert few.robot_config().prior_per_m2 * 100 * 100 == pytest.approx(20.0)
+
+
 def test_mission_through_a_separate_router_process(tmp_path):
     """The multi-host set-up on loopback: a `scout router` process, everything else its clients."""
     import socket
