@@ -31,20 +31,20 @@ symmetric so each robot knows whose messages to wait for:
   lost, the other answers the same to the shell's ``Resend``, see
   :meth:`RobotCore.not_linked`).
 
-One step, in phases (phases 1 and 2 send one message to every link and
-wait for one from every link):
+One step, in phases (the rules: :data:`STEP_PROTOCOL`; STATES and HANDOFFS
+send one message to every link and wait for one from every link):
 
-1. ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
+1. STATES, ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
    cells learned since the last delta that peer got (all of the known map
    for a peer never linked before), this step's field of view and
    detections (the sensor of the corrector), and, when its map did not change
    since its last diagram, its own geodesic distance field: a link with the
    same known free space (same graph digest) takes it instead of computing it.
    Then the power diagram (Eq. 8, geodesic) over self and links.
-2. ``LinkUpdate``: the sender's cell neighbours and introductions, and the
+2. HANDOFFS, ``LinkUpdate``: the sender's cell neighbours and introductions, and the
    predicted PHD (Eq. 1) of every cell it held that the receiver now owns
    (the hand-off).
-3. ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
+3. CORRECTOR, ``PartialNormaliser`` / ``TotalNormaliser``: the iterated corrector
    (Eq. 2) over the sensors of self and links in increasing id; a robot
    computes its share of sensor ``s``'s normalisers only after applying
    every sensor ``< s`` that touches its cells, so the result equals the
@@ -52,7 +52,7 @@ wait for one from every link):
    normaliser, so none is exchanged for it, and the sensing robot sends its
    total only to the links that hold cells of its field of view (each
    partial says whether its sender does): the others would not use it.
-4. Locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
+4. DONE, locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
    1, Eqs. 9-12), the next waypoint along the geodesic path, estimates.
 
 PHD storage
@@ -100,6 +100,7 @@ message to several links.
 
 from __future__ import annotations
 
+import enum
 import logging
 import math
 from dataclasses import dataclass, field
@@ -131,9 +132,35 @@ _NO_FIELD.flags.writeable = False
 
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
-_PHASE_KINDS = {
-    1: (RobotState,),
-    2: (LinkUpdate,),
+
+class Phase(enum.IntEnum):
+    """The phases of one step, in order (see :data:`STEP_PROTOCOL`)."""
+
+    STATES = 1  # exchanging RobotState
+    HANDOFFS = 2  # exchanging LinkUpdate
+    CORRECTOR = 3  # exchanging normalisers, one sensor at a time
+    DONE = 4  # the step's result is ready
+
+
+#: The protocol of one step, phase by phase (h11 style: the rules in one place).
+#:
+#: ==========  ===========================================  ===================  ===========================
+#: phase       complete when                                then the robot       and sends
+#: ==========  ===========================================  ===================  ===========================
+#: STATES      a RobotState from every link                 ``_after_states``    a LinkUpdate to each link
+#: HANDOFFS    a LinkUpdate from every link                 ``_after_handoffs``  nothing
+#: CORRECTOR   every sensor applied, every normaliser of    ``_finish``          a Checkpoint to each link
+#:             the step sent and received (the rules:                            of the next step
+#:             ``_CorrectorState``)
+#: ==========  ===========================================  ===================  ===========================
+#:
+#: At any phase, a link that is lost (``peer_lost``) or says it is not linked (``Unlink``) leaves the
+#: links, and the same rules then apply to the others. A message of the next step waits in
+#: ``early`` until that step begins; a Checkpoint is kept whatever the phase.
+STEP_PROTOCOL: dict[Phase, tuple[type | None, Phase]] = {
+    Phase.STATES: (RobotState, Phase.HANDOFFS),
+    Phase.HANDOFFS: (LinkUpdate, Phase.CORRECTOR),
+    Phase.CORRECTOR: (None, Phase.DONE),
 }
 
 
@@ -151,6 +178,7 @@ class StepResult:
     links: tuple[int, ...]  # the robots it was linked to when the step began (a lost one included)
     neighbours: tuple[int, ...]
     next_links: tuple[int, ...] = ()  # its links for the next step (where its Checkpoint goes)
+    fields_used: tuple[int, ...] = ()  # links whose own distance field it used (a Dijkstra saved each)
 
 
 @dataclass
@@ -173,24 +201,54 @@ class _Mirror:
 
 
 @dataclass
+class _CorrectorState:
+    """Where a robot is in its step's iterated corrector (Eq. 2), sensor ``s`` by sensor in increasing id.
+
+    For each sensor the robot needs ``eta_s`` (the total normalisers of
+    ``s``'s measurements), then updates the cells it holds:
+
+    ==============  ===========================================================  =====================
+    sensor ``s``    this robot                                                   ``eta_s`` comes from
+    ==============  ===========================================================  =====================
+    no measurement  applies the factor ``1 - p_d`` on ``F_s``                      (none needed)
+    a link's        sends its PartialNormaliser once; skips ``s`` if it holds       ``s``'s TotalNormaliser
+                    no cell of ``F_s``, else waits for ``s``'s total
+    its own         waits for every link's partial, sums them with its own,        itself
+                    sends the total to the links that hold cells of ``F_s``
+    a lost robot's  applies ``s`` if ``s``'s total came, else skips it              the total, if it came
+    ==============  ===========================================================  =====================
+
+    A robot computes its share of ``s`` only after applying every sensor
+    before ``s`` that touches its cells, so the result equals the
+    centralised iterated corrector. The corrector is done when every sensor
+    is applied (or skipped) and every normaliser of the step is sent and
+    received, so none arrives after the step.
+    """
+
+    order: list[int] = field(default_factory=list)  # sensor ids, increasing
+    cursor: int = 0  # order[cursor] is the next sensor to apply
+    partials_sent: set = field(default_factory=set)  # links' sensors this robot sent its share of
+    partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # links' shares of its own
+    own_partial: np.ndarray | None = None  # its own share of its own sensor
+    own_eta: np.ndarray | None = None  # its own sensor's total, once computed (and sent)
+    totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)  # links' totals
+
+
+@dataclass
 class _StepState:
+    """One step of one robot: its phase (:data:`STEP_PROTOCOL`) and what it has received so far."""
+
     step: int
     reading: SensorReading
-    phase: int = 1
-    got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases 1-2
-    sensors: dict[int, _Sensor] = field(default_factory=dict)
-    order: list[int] = field(default_factory=list)  # sensor ids, increasing
-    cursor: int = 0
-    partials_sent: set = field(default_factory=set)
-    partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # for my own sensor
-    own_partial: np.ndarray | None = None
-    own_total_sent: bool = False
-    own_eta: np.ndarray | None = None
-    totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)
-    result: StepResult | None = None
+    phase: Phase = Phase.STATES
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
-    sent_seq_before: dict = field(default_factory=dict)  # peer -> its map-delta mark before this step's state
-    fields_from: set = field(default_factory=set)  # links whose distance field was taken (a Dijkstra saved)
+    got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases STATES and HANDOFFS
+    sensors: dict[int, _Sensor] = field(default_factory=dict)  # own and links' sensors of this step
+    corrector: _CorrectorState = field(default_factory=_CorrectorState)
+    result: StepResult | None = None
+    # Bookkeeping of the map relay and of the distance fields taken from links (a Dijkstra saved each).
+    sent_seq_before: dict = field(default_factory=dict)  # peer -> its map-delta mark before this step
+    fields_from: set = field(default_factory=set)  # links whose distance field was taken
     fields_kept: set = field(default_factory=set)  # links whose usable field this robot already had
 
 
@@ -300,13 +358,13 @@ class RobotCore:
         if bad:
             return self._reject(msg, bad)
         if isinstance(msg, PartialNormaliser):
-            if msg.sensor != self.id or sender in cur.partials_in:
+            if msg.sensor != self.id or sender in cur.corrector.partials_in:
                 return self._reject(msg, "duplicate or misaddressed partial normaliser")
-            cur.partials_in[sender] = msg
+            cur.corrector.partials_in[sender] = msg
         elif isinstance(msg, TotalNormaliser):
-            if sender in cur.totals_in:
+            if sender in cur.corrector.totals_in:
                 return self._reject(msg, "duplicate total normaliser")
-            cur.totals_in[sender] = msg
+            cur.corrector.totals_in[sender] = msg
         else:
             key = (type(msg), sender)
             if key in cur.got:
@@ -363,7 +421,7 @@ class RobotCore:
         """Hold recovered mass: now, or, during this robot's corrector, when its next step begins (what
         it holds then decides which normalisers it waits for, and its links were told already)."""
         cur = self.cur
-        if cur is not None and cur.result is None and cur.phase >= 3:
+        if cur is not None and cur.phase is Phase.CORRECTOR:
             self.hold_at_start.append((cells, w))
             return
         np.add.at(self.weights, cells, w)
@@ -398,16 +456,17 @@ class RobotCore:
         cur = self.cur
         if cur is None or cur.result is not None:
             return []
-        if cur.phase in _PHASE_KINDS:
-            return sorted((j, k.KIND) for j in self.links for k in _PHASE_KINDS[cur.phase]
-                          if (k, j) not in cur.got)
+        kind = STEP_PROTOCOL[cur.phase][0]
+        if kind is not None:
+            return sorted((j, kind.KIND) for j in self.links if (kind, j) not in cur.got)
+        c = cur.corrector
         out = set()
         own = cur.sensors.get(self.id)
-        if own is not None and len(own.Z) and not cur.own_total_sent:
-            out |= {(j, PartialNormaliser.KIND) for j in self.links if j not in cur.partials_in}
+        if own is not None and len(own.Z) and c.own_eta is None:
+            out |= {(j, PartialNormaliser.KIND) for j in self.links if j not in c.partials_in}
         for j in self.links:
             s = cur.sensors.get(j)
-            if s is not None and len(s.Z) and self._touches(s) and j not in cur.totals_in:
+            if s is not None and len(s.Z) and self._touches(s) and j not in c.totals_in:
                 out.add((j, TotalNormaliser.KIND))
         return sorted(out)
 
@@ -431,6 +490,11 @@ class RobotCore:
     def phd_mass(self) -> float:
         """The PHD mass this robot holds (its expected number of targets, unknown cells included)."""
         return float(self.weights.sum()) + sum(float(np.sum(w)) for _, w in self.hold_at_start)
+
+    @property
+    def phase(self) -> Phase | None:
+        """Where the current step is in :data:`STEP_PROTOCOL` (None before the first step)."""
+        return self.cur.phase if self.cur is not None else None
 
     @property
     def result(self) -> StepResult | None:
@@ -529,43 +593,60 @@ class RobotCore:
         node = int(graph.snap(self.pose_m)[0])
         return graph.digest, node, graph.field(node)
 
-    def _phase_complete(self, phase: int) -> bool:
-        got = self.cur.got
-        return all((k, j) in got for j in self.links for k in _PHASE_KINDS[phase])
-
     def _advance(self) -> list[Outgoing]:
+        """Move through :data:`STEP_PROTOCOL` as far as what has arrived allows."""
         cur = self.cur
         out: list[Outgoing] = []
-        if cur is None or cur.result is not None:
-            return out
-        if cur.phase == 1 and self._phase_complete(1):
-            out += self._after_phase1()
-            cur.phase = 2
-        if cur.phase == 2 and self._phase_complete(2):
-            self._after_phase2()
-            cur.phase = 3
-        if cur.phase == 3:
-            out += self._corrector()
-            if self._corrector_done():
+        while cur is not None and cur.phase is not Phase.DONE:
+            kind, after = STEP_PROTOCOL[cur.phase]
+            if kind is not None and not all((kind, j) in cur.got for j in self.links):
+                break
+            if cur.phase is Phase.STATES:
+                out += self._after_states()
+            elif cur.phase is Phase.HANDOFFS:
+                self._after_handoffs()
+            else:
+                out += self._corrector()
+                if not self._corrector_done():
+                    break
                 out += self._finish()
+            cur.phase = after
         return out
 
-    def _after_phase1(self) -> list[Outgoing]:
-        """Merge maps, compute the power diagram, predict and route the PHD; send phase 2."""
-        cur, cfg, g = self.cur, self.config, self.geometry
-        for j in sorted(self.links):
+    # ------------------------------------------------------ after STATES
+    def _after_states(self) -> list[Outgoing]:
+        """Every link's state is in: merge maps, power diagram, predict the PHD and route it (LinkUpdate)."""
+        links = sorted(self.links)
+        self._take_states(links)
+        ids = np.array([self.id] + links, dtype=np.int64)
+        poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
+        us = np.array([self.nusc_U] + [self.peers[j][1] for j in links])
+        radii = np.array([planner.power_radius_m(u, self.config.nusc_radius_scale_m, self.config.partition)
+                          for u in us])
+        pairs = self._partition(links, ids, poses, radii)
+        introduce = self._introductions(links, poses, pairs)
+        new_w, new_held = self._predict()
+        return self._route(links, new_w, new_held, introduce)
+
+    def _take_states(self, links: list[int]) -> None:
+        """Each link's pose, U, beta and strategy; its map delta into the known map; its sensor."""
+        cur, g = self.cur, self.geometry
+        for j in links:
             st: RobotState = cur.got[(RobotState, j)]
             self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
             fov = _sorted_unique(np.asarray(st.fov_cells, dtype=np.int64))
             cur.sensors[j] = _Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
                                      fov.size * g.resolution_m**2)
-        cur.order = sorted(cur.sensors)
-        links = sorted(self.links)
-        ids = np.array([self.id] + links, dtype=np.int64)
-        poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
-        us = np.array([self.nusc_U] + [self.peers[j][1] for j in links])
-        radii = np.array([planner.power_radius_m(u, cfg.nusc_radius_scale_m, cfg.partition) for u in us])
+        cur.corrector.order = sorted(cur.sensors)
+
+    def _partition(self, links: list[int], ids: np.ndarray, poses: np.ndarray, radii: np.ndarray) -> set:
+        """The geodesic power diagram (Eq. 8) over self and links: ``owner``, cell neighbours ``N_i``.
+
+        Returns the pairs ``(a, b)`` of robots whose cells share an edge.
+        At step 0 the robot's initial holdings are its cell (module docstring).
+        """
+        cur, cfg, g = self.cur, self.config, self.geometry
         graph = self._graph or FreeSpaceGraph(self.states, g)
         self._graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
@@ -583,8 +664,7 @@ class RobotCore:
         self._dist_self = diagram.dist_m[0]
         owner = diagram.owner.reshape(-1).copy()
         # Unknown cells (and known free cells no generator reaches): Euclidean power distance.
-        flat_states = self.states.reshape(-1)
-        rest = np.flatnonzero((owner < 0) & (flat_states != OCCUPIED))
+        rest = np.flatnonzero((owner < 0) & (self.states.reshape(-1) != OCCUPIED))
         if rest.size:
             centres = g.cell_to_world(g.unflat(rest))
             power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
@@ -595,7 +675,10 @@ class RobotCore:
         if cur.step == 0 and not self.held.any():
             self.held[:] = owner == self.id  # the initial partition (module docstring)
             self.weights[:] = np.where(self.held, self.model.prior_per_cell, 0.0)
-        # Introductions: pairs of links whose cells share an edge in this diagram, or within link range.
+        return pairs
+
+    def _introductions(self, links: list[int], poses: np.ndarray, pairs: set) -> dict[int, list[int]]:
+        """Per link, the other links to introduce to it: cells that share an edge, or within link range."""
         nbr_list = sorted(self.neighbours)
         for a in nbr_list:  # two cell neighbours of one robot are often neighbours (a Delaunay triangle)
             for b in nbr_list:
@@ -603,13 +686,20 @@ class RobotCore:
                     pairs.add((a, b))
         if len(links) > 1:
             lp = poses[1:]
-            close = np.sum((lp[:, None] - lp[None]) ** 2, axis=-1) <= cfg.link_range_m**2
+            close = np.sum((lp[:, None] - lp[None]) ** 2, axis=-1) <= self.config.link_range_m**2
             for a, b in zip(*np.nonzero(close)):
                 if a != b:
                     pairs.add((links[a], links[b]))
-        introduce = {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id)
-                     for j in links}
-        # Predict (Eq. 1) the mass this robot holds, in push form: K applied to its own mass.
+        return {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id) for j in links}
+
+    def _predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """Predict (Eq. 1, without birth) the mass this robot holds, in push form: K applied to its mass.
+
+        Mass on unknown cells stays as it is. Returns the predicted mass
+        per cell and where it is (which may now lie in other robots' cells).
+        """
+        g = self.geometry
+        flat_states = self.states.reshape(-1)
         free = flat_states == FREE
         w = np.where(self.held & free, self.weights, 0.0)
         kernel = self._kernels.full(self.model, free.reshape(g.shape))
@@ -617,9 +707,12 @@ class RobotCore:
         if kernel.free_cells.size:
             pushed[kernel.free_cells] = self.model.survival_prob * (kernel.matrix @ w[kernel.free_cells])
         unknown_held = self.held & (flat_states == UNKNOWN)
-        new_w = np.where(unknown_held, self.weights, 0.0) + pushed
-        new_held = unknown_held | (pushed > 0)
-        # Route: keep what this robot owns (or nobody else does), hand the rest to its owner.
+        return np.where(unknown_held, self.weights, 0.0) + pushed, unknown_held | (pushed > 0)
+
+    def _route(self, links: list[int], new_w: np.ndarray, new_held: np.ndarray,
+               introduce: dict[int, list[int]]) -> list[Outgoing]:
+        """Keep what this robot owns (or nobody else does), hand the rest to its owner: one LinkUpdate per link."""
+        cur, owner = self.cur, self.owner.reshape(-1)
         out: list[Outgoing] = []
         route = new_held & (owner != self.id) & (owner >= 0)
         keep = new_held & ~route
@@ -641,7 +734,8 @@ class RobotCore:
         self.weights = np.where(keep, new_w, 0.0)
         return out
 
-    def _after_phase2(self) -> None:
+    # ---------------------------------------------------- after HANDOFFS
+    def _after_handoffs(self) -> None:
         """Merge the hand-offs (in sender order, so sums are reproducible), drop occupied cells, add birth."""
         cur = self.cur
         for j in sorted(self.links):
@@ -664,103 +758,78 @@ class RobotCore:
         return bool(s.fov.size) and bool(self.held[s.fov].any())
 
     def _corrector(self) -> list[Outgoing]:
-        """Iterated corrector (Eq. 2), sensors in increasing id (module docstring, phase 3).
+        """Apply the sensors of the iterated corrector (Eq. 2) as far as the normalisers allow.
 
-        A sensor with no measurement needs no normaliser (Eq. 2 is then the
-        factor ``1 - p_d`` on its field of view), so for it nothing is sent
-        and nothing awaited: every link knows its measurements from phase 1.
+        The rules per sensor are the table of :class:`_CorrectorState`.
         """
-        cur, model = self.cur, self.model
+        c = self.cur.corrector
         out: list[Outgoing] = []
-        while cur.cursor < len(cur.order):
-            sid = cur.order[cur.cursor]
-            s = cur.sensors[sid]
+        while c.cursor < len(c.order):
+            sid = c.order[c.cursor]
+            s = self.cur.sensors[sid]
             cells = self._held_cells()
-            if sid != self.id and sid not in self.links:  # lost: its sensor counts if nothing is missing
-                if len(s.Z) and sid not in cur.totals_in:
-                    cur.cursor += 1
+            if len(s.Z) == 0:
+                eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
+            elif sid != self.id and sid not in self.links:  # lost
+                if sid not in c.totals_in:
+                    c.cursor += 1
                     continue
-                eta = np.asarray(cur.totals_in[sid].eta) if len(s.Z) else np.zeros(0)
-            elif len(s.Z) == 0:
-                eta = np.zeros(0)
-            elif sid != self.id:
-                if sid not in cur.partials_sent:
-                    part = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
-                    out.append((sid, PartialNormaliser(step=cur.step, sender=self.id, sensor=sid, eta_partial=part,
-                                                       holds_fov_cells=self._touches(s))))
-                    cur.partials_sent.add(sid)
+                eta = np.asarray(c.totals_in[sid].eta)
+            elif sid != self.id:  # a link's
+                if sid not in c.partials_sent:
+                    part = phdlib.partial_normalisers(self.model, cells, self.weights[cells], s.fov, s.Z)
+                    out.append((sid, PartialNormaliser(step=self.cur.step, sender=self.id, sensor=sid,
+                                                       eta_partial=part, holds_fov_cells=self._touches(s))))
+                    c.partials_sent.add(sid)
                 if not self._touches(s):
-                    cur.cursor += 1
+                    c.cursor += 1
                     continue
-                total = cur.totals_in.get(sid)
-                if total is None:
+                if sid not in c.totals_in:
                     return out  # wait for the sensing robot's total
-                eta = np.asarray(total.eta)
-            else:
-                if cur.own_partial is None:
-                    cur.own_partial = phdlib.partial_normalisers(model, cells, self.weights[cells], s.fov, s.Z)
-                if not all(j in cur.partials_in for j in self.links):
-                    return out  # wait for every link's share
-                if not cur.own_total_sent:
-                    summed = cur.own_partial.copy()
-                    for j in sorted(self.links):
-                        summed = summed + np.asarray(cur.partials_in[j].eta_partial)
-                    eta = phdlib.total_normalisers(model, s.area_m2, s.Z, summed)
-                    cur.own_eta = eta
-                    total = TotalNormaliser(step=cur.step, sender=self.id, eta=eta)
-                    out += [(j, total) for j in sorted(self.links) if cur.partials_in[j].holds_fov_cells]
-                    cur.own_total_sent = True
-                eta = cur.own_eta
+                eta = np.asarray(c.totals_in[sid].eta)
+            else:  # its own
+                if c.own_partial is None:
+                    c.own_partial = phdlib.partial_normalisers(self.model, cells, self.weights[cells], s.fov, s.Z)
+                if c.own_eta is None:
+                    if not all(j in c.partials_in for j in self.links):
+                        return out  # wait for every link's share
+                    out += self._send_total(s)
+                eta = c.own_eta
             if cells.size:
-                self.weights[cells] = phdlib.apply_update(model, cells, self.weights[cells], s.fov, s.Z, eta)
-            cur.cursor += 1
+                self.weights[cells] = phdlib.apply_update(self.model, cells, self.weights[cells], s.fov, s.Z, eta)
+            c.cursor += 1
         return out
+
+    def _send_total(self, s: _Sensor) -> list[Outgoing]:
+        """This robot's own sensor: sum every share (in id order), Eq. (2)'s total, to the links holding F_s."""
+        c = self.cur.corrector
+        summed = c.own_partial.copy()
+        for j in sorted(self.links):
+            summed = summed + np.asarray(c.partials_in[j].eta_partial)
+        c.own_eta = phdlib.total_normalisers(self.model, s.area_m2, s.Z, summed)
+        total = TotalNormaliser(step=self.cur.step, sender=self.id, eta=c.own_eta)
+        return [(j, total) for j in sorted(self.links) if c.partials_in[j].holds_fov_cells]
 
     def _corrector_done(self) -> bool:
         """Every sensor applied, and every normaliser of the step sent and received (none arrives late)."""
         cur = self.cur
-        if cur.cursor < len(cur.order):
+        c = cur.corrector
+        if c.cursor < len(c.order):
             return False
         own = cur.sensors.get(self.id)
-        if own is not None and len(own.Z) and not cur.own_total_sent:
+        if own is not None and len(own.Z) and c.own_eta is None:
             return False
-        return all(j in cur.totals_in for j in self.links if len(cur.sensors[j].Z) and self._touches(cur.sensors[j]))
+        return all(j in c.totals_in for j in self.links if len(cur.sensors[j].Z) and self._touches(cur.sensors[j]))
 
     # -------------------------------------------------------------- planner
     def _finish(self) -> list[Outgoing]:
+        """The corrector is done: NUSC, Algorithm 1, estimates; the links of the next step and their Checkpoint."""
         cur, cfg, g = self.cur, self.config, self.geometry
-        flat_states = self.states.reshape(-1)
-        free_held = self.held & (flat_states == FREE)
         # NUSC, Eqs. (5)-(7), over the field of view cells this robot holds.
         fov = cur.sensors[self.id].fov
-        fov_w = self.weights[fov[self.held[fov]]]
-        _, _, self.nusc_U = planner.nusc(fov_w, cfg.p_d, cfg.nusc_mu)
-        # Algorithm 1.
-        own = (self.owner == self.id) & (self.states == FREE)
-        frontier_in_cell = planner.frontier_mask(self.states) & own
-        has_frontier = bool(frontier_in_cell.any())
-        graph = self._graph
-        dist_self = self._dist_self
-        if has_frontier:
-            self.beta_m = planner.frontier_distance(dist_self, frontier_in_cell)
-        else:
-            nbr = sorted(self.neighbours)
-            betas = np.array([self.peers[j][2] for j in nbr])
-            dists = np.array([_field_at(dist_self, g, self.peers[j][0]) for j in nbr])
-            self.beta_m = planner.relayed_frontier_distance(betas, dists)
-        self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
-        weights_grid = np.where(free_held, self.weights, 0.0).reshape(g.shape)
-        if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
-            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
-                                         on_frontier=cfg.explore_goal == "frontier")
-        elif self.strategy == planner.STRATEGY_TRACK:
-            goal = planner.weighted_centroid(own, weights_grid, g)
-            if goal is None:
-                goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
-        else:
-            goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
-        self.goal_m = np.asarray(goal, dtype=float)
-        waypoint = next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s, dist_self)
+        _, _, self.nusc_U = planner.nusc(self.weights[fov[self.held[fov]]], cfg.p_d, cfg.nusc_mu)
+        waypoint = self._plan()
+        free_held = self.held & (self.states.reshape(-1) == FREE)
         cells = np.flatnonzero(free_held)
         pos, mass = phdlib.extract_estimates(g, cells, self.weights[cells], min_mass=cfg.estimate_min_mass)
         cur.result = StepResult(
@@ -769,7 +838,8 @@ class RobotCore:
             estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
                                       weights=np.asarray(mass, dtype=float)),
             strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
-            links=cur.links_at_start, neighbours=tuple(sorted(self.neighbours)))
+            links=cur.links_at_start, neighbours=tuple(sorted(self.neighbours)),
+            fields_used=tuple(sorted(cur.fields_from | cur.fields_kept)))
         self._update_links()
         # The mirror for the next step's links: the mass this robot begins the next step with.
         held = np.flatnonzero(self.held)
@@ -778,6 +848,33 @@ class RobotCore:
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(links, dtype=np.int32),
                         cells=held.astype(np.int32), weights=self.weights[held])
         return [(j, cp) for j in links]
+
+    def _plan(self) -> np.ndarray:
+        """Algorithm 1: beta (Eq. 12), the strategy, its goal (Eqs. 9-11) and the next waypoint toward it [m]."""
+        cfg, g = self.config, self.geometry
+        own = (self.owner == self.id) & (self.states == FREE)
+        frontier_in_cell = planner.frontier_mask(self.states) & own
+        has_frontier = bool(frontier_in_cell.any())
+        graph, dist_self = self._graph, self._dist_self
+        if has_frontier:
+            self.beta_m = planner.frontier_distance(dist_self, frontier_in_cell)
+        else:
+            nbr = sorted(self.neighbours)
+            betas = np.array([self.peers[j][2] for j in nbr])
+            dists = np.array([_field_at(dist_self, g, self.peers[j][0]) for j in nbr])
+            self.beta_m = planner.relayed_frontier_distance(betas, dists)
+        self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
+        if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
+            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
+                                         on_frontier=cfg.explore_goal == "frontier")
+        elif self.strategy == planner.STRATEGY_TRACK:
+            goal = planner.weighted_centroid(own, self.phd_grid(), g)
+            if goal is None:
+                goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
+        else:
+            goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
+        self.goal_m = np.asarray(goal, dtype=float)
+        return next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s, dist_self)
 
     def _update_links(self) -> None:
         """Links for the next step (module docstring): keep cell neighbours either way, add introductions."""

@@ -52,6 +52,7 @@ class InMemoryRouter:
     record: bool = True
     max_messages_per_step: int = 1_000_000
     on_delivery: object = None
+    watch: object = None  # optional watch(sender, addressee, message), called for every message sent
     delivered: int = 0
     unknown_deaths: dict[int, set[int]] = field(default_factory=dict)  # dead robot -> robots not told yet
     _queue: deque = field(default_factory=deque)  # (from, to, message) still to deliver
@@ -115,6 +116,8 @@ class InMemoryRouter:
             if count > self.max_messages_per_step:
                 raise Deadlock("message storm: more than max_messages_per_step in one step")
             data = codec.encode(msg)
+            if self.watch is not None:
+                self.watch(frm, to, msg)
             if self.record:
                 self.deliveries.append(Delivery(getattr(msg, "step", -1), frm, to, type(msg).KIND, len(data)))
             if to in self.cores:  # else the addressee is dead: the message is lost, as on a network

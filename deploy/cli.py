@@ -229,7 +229,8 @@ def make_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_fleet)
 
-    p = sub.add_parser("demo", help="world + scripted fleet as separate processes (main job for now)")
+    p = sub.add_parser("demo", help="the world with a scripted fleet on fixed paths, as separate processes "
+                                    "(no PHD, no planner: a check of the world and the wire)")
     _world_parser(p)
     p.add_argument("--out", default=None, help="folder for process logs (default: a temp folder)")
     p.set_defaults(func=cmd_demo)

@@ -166,19 +166,6 @@ def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
     assert after_tmp - before_tmp == set()
 
 
-def test_the_audit_does_not_count_an_unlink_as_a_violation(tmp_path):
-    from deploy.run import Monitor
-
-    mon = Monitor(_scenario(), tmp_path)
-    try:
-        mon._audit(0, 5, {1}, [(2, "unlink")])
-        assert mon.violations == []
-        mon._audit(0, 5, {1}, [(2, "robot_state")])
-        assert len(mon.violations) == 1
-    finally:
-        mon.close()
-
-
 def test_a_robot_process_that_dies_before_the_first_step_fails_the_run_at_once(tmp_path):
     from helpers import start_cli_run
 

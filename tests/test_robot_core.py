@@ -79,7 +79,7 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
     run = _run(robots=3)
     run.step()
     core = run.router.cores[0]
-    step = core.cur.step + 1
+    step = core.result.step + 1
     readings = {i: run.world.reading(i) for i in run.router.cores}
     assert readings[0].step == step
     good = RobotState(step=step, sender=1, pose_m=np.zeros(2), nusc_U=0.0, beta_m=1.0, strategy=1,
@@ -180,22 +180,41 @@ def test_paper_mission_explores_and_switches_strategies():
     assert {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK} <= seen
 
 
-def _known_map_run(config):
+def _known_map_run(config, unknown_to=None):
+    """Every robot knows the map before it starts (robot ``unknown_to`` all but its farthest free cell)."""
     run = _run(robots=5, config=config)
     for c in run.router.cores.values():
-        c.states[:] = run.world.grid.cells  # the map is known: every robot has the same free space
+        c.states[:] = run.world.grid.cells
+    if unknown_to is not None:
+        g, start = run.world.geometry, run.world.reading(unknown_to).pose_m
+        free = np.flatnonzero(run.world.grid.cells.reshape(-1) == 0)
+        far = free[np.argmax(np.linalg.norm(g.cell_to_world(g.unflat(free)) - start, axis=1))]
+        run.router.cores[unknown_to].states.reshape(-1)[far] = UNKNOWN
     return run
+
+
+def _states_sent(run):
+    """The latest RobotState each robot sent each link: (sender, addressee) -> message."""
+    sent = {}
+
+    def watch(frm, to, msg):
+        if isinstance(msg, RobotState):
+            sent[(frm, to)] = msg
+
+    run.router.watch = watch
+    return sent
 
 
 def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras():
     """With share_fields a robot uses its links' own fields; the run is bit-identical to computing them."""
     shared, alone = _known_map_run(RobotConfig()), _known_map_run(RobotConfig(share_fields=False))
-    link_steps = kept = 0
+    link_steps = used = 0
     for _ in range(30):
         rs, ra = shared.router.run_step({i: shared.world.reading(i) for i in shared.router.cores}), \
             alone.router.run_step({i: alone.world.reading(i) for i in alone.router.cores})
         link_steps += sum(len(r.links) for r in rs.values())
-        kept += sum(len(c.cur.fields_kept) for c in shared.router.cores.values())
+        used += sum(len(r.fields_used) for r in rs.values())
+        assert all(r.fields_used == () for r in ra.values())
         for i in rs:
             np.testing.assert_array_equal(rs[i].command.waypoint_m, ra[i].command.waypoint_m)
             np.testing.assert_array_equal(rs[i].estimates.positions_m, ra[i].estimates.positions_m)
@@ -207,27 +226,22 @@ def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras()
     adopted = sum(c.fields_adopted for c in shared.router.cores.values())
     assert sum(c.fields_adopted for c in alone.router.cores.values()) == 0
     # Step 0 has no graph yet to take a field from; from step 1 on every link's field is used.
-    assert adopted + kept >= 0.9 * link_steps * 29 / 30 and adopted > kept, (adopted, kept, link_steps)
+    assert used >= 0.9 * link_steps * 29 / 30 and adopted > used - adopted, (adopted, used, link_steps)
 
 
 def test_a_field_from_another_map_is_not_used():
     """A link that knows different free space sends a field with another digest: it is computed, not taken."""
-    run = _known_map_run(RobotConfig())
+    run = _known_map_run(RobotConfig(), unknown_to=1)
+    sent = _states_sent(run)
     run.step()
+    assert sent and all(st.field_node == -1 for st in sent.values())  # step 0: no diagram yet, no field
     run.step()
-    core = run.router.cores[0]
-    assert len(core.links) >= 2 and core.cur.fields_from | core.cur.fields_kept == set(core.cur.links_at_start)
-    other = run.router.cores[sorted(core.links)[0]]
-    flat = other.states.reshape(-1)
-    flat[np.flatnonzero(flat == 0)[-1]] = UNKNOWN  # the link forgets one free cell: another graph
-    other._graph = None
-    run.step()  # the link rebuilds its graph at this step's diagram; meanwhile it sends no field
-    assert core.cur.got[(RobotState, other.id)].field_node == -1 and other.id not in core.cur.fields_from
-    run.step()  # now it sends a field of its own (different) free space
-    sent = core.cur.got[(RobotState, other.id)]
-    assert sent.field_node >= 0 and sent.map_digest == other._graph.digest != core._graph.digest
-    assert other.id not in core.cur.fields_from | core.cur.fields_kept
-    assert core.cur.fields_from | core.cur.fields_kept == set(core.cur.links_at_start) - {other.id}
+    core, other = run.router.cores[0], run.router.cores[1]
+    assert 1 in core.result.links and len(core.result.links) >= 2
+    theirs, mine = sent[(1, 0)], sent[(0, 1)]
+    assert theirs.field_node >= 0 and mine.field_node >= 0 and theirs.map_digest != mine.map_digest
+    assert 1 not in core.result.fields_used and 0 not in other.result.fields_used
+    assert set(core.result.fields_used) == set(core.result.links) - {1}
 
 
 def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
@@ -237,13 +251,14 @@ def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
     run.router.cores[0] = RobotCore(0, run.world.geometry, off)
     for c in run.router.cores.values():
         c.states[:] = run.world.grid.cells
+    sent = _states_sent(run)
     for _ in range(6):
         run.step()
     core = run.router.cores[0]
-    assert core.fields_adopted == 0 and not core.cur.fields_from and not core.cur.fields_kept
-    assert all(core.cur.got[(RobotState, j)].field_node >= 0 for j in core.links)  # the others did send
-    other = run.router.cores[sorted(core.links)[0]]
-    assert other.cur.got[(RobotState, 0)].field_node == -1 and other.fields_adopted > 0
+    assert core.fields_adopted == 0 and core.result.fields_used == ()
+    assert all(sent[(j, 0)].field_node >= 0 for j in core.result.links)  # the others did send
+    other = run.router.cores[core.result.links[0]]
+    assert sent[(0, other.id)].field_node == -1 and other.fields_adopted > 0
 
 
 def test_adjacent_pairs_and_sorted_unique_match_plain_python():

@@ -247,7 +247,7 @@ def test_mass_recovered_during_a_corrector_never_makes_a_robot_wait_for_a_normal
                 live = sorted(j for j in m.links if j in router.cores and j != victim)
                 if victim not in router.cores or not live or live[0] != a:
                     continue
-                for sid in cur.order[:cur.cursor]:
+                for sid in cur.corrector.order[:cur.corrector.cursor]:
                     s = cur.sensors[sid]
                     if sid not in (a, victim) and len(s.Z) and not core._touches(s) and \
                             np.isin(np.asarray(m.cells), s.fov).any():

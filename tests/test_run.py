@@ -214,45 +214,6 @@ def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
     assert 0 < audit["messages_checked"] < sum(s["messages_per_robot"].values())
 
 
-def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link(tmp_path):
-    import numpy as np
-
-    from deploy.run import Monitor, audit_window
-    from protocol import codec, keys
-    from protocol.messages import RobotStatus, TotalNormaliser
-
-    def status(step, links):
-        return codec.encode(RobotStatus(step=step, sender=1, pose_m=np.zeros(2), goal_m=np.zeros(2), strategy=1,
-                                        beta_m=1.0, nusc_U=0.0, links=np.array(links, dtype=np.int32),
-                                        neighbours=np.array(links, dtype=np.int32),
-                                        next_links=np.array(links, dtype=np.int32), messages_sent=4,
-                                        bytes_sent=40))
-
-    def total(step):  # neighbour messages travel sealed (CRC-32)
-        return codec.seal(codec.encode(TotalNormaliser(step=step, sender=1, eta=np.ones(1))))
-
-    mon = Monitor(_scenario(neighbour_audit="full"), tmp_path)
-    try:
-        mon.dispatch(keys.nbr_key("m1", 2, 1, "total_normaliser"), total(0))
-        mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))  # 5 is no link at step 0
-        mon.dispatch(keys.status_key("m1", 1), status(0, [2, 3]))
-        mon.dispatch(keys.status_key("m1", 1), status(1, [2, 3, 5]))
-        # Arriving after the status of its step (and of the next one): still judged by step 0's links.
-        mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))
-        mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(1))  # fine at step 1
-        mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), codec.seal(b"\x93garbage"))  # no step: bad
-        mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), total(5000))  # far ahead: bad, not kept
-        out = mon.summary()
-    finally:
-        mon.close()
-    assert out["neighbour_violations"] == 2
-    assert all("step 0: robot 1 sent total_normaliser to 5" in v for v in out["neighbour_violation_examples"])
-    assert out["neighbour_audit"]["messages_checked"] == 4 and out["neighbour_audit"]["steps_checked"] == 2
-    assert out["bad_messages_seen"] == 2 and not mon.pending_nbr
-    assert out["messages_per_robot"]["1"] == 4 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 6
-    assert [audit_window(k) for k in (0, 9, 10, 99, 100, 109, 110)] == [True, True, False, False, True, True, False]
-
-
 def test_bad_scenario_fails_before_anything_starts(tmp_path):
     with pytest.raises(ConfigError, match="mission.robots"):
         scen.from_dict({"mission": {"robots": 0}})

@@ -1,0 +1,323 @@
+"""The supervisor's view of a run: it evaluates and audits what the world and the robots publish.
+
+:class:`Monitor` is the evaluation, without I/O: fed the decoded ground
+truth, estimates and statuses (in any order), it evaluates every step once
+all robots alive through it have reported (OSPA of the union of the robots'
+estimates against the ground truth, explored fraction, robots per strategy,
+the team's PHD mass), audits the neighbour traffic (a neighbour message must
+go to one of its sender's links of that step, from the robots' statuses)
+and summarises the run. Where the evaluated steps go is up to its sinks:
+:class:`CsvSink` (``metrics.csv``, ``targets.csv``), the supervisor's
+Rerun sink (the recording), and :func:`progress_line` for the terminal.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deploy import scenario as scen
+from protocol import codec, keys
+from protocol.errors import ProtocolError
+from protocol.messages import Checkpoint, GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
+from world.metrics import ospa
+
+log = logging.getLogger("scout.run")
+
+
+@dataclass
+class StepRecord:
+    step: int
+    time_s: float
+    ospa_m: float
+    explored: float
+    true_count: int
+    est_count: int
+    strategies: dict[int, int]  # strategy code -> robots that chose it
+    phd_mass: float  # the team's PHD mass (from the robots' statuses)
+
+
+@dataclass
+class Monitor:
+    """Evaluates the run from what the world and the robots publish (no robot talks to it)."""
+
+    sc: scen.Scenario
+    sinks: list = field(default_factory=list)  # each gets every evaluated step: write(record, truth, estimates, mass)
+    truths: dict[int, GroundTruth] = field(default_factory=dict)
+    estimates: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
+    statuses: dict[int, dict[int, RobotStatus]] = field(default_factory=dict)
+    pending_nbr: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)  # (sender, step) -> [(to, kind)]
+    links_at: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> its links then
+    checkpoint_links: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> next links
+    pending_checkpoints: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)
+    records: list[StepRecord] = field(default_factory=list)
+    violations: list[str] = field(default_factory=list)
+    messages: dict[int, int] = field(default_factory=dict)
+    nbytes: dict[int, int] = field(default_factory=dict)
+    reported: dict[int, tuple[int, int]] = field(default_factory=dict)  # robot -> its (messages, bytes) sent
+    audited_messages: int = 0  # neighbour messages checked against their sender's links
+    audited_steps: set[int] = field(default_factory=set)
+    bad: int = 0
+    done_step: int = -1
+    waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
+    robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
+    last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
+    recovered: dict = field(default_factory=dict)  # robot -> (mass adopted, taken back) over the run, latest
+    _alive_before: set | None = None
+
+    # --- inputs --------------------------------------------------------------
+    def dispatch(self, key: str, data: bytes) -> None:
+        family = key.split("/", 3)[2] if key.count("/") >= 2 else ""
+        if family == "nbr":
+            self.on_nbr(key, data)
+        elif family == "status":
+            self.on_status(key, data)
+        elif family == "est":
+            self.on_estimates(key, data)
+        elif key.endswith("/world/truth"):
+            self.on_truth(key, data)
+        elif family == "wait":
+            self.on_wait(key, data)
+
+    def on_wait(self, key: str, data: bytes) -> None:
+        try:
+            w = codec.decode(data, WaitReport)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.waits[(w.role, w.id)] = w
+
+    def describe_waits(self) -> str:
+        """The latest wait reports of the step after the last completed one, world first."""
+        now = [w for w in self.waits.values() if w.step > self.done_step]
+        if not now:
+            return "no process reported what it waits for"
+        now.sort(key=lambda w: (w.role != "world", w.id))
+        return "; ".join(f"{w.role} {w.id} at step {w.step} waits for {w.waiting_for}" for w in now)
+
+    def on_truth(self, key: str, data: bytes) -> None:
+        try:
+            t = codec.decode(data, GroundTruth)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.truths[t.step] = t
+        self._try_finalise()
+
+    def on_estimates(self, key: str, data: bytes) -> None:
+        try:
+            e = codec.decode(data, TargetEstimates)
+        except ProtocolError as err:
+            self._bad(key, err)
+            return
+        self.estimates.setdefault(e.step, {})[e.sender] = np.asarray(e.positions_m).reshape(-1, 2)
+        self._try_finalise()
+
+    def on_status(self, key: str, data: bytes) -> None:
+        try:
+            s = codec.decode(data, RobotStatus)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.statuses.setdefault(s.step, {})[s.sender] = s
+        self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
+        if s.step >= self.last_mass.get(s.sender, (-1, 0.0))[0]:
+            self.last_mass[s.sender] = (s.step, s.phd_mass)
+            self.recovered[s.sender] = (s.phd_mass_adopted, s.phd_mass_taken_back)
+        links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
+        self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
+        # Its checkpoint for the next step went to its next links (after the last step, no status says so).
+        self.checkpoint_links[(s.sender, s.step + 1)] = nxt = set(s.next_links.tolist())
+        self._audit(s.sender, s.step + 1, nxt, self.pending_checkpoints.pop((s.sender, s.step + 1), []))
+        self._try_finalise()
+
+    def on_nbr(self, key: str, data: bytes) -> None:
+        """A neighbour message: checked against its sender's links of the step it carries.
+
+        The step comes from the payload, not from the order of arrival, so a
+        status that overtakes its sender's last messages (separate
+        subscriptions arrive on separate threads) cannot misattribute them.
+        """
+        try:
+            k = keys.parse_key(key)
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
+        self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
+        try:
+            step = codec.peek_step(codec.unseal(data))
+        except ProtocolError as e:
+            self._bad(key, e)
+            return
+        if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
+            self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
+            return
+        if k.kind == Checkpoint.KIND:
+            links, pending = self.checkpoint_links.get((k.frm, step)), self.pending_checkpoints
+        else:
+            links, pending = self.links_at.get((k.frm, step)), self.pending_nbr
+        if links is None:
+            pending.setdefault((k.frm, step), []).append((k.to, k.kind))
+        else:
+            self._audit(k.frm, step, links, [(k.to, k.kind)])
+
+    def _audit(self, sender: int, step: int, links: set[int], sent: list[tuple[int, str]]) -> None:
+        if not sent:
+            return
+        self.audited_messages += len(sent)
+        self.audited_steps.add(step)
+        for to, kind in sent:
+            if to not in links and kind != Unlink.KIND:  # an Unlink answers a robot that is not a link
+                self.violations.append(f"step {step}: robot {sender} sent {kind} to {to}, "
+                                       f"not one of its links {sorted(links)}")
+
+    def _bad(self, key: str, e: Exception) -> None:
+        self.bad += 1
+        log.warning("monitor: bad message on %s: %s", key, e)
+
+    # --- evaluation ------------------------------------------------------------
+    def _try_finalise(self) -> None:
+        while True:
+            k = self.done_step + 1
+            t = self.truths.get(k)
+            if t is None:
+                return
+            got = self.estimates.get(k, {})
+            # Each robot publishes its estimates, then its status: wait for both (strategy counts) from
+            # every robot alive in step k, however late they come (estimates, statuses and truths arrive
+            # on separate zenoh threads, so a later truth can overtake them). Only a robot missing from
+            # the next step's truth (it died during step k) is not waited for.
+            nxt = self.truths.get(k + 1)
+            awaited = set(t.robot_ids.tolist())
+            if nxt is not None:
+                awaited &= set(nxt.robot_ids.tolist())
+            if not (awaited <= set(got) and awaited <= set(self.statuses.get(k, {}))):
+                return
+            self._finalise(k, t, {i: got[i] for i in sorted(awaited)}, awaited)
+
+    def _finalise(self, k: int, t: GroundTruth, got: dict[int, np.ndarray], awaited: set[int]) -> None:
+        """Evaluate step ``k`` from the reports of the robots ``awaited`` (alive through the step), so that
+        a robot dying in the step counts the same however fast its last reports travelled."""
+        m = self.sc.mission
+        est = np.concatenate([got[i] for i in sorted(got)]) if got else np.zeros((0, 2))
+        d = ospa(t.target_positions_m, est, m.ospa_c_m, m.ospa_p)
+        strategies: dict[int, int] = {}
+        step_statuses = {i: s for i, s in self.statuses.get(k, {}).items() if i in awaited}
+        for i in sorted(step_statuses):
+            strategies[step_statuses[i].strategy] = strategies.get(step_statuses[i].strategy, 0) + 1
+        mass = sum(step_statuses[i].phd_mass for i in sorted(step_statuses))
+        r = StepRecord(k, t.time_s, d, t.explored_fraction, len(t.target_ids), len(est), strategies, mass)
+        self.records.append(r)
+        alive = set(t.robot_ids.tolist())
+        if self._alive_before is not None:
+            self.robots_lost += [(i, k, self.last_mass.get(i, (-1, 0.0))[1]) for i in sorted(self._alive_before - alive)]
+        self._alive_before = alive
+        for sink in self.sinks:
+            sink.write(r, t, got)
+        self.done_step = k
+        for store in (self.truths, self.estimates, self.statuses):
+            for old in [s for s in store if s < k - 2]:
+                del store[old]
+        # Messages of a step whose status never came (a robot that died) stay unchecked.
+        for store in (self.links_at, self.pending_nbr, self.checkpoint_links, self.pending_checkpoints):
+            for old in [sk for sk in store if sk[1] < k - 5]:
+                del store[old]
+
+    def summary(self) -> dict:
+        m = self.sc.mission
+        recs = self.records
+        out: dict = {}
+        if recs:
+            times = np.array([r.time_s for r in recs])
+            o = np.array([r.ospa_m for r in recs])
+            ex = np.array([r.explored for r in recs])
+            last = times >= times[-1] - 1000.0 + 1e-9
+            reach = np.flatnonzero(ex >= 0.99)
+            out = {
+                "final_ospa_m": float(o[-1]),
+                "mean_ospa_last_1000s_m": float(o[last].mean()),
+                "final_explored_fraction": float(ex[-1]),
+                "time_to_99pct_explored_s": float(times[reach[0]]) if reach.size else None,
+                "explored_fraction_at_s": {str(s): float(ex[np.searchsorted(times, s, side="right") - 1])
+                                           for s in (500, 1000, 2000, 4000)
+                                           if times[-1] + self.sc.world.dt_s >= s},
+                "steps_evaluated": len(recs),
+            }
+        out["ospa"] = {"c_m": m.ospa_c_m, "p": m.ospa_p}
+        robots = sorted(set(self.reported) | set(range(m.robots)))
+        # The robots' own counters (every neighbour message they sent), from their last status.
+        out["messages_per_robot"] = {str(i): self.reported.get(i, (0, 0))[0] for i in robots}
+        out["bytes_per_robot"] = {str(i): self.reported.get(i, (0, 0))[1] for i in robots}
+        audit = {"mode": m.neighbour_audit, "messages_checked": self.audited_messages,
+                 "steps_checked": len(self.audited_steps)}
+        if m.neighbour_audit == "full":  # every message was seen: the robots' counters must agree
+            audit["messages_seen_per_robot"] = {str(i): self.messages.get(i, 0) for i in robots}
+            audit["bytes_seen_per_robot"] = {str(i): self.nbytes.get(i, 0) for i in robots}
+        out["neighbour_audit"] = audit
+        out["neighbour_violations"] = len(self.violations)
+        out["neighbour_violation_examples"] = self.violations[:10]
+        out["bad_messages_seen"] = self.bad
+        return out
+
+
+#: The sampled neighbour audit watches AUDIT_WINDOW_STEPS steps in every AUDIT_PERIOD_STEPS, from step 0.
+AUDIT_PERIOD_STEPS = 100
+AUDIT_WINDOW_STEPS = 10
+
+
+def audit_window(step: int) -> bool:
+    """Is ``step`` in a window of the sampled audit?"""
+    return step % AUDIT_PERIOD_STEPS < AUDIT_WINDOW_STEPS
+
+
+class CsvSink:
+    """Writes ``metrics.csv`` (one row per step) and ``targets.csv`` (truth and estimates) as steps come."""
+
+    METRICS = ["time_s", "step", "ospa_m", "explored_fraction", "true_targets", "estimated_targets",
+               "robots_explore", "robots_cover", "robots_track", "phd_mass"]
+    TARGETS = ["time_s", "kind", "id", "x_m", "y_m"]
+
+    def __init__(self, out: Path) -> None:
+        self._metrics_f = open(out / "metrics.csv", "w", newline="")
+        self._targets_f = open(out / "targets.csv", "w", newline="")
+        self.metrics = csv.writer(self._metrics_f)
+        self.targets = csv.writer(self._targets_f)
+        self.metrics.writerow(self.METRICS)
+        self.targets.writerow(self.TARGETS)
+
+    def write(self, r: StepRecord, t: GroundTruth, got: dict[int, np.ndarray]) -> None:
+        s = r.strategies
+        self.metrics.writerow([f"{r.time_s:.3f}", r.step, f"{r.ospa_m:.6f}", f"{r.explored:.6f}", r.true_count,
+                               r.est_count, s.get(1, 0), s.get(2, 0), s.get(3, 0), f"{r.phd_mass:.9f}"])
+        for tid, p in zip(t.target_ids.tolist(), t.target_positions_m):
+            self.targets.writerow([f"{r.time_s:.3f}", "truth", tid, f"{p[0]:.4f}", f"{p[1]:.4f}"])
+        n = 0
+        for i in sorted(got):
+            for p in got[i]:
+                self.targets.writerow([f"{r.time_s:.3f}", "estimate", f"{i}.{n}", f"{p[0]:.4f}", f"{p[1]:.4f}"])
+                n += 1
+
+    def close(self) -> None:
+        self._metrics_f.close()
+        self._targets_f.close()
+
+
+def progress_line(r: StepRecord, steps: int, dt_s: float, wall_s: float, idle_s: float) -> str:
+    """The one-line progress report of a run after evaluated step ``r``."""
+    line = (f"[{_bar(r.step / max(steps, 1))}] t={r.time_s:6.0f}/{steps * dt_s:.0f} s  "
+            f"x{r.time_s / max(wall_s, 1e-9):5.1f} real time  explored {r.explored:6.1%}  "
+            f"OSPA {r.ospa_m:5.2f} m  S1/S2/S3 {r.strategies.get(1, 0)}/{r.strategies.get(2, 0)}/"
+            f"{r.strategies.get(3, 0)}")
+    if idle_s > 10.0:
+        line += f"  (no step for {idle_s:.0f} s)"
+    return line
+
+
+def _bar(frac: float, width: int = 24) -> str:
+    n = int(round(max(0.0, min(1.0, frac)) * width))
+    return "#" * n + "." * (width - n)

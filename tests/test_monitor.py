@@ -1,0 +1,116 @@
+"""The supervisor's monitor: evaluation of each step from what the world and robots publish, and the audit."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from deploy import scenario as scen
+from deploy.monitor import CsvSink, Monitor, audit_window
+from protocol import codec, keys
+from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, TotalNormaliser, Unlink
+from world.metrics import ospa
+
+
+def _scenario(**mission):
+    return scen.from_dict({"mission": {"map": "procedural:3", "robots": 2, "targets": 2, **mission}})
+
+
+def status(step, links, sender=1, strategy=1, mass=0.0):
+    return codec.encode(RobotStatus(step=step, sender=sender, pose_m=np.zeros(2), goal_m=np.zeros(2),
+                                    strategy=strategy, beta_m=1.0, nusc_U=0.0, links=np.array(links, dtype=np.int32),
+                                    neighbours=np.array(links, dtype=np.int32),
+                                    next_links=np.array(links, dtype=np.int32), messages_sent=4, bytes_sent=40,
+                                    phd_mass=mass))
+
+
+def total(step):  # neighbour messages travel sealed (CRC-32)
+    return codec.seal(codec.encode(TotalNormaliser(step=step, sender=1, eta=np.ones(1))))
+
+
+def truth(step, targets, robots=(0, 1)):
+    return codec.encode(GroundTruth(step=step, time_s=float(step), target_ids=np.arange(len(targets)),
+                                    target_positions_m=np.array(targets, dtype=float).reshape(-1, 2),
+                                    robot_ids=np.array(robots, dtype=np.int32),
+                                    robot_poses_m=np.zeros((len(robots), 2)), explored_fraction=0.5))
+
+
+def estimates(step, sender, points):
+    return codec.encode(TargetEstimates(step=step, sender=sender, positions_m=np.array(points, float).reshape(-1, 2),
+                                        weights=np.ones(len(points))))
+
+
+class _Rows:
+    def __init__(self):
+        self.rows = []
+
+    def write(self, r, t, got):
+        self.rows.append((r, sorted(got)))
+
+
+def test_a_step_is_evaluated_once_every_robot_alive_through_it_reported_in_any_order(tmp_path):
+    rows, sink = _Rows(), CsvSink(tmp_path)
+    mon = Monitor(_scenario(), sinks=[rows, sink])
+    targets = [(1.0, 1.0), (5.0, 5.0)]
+    mon.dispatch(keys.est_key("m", 1), estimates(0, 1, [(5.2, 5.0)]))
+    mon.dispatch(keys.status_key("m", 1), status(0, [0], sender=1, strategy=3, mass=1.5))
+    mon.dispatch(keys.truth_key("m"), truth(0, targets))
+    mon.dispatch(keys.est_key("m", 0), estimates(0, 0, [(1.0, 1.5)]))
+    assert rows.rows == []  # robot 0's status is still missing
+    mon.dispatch(keys.status_key("m", 0), status(0, [1], sender=0, strategy=1, mass=0.5))
+    assert len(rows.rows) == 1
+    r, senders = rows.rows[0]
+    expected = ospa(np.array(targets), np.array([(1.0, 1.5), (5.2, 5.0)]), 10.0, 1.0)
+    assert senders == [0, 1] and r.ospa_m == pytest.approx(expected, rel=1e-12)
+    assert (r.true_count, r.est_count, r.strategies, r.phd_mass) == (2, 2, {1: 1, 3: 1}, 2.0)
+    # Step 1: robot 1 died during it (missing from step 2's truth), so it is not waited for.
+    mon.dispatch(keys.truth_key("m"), truth(1, targets))
+    mon.dispatch(keys.est_key("m", 0), estimates(1, 0, []))
+    mon.dispatch(keys.status_key("m", 0), status(1, [], sender=0))
+    assert len(rows.rows) == 1
+    mon.dispatch(keys.truth_key("m"), truth(2, targets, robots=(0,)))
+    assert len(rows.rows) == 2 and rows.rows[1][1] == [0]
+    sink.close()
+    metrics = list(csv.DictReader((tmp_path / "metrics.csv").read_text().splitlines()))
+    assert [m["step"] for m in metrics] == ["0", "1"] and float(metrics[0]["ospa_m"]) == pytest.approx(expected)
+    kinds = [row["kind"] for row in csv.DictReader((tmp_path / "targets.csv").read_text().splitlines())]
+    assert kinds.count("truth") == 4 and kinds.count("estimate") == 2
+
+
+def test_a_bad_report_is_counted_and_nothing_evaluated_is_lost():
+    rows = _Rows()
+    mon = Monitor(_scenario(), sinks=[rows])
+    mon.dispatch(keys.truth_key("m"), b"\x93garbage")
+    mon.dispatch(keys.est_key("m", 0), b"")
+    assert mon.bad == 2 and rows.rows == [] and mon.summary()["bad_messages_seen"] == 2
+
+
+def test_the_audit_does_not_count_an_unlink_as_a_violation():
+    mon = Monitor(_scenario(neighbour_audit="full"))
+    mon.dispatch(keys.status_key("m", 1), status(5, [1]))
+    mon.dispatch(keys.nbr_key("m", 2, 1, "unlink"), codec.seal(codec.encode(Unlink(step=5, sender=1))))
+    assert mon.violations == []
+    mon.dispatch(keys.nbr_key("m", 2, 1, "total_normaliser"), total(5))
+    assert len(mon.violations) == 1
+
+
+def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link():
+    mon = Monitor(_scenario(neighbour_audit="full"))
+    mon.dispatch(keys.nbr_key("m1", 2, 1, "total_normaliser"), total(0))
+    mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))  # 5 is no link at step 0
+    mon.dispatch(keys.status_key("m1", 1), status(0, [2, 3]))
+    mon.dispatch(keys.status_key("m1", 1), status(1, [2, 3, 5]))
+    # Arriving after the status of its step (and of the next one): still judged by step 0's links.
+    mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(0))
+    mon.dispatch(keys.nbr_key("m1", 5, 1, "total_normaliser"), total(1))  # fine at step 1
+    mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), codec.seal(b"\x93garbage"))  # no step: bad
+    mon.dispatch(keys.nbr_key("m1", 3, 1, "total_normaliser"), total(5000))  # far ahead: bad, not kept
+    out = mon.summary()
+    assert out["neighbour_violations"] == 2
+    assert all("step 0: robot 1 sent total_normaliser to 5" in v for v in out["neighbour_violation_examples"])
+    assert out["neighbour_audit"]["messages_checked"] == 4 and out["neighbour_audit"]["steps_checked"] == 2
+    assert out["bad_messages_seen"] == 2 and not mon.pending_nbr
+    assert out["messages_per_robot"]["1"] == 4 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 6
+    assert [audit_window(k) for k in (0, 9, 10, 99, 100, 109, 110)] == [True, True, False, False, True, True, False]

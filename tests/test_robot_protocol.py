@@ -1,0 +1,131 @@
+"""The robot core message by message (h11 style): feed it events, check what comes out and what it waits for.
+
+Two robots in one 10 m x 6 m room, both seeing all of it; robot 0 detects
+one target, robot 1 detects nothing. Each test drives the two cores by
+hand through one step of :data:`agents.core.STEP_PROTOCOL`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents import phd
+from agents.config import RobotConfig
+from agents.core import Phase, RobotCore
+from protocol.grid import FREE, GridGeometry
+from protocol.messages import (
+    Checkpoint,
+    LinkUpdate,
+    PartialNormaliser,
+    RobotState,
+    SensorReading,
+    TotalNormaliser,
+)
+
+GEOMETRY = GridGeometry(1.0, (0.0, 0.0), (6, 10))
+POSES_M = {0: (2.5, 3.5), 1: (7.5, 3.5)}
+TARGET_M = (3.2, 2.9)
+
+
+def _reading(robot: int, step: int = 0, detections=None) -> SensorReading:
+    cells = np.arange(GEOMETRY.size, dtype=np.int32)
+    Z = np.asarray(detections if detections is not None else np.zeros((0, 2)), dtype=float).reshape(-1, 2)
+    return SensorReading(step=step, robot=robot, pose_m=np.array(POSES_M[robot]), seen_cells=cells,
+                         seen_states=np.full(cells.size, FREE, dtype=np.int8), detections_m=Z,
+                         radio_neighbours=np.array([1 - robot], dtype=np.int32), sensor_range_m=12.0)
+
+
+def _kinds(out):
+    return [(to, type(msg)) for to, msg in out]
+
+
+def _pair():
+    cfg = RobotConfig(clutter_rate=0.05)
+    return RobotCore(0, GEOMETRY, cfg), RobotCore(1, GEOMETRY, cfg)
+
+
+def _msg(out, kind):
+    (msg,) = [m for _, m in out if isinstance(m, kind)]
+    return msg
+
+
+def test_one_step_message_by_message():
+    r0, r1 = _pair()
+    # STATES: each sends its state to its link and waits for the link's.
+    out0 = r0.start_step(_reading(0, detections=[TARGET_M]))
+    out1 = r1.start_step(_reading(1))
+    assert _kinds(out0) == [(1, RobotState)] and _kinds(out1) == [(0, RobotState)]
+    assert r0.phase is Phase.STATES and r0.waiting_for() == [(1, "robot_state")]
+    # HANDOFFS: with the link's state in, the diagram is made and the PHD predicted and routed.
+    lu0 = r0.receive(_msg(out1, RobotState))
+    lu1 = r1.receive(_msg(out0, RobotState))
+    assert _kinds(lu0) == [(1, LinkUpdate)] and _kinds(lu1) == [(0, LinkUpdate)]
+    assert r0.phase is Phase.HANDOFFS and r0.waiting_for() == [(1, "link_update")]
+    # CORRECTOR, sensor 0 (robot 0's, one detection): robot 0 waits for robot 1's share of the normaliser.
+    assert r0.receive(_msg(lu1, LinkUpdate)) == []
+    assert r0.phase is Phase.CORRECTOR and r0.waiting_for() == [(1, "partial_normaliser")]
+    part = r1.receive(_msg(lu0, LinkUpdate))
+    assert _kinds(part) == [(0, PartialNormaliser)]
+    assert _msg(part, PartialNormaliser).holds_fov_cells  # robot 1 holds cells robot 0 saw
+    assert r1.waiting_for() == [(0, "total_normaliser")]
+    # Robot 0 sums the shares, sends the total, applies both sensors (robot 1's has no measurement),
+    # and finishes: its Checkpoint goes to its link of the next step.
+    done0 = r0.receive(_msg(part, PartialNormaliser))
+    assert _kinds(done0) == [(1, TotalNormaliser), (1, Checkpoint)]
+    assert r0.phase is Phase.DONE and r0.waiting_for() == [] and r0.result.step == 0
+    done1 = r1.receive(_msg(done0, TotalNormaliser))
+    assert _kinds(done1) == [(0, Checkpoint)] and r1.phase is Phase.DONE
+    assert r0.receive(_msg(done1, Checkpoint)) == [] and r1.receive(_msg(done0, Checkpoint)) == []
+    # The team's PHD is the centralised filter's: predict, then the iterated corrector (Eq. 1, Eq. 2).
+    model = r0.model
+    free = np.ones(GEOMETRY.shape, dtype=bool)
+    prior = np.full(GEOMETRY.shape, model.prior_per_cell)
+    all_cells = np.arange(GEOMETRY.size)
+    central = phd.centralised_step(model, free, prior, [(0, all_cells, np.array([TARGET_M])),
+                                                        (1, all_cells, np.zeros((0, 2)))])
+    team = r0.phd_grid() + r1.phd_grid()
+    assert not (r0.held & r1.held).any() and (r0.held | r1.held).all()
+    np.testing.assert_allclose(team, central, rtol=1e-12, atol=1e-15)
+    # The estimate is the detected target, reported once.
+    est = np.concatenate([r0.result.estimates.positions_m, r1.result.estimates.positions_m])
+    assert len(est) == 1 and np.linalg.norm(est[0] - TARGET_M) < 1.0
+
+
+def test_a_message_of_the_next_step_waits_and_a_duplicate_is_ignored():
+    r0, r1 = _pair()
+    s0 = _msg(r0.start_step(_reading(0)), RobotState)
+    s1 = _msg(r1.start_step(_reading(1)), RobotState)
+    lu0 = r0.receive(s1)
+    assert r0.receive(s1) == [] and "duplicate robot_state" in r0.rejected[-1]
+    lu1 = r1.receive(s0)
+    r0.receive(_msg(lu1, LinkUpdate))
+    out1 = r1.receive(_msg(lu0, LinkUpdate))  # no detection anywhere: no normaliser, both finish
+    assert r0.phase is Phase.DONE and r1.phase is Phase.DONE and _kinds(out1) == [(0, Checkpoint)]
+    # Robot 1 begins step 1 first: its state reaches robot 0 before robot 0's step 1 and waits for it.
+    nxt = r1.start_step(_reading(1, step=1))
+    assert r0.receive(_msg(nxt, RobotState)) == [] and r0.phase is Phase.DONE
+    out0 = r0.start_step(_reading(0, step=1))
+    assert _kinds(out0) == [(1, RobotState), (1, LinkUpdate)] and r0.phase is Phase.HANDOFFS
+    # A message of a step long gone is ignored, with its reason.
+    assert r0.receive(s1) == [] and "stale" in r0.rejected[-1]
+
+
+@pytest.mark.parametrize("phase", [Phase.STATES, Phase.HANDOFFS, Phase.CORRECTOR])
+def test_a_link_lost_in_any_phase_is_no_longer_waited_for(phase):
+    r0, r1 = _pair()
+    s0 = _msg(r0.start_step(_reading(0, detections=[TARGET_M])), RobotState)
+    s1 = _msg(r1.start_step(_reading(1)), RobotState)
+    if phase >= Phase.HANDOFFS:
+        lu1 = r1.receive(s0)
+        r0.receive(s1)
+    if phase >= Phase.CORRECTOR:
+        r0.receive(_msg(lu1, LinkUpdate))
+    assert r0.phase is phase and r0.waiting_for()
+    out = r0.peer_lost(1)
+    assert r0.phase is Phase.DONE and r0.waiting_for() == [] and out == []  # no link left to send to
+    if phase is Phase.CORRECTOR:  # robot 1's mirror (its LinkUpdate) is adopted, from the next step on
+        assert r0.mass_adopted == pytest.approx(float(np.sum(lu1[0][1].kept_weights)), rel=1e-12)
+        assert r0.mass_adopted > 0
+    else:
+        assert r0.mass_adopted == 0.0  # no mirror of robot 1 yet (a death in step 0: module docstring)
