@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from agents import phd
+from agents import phd, planner
 from protocol import paper
 from protocol.errors import ConfigError
 
@@ -54,6 +54,9 @@ class RobotConfig:
     # Planner (Algorithm 1).
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
+    # Strategy 3 when the PHD-weighted centroid lies outside P_i: "coverage" (the paper: the coverage
+    # goal, Eq. 11) or "nearest" (the Euclidean-nearest cell of P_i, which can lie across a wall).
+    track_outside: str = "coverage"
     kde_bandwidth_m: float = 3.0  # h_x = h_y of the frontier KDE, Eq. (10) [m]
     # Where Strategy 1 looks for the frontier density's maximum, Eq. (9): "cell" (the paper: over the
     # whole power cell) or "frontier" (over the cell's frontier points only, so the robot ends on a
@@ -90,6 +93,9 @@ class RobotConfig:
             raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
         if self.explore_goal not in EXPLORE_GOALS:
             raise ConfigError(f"must be one of {EXPLORE_GOALS}, got {self.explore_goal!r}", "robot.explore_goal")
+        if self.track_outside not in planner.TRACK_OUTSIDE:
+            raise ConfigError(f"must be one of {planner.TRACK_OUTSIDE}, got {self.track_outside!r}",
+                              "robot.track_outside")
         if self.strategy not in STRATEGY_MODES:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
         if not isinstance(self.share_fields, bool):

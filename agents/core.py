@@ -311,6 +311,7 @@ class RobotCore:
         if not self._started:
             self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id} - self.dead
             self._started = True
+            self.nusc_U = self._initial_nusc()
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
         for cells, w in self.hold_at_start:
@@ -825,9 +826,7 @@ class RobotCore:
     def _finish(self) -> list[Outgoing]:
         """The corrector is done: NUSC, Algorithm 1, estimates; the links of the next step and their Checkpoint."""
         cur, cfg, g = self.cur, self.config, self.geometry
-        # NUSC, Eqs. (5)-(7), over the field of view cells this robot holds.
-        fov = cur.sensors[self.id].fov
-        _, _, self.nusc_U = planner.nusc(self.weights[fov[self.held[fov]]], cfg.p_d, cfg.nusc_mu)
+        self.nusc_U = self._nusc()
         waypoint = self._plan()
         free_held = self.held & (self.states.reshape(-1) == FREE)
         cells = np.flatnonzero(free_held)
@@ -849,6 +848,40 @@ class RobotCore:
                         cells=held.astype(np.int32), weights=self.weights[held])
         return [(j, cp) for j in links]
 
+    def _nusc(self) -> float:
+        """U_i, Eqs. (5)-(7), over the whole field of view F_i of this step.
+
+        The cells of F_i this robot holds carry their updated PHD; the cells
+        of F_i its links hold carry the PHD each link announced in its
+        LinkUpdate of this step (predicted, before birth and the corrector:
+        their update happens at the link, after the exchange).
+        """
+        cur, cfg = self.cur, self.config
+        fov = cur.sensors[self.id].fov
+        view = [self.weights[fov[self.held[fov]]]]
+        for j in sorted(self.links):
+            lu = cur.got.get((LinkUpdate, j))
+            if lu is not None and lu.kept_cells.size:
+                view.append(np.asarray(lu.kept_weights)[np.isin(lu.kept_cells, fov, assume_unique=True)])
+        return planner.nusc(np.concatenate(view), cfg.p_d, cfg.nusc_mu)[2]
+
+    def _initial_nusc(self) -> float:
+        """U_i before the first diagram (the initialisation of Algorithm 1): from the uniform prior over F_i
+        updated by this robot's first measurements alone (Eq. 2 with one sensor), which any robot can
+        compute by itself, so the step-0 power diagram is weighted by what each robot sees."""
+        r, model = self.cur.reading, self.model
+        seen = np.asarray(r.seen_cells, dtype=np.int64)
+        fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
+        Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
+        w = np.full(fov.size, model.prior_per_cell)
+        if fov.size:
+            eta = np.zeros(0)
+            if len(Z):
+                part = phdlib.partial_normalisers(model, fov, w, fov, Z)
+                eta = phdlib.total_normalisers(model, fov.size * self.geometry.resolution_m**2, Z, part)
+            w = phdlib.apply_update(model, fov, w, fov, Z, eta)
+        return planner.nusc(w, self.config.p_d, self.config.nusc_mu)[2]
+
     def _plan(self) -> np.ndarray:
         """Algorithm 1: beta (Eq. 12), the strategy, its goal (Eqs. 9-11) and the next waypoint toward it [m]."""
         cfg, g = self.config, self.geometry
@@ -858,6 +891,8 @@ class RobotCore:
         graph, dist_self = self._graph, self._dist_self
         if has_frontier:
             self.beta_m = planner.frontier_distance(dist_self, frontier_in_cell)
+        elif self.cur.step == 0:  # no beta relayed yet: the nearest frontier of its own known map
+            self.beta_m = planner.frontier_distance(dist_self, planner.frontier_mask(self.states))
         else:
             nbr = sorted(self.neighbours)
             betas = np.array([self.peers[j][2] for j in nbr])
@@ -868,7 +903,7 @@ class RobotCore:
             goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
                                          on_frontier=cfg.explore_goal == "frontier")
         elif self.strategy == planner.STRATEGY_TRACK:
-            goal = planner.weighted_centroid(own, self.phd_grid(), g)
+            goal = planner.weighted_centroid(own, self.phd_grid(), g, cfg.track_outside)
             if goal is None:
                 goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
         else:

@@ -22,9 +22,11 @@ a boolean grid over known free cells) and its PHD weights.
   so far). For cells whose farthest points are among those sources (convex
   and most room-shaped cells) this is exact; otherwise it is a lower bound
   of the eccentricity.
-- Strategy 3 goal, Eq. (12): the PHD-weighted centroid of P_i, replaced by
-  the nearest (Euclidean) cell of P_i when it falls outside P_i; with no PHD
-  mass in P_i the geodesic centre is used.
+- Strategy 3 goal, Eq. (12): the PHD-weighted centroid of P_i. When it
+  falls outside P_i, the paper falls back "to the coverage strategy": the
+  geodesic centre of Eq. (11) (the variant ``outside="nearest"`` takes the
+  Euclidean-nearest cell of P_i instead, which can lie across a wall). With
+  no PHD mass in P_i the geodesic centre is used too.
 - Strategy choice, Algorithm 1: ``l_i`` non-empty: Strategy 1 and
   ``beta_i`` = geodesic distance to the nearest cell of ``l_i``. Otherwise
   line 13, which the paper writes as ``min over beta_j of ||q_i - x||``, is
@@ -115,11 +117,20 @@ def geodesic_centre(graph: FreeSpaceGraph, own: np.ndarray, q_m: np.ndarray, sou
     return centres[int(np.argmin(ecc))]
 
 
-def weighted_centroid(own: np.ndarray, weights: np.ndarray, geometry: GridGeometry) -> np.ndarray | None:
-    """Eq. (12): the PHD-weighted centroid [m] of P_i, projected to the nearest cell of P_i if outside.
+TRACK_OUTSIDE = ("coverage", "nearest")
 
-    ``None`` when P_i holds no PHD mass.
+
+def weighted_centroid(own: np.ndarray, weights: np.ndarray, geometry: GridGeometry,
+                      outside: str = "coverage") -> np.ndarray | None:
+    """Eq. (12): the PHD-weighted centroid [m] of P_i.
+
+    ``None`` when P_i holds no PHD mass, or when the centroid lies outside
+    P_i and ``outside`` is ``"coverage"`` (the paper: the caller falls back
+    to the coverage goal); with ``"nearest"`` it is projected to the nearest
+    cell of P_i instead.
     """
+    if outside not in TRACK_OUTSIDE:
+        raise ValueError(f"outside must be one of {TRACK_OUTSIDE}, got {outside!r}")
     w = np.where(own, weights, 0.0)
     mass = float(w.sum())
     if not own.any() or mass <= 0:
@@ -129,6 +140,8 @@ def weighted_centroid(own: np.ndarray, weights: np.ndarray, geometry: GridGeomet
     ix, iy = geometry.world_to_cell(g)
     if geometry.inside(np.array([ix, iy])) and own[iy, ix]:
         return g
+    if outside == "coverage":
+        return None
     cells = centres[own]
     return cells[int(np.argmin(np.sum((cells - g) ** 2, axis=1)))]
 

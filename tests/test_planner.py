@@ -432,7 +432,8 @@ def test_weighted_centroid_of_two_point_masses_is_their_weighted_mean():
     np.testing.assert_allclose(got, (a + 3 * b) / 4, atol=1e-12)  # inside P_i: not snapped to a cell centre
 
 
-def test_weighted_centroid_outside_u_shaped_cell_is_projected_to_nearest_own_cell():
+def test_weighted_centroid_outside_u_shaped_cell_falls_back_to_coverage_or_is_projected():
+    """The paper falls back to the coverage goal (None here); the "nearest" variant projects into P_i."""
     g = GridGeometry(1.0, (0.0, 0.0), (12, 12))
     own = np.zeros(g.shape, bool)
     own[:, 0:3] = True  # left arm
@@ -447,9 +448,12 @@ def test_weighted_centroid_outside_u_shaped_cell_is_projected_to_nearest_own_cel
     centres = g.centres_m()[own]
     d = np.linalg.norm(centres - c, axis=1)
     assert np.sort(d)[1] > d.min() + 0.1  # unique nearest cell
-    got = weighted_centroid(own, w, g)
+    assert weighted_centroid(own, w, g) is None
+    got = weighted_centroid(own, w, g, outside="nearest")
     np.testing.assert_allclose(got, centres[np.argmin(d)])
     np.testing.assert_allclose(got, [9.5, 11.5])
+    with pytest.raises(ValueError, match="outside"):
+        weighted_centroid(own, w, g, outside="wall")
 
 
 def test_weighted_centroid_random_mass_matches_formula_or_projection():
@@ -461,11 +465,13 @@ def test_weighted_centroid_random_mass_matches_formula_or_projection():
         c = g.centres_m()
         wm = np.where(own, w, 0.0)
         want = (wm[..., None] * c).sum(axis=(0, 1)) / wm.sum()
-        got = weighted_centroid(own, w, g)
+        got = weighted_centroid(own, w, g, outside="nearest")
         ix, iy = g.world_to_cell(want)
         if own[iy, ix]:
             np.testing.assert_allclose(got, want, atol=1e-9)
+            np.testing.assert_array_equal(weighted_centroid(own, w, g), got)
         else:
+            assert weighted_centroid(own, w, g) is None
             d = np.linalg.norm(c[own] - want, axis=1)
             assert np.linalg.norm(got - want) == pytest.approx(d.min())
             gx, gy = g.world_to_cell(got)

@@ -129,3 +129,71 @@ def test_a_link_lost_in_any_phase_is_no_longer_waited_for(phase):
         assert r0.mass_adopted > 0
     else:
         assert r0.mass_adopted == 0.0  # no mirror of robot 1 yet (a death in step 0: module docstring)
+
+
+def _router_pair():
+    from agents.router import InMemoryRouter
+
+    r0, r1 = _pair()
+    router = InMemoryRouter({0: r0, 1: r1})
+    sent = {}
+    router.watch = lambda frm, to, msg: sent.__setitem__((type(msg), frm, k[0]), msg)
+    k = [0]
+
+    def step(det0=None, det1=None):
+        sent.clear()
+        out = router.run_step({0: _reading(0, k[0], det0), 1: _reading(1, k[0], det1)})
+        k[0] += 1
+        return out, dict(sent)
+
+    return r0, r1, step
+
+
+def test_the_first_diagram_is_weighted_by_what_each_robot_sees():
+    """Algorithm 1's start: U_i of step 0 comes from the uniform prior over F_i updated by the robot's own
+    first measurements (Eq. 2 with one sensor), not from the prior alone (which gives a plain Voronoi)."""
+    r0, r1, step = _router_pair()
+    _, sent = step(det0=[TARGET_M])
+    u0, u1 = sent[(RobotState, 0, 0)].nusc_U, sent[(RobotState, 1, 0)].nusc_U
+    model, free = r0.model, np.ones(GEOMETRY.shape, bool)
+    prior = np.full(GEOMETRY.shape, model.prior_per_cell)
+    cells = np.arange(GEOMETRY.size)
+    from agents.planner import nusc
+
+    seen = phd.update_grid(model, free, prior, cells, np.array([TARGET_M]))
+    unseen = phd.update_grid(model, free, prior, cells, np.zeros((0, 2)))
+    assert u0 == pytest.approx(nusc(seen.ravel(), model.p_d, r0.config.nusc_mu)[2], rel=1e-12)
+    assert u1 == pytest.approx(nusc(unseen.ravel(), model.p_d, r0.config.nusc_mu)[2], rel=1e-12)
+    assert u0 > u1  # robot 0 watches a target: a smaller power cell
+    assert (r0.owner == 0).sum() < (r1.owner == 1).sum()
+
+
+def test_nusc_is_over_the_whole_field_of_view_including_the_links_cells():
+    """Eq. (5): C_max over all of F_i. Robot 0 sees the whole room; the target's PHD sits in robot 1's cell."""
+    from agents.planner import nusc
+
+    r0, r1, step = _router_pair()
+    far = (7.2, 2.9)  # in robot 1's cell
+    step(det0=[far])
+    assert r1.owner[2, 7] == 1 and r1.phd_grid()[2, 7] > 10 * r0.phd_grid().max()
+    _, sent = step()
+    theirs = sent[(LinkUpdate, 1, 1)]  # robot 1's mass after its hand-offs of step 1 (the whole room is F_0)
+    mu = r0.config.nusc_mu
+    whole = nusc(np.concatenate([r0.phd_grid().ravel(), theirs.kept_weights]), r0.model.p_d, mu)[2]
+    own_only = nusc(r0.phd_grid().ravel(), r0.model.p_d, mu)[2]
+    assert r0.result.nusc_U == pytest.approx(whole, rel=1e-12) and whole > own_only + 1e-3
+
+
+def test_no_robot_tracks_at_step_0_for_want_of_a_relayed_frontier_distance():
+    """Every beta starts unknown; a robot without a frontier in its cell at step 0 takes the distance to the
+    nearest frontier of its own map, so it covers (beta <= d_f) instead of tracking nothing."""
+    from agents.planner import STRATEGY_TRACK
+    from deploy.inmemory import InMemoryRun
+    from deploy.maps import fleet_starts, load_map
+    from world.sim import World
+
+    grid = load_map("paper")
+    run = InMemoryRun.create(World(grid, fleet_starts(grid, 12), seed=0))
+    m = run.step()
+    assert STRATEGY_TRACK not in m.strategies and sum(m.strategies.values()) == 12
+    assert all(np.isfinite(c.result.beta_m) and c.result.beta_m < c.config.d_f_m for c in run.router.cores.values())
