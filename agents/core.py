@@ -32,7 +32,8 @@ symmetric so each robot knows whose messages to wait for:
   :meth:`RobotCore.not_linked`).
 
 One step, in phases (the rules: :data:`STEP_PROTOCOL`; STATES and HANDOFFS
-send one message to every link and wait for one from every link):
+send one message to every link and wait for one from every link, ESTIMATES
+waits for one from every cell neighbour):
 
 1. STATES, ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
    cells learned since the last delta that peer got (all of the known map
@@ -52,8 +53,25 @@ send one message to every link and wait for one from every link):
    normaliser, so none is exchanged for it, and the sensing robot sends its
    total only to the links that hold cells of its field of view (each
    partial says whether its sender does): the others would not use it.
-4. DONE, locally: NUSC (Eqs. 5-7), frontiers, beta, strategy and goal (Algorithm
-   1, Eqs. 9-12), the next waypoint along the geodesic path, estimates.
+4. Locally: NUSC (Eqs. 5-7) over the whole field of view (the links' part
+   from their LinkUpdate), frontiers, beta, strategy and goal (Algorithm 1,
+   Eqs. 9-12), the next waypoint along the geodesic path; then the
+   ``Checkpoint`` (the mass it holds now) to the links of the next step.
+5. ESTIMATES, ``Checkpoint``: with its cell neighbours' checkpoints in, the
+   robot extracts its estimates from its own PHD plus theirs near its cells
+   and reports only the peaks it holds, so a target on a cell border is
+   reported once (:meth:`RobotCore._finish`).
+
+Algorithm 1's start
+-------------------
+The paper first builds a power diagram weighted by each robot's C_max over
+its field of view, from the uniform prior. A robot's step-0 U_i is that of
+the prior over its F_i updated by its own first measurements alone (which
+any robot can compute by itself), so the step-0 diagram is weighted by what
+each robot sees. No beta has been relayed at step 0: a robot without a
+frontier in its cell takes the distance to the nearest frontier of its own
+known map instead, so Strategy 3 (beta > d_f) starts only once a beta says
+the frontiers are far.
 
 PHD storage
 -----------
@@ -106,6 +124,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from agents import phd as phdlib
 from agents import planner
@@ -127,6 +146,10 @@ from protocol.messages import (
 
 log = logging.getLogger("scout.robot")
 
+#: How far beyond its own cells a robot looks at its neighbours' PHD when it extracts estimates [m]:
+#: the ``region_radius_m`` (2 m) plus the ``merge_radius_m`` (1 m) of ``phd.extract_estimates``.
+_ESTIMATE_HALO_M = 3.0
+
 _NO_FIELD = np.zeros(0)
 _NO_FIELD.flags.writeable = False
 
@@ -139,20 +162,23 @@ class Phase(enum.IntEnum):
     STATES = 1  # exchanging RobotState
     HANDOFFS = 2  # exchanging LinkUpdate
     CORRECTOR = 3  # exchanging normalisers, one sensor at a time
-    DONE = 4  # the step's result is ready
+    ESTIMATES = 4  # waiting for the cell neighbours' Checkpoint (their PHD at the border)
+    DONE = 5  # the step's result is ready
 
 
 #: The protocol of one step, phase by phase (h11 style: the rules in one place).
 #:
-#: ==========  ===========================================  ===================  ===========================
-#: phase       complete when                                then the robot       and sends
-#: ==========  ===========================================  ===================  ===========================
-#: STATES      a RobotState from every link                 ``_after_states``    a LinkUpdate to each link
-#: HANDOFFS    a LinkUpdate from every link                 ``_after_handoffs``  nothing
-#: CORRECTOR   every sensor applied, every normaliser of    ``_finish``          a Checkpoint to each link
-#:             the step sent and received (the rules:                            of the next step
+#: ==========  ===========================================  =====================  =========================
+#: phase       complete when                                then the robot         and sends
+#: ==========  ===========================================  =====================  =========================
+#: STATES      a RobotState from every link                 ``_after_states``      a LinkUpdate to each link
+#: HANDOFFS    a LinkUpdate from every link                 ``_after_handoffs``    nothing
+#: CORRECTOR   every sensor applied, every normaliser of    ``_after_corrector``   a Checkpoint to each link
+#:             the step sent and received (the rules:                              of the next step
 #:             ``_CorrectorState``)
-#: ==========  ===========================================  ===================  ===========================
+#: ESTIMATES   a Checkpoint from every cell neighbour       ``_finish``            nothing (the result is
+#:             (its PHD after this step's corrector)                               ready)
+#: ==========  ===========================================  =====================  =========================
 #:
 #: At any phase, a link that is lost (``peer_lost``) or says it is not linked (``Unlink``) leaves the
 #: links, and the same rules then apply to the others. A message of the next step waits in
@@ -160,7 +186,8 @@ class Phase(enum.IntEnum):
 STEP_PROTOCOL: dict[Phase, tuple[type | None, Phase]] = {
     Phase.STATES: (RobotState, Phase.HANDOFFS),
     Phase.HANDOFFS: (LinkUpdate, Phase.CORRECTOR),
-    Phase.CORRECTOR: (None, Phase.DONE),
+    Phase.CORRECTOR: (None, Phase.ESTIMATES),
+    Phase.ESTIMATES: (Checkpoint, Phase.DONE),
 }
 
 
@@ -245,6 +272,10 @@ class _StepState:
     got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases STATES and HANDOFFS
     sensors: dict[int, _Sensor] = field(default_factory=dict)  # own and links' sensors of this step
     corrector: _CorrectorState = field(default_factory=_CorrectorState)
+    kept: np.ndarray | None = None  # the cells it held after its prediction and did not route away
+    waypoint_m: np.ndarray | None = None  # Algorithm 1's next waypoint, once the corrector is done
+    neighbours: tuple[int, ...] = ()  # the cell neighbours of this step's diagram
+    next_links: tuple[int, ...] = ()  # the links of the next step (where the Checkpoint went)
     result: StepResult | None = None
     # Bookkeeping of the map relay and of the distance fields taken from links (a Dijkstra saved each).
     sent_seq_before: dict = field(default_factory=dict)  # peer -> its map-delta mark before this step
@@ -388,6 +419,8 @@ class RobotCore:
         if handed:  # what it was handed before this step is in its checkpoint now
             for k in [k for k in handed if k < msg.step]:
                 del handed[k]
+        if self.cur is not None and self.cur.phase is Phase.ESTIMATES:
+            return self._advance()
         return []
 
     def _mirror(self, j: int, m: _Mirror) -> None:
@@ -457,6 +490,8 @@ class RobotCore:
         cur = self.cur
         if cur is None or cur.result is not None:
             return []
+        if cur.phase is Phase.ESTIMATES:
+            return [(j, Checkpoint.KIND) for j in self._border_missing()]
         kind = STEP_PROTOCOL[cur.phase][0]
         if kind is not None:
             return sorted((j, kind.KIND) for j in self.links if (kind, j) not in cur.got)
@@ -477,7 +512,7 @@ class RobotCore:
             return []
         self.dead.add(robot)
         self._recover(robot)
-        if robot not in self.links:
+        if robot not in self.links and robot not in self.neighbours:
             return []
         log.warning("robot %d: neighbour %d lost", self.id, robot)
         self.links.discard(robot)
@@ -599,18 +634,24 @@ class RobotCore:
         cur = self.cur
         out: list[Outgoing] = []
         while cur is not None and cur.phase is not Phase.DONE:
-            kind, after = STEP_PROTOCOL[cur.phase]
-            if kind is not None and not all((kind, j) in cur.got for j in self.links):
-                break
+            after = STEP_PROTOCOL[cur.phase][1]
             if cur.phase is Phase.STATES:
+                if not all((RobotState, j) in cur.got for j in self.links):
+                    break
                 out += self._after_states()
             elif cur.phase is Phase.HANDOFFS:
+                if not all((LinkUpdate, j) in cur.got for j in self.links):
+                    break
                 self._after_handoffs()
-            else:
+            elif cur.phase is Phase.CORRECTOR:
                 out += self._corrector()
                 if not self._corrector_done():
                     break
-                out += self._finish()
+                out += self._after_corrector()
+            else:
+                if self._border_missing():
+                    break
+                self._finish()
             cur.phase = after
         return out
 
@@ -732,6 +773,7 @@ class RobotCore:
                 handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
                 link_ids=link_ids, kept_cells=kept_cells, kept_weights=kept_weights)))
         self.held = keep
+        cur.kept = keep
         self.weights = np.where(keep, new_w, 0.0)
         return out
 
@@ -747,9 +789,26 @@ class RobotCore:
         occupied = self.states.reshape(-1) == OCCUPIED
         self.weights[occupied] = 0.0
         self.held[occupied] = False
-        # Birth b(x) of Eq. (1) on the free cells this robot now holds (each is held by one robot).
-        free_held = self.held & (self.states.reshape(-1) == FREE)
-        self.weights[free_held] += self.model.birth_per_step
+        self.weights[self._birth_cells()] += self.model.birth_per_step
+
+    def _birth_cells(self) -> np.ndarray:
+        """Where this robot adds the birth b(x) of Eq. (1): once per cell across the team.
+
+        A free cell it holds and owns in its own diagram, unless a link kept
+        it too (while two diagrams disagree, two robots can own one cell)
+        and the link's id is lower or this robot only received the cell. A
+        cell it holds but does not own (routed to it by a diagram that
+        disagrees with its own; it goes on next step) gets its birth from
+        the robot that owns it.
+        """
+        cur = self.cur
+        born = self.held & (self.states.reshape(-1) == FREE) & (self.owner.reshape(-1) == self.id)
+        for j in sorted(self.links):
+            theirs = np.asarray(cur.got[(LinkUpdate, j)].kept_cells, dtype=np.int64)
+            # A cell kept by a link: its birth is the link's if the link's id is lower or this robot
+            # only received the cell (a kept cell beats a received one).
+            born[theirs[(j < self.id) | ~cur.kept[theirs]]] = False
+        return born
 
     # ------------------------------------------------------------ corrector
     def _held_cells(self) -> np.ndarray:
@@ -823,30 +882,57 @@ class RobotCore:
         return all(j in c.totals_in for j in self.links if len(cur.sensors[j].Z) and self._touches(cur.sensors[j]))
 
     # -------------------------------------------------------------- planner
-    def _finish(self) -> list[Outgoing]:
-        """The corrector is done: NUSC, Algorithm 1, estimates; the links of the next step and their Checkpoint."""
-        cur, cfg, g = self.cur, self.config, self.geometry
+    def _after_corrector(self) -> list[Outgoing]:
+        """The corrector is done: NUSC, Algorithm 1, the links of the next step and their Checkpoint."""
+        cur = self.cur
         self.nusc_U = self._nusc()
-        waypoint = self._plan()
-        free_held = self.held & (self.states.reshape(-1) == FREE)
-        cells = np.flatnonzero(free_held)
-        pos, mass = phdlib.extract_estimates(g, cells, self.weights[cells], min_mass=cfg.estimate_min_mass)
-        cur.result = StepResult(
-            step=cur.step,
-            command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(waypoint, dtype=float)),
-            estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
-                                      weights=np.asarray(mass, dtype=float)),
-            strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
-            links=cur.links_at_start, neighbours=tuple(sorted(self.neighbours)),
-            fields_used=tuple(sorted(cur.fields_from | cur.fields_kept)))
+        cur.waypoint_m = self._plan()
+        cur.neighbours = tuple(sorted(self.neighbours))
         self._update_links()
         # The mirror for the next step's links: the mass this robot begins the next step with.
         held = np.flatnonzero(self.held)
-        links = sorted(self.links)
-        cur.result.next_links = tuple(links)
-        cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(links, dtype=np.int32),
+        cur.next_links = tuple(sorted(self.links))
+        cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(cur.next_links, dtype=np.int32),
                         cells=held.astype(np.int32), weights=self.weights[held])
-        return [(j, cp) for j in links]
+        return [(j, cp) for j in cur.next_links]
+
+    def _border_missing(self) -> list[int]:
+        """The cell neighbours whose Checkpoint of the next step has not come (a lost one is not waited for)."""
+        nxt = self.cur.step + 1
+        return [j for j in sorted(self.neighbours)
+                if not ((m := self.mirrors.get(j)) is not None and m.step == nxt and m.stage == 0)]
+
+    def _finish(self) -> None:
+        """Estimates, one per target across the team, and the step's result.
+
+        Each robot extracts from the PHD it holds plus its cell neighbours'
+        PHD near its cells (their Checkpoint: after this step's corrector),
+        and reports only the peaks in its own cells. A target whose mass is
+        split by a cell border thus gives one estimate, by the robot that
+        holds its peak, with the mass of both sides.
+        """
+        cur, cfg, g = self.cur, self.config, self.geometry
+        free = self.states.reshape(-1) == FREE
+        own = self.held & free
+        near = ndimage.binary_dilation(own.reshape(g.shape), iterations=int(math.ceil(_ESTIMATE_HALO_M / g.resolution_m)),
+                                       structure=np.ones((3, 3), bool)).reshape(-1)
+        cells, weights = [np.flatnonzero(own)], [self.weights[own]]
+        for j in sorted(self.neighbours):
+            m = self.mirrors[j]
+            c = np.asarray(m.cells, dtype=np.int64)
+            keep = free[c] & near[c] & ~self.held[c]
+            cells.append(c[keep])
+            weights.append(np.asarray(m.weights)[keep])
+        pos, mass = phdlib.extract_estimates(g, np.concatenate(cells), np.concatenate(weights),
+                                             min_mass=cfg.estimate_min_mass, owned_cells=cells[0])
+        cur.result = StepResult(
+            step=cur.step,
+            command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(cur.waypoint_m, dtype=float)),
+            estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
+                                      weights=np.asarray(mass, dtype=float)),
+            strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
+            links=cur.links_at_start, neighbours=cur.neighbours, next_links=cur.next_links,
+            fields_used=tuple(sorted(cur.fields_from | cur.fields_kept)))
 
     def _nusc(self) -> float:
         """U_i, Eqs. (5)-(7), over the whole field of view F_i of this step.

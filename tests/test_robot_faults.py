@@ -198,13 +198,14 @@ def test_a_dead_robots_phd_mass_is_taken_over_exactly(six_steps, how):
 @pytest.mark.parametrize("phase", [2, 3])
 def test_a_robot_dying_mid_step_loses_only_that_steps_update_of_its_mass(six_steps, phase):
     """Killed after its state went out: the mirror of its kept cells is adopted and the hand-offs to it
-    taken back; only its step-6 corrector update is missing (here under 0.1 % of the team's mass)."""
+    taken back; only its step-6 birth and corrector update are missing (here under 0.5 % of the team's mass:
+    the update it missed would have lowered the mass on its field of view by up to p_d)."""
     base, victim = six_steps
     ref = copy.deepcopy(base)
     _handed_over(ref, victim)
     ref.step()
     got = _mass_after_step_6(base, victim, phase)
-    assert got == pytest.approx(_fleet_mass(ref), rel=1e-3)
+    assert got == pytest.approx(_fleet_mass(ref), rel=5e-3)
     assert got != pytest.approx(_fleet_mass(ref), abs=1e-9)  # (the update it missed: not exact)
 
 

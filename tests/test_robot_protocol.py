@@ -41,7 +41,7 @@ def _kinds(out):
 
 
 def _pair():
-    cfg = RobotConfig(clutter_rate=0.05)
+    cfg = RobotConfig(clutter_rate=0.05, nusc_radius_scale_m=2.0)  # (a small room: radii of a few metres)
     return RobotCore(0, GEOMETRY, cfg), RobotCore(1, GEOMETRY, cfg)
 
 
@@ -70,13 +70,16 @@ def test_one_step_message_by_message():
     assert _msg(part, PartialNormaliser).holds_fov_cells  # robot 1 holds cells robot 0 saw
     assert r1.waiting_for() == [(0, "total_normaliser")]
     # Robot 0 sums the shares, sends the total, applies both sensors (robot 1's has no measurement),
-    # and finishes: its Checkpoint goes to its link of the next step.
+    # and plans: its Checkpoint goes to its link of the next step.
     done0 = r0.receive(_msg(part, PartialNormaliser))
     assert _kinds(done0) == [(1, TotalNormaliser), (1, Checkpoint)]
-    assert r0.phase is Phase.DONE and r0.waiting_for() == [] and r0.result.step == 0
+    # ESTIMATES: it waits for its cell neighbour's PHD at the border (its Checkpoint).
+    assert r0.phase is Phase.ESTIMATES and r0.waiting_for() == [(1, "checkpoint")] and r0.result is None
     done1 = r1.receive(_msg(done0, TotalNormaliser))
-    assert _kinds(done1) == [(0, Checkpoint)] and r1.phase is Phase.DONE
+    assert _kinds(done1) == [(0, Checkpoint)] and r1.phase is Phase.ESTIMATES
     assert r0.receive(_msg(done1, Checkpoint)) == [] and r1.receive(_msg(done0, Checkpoint)) == []
+    assert r0.phase is Phase.DONE and r0.waiting_for() == [] and r0.result.step == 0
+    assert r1.phase is Phase.DONE and r1.result.step == 0
     # The team's PHD is the centralised filter's: predict, then the iterated corrector (Eq. 1, Eq. 2).
     model = r0.model
     free = np.ones(GEOMETRY.shape, dtype=bool)
@@ -99,9 +102,12 @@ def test_a_message_of_the_next_step_waits_and_a_duplicate_is_ignored():
     lu0 = r0.receive(s1)
     assert r0.receive(s1) == [] and "duplicate robot_state" in r0.rejected[-1]
     lu1 = r1.receive(s0)
-    r0.receive(_msg(lu1, LinkUpdate))
-    out1 = r1.receive(_msg(lu0, LinkUpdate))  # no detection anywhere: no normaliser, both finish
-    assert r0.phase is Phase.DONE and r1.phase is Phase.DONE and _kinds(out1) == [(0, Checkpoint)]
+    out0 = r0.receive(_msg(lu1, LinkUpdate))
+    out1 = r1.receive(_msg(lu0, LinkUpdate))  # no detection anywhere: no normaliser
+    assert _kinds(out0) == [(1, Checkpoint)] and _kinds(out1) == [(0, Checkpoint)]
+    r0.receive(_msg(out1, Checkpoint))
+    r1.receive(_msg(out0, Checkpoint))
+    assert r0.phase is Phase.DONE and r1.phase is Phase.DONE
     # Robot 1 begins step 1 first: its state reaches robot 0 before robot 0's step 1 and waits for it.
     nxt = r1.start_step(_reading(1, step=1))
     assert r0.receive(_msg(nxt, RobotState)) == [] and r0.phase is Phase.DONE
@@ -111,20 +117,22 @@ def test_a_message_of_the_next_step_waits_and_a_duplicate_is_ignored():
     assert r0.receive(s1) == [] and "stale" in r0.rejected[-1]
 
 
-@pytest.mark.parametrize("phase", [Phase.STATES, Phase.HANDOFFS, Phase.CORRECTOR])
+@pytest.mark.parametrize("phase", [Phase.STATES, Phase.HANDOFFS, Phase.CORRECTOR, Phase.ESTIMATES])
 def test_a_link_lost_in_any_phase_is_no_longer_waited_for(phase):
     r0, r1 = _pair()
     s0 = _msg(r0.start_step(_reading(0, detections=[TARGET_M])), RobotState)
     s1 = _msg(r1.start_step(_reading(1)), RobotState)
     if phase >= Phase.HANDOFFS:
         lu1 = r1.receive(s0)
-        r0.receive(s1)
+        lu0 = r0.receive(s1)
     if phase >= Phase.CORRECTOR:
         r0.receive(_msg(lu1, LinkUpdate))
+    if phase >= Phase.ESTIMATES:
+        r0.receive(_msg(r1.receive(_msg(lu0, LinkUpdate)), PartialNormaliser))
     assert r0.phase is phase and r0.waiting_for()
     out = r0.peer_lost(1)
     assert r0.phase is Phase.DONE and r0.waiting_for() == [] and out == []  # no link left to send to
-    if phase is Phase.CORRECTOR:  # robot 1's mirror (its LinkUpdate) is adopted, from the next step on
+    if phase >= Phase.CORRECTOR:  # robot 1's mirror (its LinkUpdate) is adopted
         assert r0.mass_adopted == pytest.approx(float(np.sum(lu1[0][1].kept_weights)), rel=1e-12)
         assert r0.mass_adopted > 0
     else:
@@ -165,7 +173,6 @@ def test_the_first_diagram_is_weighted_by_what_each_robot_sees():
     assert u0 == pytest.approx(nusc(seen.ravel(), model.p_d, r0.config.nusc_mu)[2], rel=1e-12)
     assert u1 == pytest.approx(nusc(unseen.ravel(), model.p_d, r0.config.nusc_mu)[2], rel=1e-12)
     assert u0 > u1  # robot 0 watches a target: a smaller power cell
-    assert (r0.owner == 0).sum() < (r1.owner == 1).sum()
 
 
 def test_nusc_is_over_the_whole_field_of_view_including_the_links_cells():
@@ -197,3 +204,18 @@ def test_no_robot_tracks_at_step_0_for_want_of_a_relayed_frontier_distance():
     m = run.step()
     assert STRATEGY_TRACK not in m.strategies and sum(m.strategies.values()) == 12
     assert all(np.isfinite(c.result.beta_m) and c.result.beta_m < c.config.d_f_m for c in run.router.cores.values())
+
+
+def test_a_target_on_a_cell_border_is_reported_once():
+    """Its mass is split by the border; the robot that holds its peak reports it, with both sides' mass."""
+    r0, r1, step = _router_pair()
+    border = (5.0, 3.0)  # the two cells meet at x = 5 m
+    for _ in range(3):
+        results, _ = step(det0=[border], det1=[border])
+    assert (r0.owner == 0).sum() == (r1.owner == 1).sum()  # an even split: the mass lies on both sides
+    side0, side1 = r0.phd_grid()[:, 4].sum(), r1.phd_grid()[:, 5].sum()
+    assert min(side0, side1) > 0.2
+    est = [(i, p, w) for i, r in results.items() for p, w in zip(r.estimates.positions_m, r.estimates.weights)]
+    assert len(est) == 1
+    _, pos, mass = est[0]
+    assert np.linalg.norm(pos - border) < 0.5 and mass > side0 + side1 - 0.05

@@ -119,7 +119,7 @@ class RobotTask:
             t2 = time.thread_time()
             key = keys.nbr_key(self.run_id, to, self.id, type(msg).KIND)
             self._put(key, data)
-            if getattr(msg, "step", None) == step:
+            if getattr(msg, "step", None) in (step, step + 1):  # (a Checkpoint is for the next step)
                 box.setdefault(to, []).append((key, data))
             self.cpu_s["encode"] += t2 - t
             self.cpu_s["put"] += time.thread_time() - t2
