@@ -226,7 +226,7 @@ def test_a_robot_killed_after_finishing_a_step_has_its_checkpoint_adopted(six_st
     assert _fleet_mass(killed) == pytest.approx(_fleet_mass(ref), abs=1e-9)
 
 
-@pytest.mark.parametrize("seed", [5, 11, 15, 16, 18, 20, 22, 23, 27])  # the runs with such a moment
+@pytest.mark.parametrize("seed", [5, 9, 11, 15, 16, 19, 20, 22, 23])  # the runs with such a moment
 def test_mass_recovered_during_a_corrector_never_makes_a_robot_wait_for_a_normaliser(seed):
     """The victim dies just as its adopter, in its corrector, has passed a sensor whose view it held no
     cell of (so it told the sensing robot so, and gets no total) while the victim's mirror holds cells of
