@@ -83,11 +83,17 @@ class Monitor:
         elif family == "wait":
             self.on_wait(key, data)
 
-    def on_wait(self, key: str, data: bytes) -> None:
+    def _decode(self, key: str, data: bytes, kind: type):
+        """The message of ``kind`` in ``data``, or None (counted and logged) if it is bad."""
         try:
-            w = codec.decode(data, WaitReport)
+            return codec.decode(data, kind)
         except ProtocolError as e:
             self._bad(key, e)
+            return None
+
+    def on_wait(self, key: str, data: bytes) -> None:
+        w = self._decode(key, data, WaitReport)
+        if w is None:
             return
         self.waits[(w.role, w.id)] = w
 
@@ -100,28 +106,22 @@ class Monitor:
         return "; ".join(f"{w.role} {w.id} at step {w.step} waits for {w.waiting_for}" for w in now)
 
     def on_truth(self, key: str, data: bytes) -> None:
-        try:
-            t = codec.decode(data, GroundTruth)
-        except ProtocolError as e:
-            self._bad(key, e)
+        t = self._decode(key, data, GroundTruth)
+        if t is None:
             return
         self.truths[t.step] = t
         self._try_finalise()
 
     def on_estimates(self, key: str, data: bytes) -> None:
-        try:
-            e = codec.decode(data, TargetEstimates)
-        except ProtocolError as err:
-            self._bad(key, err)
+        e = self._decode(key, data, TargetEstimates)
+        if e is None:
             return
         self.estimates.setdefault(e.step, {})[e.sender] = np.asarray(e.positions_m).reshape(-1, 2)
         self._try_finalise()
 
     def on_status(self, key: str, data: bytes) -> None:
-        try:
-            s = codec.decode(data, RobotStatus)
-        except ProtocolError as e:
-            self._bad(key, e)
+        s = self._decode(key, data, RobotStatus)
+        if s is None:
             return
         self.statuses.setdefault(s.step, {})[s.sender] = s
         self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
