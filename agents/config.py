@@ -41,7 +41,8 @@ class RobotConfig:
     # view at every step (p_d = 0.8); at 0.5 they all vanish from the estimate and come back at the
     # next detection. 0.1 keeps them and stays above a one-step clutter spike on the background
     # (about 0.02) and a target missed twice (0.04). The estimates do not steer the robots
-    # (measurements: docs/benchmarks.md, "Robot settings").
+    # (measurements: docs/benchmarks.md, "Robot settings"). Tuned on seeds 0 and 1, which are also
+    # evaluation seeds: to be retuned on a separate tuning set (issue 12).
     estimate_min_mass: float = 0.1
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
     partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)

@@ -153,7 +153,8 @@ DEFAULT_PRIOR_DENSITY_M2 = 0.002
 #: robot heads for the PHD-weighted centroid of its cell, and the birth mass of its unobserved part
 #: pulls trackers off their targets. At 1e-6 a nook left unobserved needs 20000 s to reach the
 #: estimator's peak density, so birth never makes a false estimate within a mission
-#: (docs/benchmarks.md, "Robot settings").
+#: (docs/benchmarks.md, "Robot settings"). Tuned on seeds 0-2, which are also evaluation seeds: to be
+#: retuned on a separate tuning set (issue 12).
 DEFAULT_BIRTH_DENSITY_M2 = 1e-6
 #: Weightings of the motion kernel over R(xi) (see the module docstring).
 KERNEL_WEIGHTINGS = ("speed", "uniform")
