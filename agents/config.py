@@ -52,6 +52,11 @@ class RobotConfig:
     # fields of view can overlap the other's cell (Dames 2020 sends measurements to every robot
     # whose cell meets the footprint). Default: twice the 12 m sensor range.
     link_range_m: float = 24.0
+    # A link stays for this many steps after the last step that justified it (cells touching, within
+    # link range, or an introduction). A robot watching a target has U near 0 and a small cell, which
+    # can lose and regain its border with a neighbour from one step to the next as U changes; two
+    # robots whose cells touch again must still be linked, or both claim the cells between them.
+    link_hold_steps: int = 3
     # Planner (Algorithm 1).
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
@@ -101,5 +106,7 @@ class RobotConfig:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
         if not isinstance(self.share_fields, bool):
             raise ConfigError(f"must be true or false, got {self.share_fields!r}", "robot.share_fields")
+        if not (isinstance(self.link_hold_steps, int) and self.link_hold_steps >= 0):
+            raise ConfigError(f"must be an integer >= 0, got {self.link_hold_steps!r}", "robot.link_hold_steps")
         if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):
             raise ConfigError(f"must be an integer >= 2, got {self.centre_sources!r}", "robot.centre_sources")

@@ -304,6 +304,7 @@ class RobotCore:
         self.seq = 0
         self.sent_seq: dict[int, int] = {}  # peer -> learned_seq already sent to it
         self.links: set[int] = set()
+        self.justified: dict[int, int] = {}  # link -> the last step its link was justified (_update_links)
         self.dead: set[int] = set()  # robots whose liveliness vanished: never linked again
         self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
         self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
@@ -1006,15 +1007,20 @@ class RobotCore:
             lu: LinkUpdate = cur.got[(LinkUpdate, j)]
             close = np.linalg.norm(self.peers[j][0] - self.pose_m) <= self.config.link_range_m
             if close or j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
+                self.justified[j] = cur.step
+            if cur.step - self.justified.get(j, -math.inf) <= self.config.link_hold_steps:
                 keep.add(j)
             for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
                 # An introduction also keeps an existing link (no link that is dropped and re-introduced
                 # every other step, during which the two diagrams would disagree).
                 if m != self.id and m not in self.dead:
                     introduced.add(m)
+                    self.justified[m] = cur.step
                     if m not in self.links:
                         self.peers[m] = (np.array(pose), float(u), math.inf, 0)
         self.links = (keep | introduced) - self.dead
+        for j in [j for j in self.justified if j not in self.links]:
+            del self.justified[j]
         for j in list(self.peers):
             if j not in self.links:
                 self.peers.pop(j)

@@ -54,6 +54,10 @@ from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 log = logging.getLogger("scout.run")
 
 
+#: What the watchdog allows on top of ``mission.stall_timeout_s`` before the first step completes [s].
+STARTUP_ALLOWANCE_S = 60.0
+
+
 @dataclass
 class Outcome:
     """How the supervision of a run ended, besides its evaluation."""
@@ -203,7 +207,10 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                 if mon.done_step != progress_step:
                     progress_step, progress_t = mon.done_step, now
                 idle_s = now - progress_t
-                if idle_s > sc.mission.stall_timeout_s:
+                # Before the first step, the processes are still starting (imports take tens of seconds
+                # on a busy machine): the watchdog allows that on top of the stall timeout.
+                limit_s = sc.mission.stall_timeout_s + (STARTUP_ALLOWANCE_S if mon.done_step < 0 else 0.0)
+                if idle_s > limit_s:
                     outcome.stalled = (f"no step completed for {idle_s:.0f} s after step {mon.done_step}; "
                                        f"waiting: {mon.describe_waits()}")
                     log.error("watchdog: %s", outcome.stalled)

@@ -20,6 +20,7 @@ the paper's scenario (Sec. IV)::
     log_every_steps = 20      # heavy Rerun layers (view, cell, PHD, path) every this many steps
     neighbour_audit = "sampled"  # full | sampled: the monitor checks every message, or 10 steps in 100
     stall_timeout_s = 300.0   # the watchdog ends a run in which no step completes for this long [s]
+                              # (60 s more before the first step: the processes are starting)
 
     [world]                   # world.sim.WorldConfig, sensor and targets
     dt_s = 1.0

@@ -87,3 +87,36 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
     # cells of the sensor's field of view, and still the union equals the centralised filter.
     kinds = [d.kind for d in run.router.deliveries]
     assert 0 < kinds.count("total_normaliser") < kinds.count("partial_normaliser")
+
+
+def test_moving_robots_on_real_links_equal_the_centralised_filter_over_200_steps():
+    """8 robots that move (by their own Algorithm 1), linked by the real radio range and their cells,
+    sensing the world's targets with its clutter, over 200 steps in which cells change hands: after
+    every step the union of their PHDs equals the centralised filter given the same measurements.
+    Every robot knows the map from the start (so the centralised filter has the one map)."""
+    grid = load_map("paper")
+    world = World(grid, fleet_starts(grid, 8), WorldConfig(targets=TargetModel(count=10)), seed=4)
+    run = InMemoryRun.create(world, RobotConfig())
+    cores = run.router.cores
+    for c in cores.values():
+        c.states[:] = grid.cells
+    model = cores[0].model
+    free_mask = grid.cells == FREE
+    kernel = phdlib.motion_kernel(model, free_mask)
+    central = phdlib.prior_grid(model, free_mask)
+    moved = detections = 0
+    partial_links = False
+    for k in range(200):
+        readings = {i: world.reading(i) for i in cores}
+        sensors = [(i, np.sort(r.seen_cells[r.seen_states == 0]).astype(np.int64), r.detections_m)
+                   for i, r in readings.items()]
+        detections += sum(len(z) for _, _, z in sensors)
+        before = {i: c.held.copy() for i, c in cores.items()}
+        results = run.router.run_step(readings)
+        central = phdlib.centralised_step(model, free_mask, central, sensors, kernel=kernel)
+        union = sum(c.phd_grid() for c in cores.values())
+        np.testing.assert_allclose(union, central, rtol=0, atol=1e-9, err_msg=f"step {k}")
+        moved += sum(int((before[i] != c.held).sum()) for i, c in cores.items()) if k else 0
+        partial_links |= any(len(r.links) < len(cores) - 1 for r in results.values())
+        world.advance({i: r.command.waypoint_m for i, r in results.items()})
+    assert moved > 1000 and partial_links and detections > 500, (moved, partial_links, detections)

@@ -35,6 +35,7 @@ def test_neighbour_only_traffic_and_information_flow():
     links_hist, reach = [], {i: {i} for i in run.router.cores}
     seen_by = {i: set() for i in run.router.cores}
     checkpoints = []
+    last_justified: dict = {}  # (i, j) -> the last step that justified their link
     for k in range(60):
         readings = {i: run.world.reading(i) for i in run.router.cores}
         for i, r in readings.items():
@@ -57,11 +58,21 @@ def test_neighbour_only_traffic_and_information_flow():
                 if k == 0:
                     assert j in set(readings[i].radio_neighbours.tolist())
                 else:
-                    prev_l, prev_n = links_hist[-1]
-                    kept = j in prev_l[i] and (j in prev_n[i] or i in prev_n[j])
+                    # Kept: linked last step and justified within the hold (cells touching, within link
+                    # range, or introduced by a common link); or introduced now.
+                    prev_l, _ = links_hist[-1]
+                    hold = run.router.cores[i].config.link_hold_steps
+                    kept = j in prev_l[i] and last_justified.get((min(i, j), max(i, j)), -999) >= k - 1 - hold
                     introduced = any(i in prev_l[m] and j in prev_l[m] for m in prev_l)
                     assert kept or introduced, f"step {k}: link {i}-{j} has no justification"
             assert nbrs[i] <= links[i]
+        range_m = run.router.cores[0].config.link_range_m
+        for i in links:
+            for j in links[i]:
+                common = any(i in links[m] and j in links[m] for m in links)
+                near = np.linalg.norm(readings[i].pose_m - readings[j].pose_m) <= range_m
+                if j in nbrs[i] or i in nbrs[j] or near or common:
+                    last_justified[(min(i, j), max(i, j))] = k
         # Information flow: what a robot knows can only come from robots it is causally linked to.
         reach = {i: reach[i] | set().union(*(reach[j] for j in links[i])) for i in links} if k else \
             {i: {i} | links[i] for i in links}
