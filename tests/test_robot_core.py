@@ -319,6 +319,7 @@ def test_birth_is_added_once_per_cell_while_diagrams_disagree():
             split += int((held > 1).sum())
     finally:
         RobotCore._birth_cells = rule
-    # Cells held by two robots happen (split > 0: the test can fail); birth twice only between two robots
-    # that are not linked yet (their common neighbours introduce them), measured 12 of 67 here.
-    assert split > 40 and twice <= 0.3 * split, (twice, split)
+    # Cells held by two robots happen (split > 0: the test can fail; birth on every held cell would give
+    # twice == split). Birth twice is left only between two robots whose cells touch unlinked, which the
+    # link hold makes rare: measured 0 of 33 here.
+    assert split > 20 and twice <= 0.1 * split, (twice, split)
