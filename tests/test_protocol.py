@@ -668,7 +668,7 @@ def test_encode_rejects_non_messages():
 
 
 def test_bool_specs():
-    """Bool scalars and |b1 arrays (no current kind uses them) are checked like the rest."""
+    """Bool scalars (PartialNormaliser.holds_fov_cells) and |b1 arrays are checked like the rest."""
     dec, enc = codec._bool_codec(Bool(), "flag")
     assert dec(True) is True and enc(np.bool_(False)) is False
     for bad in (1, 0, None):
