@@ -960,13 +960,10 @@ class RobotCore:
         seen = np.asarray(r.seen_cells, dtype=np.int64)
         fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
         Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
-        w = np.full(fov.size, model.prior_per_cell)
-        if fov.size:
-            eta = np.zeros(0)
-            if len(Z):
-                part = phdlib.partial_normalisers(model, fov, w, fov, Z)
-                eta = phdlib.total_normalisers(model, fov.size * self.geometry.resolution_m**2, Z, part)
-            w = phdlib.apply_update(model, fov, w, fov, Z, eta)
+        in_view = np.zeros(self.geometry.size, dtype=bool)
+        in_view[fov] = True
+        prior = np.where(in_view, model.prior_per_cell, 0.0).reshape(self.geometry.shape)
+        w = phdlib.update_grid(model, in_view.reshape(self.geometry.shape), prior, fov, Z).reshape(-1)[fov]
         return planner.nusc(w, self.config.p_d, self.config.nusc_mu)[2]
 
     def _plan(self) -> np.ndarray:
