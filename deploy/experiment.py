@@ -43,7 +43,7 @@ import numpy as np
 
 from deploy import scenario as scen
 from protocol.errors import ConfigError
-from world.metrics import ospa
+from world.metrics import ospa, ospa_components
 
 STUDIES = Path(__file__).resolve().parent / "studies"
 
@@ -51,6 +51,9 @@ STUDIES = Path(__file__).resolve().parent / "studies"
 WINDOWS_S = ((0, 500), (500, 1000), (1000, 2000), (2000, 3000), (3000, 4000))
 #: OSPA cut-offs [m] recomputed from targets.csv (p = 1).
 CUTOFFS_M = (1.0, 5.0, 10.0)
+#: The cut-off [m] at which the last 1000 s's OSPA is also split into its localisation and cardinality parts
+#: (p = 1, so the two add up to the OSPA): how far a configuration is from the floor, and why.
+SPLIT_C_M = 10.0
 #: Moving average of the figure [s] (the paper's 20 s smoothing).
 SMOOTHING_S = 20.0
 
@@ -246,8 +249,21 @@ def read_run(folder: Path) -> dict[str, np.ndarray]:
            "true": np.array([int(r["true_targets"]) for r in rows]),
            "estimated": np.array([int(r["estimated_targets"]) for r in rows])}
     truth, est = targets_by_time(folder / "targets.csv")
+    out.update(_ospa_series(t, truth, est))
+    return out
+
+
+def _ospa_series(times, truth: dict[float, np.ndarray], est: dict[float, np.ndarray]) -> dict[str, np.ndarray]:
+    """OSPA (p = 1) per time at every cut-off of CUTOFFS_M, and its two parts at SPLIT_C_M."""
+    out: dict[str, np.ndarray] = {}
     for c in CUTOFFS_M:
-        out[f"ospa_c{c:g}"] = np.array([ospa(truth.get(x, _NONE), est.get(x, _NONE), c, 1.0) for x in t])
+        if c == SPLIT_C_M:
+            parts = np.array([ospa_components(truth.get(x, _NONE), est.get(x, _NONE), c, 1.0) for x in times])
+            out[f"ospa_c{c:g}"] = parts[:, 0].reshape(-1)
+            out["ospa_loc"] = parts[:, 1].reshape(-1)
+            out["ospa_card"] = parts[:, 2].reshape(-1)
+        else:
+            out[f"ospa_c{c:g}"] = np.array([ospa(truth.get(x, _NONE), est.get(x, _NONE), c, 1.0) for x in times])
     return out
 
 
@@ -269,6 +285,10 @@ def _window_mean(t: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float:
     return float(y[sel].mean()) if sel.any() else math.nan
 
 
+#: The series averaged over the last 1000 s in the results table.
+_LAST_1000_S = tuple(f"ospa_c{c:g}" for c in CUTOFFS_M) + ("ospa_loc", "ospa_card")
+
+
 def results_table(study: Study, runs: dict[str, dict[int, dict[str, np.ndarray]]], duration_s: float) -> list[dict]:
     """Per configuration: mean and standard deviation over seeds of each figure of the results table."""
     windows = [(lo, min(hi, duration_s)) for lo, hi in WINDOWS_S if lo < duration_s]
@@ -283,9 +303,8 @@ def results_table(study: Study, runs: dict[str, dict[int, dict[str, np.ndarray]]
             t = r["time_s"]
             for lo, hi in windows:
                 figures.setdefault(f"ospa_{lo:g}_{hi:g}_s", []).append(_window_mean(t, r["ospa_m"], lo, hi))
-            for cut in CUTOFFS_M:
-                figures.setdefault(f"ospa_c{cut:g}_last_1000_s", []).append(
-                    _window_mean(t, r[f"ospa_c{cut:g}"], *last))
+            for key in _LAST_1000_S:
+                figures.setdefault(f"{key}_last_1000_s", []).append(_window_mean(t, r[key], *last))
             figures.setdefault("final_estimated", []).append(float(r["estimated"][-1]))
             figures.setdefault("final_true", []).append(float(r["true"][-1]))
             reach = np.flatnonzero(r["explored"] >= 0.99)
@@ -353,13 +372,12 @@ def oracle_estimates(tracks: dict[int, tuple[np.ndarray, np.ndarray]], noise_var
     return {t: np.array(v) for t, v in out.items()}
 
 
-def oracle_series(folder: Path, sc: scen.Scenario) -> dict[float, np.ndarray]:
-    """OSPA of the oracle over a run's true tracks, per cut-off: {c: (steps,)}, seeded by the run's seed."""
+def oracle_series(folder: Path, sc: scen.Scenario) -> dict[str, np.ndarray]:
+    """OSPA of the oracle over a run's true tracks (the series of :func:`read_run`), seeded by the run's seed."""
     tracks = truth_tracks(folder / "targets.csv")
     est = oracle_estimates(tracks, sc.world.noise_var_m2, sc.world.dt_s, np.random.default_rng([sc.mission.seed, 4]))
     truth, _ = targets_by_time(folder / "targets.csv")
-    times = sorted(truth)
-    return {c: np.array([ospa(truth[t], est.get(t, _NONE), c, 1.0) for t in times]) for c in CUTOFFS_M}
+    return _ospa_series(sorted(truth), truth, est)
 
 
 def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
@@ -384,13 +402,14 @@ def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
         last = (max(0.0, duration - 1000.0), duration)
         row: dict[str, Any] = {"config": "oracle (floor)", "seeds": len(oracle)}
         t = next(iter(next(iter(runs.values())).values()))["time_s"]
-        for cut in CUTOFFS_M:
-            v = np.array([_window_mean(t[: len(o[cut])], o[cut], *last) for o in oracle.values()])
-            row[f"ospa_c{cut:g}_last_1000_s_mean"] = float(v.mean())
-            row[f"ospa_c{cut:g}_last_1000_s_std"] = float(v.std())
+        for key in _LAST_1000_S:
+            v = np.array([_window_mean(t[: len(o[key])], o[key], *last) for o in oracle.values()])
+            row[f"{key}_last_1000_s_mean"] = float(v.mean())
+            row[f"{key}_last_1000_s_std"] = float(v.std())
         for lo, hi in WINDOWS_S:
             if lo < duration and c_run in CUTOFFS_M:
-                v = np.array([_window_mean(t[: len(o[c_run])], o[c_run], lo, min(hi, duration))
+                key = f"ospa_c{c_run:g}"
+                v = np.array([_window_mean(t[: len(o[key])], o[key], lo, min(hi, duration))
                               for o in oracle.values()])
                 row[f"ospa_{lo:g}_{min(hi, duration):g}_s_mean"] = float(v.mean())
                 row[f"ospa_{lo:g}_{min(hi, duration):g}_s_std"] = float(v.std())
@@ -426,17 +445,21 @@ def _results_markdown(study: Study, rows: list[dict], duration: float, c_run: fl
     windows = [(lo, min(hi, duration)) for lo, hi in WINDOWS_S if lo < duration]
     lines = [f"# Study {study.name}", "", study.description, "",
              f"Mean ± standard deviation over seeds. OSPA with p = 1; the windows at c = {c_run:g} m (the runs' "
-             f"own), then the last 1000 s at each c, recomputed from targets.csv. The oracle sees every target "
+             f"own), then the last 1000 s at each c, recomputed from targets.csv, and its localisation and "
+             f"cardinality parts at c = {SPLIT_C_M:g} m (they add up). The oracle sees every target "
              "in every step with the same noise and filters each with a Kalman filter on its true "
              "associations.", ""]
     head = (["configuration", "seeds"] + [f"OSPA {lo:g}-{hi:g} s" for lo, hi in windows]
             + [f"last 1000 s, c = {c:g} m" for c in CUTOFFS_M]
-            + ["final estimated / true", "99 % explored [s]"])
+            + [f"of which localisation / cardinality (c = {SPLIT_C_M:g} m)", "final estimated / true",
+               "99 % explored [s]"])
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["config"], str(r["seeds"])]
         cells += [_pm(r, f"ospa_{lo:g}_{hi:g}_s") for lo, hi in windows]
         cells += [_pm(r, f"ospa_c{c:g}_last_1000_s") for c in CUTOFFS_M]
+        loc, card = r.get("ospa_loc_last_1000_s_mean"), r.get("ospa_card_last_1000_s_mean")
+        cells.append("-" if loc is None else f"{loc:.3f} / {card:.3f}")
         est = r.get("final_estimated_mean")
         cells.append("-" if est is None else f"{est:.1f} / {r['final_true_mean']:.1f}")
         cells.append(_pm(r, "time_to_99pct_explored_s", 0))
@@ -472,8 +495,9 @@ def _plot_ospa(study: Study, runs, oracle, c_run, path: Path) -> None:
             ax.plot(t, ys.mean(axis=0), color=col, lw=1.4 if k == 0 else 1.0, label=f"{label} ({len(ys)} seeds)")
             ax.fill_between(t, ys.min(axis=0), ys.max(axis=0), color=col, alpha=0.15, lw=0)
         if oracle and c_run in CUTOFFS_M:
-            n = min(len(o[c_run]) for o in oracle.values())
-            floor = np.mean([smooth(o[c_run][:n], 1.0) for o in oracle.values()], axis=0)
+            key = f"ospa_c{c_run:g}"
+            n = min(len(o[key]) for o in oracle.values())
+            floor = np.mean([smooth(o[key][:n], 1.0) for o in oracle.values()], axis=0)
             ax.plot(np.arange(n) * dt, floor, "--", color="grey", lw=1.0, label="oracle (floor)")
         ax.set_title(panel.get("title", ""))
         ax.set_xlabel("time [s]")

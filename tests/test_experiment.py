@@ -60,6 +60,9 @@ def test_a_shortened_study_writes_every_output_and_a_second_call_runs_nothing_ag
     assert "| full | 2 |" in md and "| voronoi | 2 |" in md and "| oracle (floor) | 2 |" in md
     rows = list(csv.DictReader((out / "results.csv").read_text().splitlines()))
     assert [r["config"] for r in rows] == ["full", "voronoi", "oracle (floor)"]
+    for r in rows:  # p = 1: the two parts add up to the OSPA at c = 10 m
+        parts = float(r["ospa_loc_last_1000_s_mean"]) + float(r["ospa_card_last_1000_s_mean"])
+        assert parts == pytest.approx(float(r["ospa_c10_last_1000_s_mean"]), rel=1e-5), r
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/seed*/*")}
     again = _experiment(*STUDY, "--out", str(out), "--jobs", "2")
     assert again.returncode == 0, again.stderr[-2000:]
@@ -90,16 +93,16 @@ def test_a_study_on_a_dask_cluster_writes_the_same_runs(tmp_path):
         assert (Path(specs[0].out) / name).read_bytes() == (Path(local[0].out) / name).read_bytes()
 
 
-def _ospa_by_permutation(x: np.ndarray, y: np.ndarray, c: float) -> float:
-    """OSPA (p = 1) straight from its definition: the best of every assignment, by brute force."""
+def _ospa_by_permutation(x: np.ndarray, y: np.ndarray, c: float) -> tuple[float, float, float]:
+    """OSPA (p = 1) straight from its definition, by brute force over every assignment: (total, loc, card)."""
     if len(x) > len(y):
         x, y = y, x
     m, n = len(x), len(y)
     if n == 0:
-        return 0.0
+        return 0.0, 0.0, 0.0
     best = min(sum(min(c, float(np.linalg.norm(x[i] - y[perm[i]]))) for i in range(m))
                for perm in itertools.permutations(range(n), m))
-    return (best + c * (n - m)) / n
+    return (best + c * (n - m)) / n, best / n, c * (n - m) / n
 
 
 def test_ospa_at_each_cutoff_from_targets_csv_matches_its_definition(tmp_path):
@@ -110,6 +113,7 @@ def test_ospa_at_each_cutoff_from_targets_csv_matches_its_definition(tmp_path):
     metrics = ["time_s,step,ospa_m,explored_fraction,true_targets,estimated_targets,robots_explore,"
                "robots_cover,robots_track,phd_mass"]
     expected = {c: [] for c in ex.CUTOFFS_M}
+    split = []
     for k in range(6):
         truth = rng.uniform(0, 12, (int(rng.integers(0, 5)), 2)).round(4)
         est = rng.uniform(0, 12, (int(rng.integers(0, 5)), 2)).round(4)
@@ -117,13 +121,17 @@ def test_ospa_at_each_cutoff_from_targets_csv_matches_its_definition(tmp_path):
         rows += [f"{k:.3f},estimate,0.{i},{p[0]:.4f},{p[1]:.4f}" for i, p in enumerate(est)]
         metrics.append(f"{k:.3f},{k},0,0,{len(truth)},{len(est)},0,0,0,0")
         for c in ex.CUTOFFS_M:
-            expected[c].append(_ospa_by_permutation(truth, est, c))
+            expected[c].append(_ospa_by_permutation(truth, est, c)[0])
+        split.append(_ospa_by_permutation(truth, est, ex.SPLIT_C_M)[1:])
     (tmp_path / "targets.csv").write_text("\n".join(rows) + "\n")
     (tmp_path / "metrics.csv").write_text("\n".join(metrics) + "\n")
     got = ex.read_run(tmp_path)
     for c in ex.CUTOFFS_M:
         np.testing.assert_allclose(got[f"ospa_c{c:g}"], expected[c], rtol=0, atol=1e-12)
     assert any(0 < e < c for c in ex.CUTOFFS_M for e in expected[c])  # not only empty or cut-off sets
+    # the localisation and cardinality parts at SPLIT_C_M
+    np.testing.assert_allclose(np.c_[got["ospa_loc"], got["ospa_card"]], split, rtol=0, atol=1e-12)
+    assert any(lo > 0 and ca > 0 for lo, ca in split)
 
 
 def test_the_oracle_filters_each_true_track_below_its_measurement_noise():
