@@ -10,6 +10,12 @@
   in the paper mission (in memory, each robot with its own map) and an
   omniscient centralised filter (the true map, every robot's measurements),
   with a plot when ``--plot`` names a file.
+- ``scout bench tracking``: where the paper mission's OSPA comes from (in
+  memory, one seed): its localisation and cardinality parts, the share of
+  targets inside some robot's field of view, the error of the targets in
+  view by speed (with its along-track part: the lag of a random-walk
+  motion model behind a target that keeps its velocity), and the oracle's
+  floor over the same steps.
 """
 
 from __future__ import annotations
@@ -206,6 +212,93 @@ def bench_phd_gap(robots: int, steps: int, plot: str | None) -> None:
         print(f"  plot: {plot}")
 
 
+def bench_tracking(seed: int, steps: int, skip: int) -> None:
+    """The tracking error budget of the paper mission over steps ``skip..steps-1`` (c = 10 m, p = 1).
+
+    A target is *in view* when its cell is among the cells some robot saw
+    this step. Targets and estimates are matched as OSPA matches them (the
+    optimal assignment, distances cut at c); a matched pair counts as a
+    track when it is closer than 3 m. Along-track error: the component of
+    (estimate - target) along the target's motion of the last step
+    (negative: the estimate lags behind).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from deploy import scenario as scen
+    from deploy.experiment import oracle_estimates
+    from deploy.inmemory import InMemoryRun
+    from world.metrics import ospa, ospa_components
+    from world.sim import World
+
+    c_m, near_m = 10.0, 3.0
+    sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
+    m = sc.mission
+    grid = load_map(m.map, m.resolution_m, m.start_m)
+    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    run = InMemoryRun.create(world, sc.robot_config())
+    g = world.geometry
+    parts, counts, in_view, tracks_by_id = [], [], [], {}
+    rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track)
+    prev = world.targets.positions_m.copy()
+    for k in range(steps):
+        truth = world.targets.positions_m.copy()
+        for tid, p in zip(world.targets.ids.tolist(), truth):
+            tracks_by_id.setdefault(tid, []).append((world.time_s, p))
+        readings = {i: world.reading(i) for i in run.router.cores}
+        results = run.router.run_step(readings)
+        if k >= skip:
+            est = np.concatenate([r.estimates.positions_m.reshape(-1, 2) for r in results.values()])
+            parts.append(ospa_components(truth, est, c_m, 1.0))
+            counts.append((len(truth), len(est)))
+            seen = np.zeros(g.size, bool)
+            for r in readings.values():
+                seen[np.asarray(r.seen_cells, dtype=np.int64)] = True
+            view = seen[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, bool)
+            in_view.append(view.mean() if len(truth) else 1.0)
+            err = np.full(len(truth), np.inf)
+            signed = np.zeros((len(truth), 2))
+            if len(truth) and len(est):
+                d = np.linalg.norm(truth[:, None] - est[None], axis=-1)
+                ti, ei = linear_sum_assignment(np.minimum(d, c_m))
+                err[ti] = d[ti, ei]
+                signed[ti] = est[ei] - truth[ti]
+            moved = truth - prev if len(prev) == len(truth) else np.zeros_like(truth)
+            speed = np.linalg.norm(moved, axis=1) / sc.world.dt_s
+            along = np.einsum("ij,ij->i", signed, moved) / np.maximum(np.linalg.norm(moved, axis=1), 1e-12)
+            rows += list(zip(view, err < near_m, err, speed, along))
+        prev = truth
+        world.advance({i: r.command.waypoint_m for i, r in results.items()})
+    P, C, R = np.array(parts), np.array(counts), np.array(rows, dtype=float)
+    tracks = {t: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for t, v in tracks_by_id.items()}
+    oracle = oracle_estimates(tracks, sc.world.noise_var_m2, sc.world.dt_s, np.random.default_rng([seed, 4]))
+    times = sorted(oracle)[skip:]
+    truth_at = {}
+    for tid, (ts, ps) in tracks.items():
+        for t, p in zip(ts, ps):
+            truth_at.setdefault(float(t), []).append(p)
+    floor = np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in times])
+    print(f"tracking error budget, paper mission, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, p = 1):")
+    print(f"  OSPA {P[:, 0].mean():.3f} m = localisation {P[:, 1].mean():.3f} + cardinality {P[:, 2].mean():.3f}; "
+          f"oracle floor {floor:.3f} m")
+    print(f"  targets {C[:, 0].mean():.2f}, estimates {C[:, 1].mean():.2f} per step; "
+          f"in some robot's view: {np.mean(in_view):.3f} of the targets")
+    for name, sel in (("in view", R[:, 0] > 0), ("out of view", R[:, 0] == 0)):
+        if not sel.any():
+            continue
+        r = R[sel]
+        tracked = r[r[:, 1] > 0]
+        line = f"  {name}: {sel.sum()} target-steps, {len(tracked) / len(r):.3f} with an estimate within {near_m:g} m"
+        if len(tracked):
+            line += f" (error mean {tracked[:, 2].mean():.3f} m, median {np.median(tracked[:, 2]):.3f} m)"
+        print(line)
+    r = R[(R[:, 0] > 0) & (R[:, 1] > 0)]
+    for lo, hi in ((0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.2), (1.2, np.inf)):
+        b = r[(r[:, 3] >= lo) & (r[:, 3] < hi)]
+        if len(b):
+            print(f"  in view, speed {lo:.1f}-{hi:.1f} m/s: {len(b):6d} target-steps, error mean {b[:, 2].mean():.3f} m, "
+                  f"along-track mean {b[:, 4].mean():+.3f} m")
+
+
 def main(args) -> int:
     if args.which == "visibility":
         bench_visibility(args.repeats)
@@ -213,6 +306,8 @@ def main(args) -> int:
         bench_robot(args.robots, args.steps, args.warmup)
     elif args.which == "phd-gap":
         bench_phd_gap(args.robots, args.steps, args.plot)
+    elif args.which == "tracking":
+        bench_tracking(args.seed, args.steps, args.skip)
     else:
         bench_world(args.robots, args.steps)
     return 0
