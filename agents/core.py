@@ -925,19 +925,8 @@ class RobotCore:
         holds its peak, with the mass of both sides.
         """
         cur, cfg, g = self.cur, self.config, self.geometry
-        free = self.states.reshape(-1) == FREE
-        own = self.held & free
-        near = ndimage.binary_dilation(own.reshape(g.shape), iterations=int(math.ceil(_ESTIMATE_HALO_M / g.resolution_m)),
-                                       structure=np.ones((3, 3), bool)).reshape(-1)
-        cells, weights = [np.flatnonzero(own)], [self.weights[own]]
-        for j in sorted(self.neighbours):
-            m = self.mirrors[j]
-            c = np.asarray(m.cells, dtype=np.int64)
-            keep = free[c] & near[c] & ~self.held[c]
-            cells.append(c[keep])
-            weights.append(np.asarray(m.weights)[keep])
-        pos, mass = phdlib.extract_estimates(g, np.concatenate(cells), np.concatenate(weights),
-                                             min_mass=cfg.estimate_min_mass, owned_cells=cells[0])
+        cells, weights, own_cells = self.estimate_input()
+        pos, mass = phdlib.extract_estimates(g, cells, weights, min_mass=cfg.estimate_min_mass, owned_cells=own_cells)
         cur.result = StepResult(
             step=cur.step,
             command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(cur.waypoint_m, dtype=float)),
@@ -946,6 +935,27 @@ class RobotCore:
             strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
             links=cur.links_at_start, neighbours=cur.neighbours, next_links=cur.next_links,
             fields_used=tuple(sorted(cur.fields_from | cur.fields_kept)))
+
+    def estimate_input(self, halo_m: float = _ESTIMATE_HALO_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the estimates are extracted from: ``(cells, weights, own_cells)``.
+
+        The known free cells this robot holds, then its cell neighbours'
+        (their Checkpoint of this step) within ``halo_m`` of them; the
+        estimates are the peaks among ``own_cells``.
+        """
+        g = self.geometry
+        free = self.states.reshape(-1) == FREE
+        own = self.held & free
+        near = ndimage.binary_dilation(own.reshape(g.shape), iterations=int(math.ceil(halo_m / g.resolution_m)),
+                                       structure=np.ones((3, 3), bool)).reshape(-1)
+        cells, weights = [np.flatnonzero(own)], [self.weights[own]]
+        for j in sorted(self.neighbours):
+            m = self.mirrors[j]
+            c = np.asarray(m.cells, dtype=np.int64)
+            keep = free[c] & near[c] & ~self.held[c]
+            cells.append(c[keep])
+            weights.append(np.asarray(m.weights)[keep])
+        return np.concatenate(cells), np.concatenate(weights), cells[0]
 
     def _nusc(self) -> float:
         """U_i, Eqs. (5)-(7), over the whole field of view F_i of this step.

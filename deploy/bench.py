@@ -16,6 +16,10 @@
   view by speed (with its along-track part: the lag of a random-walk
   motion model behind a target that keeps its velocity), and the oracle's
   floor over the same steps.
+- ``scout bench estimators``: the same mission scored with other settings
+  of the estimate extraction (peak density, region radius, minimum mass),
+  re-extracted in every step from the very PHD each robot holds. The
+  estimates do not steer the robots, so one run scores every setting.
 """
 
 from __future__ import annotations
@@ -299,6 +303,59 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
                   f"along-track mean {b[:, 4].mean():+.3f} m")
 
 
+#: The estimate extraction settings ``scout bench estimators`` scores: (peak density [1/m^2], region radius [m],
+#: minimum mass); the first is the robots' default.
+ESTIMATOR_VARIANTS = ((0.02, 2.0, 0.05),) + tuple(
+    (pk, rr, mn) for pk in (0.02, 0.005, 0.0025, 0.001) for rr in (2.0, 3.0, 4.0) for mn in (0.05, 0.1)
+    if (pk, rr, mn) != (0.02, 2.0, 0.05))
+
+
+def bench_estimators(seed: int, steps: int, skip: int) -> None:
+    """Mean OSPA (c = 10 m, p = 1) of each extraction setting over steps ``skip``..``steps-1`` and its second half.
+
+    Each robot's estimates are re-extracted from its own PHD and its
+    neighbours' near its cells, as :meth:`agents.core.RobotCore._finish`
+    does, with a halo of the region radius plus the 1 m merge radius.
+    """
+    from agents import phd as phdlib
+    from deploy import scenario as scen
+    from deploy.inmemory import InMemoryRun
+    from world.metrics import ospa
+    from world.sim import World
+
+    sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
+    m = sc.mission
+    grid = load_map(m.map, m.resolution_m, m.start_m)
+    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    run = InMemoryRun.create(world, sc.robot_config())
+    g = world.geometry
+    score = np.zeros((max(0, steps - skip), len(ESTIMATOR_VARIANTS), 2))
+    same_as_robots = True
+    for k in range(steps):
+        truth = world.targets.positions_m.copy()
+        results = run.router.run_step({i: world.reading(i) for i in run.router.cores})
+        if k >= skip:
+            inputs = {halo: [c.estimate_input(halo) for _, c in sorted(run.router.cores.items())]
+                      for halo in sorted({rr + 1.0 for _, rr, _ in ESTIMATOR_VARIANTS})}
+            for v, (pk, rr, mn) in enumerate(ESTIMATOR_VARIANTS):
+                est = [phdlib.extract_estimates(g, cells, w, min_mass=mn, peak_density_m2=pk, region_radius_m=rr,
+                                                owned_cells=own)[0].reshape(-1, 2) for cells, w, own in inputs[rr + 1.0]]
+                if v == 0:  # the robots' own setting must give the robots' own estimates
+                    own_est = [r.estimates.positions_m.reshape(-1, 2) for _, r in sorted(results.items())]
+                    same_as_robots &= all(np.array_equal(a, b) for a, b in zip(est, own_est))
+                est_all = np.concatenate(est)
+                score[k - skip, v] = (ospa(truth, est_all, 10.0, 1.0), len(est_all))
+        world.advance({i: r.command.waypoint_m for i, r in results.items()})
+    half = score[len(score) // 2:]
+    print(f"estimate extraction settings, paper mission, seed {seed}, steps {skip}-{steps - 1} and the second half "
+          f"{skip + len(score) // 2}-{steps - 1} (OSPA c = 10 m, p = 1; the robots' setting first; it reproduces "
+          f"the robots' own estimates: {same_as_robots}):")
+    print("  peak [1/m^2]  region [m]  min mass    OSPA   estimates   OSPA (2nd half)  estimates")
+    for v, (pk, rr, mn) in enumerate(ESTIMATOR_VARIANTS):
+        print(f"  {pk:11.4f}  {rr:10.1f}  {mn:8.2f}  {score[:, v, 0].mean():6.3f}  {score[:, v, 1].mean():10.2f}"
+              f"  {half[:, v, 0].mean():15.3f}  {half[:, v, 1].mean():9.2f}")
+
+
 def main(args) -> int:
     if args.which == "visibility":
         bench_visibility(args.repeats)
@@ -308,6 +365,8 @@ def main(args) -> int:
         bench_phd_gap(args.robots, args.steps, args.plot)
     elif args.which == "tracking":
         bench_tracking(args.seed, args.steps, args.skip)
+    elif args.which == "estimators":
+        bench_estimators(args.seed, args.steps, args.skip)
     else:
         bench_world(args.robots, args.steps)
     return 0
