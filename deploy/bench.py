@@ -216,6 +216,19 @@ def bench_phd_gap(robots: int, steps: int, plot: str | None) -> None:
         print(f"  plot: {plot}")
 
 
+def _paper_mission(seed: int):
+    """The default scenario (the paper mission) with ``seed``, in memory: ``(scenario, world, run)``."""
+    from deploy import scenario as scen
+    from deploy.inmemory import InMemoryRun
+    from world.sim import World
+
+    sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
+    m = sc.mission
+    grid = load_map(m.map, m.resolution_m, m.start_m)
+    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    return sc, world, InMemoryRun.create(world, sc.robot_config())
+
+
 def bench_tracking(seed: int, steps: int, skip: int) -> None:
     """The tracking error budget of the paper mission over steps ``skip..steps-1`` (c = 10 m, p = 1).
 
@@ -228,18 +241,11 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     """
     from scipy.optimize import linear_sum_assignment
 
-    from deploy import scenario as scen
     from deploy.experiment import oracle_estimates
-    from deploy.inmemory import InMemoryRun
     from world.metrics import ospa, ospa_components
-    from world.sim import World
 
     c_m, near_m = 10.0, 3.0
-    sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
-    m = sc.mission
-    grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
-    run = InMemoryRun.create(world, sc.robot_config())
+    sc, world, run = _paper_mission(seed)
     g = world.geometry
     parts, counts, in_view, tracks_by_id = [], [], [], {}
     rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track)
@@ -318,16 +324,9 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
     does, with a halo of the region radius plus the 1 m merge radius.
     """
     from agents import phd as phdlib
-    from deploy import scenario as scen
-    from deploy.inmemory import InMemoryRun
     from world.metrics import ospa
-    from world.sim import World
 
-    sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
-    m = sc.mission
-    grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
-    run = InMemoryRun.create(world, sc.robot_config())
+    sc, world, run = _paper_mission(seed)
     g = world.geometry
     score = np.zeros((max(0, steps - skip), len(ESTIMATOR_VARIANTS), 2))
     same_as_robots = True
