@@ -83,7 +83,7 @@ def test_a_command_that_arrived_before_a_death_does_not_count_twice():
     g.advance()
     g.command(0, 1)
     g.advance()
-    assert g.state == DONE and g.waiting_for() == [] and not g.ready
+    assert g.state == DONE and g.waiting_for() == [0] and not g.ready
     assert g.command(0, 2) == "the world is done"
 
 
@@ -121,3 +121,19 @@ def test_random_event_orders_never_advance_without_a_live_robot(seed):
         assert (set(range(n)) - dead) <= sent | dead
         g.advance()
     assert g.step == steps
+
+
+def test_after_the_last_step_the_world_waits_until_every_live_robot_has_left():
+    g = LockStep(frozenset({0, 1, 2}), steps=1)
+    for i in (0, 1, 2):
+        g.alive(i)
+    g.dead(2)  # died while running: retired, not waited for at the end
+    g.command(0, 0)
+    g.command(1, 0)
+    g.advance()
+    assert g.state == DONE and not g.left and g.waiting_for() == [0, 1]
+    assert g.dead(0) is False  # leaving after the final tick is not a death
+    assert g.retired == {2} and g.waiting_for() == [1] and not g.left
+    assert g.alive(2) is False and g.waiting_for() == [1]  # a retired robot that wakes is still not waited for
+    g.dead(1)
+    assert g.left and g.waiting_for() == []

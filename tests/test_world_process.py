@@ -11,7 +11,7 @@ import pytest
 
 from deploy.cli import build_world, make_parser
 from protocol import codec, keys
-from protocol.messages import ErrorReply, GroundTruth, SensorQuery, messages_equal
+from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, messages_equal
 from protocol.io.transport import Bus, open_session
 from world.io.scripted_fleet import read_record
 
@@ -91,3 +91,27 @@ def test_world_survives_bad_messages_and_a_killed_robot(procs):
     assert "bad sensor query" in log and "dropped bad command" in log
     for r in robots[:2]:
         assert r.wait(30) == 0
+
+
+async def _hold_robot_token_past_the_final_tick(procs, world) -> bool:
+    """Join as robot 0, wait for the final tick, stay 2 s; True if the world was still there then."""
+    loop = asyncio.get_running_loop()
+    with open_session(procs.client) as watcher:
+        clock = Bus(watcher, loop).subscribe(keys.clock_key(RUN))
+        with open_session(procs.client) as robot:
+            robot_bus = Bus(robot, loop)  # holds the token: an unreferenced token is undeclared at once
+            robot_bus.declare_token(keys.alive_key(RUN, "robot", 0))
+            tick = codec.decode((await asyncio.wait_for(clock.get(), 60.0))[1], ClockTick)
+            assert tick.final and tick.step == 0
+            await asyncio.sleep(2.0)
+            still_there = world.poll() is None
+        return still_there  # robot 0's session is closed: it has left
+
+
+def test_the_world_goes_only_after_every_live_robot_has_left(procs):
+    # Zenoh does not order the world's token vanishing after its final tick: a world that went at once
+    # could be seen dead by a robot whose final tick was still on its way.
+    world = procs.start("world", *world_args(1, 0), *procs.router.as_args())
+    procs.wait_for_endpoint(world)
+    assert asyncio.run(_hold_robot_token_past_the_final_tick(procs, world)), "the world went before robot 0 left"
+    assert world.wait(30) == 0, procs.log("world")

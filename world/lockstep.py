@@ -21,7 +21,14 @@ States and transitions (``event -> effect``)::
                                        the shell calls ``advance()``
               advance() .............. next step, no commands yet
                                        (-> DONE after the last step)
-    DONE      (every event is ignored)
+    DONE      dead(i) ................ i has left after the final tick (not
+                                       a death: nothing is retired)
+              left ................ -> every live robot has left: the world
+                                       may go (its token vanishing earlier
+                                       could reach a robot before the final
+                                       tick does, and the robot would think
+                                       the world died)
+              (every other event is ignored)
 
 ``waiting_for()`` names the robots the current step waits for: that is what
 a watchdog reports when nothing moves.
@@ -64,7 +71,10 @@ class LockStep:
 
     def dead(self, robot: int) -> bool:
         """Robot ``robot``'s token vanished; True if this retired a live (or awaited) robot."""
-        if robot in self.retired or robot not in self.expected or self.state == DONE:
+        if robot in self.retired or robot not in self.expected:
+            return False
+        if self.state == DONE:
+            self.live.discard(robot)
             return False
         self.retired.add(robot)
         self.live.discard(robot)
@@ -100,13 +110,18 @@ class LockStep:
         """Running, and every live robot has commanded the current step."""
         return self.state == RUNNING and self.live <= self.commanded
 
+    @property
+    def left(self) -> bool:
+        """Done, and every robot still live at the end has left (its token vanished after the final tick)."""
+        return self.state == DONE and not self.live
+
     def waiting_for(self) -> list[int]:
-        """Robots the world waits for now: to come alive (starting) or to command (running)."""
+        """Robots the world waits for now: to come alive (starting), to command (running) or to leave (done)."""
         if self.state == STARTING:
             return sorted(self.expected - self.live - self.retired)
         if self.state == RUNNING:
             return sorted(self.live - self.commanded)
-        return []
+        return sorted(self.live)
 
     def _check_started(self) -> None:
         if self.state == STARTING and self.expected <= self.live | self.retired:

@@ -11,7 +11,11 @@ rules of :class:`world.lockstep.LockStep`:
    every live robot has commanded (a robot is dead only when its token
    vanishes: it is retired for good), the world moves robots and targets
    and publishes :class:`GroundTruth`.
-3. After the last step a final tick (``final=True``) is published.
+3. After the last step a final tick (``final=True``) is published, and
+   the world waits until every live robot has left (its token vanished)
+   before it goes: Zenoh does not order the world's own token vanishing
+   after its last tick, so a robot could otherwise see the world die
+   before its final tick arrives.
 
 While a step waits, the world publishes a :class:`WaitReport` naming the
 robots it waits for every ``report_every_s`` (for the supervisor's
@@ -152,7 +156,7 @@ class WorldServer:
             except TimeoutError:
                 waited_s += self.run.report_every_s
                 what = self.gate.waiting_for()
-                verb = "to come alive" if self.gate.state == STARTING else "to command"
+                verb = {STARTING: "to come alive", RUNNING: "to command"}.get(self.gate.state, "to leave")
                 text = f"robots {what} {verb}"[:3900] + f" (waited {waited_s:.0f} s)"
                 log.info("step %d: waiting for %s", self.gate.step, text)
                 self.bus.put(keys.wait_key(self.run.run_id, "world", 0), codec.encode(
@@ -187,6 +191,7 @@ class WorldServer:
             self._prepare_replies()
             bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=True)))
             self._publish_truth()
+            await self._wait_until(lambda: gate.left)
             return self.stats
         finally:
             for p in pumps:
