@@ -17,17 +17,28 @@ every step, without failure or stall) for the same resolved scenario
 (``scenario.toml``, byte for byte) is not run again. Runs go to local
 processes (``jobs`` at once) or to a Dask cluster, with the same folders.
 
-Then :func:`summarise` reads every run's ``metrics.csv`` and ``targets.csv``
-and writes ``results.csv``, ``results.md``, ``fig4.png`` (panels of mean OSPA
-over the seeds, 20 s moving average, spread across seeds as a band, the
-oracle's floor dashed) and ``explored.png``. OSPA is recomputed from
-``targets.csv`` at c = 1, 5 and 10 m (p = 1).
+Each complete run's result for the study is its ``series.csv.gz``
+(:func:`load_series`): per step, the run's own OSPA, the explored fraction,
+the true and estimated counts, the OSPA recomputed from ``targets.csv`` at
+c = 1, 5 and 10 m (p = 1) with its two parts at c = 10 m, and the same for
+the oracle on the run's true tracks. It is small (about 100 KB for 4000
+steps), so a study's folders can be kept, or committed, without their
+``metrics.csv`` and ``targets.csv``: ``scenario.toml``, ``summary.json``
+and ``series.csv.gz`` are enough to resume and to summarise.
+
+Then :func:`summarise` reads every run's series and writes ``results.csv``,
+``results.md``, ``fig4.png`` (panels of mean OSPA over the seeds, 20 s moving
+average, spread across seeds as a band, the oracle's floor dashed) and
+``explored.png``.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import gzip
+import hashlib
+import io
 import json
 import math
 import os
@@ -180,6 +191,7 @@ def run_one(spec: RunSpec) -> dict:
     """Run one study run as ``scout run`` in its own process; returns its summary (or the failure)."""
     d = Path(spec.out)
     d.mkdir(parents=True, exist_ok=True)
+    (d / SERIES).unlink(missing_ok=True)  # the series of an earlier run in this folder is not this run's
     src = d / "scenario.in.toml"
     src.write_text(spec.scenario_toml)
     t0 = time.monotonic()
@@ -191,13 +203,17 @@ def run_one(spec: RunSpec) -> dict:
     if code != 0 or not is_complete(spec):
         return {"config": spec.config, "seed": spec.seed, "ok": False, "wall_s": wall,
                 "error": f"scout run exited with code {code}; see {d / 'run.log'}"}
+    load_series(d)  # in the worker: the series of every run is computed in parallel
     return {"config": spec.config, "seed": spec.seed, "ok": True, "wall_s": wall}
 
 
 def run_study(specs: list[RunSpec], jobs: int = 1, dask_address: str | None = None,
               report: Callable[[str], None] = print) -> list[dict]:
     """Run every spec that has no complete result yet; ``report`` gets one progress line per finished run."""
-    todo = [s for s in specs if not is_complete(s)]
+    # Seed by seed (every configuration of seed 0, then of seed 1, ...): a study cut short still
+    # compares every configuration on the same seeds.
+    order = {c: k for k, c in enumerate(dict.fromkeys(s.config for s in specs))}
+    todo = sorted((s for s in specs if not is_complete(s)), key=lambda s: (s.seed, order[s.config]))
     skipped = len(specs) - len(todo)
     done: list[dict] = []
     t0 = time.monotonic()
@@ -380,23 +396,80 @@ def oracle_series(folder: Path, sc: scen.Scenario) -> dict[str, np.ndarray]:
     return _ospa_series(sorted(truth), truth, est)
 
 
+#: A run's series file, and its columns with their printed digits (OSPA to 0.1 mm).
+SERIES = "series.csv.gz"
+_SERIES_COLUMNS = {"time_s": 3, "ospa_m": 4, "explored": 5, "true": 0, "estimated": 0,
+                   **{f"{w}{k}": 4 for w in ("", "oracle_") for k in _LAST_1000_S}}
+
+
+def load_series(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A complete run's series and its oracle's: ``(run, oracle)``, keyed as :func:`read_run` keys them.
+
+    Read from ``series.csv.gz`` if the folder has it; else computed from
+    ``metrics.csv``, ``targets.csv`` and ``scenario.toml`` and written there.
+    """
+    path = folder / SERIES
+    scenario = hashlib.sha256((folder / "scenario.toml").read_bytes()).hexdigest()
+    if path.exists() and _series_text(path).partition("\n")[0] != f"# scenario sha256 {scenario}":
+        if not (folder / "targets.csv").exists():
+            raise ConfigError(f"{path} is the series of another scenario than {folder / 'scenario.toml'}, and the "
+                              "run's targets.csv is gone: run it again", "series")
+        path.unlink()
+    if not path.exists():
+        run = read_run(folder)
+        oracle = oracle_series(folder, scen.load(folder / "scenario.toml"))
+        n = len(run["time_s"])
+        table = {**{k: run[k] for k in _SERIES_COLUMNS if not k.startswith("oracle_")},
+                 **{f"oracle_{k}": _fit(oracle[k], n) for k in _LAST_1000_S}}
+        text = io.StringIO()
+        text.write(f"# scenario sha256 {scenario}\n" + ",".join(_SERIES_COLUMNS) + "\n")
+        for row in zip(*(table[k] for k in _SERIES_COLUMNS)):
+            text.write(",".join(f"{v:.{d}f}" if d else str(int(v)) for v, d in zip(row, _SERIES_COLUMNS.values()))
+                       + "\n")
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(gzip.compress(text.getvalue().encode(), mtime=0))
+        tmp.replace(path)  # whole or absent: a run cut short mid-write leaves no half series
+    rows = list(csv.DictReader(_series_text(path).splitlines()[1:]))
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in _SERIES_COLUMNS}
+    for k in ("true", "estimated"):
+        cols[k] = cols[k].astype(int)
+    run = {k: v for k, v in cols.items() if not k.startswith("oracle_")}
+    return run, {k: cols[f"oracle_{k}"] for k in _LAST_1000_S}
+
+
+def _series_text(path: Path) -> str:
+    try:
+        return gzip.decompress(path.read_bytes()).decode()
+    except (OSError, EOFError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path} is not a gzipped series: {e}", "series") from None
+
+
+def _fit(y: np.ndarray, n: int) -> np.ndarray:
+    """``y`` cut or padded with NaN to length ``n`` (the oracle's steps against the run's)."""
+    out = np.full(n, np.nan)
+    out[: min(n, len(y))] = y[:n]
+    return out
+
+
 def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
     """Write results.csv, results.md, fig4.png and explored.png for the complete runs of ``specs``."""
     runs: dict[str, dict[int, dict[str, np.ndarray]]] = {}
     oracle: dict[int, dict[float, np.ndarray]] = {}
     duration = 0.0
     c_run = None
+    commits: set[str] = set()
     for s in specs:
         if not is_complete(s):
             continue
         folder = Path(s.out)
-        r = read_run(folder)
+        r, o = load_series(folder)
         runs.setdefault(s.config, {})[s.seed] = r
         sc = scen.load(folder / "scenario.toml")
         duration = max(duration, sc.mission.duration_s)
         c_run = sc.mission.ospa_c_m
+        commits.add(_code_of(folder))
         if s.seed not in oracle:  # the same seed gives the same targets in every configuration
-            oracle[s.seed] = oracle_series(folder, sc)
+            oracle[s.seed] = o
     rows = results_table(study, runs, duration)
     if oracle:
         last = (max(0.0, duration - 1000.0), duration)
@@ -415,11 +488,21 @@ def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
                 row[f"ospa_{lo:g}_{min(hi, duration):g}_s_std"] = float(v.std())
         rows.append(row)
     _write_csv(out / "results.csv", rows)
-    (out / "results.md").write_text(_results_markdown(study, rows, duration, c_run))
+    (out / "results.md").write_text(_results_markdown(study, rows, duration, c_run, sorted(commits)))
     if runs:
         _plot_ospa(study, runs, oracle, c_run, out / "fig4.png")
         _plot_explored(study, runs, out / "explored.png")
     return rows
+
+
+def _code_of(folder: Path) -> str:
+    """The code a run ran, from its summary: a commit (``+modified`` if the checkout had changes), or ``unknown``."""
+    try:
+        code = json.loads((folder / "summary.json").read_text()).get("code") or {}
+    except (OSError, ValueError):
+        code = {}
+    commit = code.get("commit")
+    return "unknown" if not commit else commit[:12] + ("+modified" if code.get("modified") else "")
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -441,9 +524,11 @@ def _pm(row: dict, key: str, digits: int = 3) -> str:
     return f"{m:.{digits}f} ± {s:.{digits}f}" + (f" ({missing} never)" if missing else "")
 
 
-def _results_markdown(study: Study, rows: list[dict], duration: float, c_run: float | None) -> str:
+def _results_markdown(study: Study, rows: list[dict], duration: float, c_run: float | None,
+                      commits: list[str] = ()) -> str:
     windows = [(lo, min(hi, duration)) for lo, hi in WINDOWS_S if lo < duration]
     lines = [f"# Study {study.name}", "", study.description, "",
+             f"Code of the runs: {', '.join(commits) or 'none complete'}.", "",
              f"Mean ± standard deviation over seeds. OSPA with p = 1; the windows at c = {c_run:g} m (the runs' "
              f"own), then the last 1000 s at each c, recomputed from targets.csv, and its localisation and "
              f"cardinality parts at c = {SPLIT_C_M:g} m (they add up). The oracle sees every target "

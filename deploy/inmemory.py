@@ -80,7 +80,7 @@ def run_inmemory(sc, out: Path) -> dict:
     from deploy import scenario as scen
     from deploy.maps import fleet_starts, load_map
     from deploy.monitor import CsvSink, Monitor
-    from deploy.run import _finite, _json_default
+    from deploy.run import _finite, _json_default, code_version
     from protocol import codec, keys
     from protocol.errors import ConfigError
 
@@ -114,6 +114,7 @@ def run_inmemory(sc, out: Path) -> dict:
         wall = time.perf_counter() - t0
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
+            "code": code_version(),
             "engine": "inmemory",
             "seed": m.seed,
             "interrupted": False,

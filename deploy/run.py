@@ -389,6 +389,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
+            "code": code_version(),
             "seed": m.seed,
             "run_id": run_id,
             "interrupted": outcome.interrupted,
@@ -473,6 +474,26 @@ def _robot_stats(parts: Path) -> dict:
         except (OSError, ValueError, KeyError):
             continue
     return stats
+
+
+def code_version() -> dict:
+    """The code this run ran: the git commit of scout's checkout, and whether its code had changes.
+
+    ``{"commit": None, "modified": None}`` outside a git checkout (an
+    installed package, a copied tree): the run then says it does not know.
+    """
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=30).stdout.strip()
+        if not commit or not (root / ".git").exists():
+            return {"commit": None, "modified": None}
+        changes = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+                                  "agents", "world", "protocol", "deploy"], capture_output=True, text=True,
+                                 timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": None}
+    return {"commit": commit, "modified": bool(changes)}
 
 
 def _finite(o):

@@ -44,6 +44,8 @@ def _experiment(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_a_shortened_study_writes_every_output_and_a_second_call_runs_nothing_again(tmp_path):
+    from deploy import experiment as ex
+
     out = tmp_path / "study"
     res = _experiment(*STUDY, "--out", str(out), "--jobs", "2")
     assert res.returncode == 0, res.stderr[-2000:]
@@ -53,9 +55,14 @@ def test_a_shortened_study_writes_every_output_and_a_second_call_runs_nothing_ag
     for config in ("full", "voronoi"):
         for seed in (0, 1):
             run = out / config / f"seed{seed}"
-            for name in ("metrics.csv", "targets.csv", "summary.json", "scenario.toml"):
+            for name in ("metrics.csv", "targets.csv", "summary.json", "scenario.toml", "series.csv.gz"):
                 assert (run / name).exists(), (run, name)
             assert len((run / "metrics.csv").read_text().splitlines()) == 61
+            series, floor = ex.load_series(run)  # the run's result for the study, to 0.1 mm of OSPA
+            raw = ex.read_run(run)
+            for key in ("ospa_m", "ospa_c1", "ospa_c10", "ospa_loc", "explored"):
+                np.testing.assert_allclose(series[key], raw[key], rtol=0, atol=6e-5)
+            assert np.array_equal(series["estimated"], raw["estimated"]) and len(floor["ospa_c10"]) == 60
     md = (out / "results.md").read_text()
     assert "| full | 2 |" in md and "| voronoi | 2 |" in md and "| oracle (floor) | 2 |" in md
     rows = list(csv.DictReader((out / "results.csv").read_text().splitlines()))
@@ -68,10 +75,19 @@ def test_a_shortened_study_writes_every_output_and_a_second_call_runs_nothing_ag
     assert again.returncode == 0, again.stderr[-2000:]
     assert "4 of 4 runs already complete: not run again" in again.stdout and "/4 runs (" not in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/seed*/*")} == stamps
+    # Kept without their raw outputs (as a study is committed), the runs still resume and summarise the same.
+    md = (out / "results.md").read_text()
+    for p in [*out.glob("*/seed*/metrics.csv"), *out.glob("*/seed*/targets.csv")]:
+        p.unlink()
+    (out / "results.md").unlink()
+    stripped = _experiment(*STUDY, "--out", str(out), "--jobs", "2")
+    assert "4 of 4 runs already complete" in stripped.stdout and (out / "results.md").read_text() == md
+    assert "Code of the runs: " in md and "none complete" not in md
     # A different scenario is a different result: a run is complete only for the very scenario it ran.
     shorter = _experiment("fig4", "--configs", "full", "--seeds", "0", "--duration", "30", "--robots", "4",
                           "--engine", "inmemory", "--out", str(out))
     assert shorter.returncode == 0 and "1/1 runs (0 already complete)" in shorter.stdout, shorter.stdout
+    assert len(ex.load_series(out / "full" / "seed0")[0]["time_s"]) == 30  # its own series, not the earlier run's
 
 
 def test_a_study_on_a_dask_cluster_writes_the_same_runs(tmp_path):
@@ -144,3 +160,18 @@ def test_the_oracle_filters_each_true_track_below_its_measurement_noise():
     err = [np.linalg.norm(est[s][0] - tracks[7][1][int(s)]) for s in t[100:]]
     raw = 0.5 * np.sqrt(np.pi / 2)  # mean distance of a measurement from the truth (sigma = 0.5 m)
     assert 0.0 < np.mean(err) < 0.8 * raw
+
+
+def test_a_series_that_is_not_the_runs_own_is_refused_by_name(tmp_path):
+    from deploy import experiment as ex
+    from protocol.errors import ConfigError
+
+    (tmp_path / "scenario.toml").write_text("[mission]\nseed = 1\n")
+    (tmp_path / ex.SERIES).write_bytes(b"not gzip")
+    with pytest.raises(ConfigError, match="not a gzipped series"):
+        ex.load_series(tmp_path)
+    import gzip
+
+    (tmp_path / ex.SERIES).write_bytes(gzip.compress(b"# scenario sha256 0000\ntime_s\n"))
+    with pytest.raises(ConfigError, match="another scenario.*targets.csv is gone"):
+        ex.load_series(tmp_path)
