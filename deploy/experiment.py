@@ -53,7 +53,7 @@ from typing import Any, Callable
 import numpy as np
 
 from deploy import scenario as scen
-from protocol.errors import ConfigError
+from protocol.errors import ConfigError, ScoutError
 from world.metrics import ospa, ospa_components
 
 STUDIES = Path(__file__).resolve().parent / "studies"
@@ -203,7 +203,11 @@ def run_one(spec: RunSpec) -> dict:
     if code != 0 or not is_complete(spec):
         return {"config": spec.config, "seed": spec.seed, "ok": False, "wall_s": wall,
                 "error": f"scout run exited with code {code}; see {d / 'run.log'}"}
-    load_series(d)  # in the worker: the series of every run is computed in parallel
+    try:
+        load_series(d)  # in the worker: the series of every run is computed in parallel
+    except (ScoutError, OSError, ValueError) as e:
+        return {"config": spec.config, "seed": spec.seed, "ok": False, "wall_s": wall,
+                "error": f"the run finished, but its series could not be written: {e}"}
     return {"config": spec.config, "seed": spec.seed, "ok": True, "wall_s": wall}
 
 
@@ -388,17 +392,18 @@ def oracle_estimates(tracks: dict[int, tuple[np.ndarray, np.ndarray]], noise_var
     return {t: np.array(v) for t, v in out.items()}
 
 
-def oracle_series(folder: Path, sc: scen.Scenario) -> dict[str, np.ndarray]:
-    """OSPA of the oracle over a run's true tracks (the series of :func:`read_run`), seeded by the run's seed."""
+def oracle_series(folder: Path, sc: scen.Scenario, times: np.ndarray) -> dict[str, np.ndarray]:
+    """OSPA of the oracle over a run's true tracks at ``times`` (the series of :func:`read_run`), seeded by
+    the run's seed."""
     tracks = truth_tracks(folder / "targets.csv")
     est = oracle_estimates(tracks, sc.world.noise_var_m2, sc.world.dt_s, np.random.default_rng([sc.mission.seed, 4]))
     truth, _ = targets_by_time(folder / "targets.csv")
-    return _ospa_series(sorted(truth), truth, est)
+    return _ospa_series(times, truth, est)
 
 
 #: A run's series file, and its columns with their printed digits (OSPA to 0.1 mm).
 SERIES = "series.csv.gz"
-_SERIES_COLUMNS = {"time_s": 3, "ospa_m": 4, "explored": 5, "true": 0, "estimated": 0,
+_SERIES_COLUMNS = {"time_s": 3, "ospa_m": 4, "explored": 6, "true": 0, "estimated": 0,
                    **{f"{w}{k}": 4 for w in ("", "oracle_") for k in _LAST_1000_S}}
 
 
@@ -409,18 +414,31 @@ def load_series(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarr
     ``metrics.csv``, ``targets.csv`` and ``scenario.toml`` and written there.
     """
     path = folder / SERIES
-    scenario = hashlib.sha256((folder / "scenario.toml").read_bytes()).hexdigest()
-    if path.exists() and _series_text(path).partition("\n")[0] != f"# scenario sha256 {scenario}":
-        if not (folder / "targets.csv").exists():
-            raise ConfigError(f"{path} is the series of another scenario than {folder / 'scenario.toml'}, and the "
-                              "run's targets.csv is gone: run it again", "series")
-        path.unlink()
+    raw = (folder / "metrics.csv").exists() and (folder / "targets.csv").exists()
+    try:
+        scenario = hashlib.sha256((folder / "scenario.toml").read_bytes()).hexdigest()
+    except OSError as e:
+        raise ConfigError(f"{folder} has no readable scenario.toml ({e.strerror})", "series") from None
+    if path.exists():
+        try:
+            header = _series_text(path).partition("\n")[0]
+        except ConfigError:
+            if not raw:
+                raise
+            header = ""  # unreadable, but the raw outputs are there to compute it again
+        if header != f"# scenario sha256 {scenario}":
+            if not raw:
+                raise ConfigError(f"{path} is the series of another scenario than {folder / 'scenario.toml'}, "
+                                  "and the run's metrics.csv or targets.csv is gone: run it again", "series")
+            path.unlink()
     if not path.exists():
+        if not raw:
+            raise ConfigError(f"{folder} has neither {SERIES} nor the metrics.csv and targets.csv to compute it "
+                              "from: run it again", "series")
         run = read_run(folder)
-        oracle = oracle_series(folder, scen.load(folder / "scenario.toml"))
-        n = len(run["time_s"])
+        oracle = oracle_series(folder, scen.load(folder / "scenario.toml"), run["time_s"])
         table = {**{k: run[k] for k in _SERIES_COLUMNS if not k.startswith("oracle_")},
-                 **{f"oracle_{k}": _fit(oracle[k], n) for k in _LAST_1000_S}}
+                 **{f"oracle_{k}": oracle[k] for k in _LAST_1000_S}}
         text = io.StringIO()
         text.write(f"# scenario sha256 {scenario}\n" + ",".join(_SERIES_COLUMNS) + "\n")
         for row in zip(*(table[k] for k in _SERIES_COLUMNS)):
@@ -430,7 +448,10 @@ def load_series(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarr
         tmp.write_bytes(gzip.compress(text.getvalue().encode(), mtime=0))
         tmp.replace(path)  # whole or absent: a run cut short mid-write leaves no half series
     rows = list(csv.DictReader(_series_text(path).splitlines()[1:]))
-    cols = {k: np.array([float(r[k]) for r in rows]) for k in _SERIES_COLUMNS}
+    try:
+        cols = {k: np.array([float(r[k]) for r in rows]) for k in _SERIES_COLUMNS}
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path} is not a series of this version (column or value {e})", "series") from None
     for k in ("true", "estimated"):
         cols[k] = cols[k].astype(int)
     run = {k: v for k, v in cols.items() if not k.startswith("oracle_")}
@@ -442,13 +463,6 @@ def _series_text(path: Path) -> str:
         return gzip.decompress(path.read_bytes()).decode()
     except (OSError, EOFError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path} is not a gzipped series: {e}", "series") from None
-
-
-def _fit(y: np.ndarray, n: int) -> np.ndarray:
-    """``y`` cut or padded with NaN to length ``n`` (the oracle's steps against the run's)."""
-    out = np.full(n, np.nan)
-    out[: min(n, len(y))] = y[:n]
-    return out
 
 
 def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:

@@ -98,6 +98,7 @@ def run_inmemory(sc, out: Path) -> dict:
     csv_sink = CsvSink(out)
     mon = Monitor(sc, sinks=[csv_sink])
     run_id = f"inmemory{m.seed}"
+    code = code_version()
     t0 = time.perf_counter()
     try:
         for _ in range(sc.steps):
@@ -114,7 +115,7 @@ def run_inmemory(sc, out: Path) -> dict:
         wall = time.perf_counter() - t0
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
-            "code": code_version(),
+            "code": code,
             "engine": "inmemory",
             "seed": m.seed,
             "interrupted": False,

@@ -329,6 +329,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     scenario_path = out / "scenario.toml"
     scenario_path.write_text(sc.to_toml())
     m = sc.mission
+    code = code_version()  # before anything starts: a checkout changed during the run does not count
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix="scout-")
     if router_endpoint:
@@ -389,7 +390,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
-            "code": code_version(),
+            "code": code,
             "seed": m.seed,
             "run_id": run_id,
             "interrupted": outcome.interrupted,
@@ -484,16 +485,16 @@ def code_version() -> dict:
     """
     root = Path(__file__).resolve().parent.parent
     try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                timeout=30).stdout.strip()
-        if not commit or not (root / ".git").exists():
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "HEAD"], capture_output=True,
+                              text=True, timeout=30)
+        if head.returncode != 0 or not (root / ".git").exists():
             return {"commit": None, "modified": None}
-        changes = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+        changes = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--",
                                   "agents", "world", "protocol", "deploy"], capture_output=True, text=True,
-                                 timeout=30).stdout.strip()
+                                 timeout=30)
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "modified": None}
-    return {"commit": commit, "modified": bool(changes)}
+    return {"commit": head.stdout.strip(), "modified": changes.returncode != 0 or bool(changes.stdout.strip())}
 
 
 def _finite(o):

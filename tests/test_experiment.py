@@ -167,6 +167,8 @@ def test_a_series_that_is_not_the_runs_own_is_refused_by_name(tmp_path):
     from protocol.errors import ConfigError
 
     (tmp_path / "scenario.toml").write_text("[mission]\nseed = 1\n")
+    with pytest.raises(ConfigError, match="has neither series.csv.gz nor the metrics.csv and targets.csv"):
+        ex.load_series(tmp_path)
     (tmp_path / ex.SERIES).write_bytes(b"not gzip")
     with pytest.raises(ConfigError, match="not a gzipped series"):
         ex.load_series(tmp_path)

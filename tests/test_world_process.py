@@ -95,17 +95,15 @@ def test_world_survives_bad_messages_and_a_killed_robot(procs):
 
 async def _hold_robot_token_past_the_final_tick(procs, world) -> bool:
     """Join as robot 0, wait for the final tick, stay 2 s; True if the world was still there then."""
-    loop = asyncio.get_running_loop()
-    with open_session(procs.client) as watcher:
-        clock = Bus(watcher, loop).subscribe(keys.clock_key(RUN))
-        with open_session(procs.client) as robot:
-            robot_bus = Bus(robot, loop)  # holds the token: an unreferenced token is undeclared at once
-            robot_bus.declare_token(keys.alive_key(RUN, "robot", 0))
-            tick = codec.decode((await asyncio.wait_for(clock.get(), 60.0))[1], ClockTick)
-            assert tick.final and tick.step == 0
-            await asyncio.sleep(2.0)
-            still_there = world.poll() is None
-        return still_there  # robot 0's session is closed: it has left
+    with open_session(procs.client) as session:  # one session: the subscription is declared before the token
+        clock = Bus(session, asyncio.get_running_loop()).subscribe(keys.clock_key(RUN))
+        token = session.liveliness().declare_token(keys.alive_key(RUN, "robot", 0))
+        tick = codec.decode((await asyncio.wait_for(clock.get(), 60.0))[1], ClockTick)
+        assert tick.final and tick.step == 0
+        await asyncio.sleep(2.0)
+        still_there = world.poll() is None
+        token.undeclare()  # robot 0 leaves
+        return still_there
 
 
 def test_the_world_goes_only_after_every_live_robot_has_left(procs):

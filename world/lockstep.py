@@ -49,7 +49,7 @@ class LockStep:
     steps: int
     state: str = STARTING
     step: int = 0
-    live: set[int] = field(default_factory=set)  # joined and not retired
+    live: set[int] = field(default_factory=set)  # joined, not retired, not left after the end
     retired: set[int] = field(default_factory=set)  # dead, never live again
     commanded: set[int] = field(default_factory=set)  # live robots with a command for this step
 
