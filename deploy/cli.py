@@ -230,7 +230,13 @@ def cmd_experiment(args) -> int:
     print(f"scout experiment: study {study.name}, {len(specs)} runs ({len({s.config for s in specs})} "
           f"configurations x {len({s.seed for s in specs})} seeds), engine {args.engine}, on {where}; "
           f"output in {out}", flush=True)
-    results = ex.run_study(specs, jobs=jobs, dask_address=args.dask, report=lambda line: print(line, flush=True))
+    if args.summarise_only:
+        results = []
+        print(f"{sum(ex.is_complete(s) for s in specs)} of {len(specs)} runs complete: summarising those, "
+              "running nothing", flush=True)
+    else:
+        results = ex.run_study(specs, jobs=jobs, dask_address=args.dask,
+                               report=lambda line: print(line, flush=True))
     failed = [r for r in results if not r["ok"]]
     ex.summarise(study, specs, out)
     print(f"results: {out}/results.md, results.csv, fig4.png, explored.png")
@@ -337,6 +343,8 @@ def make_parser() -> argparse.ArgumentParser:
                    help="each run's engine (see scout run --engine)")
     p.add_argument("--dask", default=None, metavar="ADDRESS",
                    help="send the runs to this Dask scheduler (dask.distributed) instead of local processes")
+    p.add_argument("--summarise-only", action="store_true",
+                   help="run nothing: write the results and figures of the runs already complete")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("router", help="a plain Zenoh router")

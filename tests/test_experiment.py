@@ -83,6 +83,10 @@ def test_a_shortened_study_writes_every_output_and_a_second_call_runs_nothing_ag
     stripped = _experiment(*STUDY, "--out", str(out), "--jobs", "2")
     assert "4 of 4 runs already complete" in stripped.stdout and (out / "results.md").read_text() == md
     assert "Code of the runs: " in md and "none complete" not in md
+    # Summarise only: nothing runs, even for a run that is not complete (here: a third seed).
+    only = _experiment(*[("0,1,2" if a == "0,1" else a) for a in STUDY], "--out", str(out), "--summarise-only")
+    assert only.returncode == 0 and "4 of 6 runs complete: summarising those" in only.stdout, only.stdout
+    assert not (out / "full" / "seed2").exists() and (out / "results.md").read_text() == md
     # A different scenario is a different result: a run is complete only for the very scenario it ran.
     shorter = _experiment("fig4", "--configs", "full", "--seeds", "0", "--duration", "30", "--robots", "4",
                           "--engine", "inmemory", "--out", str(out))
