@@ -566,6 +566,10 @@ def _results_markdown(study: Study, rows: list[dict], duration: float, c_run: fl
     return "\n".join(lines) + "\n"
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def _pyplot():
     import matplotlib
 
@@ -591,7 +595,7 @@ def _plot_ospa(study: Study, runs, oracle, c_run, path: Path) -> None:
             dt = float(t[1] - t[0]) if n > 1 else 1.0
             ys = np.array([smooth(r["ospa_m"][:n], dt) for r in per_seed.values()])
             col = colours[k % len(colours)]
-            ax.plot(t, ys.mean(axis=0), color=col, lw=1.4 if k == 0 else 1.0, label=f"{label} ({len(ys)} seeds)")
+            ax.plot(t, ys.mean(axis=0), color=col, lw=1.4 if k == 0 else 1.0, label=f"{label} ({_seeds(len(ys))})")
             ax.fill_between(t, ys.min(axis=0), ys.max(axis=0), color=col, alpha=0.15, lw=0)
         if oracle and c_run in CUTOFFS_M:
             key = f"ospa_c{c_run:g}"
@@ -618,7 +622,7 @@ def _plot_explored(study: Study, runs, path: Path) -> None:
         n = min(len(r["time_s"]) for r in per_seed.values())
         t = next(iter(per_seed.values()))["time_s"][:n]
         ax.plot(t, np.mean([r["explored"][:n] for r in per_seed.values()], axis=0),
-                color="black" if c == next(iter(study.configs)) else None, label=f"{c} ({len(per_seed)} seeds)")
+                color="black" if c == next(iter(study.configs)) else None, label=f"{c} ({_seeds(len(per_seed))})")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("explored fraction (mean over seeds)")
     ax.set_ylim(0, 1.02)
