@@ -533,7 +533,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _pm(row: dict, key: str, digits: int = 3) -> str:
     m, s = row.get(f"{key}_mean"), row.get(f"{key}_std")
     if m is None or (isinstance(m, float) and math.isnan(m)):
-        return "-"
+        return "never" if row.get(f"{key}_missing") else "-"
     missing = row.get(f"{key}_missing", 0)
     return f"{m:.{digits}f} ± {s:.{digits}f}" + (f" ({missing} never)" if missing else "")
 
