@@ -181,6 +181,12 @@ class Monitor:
         log.warning("monitor: bad message on %s: %s", key, e)
 
     # --- evaluation ------------------------------------------------------------
+    @property
+    def complete(self) -> bool:
+        """Every step is evaluated and the world's final ground truth has come: nothing more is to come."""
+        steps = self.sc.steps
+        return self.done_step >= steps - 1 and steps in self.truths
+
     def _try_finalise(self) -> None:
         while True:
             k = self.done_step + 1

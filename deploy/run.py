@@ -190,7 +190,10 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
         dead_reported: set[int] = set()
         progress_step, progress_t = mon.done_step, time.monotonic()
         try:
-            while fleet.world.poll() is None and not stop_event.is_set():
+            # The world waits for this supervisor's token before step 0 and for its leaving after the
+            # final tick: the supervisor stays until every step is evaluated (or the watchdog reports a
+            # stall), so no estimate still on its way through the world's router is lost.
+            while not mon.complete and fleet.world.poll() is None and not stop_event.is_set():
                 await asyncio.sleep(0.2)
                 if not full:
                     want = audit_window(mon.done_step + 1)
@@ -220,19 +223,11 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                     last_print = now
                     line = progress_line(mon.records[-1], steps, dt_s, now - t0, idle_s)
                     print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
-            # Let the last estimates arrive: as long as steps keep being completed (a loaded machine
-            # delivers them late), until none has been for 10 s.
-            last_done, idle_since = mon.done_step, time.monotonic()
-            while (mon.done_step < steps - 1 and time.monotonic() - idle_since < 10.0 and not stop_event.is_set()
-                   and outcome.stalled is None):
-                await asyncio.sleep(0.05)
-                if mon.done_step != last_done:
-                    last_done, idle_since = mon.done_step, time.monotonic()
             world = fleet.world
             if world.poll() is not None and world.returncode != 0 and not stop_event.is_set():
                 outcome.failed["world"] = f"exited with code {world.returncode}: {_last_line(fleet.world_log)}"
                 print(f"\nscout run: the world process died: {outcome.failed['world']}", file=sys.stderr, flush=True)
-            elif mon.done_step < steps - 1 and outcome.stalled is None and not stop_event.is_set():
+            elif not mon.complete and outcome.stalled is None and not stop_event.is_set() and not outcome.failed:
                 log.warning("monitor: the world finished, but steps after %d were never complete "
                             "(estimates or statuses missing)", mon.done_step)
         finally:
@@ -353,8 +348,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
     outcome = Outcome()
     t_start = time.monotonic()
-    fleet = Fleet(spawn(scout_command("world", "--run", run_id, "--scenario", str(scenario_path), *rec_args("world"),
-                                      *router.as_args()), str(out / "world.log")), out / "world.log")
+    fleet = Fleet(spawn(scout_command("world", "--run", run_id, "--scenario", str(scenario_path), "--await-supervisor",
+                                      *rec_args("world"), *router.as_args()), str(out / "world.log")), out / "world.log")
     injector = None
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:

@@ -114,3 +114,18 @@ def test_monitor_flags_a_neighbour_message_to_a_robot_that_is_not_a_link():
     assert out["bad_messages_seen"] == 2 and not mon.pending_nbr
     assert out["messages_per_robot"]["1"] == 4 and out["neighbour_audit"]["messages_seen_per_robot"]["1"] == 6
     assert [audit_window(k) for k in (0, 9, 10, 99, 100, 109, 110)] == [True, True, False, False, True, True, False]
+
+
+def test_the_run_is_complete_only_once_every_step_is_evaluated_and_the_final_truth_came():
+    # The supervisor stays (and the world with it) until then, however late the last reports come.
+    mon = Monitor(_scenario(duration_s=2.0))  # steps 0 and 1, then the final truth of step 2
+    for k in (0, 1):
+        mon.dispatch(keys.truth_key("m"), truth(k, [(1.0, 1.0)]))
+        for i in (0, 1):
+            mon.dispatch(keys.est_key("m", i), estimates(k, i, [(1.0, 1.0)]))
+        assert not mon.complete
+        for i in (0, 1):
+            mon.dispatch(keys.status_key("m", i), status(k, [1 - i], sender=i))
+    assert mon.done_step == 1 and not mon.complete  # the final truth is still on its way
+    mon.dispatch(keys.truth_key("m"), truth(2, [(1.0, 1.0)]))
+    assert mon.complete

@@ -11,7 +11,7 @@ import pytest
 
 from deploy.cli import build_world, make_parser
 from protocol import codec, keys
-from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, messages_equal
+from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, WaitReport, messages_equal
 from protocol.io.transport import Bus, open_session
 from world.io.scripted_fleet import read_record
 
@@ -112,4 +112,46 @@ def test_the_world_goes_only_after_every_live_robot_has_left(procs):
     world = procs.start("world", *world_args(1, 0), *procs.router.as_args())
     procs.wait_for_endpoint(world)
     assert asyncio.run(_hold_robot_token_past_the_final_tick(procs, world)), "the world went before robot 0 left"
+    assert world.wait(30) == 0, procs.log("world")
+
+
+async def _supervisor_joins_late(procs, world, robot, steps: int) -> dict:
+    """Watch as the supervisor would, declaring its token only once the world says it waits for it."""
+    with open_session(procs.client) as session:
+        bus = Bus(session, asyncio.get_running_loop())
+        truth, waits = bus.subscribe(keys.truth_key(RUN)), bus.subscribe(keys.wait_key(RUN, "world", 0))
+
+        async def wait_report(words: str) -> WaitReport:
+            async with asyncio.timeout(60.0):
+                while True:
+                    w = codec.decode((await waits.get())[1], WaitReport)
+                    if words in w.waiting_for:
+                        return w
+
+        seen: dict = {"before": (await wait_report("the supervisor to come alive")).step}
+        seen["truths_before"] = truth.qsize()
+        token = session.liveliness().declare_token(keys.alive_key(RUN, "supervisor", 0))
+        got = []
+        while not got or got[-1] < steps:
+            got.append(codec.decode((await asyncio.wait_for(truth.get(), 60.0))[1], GroundTruth).step)
+        seen["truth_steps"] = got
+        seen["robot_exit"] = await asyncio.to_thread(robot.wait, 60)
+        seen["waits_to_leave"] = (await wait_report("the supervisor to leave")).step
+        seen["world_there"] = world.poll() is None
+        token.undeclare()
+        return seen
+
+
+def test_the_world_starts_after_the_supervisor_and_goes_after_it(procs):
+    # The supervisor declares its token after its subscriptions: a world that waits for it loses no step's
+    # truth to a late supervisor, and the robots' last estimates still pass its router when it stays.
+    steps = 3
+    world = procs.start("world", *world_args(1, steps), "--await-supervisor", *procs.router.as_args())
+    procs.wait_for_endpoint(world)
+    robot = procs.start("robot-0", "fake-robot", "--run", RUN, "--id", "0", *procs.client.as_args())
+    seen = asyncio.run(_supervisor_joins_late(procs, world, robot, steps))
+    assert seen["before"] == 0 and seen["truths_before"] == 0, seen
+    assert seen["truth_steps"] == list(range(steps + 1)), seen  # every step, from step 0
+    assert seen["robot_exit"] == 0, procs.log("robot-0")
+    assert seen["waits_to_leave"] == steps and seen["world_there"], seen
     assert world.wait(30) == 0, procs.log("world")

@@ -4,7 +4,9 @@ A thin asyncio shell around :class:`world.sim.World` and the lock-step
 rules of :class:`world.lockstep.LockStep`:
 
 1. Wait until every expected robot's liveliness token is present (a robot
-   whose token vanished is retired; nothing is decided by a timeout).
+   whose token vanished is retired; nothing is decided by a timeout) and,
+   with ``await_supervisor``, the supervisor's token too: the supervisor
+   declares it after its subscriptions, so it sees every step from step 0.
 2. For each step: the readings are ready, a :class:`ClockTick` is
    published; each robot queries its :class:`SensorReading` on its sensor
    key and answers with a :class:`MotionCommand` on its command key. When
@@ -15,7 +17,9 @@ rules of :class:`world.lockstep.LockStep`:
    the world waits until every live robot has left (its token vanished)
    before it goes: Zenoh does not order the world's own token vanishing
    after its last tick, so a robot could otherwise see the world die
-   before its final tick arrives.
+   before its final tick arrives. With ``await_supervisor`` it also waits
+   until the supervisor has left: the world is the router of a local run,
+   and the robots' last estimates may still be on their way through it.
 
 While a step waits, the world publishes a :class:`WaitReport` naming the
 robots it waits for every ``report_every_s`` (for the supervisor's
@@ -53,6 +57,7 @@ class WorldRunSettings:
     steps: int  # number of lock-steps to simulate
     expected_robots: int  # robots 0..n-1 the world waits for at start-up
     report_every_s: float = 5.0  # while a step waits, publish a WaitReport this often [s] (never decides)
+    await_supervisor: bool = False  # start only once the supervisor is live, go only once it has left
 
 
 @dataclass
@@ -76,6 +81,7 @@ class WorldServer:
         self.stats = StepStats()
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
         self._changed = asyncio.Event()
+        self.supervisor = "absent"  # its liveliness token: "absent" (not yet seen), "live", then "gone"
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -134,6 +140,26 @@ class WorldServer:
                 self._prepare_replies()
         self._changed.set()
 
+    def on_supervisor_liveliness(self, key: str, kind: str) -> None:
+        if kind == "put" and self.supervisor == "absent":
+            self.supervisor = "live"
+        elif kind == "delete":
+            self.supervisor = "gone"
+        self._changed.set()
+
+    def _waiting_for(self) -> str:
+        """What the world waits for now, in words (for its wait reports)."""
+        parts = []
+        if self.run.await_supervisor and self.supervisor == "absent":
+            parts.append("the supervisor to come alive")
+        what = self.gate.waiting_for()
+        if self.gate.state == STARTING or (what and self.supervisor != "absent") or not self.run.await_supervisor:
+            verb = {STARTING: "to come alive", RUNNING: "to command"}.get(self.gate.state, "to leave")
+            parts.append(f"robots {what} {verb}")
+        if self.run.await_supervisor and self.gate.left and self.supervisor == "live":
+            parts.append("the supervisor to leave")
+        return "; ".join(parts)
+
     def _prepare_replies(self) -> None:
         w = self.world
         replies = {i: codec.encode(w.reading(i)) for i in w.robots}
@@ -155,9 +181,7 @@ class WorldServer:
                 await asyncio.wait_for(self._changed.wait(), self.run.report_every_s)
             except TimeoutError:
                 waited_s += self.run.report_every_s
-                what = self.gate.waiting_for()
-                verb = {STARTING: "to come alive", RUNNING: "to command"}.get(self.gate.state, "to leave")
-                text = f"robots {what} {verb}"[:3900] + f" (waited {waited_s:.0f} s)"
+                text = self._waiting_for()[:3900] + f" (waited {waited_s:.0f} s)"
                 log.info("step %d: waiting for %s", self.gate.step, text)
                 self.bus.put(keys.wait_key(self.run.run_id, "world", 0), codec.encode(
                     WaitReport(step=self.gate.step, role="world", id=0, waiting_for=text)))
@@ -168,11 +192,16 @@ class WorldServer:
             asyncio.ensure_future(pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
             asyncio.ensure_future(pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
         ]
+        if run.await_supervisor:
+            pumps.append(asyncio.ensure_future(pump(bus.watch_liveliness(
+                keys.alive_key(run.run_id, "supervisor", 0)), self.on_supervisor_liveliness)))
+        sup_ok = (lambda: self.supervisor != "absent") if run.await_supervisor else (lambda: True)
+        sup_left = (lambda: self.supervisor == "gone") if run.await_supervisor else (lambda: True)
         bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
         bus.declare_token(keys.alive_key(run.run_id, "world", 0))
         try:
-            await self._wait_until(lambda: gate.state != STARTING)
+            await self._wait_until(lambda: gate.state != STARTING and sup_ok())
             for i in w.robots:
                 if i not in gate.live:
                     w.retire(i)
@@ -191,7 +220,7 @@ class WorldServer:
             self._prepare_replies()
             bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=True)))
             self._publish_truth()
-            await self._wait_until(lambda: gate.left)
+            await self._wait_until(lambda: gate.left and sup_left())
             return self.stats
         finally:
             for p in pumps:
