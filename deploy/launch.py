@@ -63,13 +63,23 @@ def wait_all(procs: Sequence[subprocess.Popen], timeout_s: float) -> list[int | 
     return codes
 
 
-def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float = 30.0) -> None:
-    """Block until ``proc`` listens on the unix-socket ``endpoint`` (its socket file exists)."""
+def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float | None = 30.0,
+                      report=None, report_every_s: float = 10.0) -> None:
+    """Block until ``proc`` listens on the unix-socket ``endpoint`` (its socket file exists).
+
+    ``timeout_s`` None waits as long as ``proc`` lives (a busy machine can take minutes to import a
+    process's packages), calling ``report(waited_s)`` every ``report_every_s`` meanwhile.
+    """
     path = endpoint.split("/", 1)[1]
-    deadline = time.monotonic() + timeout_s
+    t0 = time.monotonic()
+    next_report = t0 + report_every_s
     while not os.path.exists(path):
         if proc.poll() is not None:
             raise RuntimeError(f"process exited with code {proc.returncode} before listening: {proc.args}")
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if timeout_s is not None and now - t0 > timeout_s:
             raise RuntimeError(f"no listener on {endpoint} after {timeout_s} s")
+        if report is not None and now >= next_report:
+            report(now - t0)
+            next_report = now + report_every_s
         time.sleep(0.02)

@@ -354,7 +354,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         if router_endpoint is None:
-            wait_for_endpoint(fleet.world, endpoint, 60.0)
+            # However long the world takes to start (its imports, on a busy machine), while it lives.
+            wait_for_endpoint(fleet.world, endpoint, None, report=lambda s: print(
+                f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
         ids = list(range(m.robots))
         for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
             name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from deploy import scenario as scen
-from deploy.launch import spawn, stop
+from deploy.launch import spawn, stop, wait_for_endpoint
 from deploy.run import run_mission
 from helpers import assert_nothing_left, pids_of_role, processes_mentioning, start_cli_run, stop_all, wait_for_steps
 from protocol.errors import ConfigError
@@ -326,3 +326,16 @@ def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):
     assert len(dumps) == 1
     names = {fn for (_file, _line, fn) in pstats.Stats(str(dumps[0])).stats}
     assert "field_of_view" in names
+
+
+def test_the_supervisor_waits_for_a_slow_world_to_listen_as_long_as_it_lives(tmp_path):
+    # No start-up deadline: a busy machine can take minutes to import; the wait is reported meanwhile.
+    sock = tmp_path / "router.sock"
+    slow = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep(1.0); open({str(sock)!r}, 'w')"])
+    reports = []
+    wait_for_endpoint(slow, f"unixsock-stream/{sock}", None, report=reports.append, report_every_s=0.2)
+    assert sock.exists() and reports and reports == sorted(reports)
+    slow.wait(10)
+    dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(4)"])
+    with pytest.raises(RuntimeError, match="exited with code 4 before listening"):
+        wait_for_endpoint(dead, f"unixsock-stream/{tmp_path / 'never.sock'}", None)
