@@ -73,7 +73,7 @@ def cmd_world(args) -> int:
         sc = scen.load(args.scenario)
         steps, robots = sc.steps, sc.mission.robots
     run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
-                           await_supervisor=args.await_supervisor)
+                           await_supervisor=args.await_supervisor is not None, supervisor_pid=args.await_supervisor)
     stats = asyncio.run(run_world(world, run, settings_from_args(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "
@@ -261,8 +261,9 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("world", help="run the world process")
     _world_parser(p)
-    p.add_argument("--await-supervisor", action="store_true",
-                   help="start step 0 only once the supervisor is live, and go only once it has left")
+    p.add_argument("--await-supervisor", type=int, default=None, metavar="PID",
+                   help="start step 0 only once the supervisor is live, and go only once it has left; PID is the "
+                        "supervisor's, this process's parent (if the parent goes before its token appears, so does the world)")
     _recording_args(p)
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=cmd_world)

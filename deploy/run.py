@@ -20,7 +20,9 @@ supervises the run:
   watchdog ends a run in which no step completes for
   ``mission.stall_timeout_s`` as stalled.
 
-When the world finishes (or on Ctrl-C, or when the world dies) it stops
+The world waits for the supervisor (its liveliness token) before step 0
+and after the final tick. When every step is evaluated (or on Ctrl-C, a
+stall, a failure, or when the world dies) the supervisor leaves, stops
 every process, killing those that hang, merges the processes' Rerun files
 into ``recording.rrd`` and writes ``summary.json``: what was recorded so far
 is never lost.
@@ -157,7 +159,8 @@ class Fleet:
 
 async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: Fleet, sc: scen.Scenario,
                      stop_event: asyncio.Event, injector: FaultInjector, outcome: Outcome) -> None:
-    """Feed the monitor, carry out the faults, watch the processes and the progress, until the world ends."""
+    """Feed the monitor, carry out the faults, watch the processes and the progress, until every step is
+    evaluated (or a stall, a failure, Ctrl-C, or the world's death)."""
     steps, dt_s = sc.steps, sc.world.dt_s
     with open_session(settings) as session:
         loop = asyncio.get_running_loop()
@@ -182,8 +185,12 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                     injector.on_step(step, loop, t0)
             mon.dispatch(key, data)
 
-        auditing = full
+        auditing = full or audit_window(0)
+        if auditing and not full:  # step 0 is in a window: subscribed before the world can tick it
+            bus.subscribe(keys.nbr_all(run_id), into=inbox)
         pumps = [asyncio.ensure_future(pump(inbox, dispatch))]
+        # After the subscriptions, on the same session: the router knows them before it forwards the
+        # token, so the world (which ticks step 0 only once it sees the token) loses none to a late start.
         bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
         tty = sys.stdout.isatty()
         last_print = 0.0
@@ -228,7 +235,8 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                 outcome.failed["world"] = f"exited with code {world.returncode}: {_last_line(fleet.world_log)}"
                 print(f"\nscout run: the world process died: {outcome.failed['world']}", file=sys.stderr, flush=True)
             elif not mon.complete and outcome.stalled is None and not stop_event.is_set() and not outcome.failed:
-                log.warning("monitor: the world finished, but steps after %d were never complete "
+                # The world goes only after this supervisor has left: it went early (it lost the token).
+                log.warning("monitor: the world ended early, and steps after %d were never complete "
                             "(estimates or statuses missing)", mon.done_step)
         finally:
             if tty:
@@ -348,16 +356,34 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
     outcome = Outcome()
     t_start = time.monotonic()
-    fleet = Fleet(spawn(scout_command("world", "--run", run_id, "--scenario", str(scenario_path), "--await-supervisor",
-                                      *rec_args("world"), *router.as_args()), str(out / "world.log")), out / "world.log")
+    world_cmd = scout_command("world", "--run", run_id, "--scenario", str(scenario_path),
+                              "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args())
+    fleet = Fleet(spawn(world_cmd, str(out / "world.log")), out / "world.log")
     injector = None
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+
+    def interrupt(*_):  # until the supervision has its own handlers: stop what was started, keep what was recorded
+        outcome.interrupted = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
     try:
         if router_endpoint is None:
-            # However long the world takes to start (its imports, on a busy machine), while it lives.
-            wait_for_endpoint(fleet.world, endpoint, None, report=lambda s: print(
-                f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
-        ids = list(range(m.robots))
+            # A busy machine can take minutes to import the world's packages: it is allowed what the
+            # watchdog allows before the first step, reported meanwhile.
+            limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
+            try:
+                wait_for_endpoint(fleet.world, endpoint, limit_s, report=lambda s: print(
+                    f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
+            except RuntimeError:
+                if fleet.world.poll() is None:
+                    outcome.stalled = f"the world process was not listening after {limit_s:.0f} s"
+                else:
+                    outcome.failed["world"] = (f"exited with code {fleet.world.returncode} before listening: "
+                                               f"{_last_line(fleet.world_log)}")
+                print(f"\nscout run: {outcome.stalled or outcome.failed['world']}", file=sys.stderr, flush=True)
+        world_up = not (outcome.stalled or outcome.failed)
+        ids = list(range(m.robots)) if world_up else []
         for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
             name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
             fleet.robots.append(spawn(scout_command(
@@ -366,7 +392,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             fleet.robot_logs.append(out / f"{name}.log")
         injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
                                  m.agents_per_process, sc.faults_seed)
-        _run_supervision(run_id, client, mon, fleet, sc, injector, outcome)
+        if world_up:
+            _run_supervision(run_id, client, mon, fleet, sc, injector, outcome)
         if not outcome.interrupted and outcome.stalled is None and not outcome.failed:
             for p in fleet.processes:
                 try:

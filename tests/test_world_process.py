@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,7 +150,7 @@ def test_the_world_starts_after_the_supervisor_and_goes_after_it(procs):
     # The supervisor declares its token after its subscriptions: a world that waits for it loses no step's
     # truth to a late supervisor, and the robots' last estimates still pass its router when it stays.
     steps = 3
-    world = procs.start("world", *world_args(1, steps), "--await-supervisor", *procs.router.as_args())
+    world = procs.start("world", *world_args(1, steps), "--await-supervisor", str(os.getpid()), *procs.router.as_args())
     procs.wait_for_endpoint(world)
     robot = procs.start("robot-0", "fake-robot", "--run", RUN, "--id", "0", *procs.client.as_args())
     seen = asyncio.run(_supervisor_joins_late(procs, world, robot, steps))
@@ -155,3 +159,34 @@ def test_the_world_starts_after_the_supervisor_and_goes_after_it(procs):
     assert seen["robot_exit"] == 0, procs.log("robot-0")
     assert seen["waits_to_leave"] == steps and seen["world_there"], seen
     assert world.wait(30) == 0, procs.log("world")
+
+
+def test_a_world_whose_supervisor_dies_before_it_came_alive_gives_up(procs):
+    # The supervisor is the world's parent: killed before it declared its token (e.g. SIGKILL while the
+    # robots start), the world must not wait for it forever.
+    log_path = procs.tmp / "world.log"
+    launcher = (
+        "import os; from deploy.launch import scout_command, spawn; "
+        f"w = spawn(scout_command(*{world_args(1, 3)!r}, '--await-supervisor', str(os.getpid()), "
+        f"*{procs.router.as_args()!r}), {str(log_path)!r}); print(w.pid, flush=True)")
+    out = subprocess.run([sys.executable, "-c", launcher], capture_output=True, text=True, timeout=60, check=True)
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.2)
+    gone = not _alive(pid)
+    if not gone:
+        os.kill(pid, signal.SIGKILL)
+    assert gone, log_path.read_text()
+    assert "the supervisor that started this world exited before it came alive" in log_path.read_text()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # an orphan reaped by init is gone; a zombie of ours would still answer signal 0
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False

@@ -22,7 +22,7 @@ rules of :class:`world.lockstep.LockStep`:
    and the robots' last estimates may still be on their way through it.
 
 While a step waits, the world publishes a :class:`WaitReport` naming the
-robots it waits for every ``report_every_s`` (for the supervisor's
+robots (or the supervisor) it waits for every ``report_every_s`` (for the supervisor's
 watchdog; the report never changes what the step contains).
 
 A malformed query or command never stops the world: it is logged and
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -57,7 +58,11 @@ class WorldRunSettings:
     steps: int  # number of lock-steps to simulate
     expected_robots: int  # robots 0..n-1 the world waits for at start-up
     report_every_s: float = 5.0  # while a step waits, publish a WaitReport this often [s] (never decides)
-    await_supervisor: bool = False  # start only once the supervisor is live, go only once it has left
+    # Start only once the supervisor is live, and go only once it has left. The supervisor is the parent
+    # process of this pid: if the world's parent is no longer that process before the token appears, the
+    # supervisor is gone and the world gives up.
+    await_supervisor: bool = False
+    supervisor_pid: int | None = None
 
 
 @dataclass
@@ -81,7 +86,7 @@ class WorldServer:
         self.stats = StepStats()
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
         self._changed = asyncio.Event()
-        self.supervisor = "absent"  # its liveliness token: "absent" (not yet seen), "live", then "gone"
+        self.supervisor = "absent"  # its liveliness token: "absent" (never seen), "live" (present) or "gone"
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -141,9 +146,13 @@ class WorldServer:
         self._changed.set()
 
     def on_supervisor_liveliness(self, key: str, kind: str) -> None:
-        if kind == "put" and self.supervisor == "absent":
+        """The supervisor's token: the world goes at the end only while it is absent (a token that vanished
+        when a starved router let its lease run out, and came back, still counts)."""
+        if kind == "put":
+            if self.supervisor == "gone":
+                log.warning("the supervisor's token is back (its lease had run out)")
             self.supervisor = "live"
-        elif kind == "delete":
+        else:
             self.supervisor = "gone"
         self._changed.set()
 
@@ -180,6 +189,9 @@ class WorldServer:
             try:
                 await asyncio.wait_for(self._changed.wait(), self.run.report_every_s)
             except TimeoutError:
+                if (self.run.await_supervisor and self.supervisor == "absent" and self.run.supervisor_pid is not None
+                        and os.getppid() != self.run.supervisor_pid):
+                    raise ScoutError("the supervisor that started this world exited before it came alive") from None
                 waited_s += self.run.report_every_s
                 text = self._waiting_for()[:3900] + f" (waited {waited_s:.0f} s)"
                 log.info("step %d: waiting for %s", self.gate.step, text)
