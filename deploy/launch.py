@@ -63,12 +63,12 @@ def wait_all(procs: Sequence[subprocess.Popen], timeout_s: float) -> list[int | 
     return codes
 
 
-def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float | None = 30.0,
+def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float = 30.0,
                       report=None, report_every_s: float = 10.0) -> None:
     """Block until ``proc`` listens on the unix-socket ``endpoint`` (its socket file exists).
 
-    ``timeout_s`` None waits as long as ``proc`` lives (a busy machine can take minutes to import a
-    process's packages), calling ``report(waited_s)`` every ``report_every_s`` meanwhile.
+    A busy machine can take minutes to import a process's packages: ``report(waited_s)`` is called
+    every ``report_every_s`` meanwhile. RuntimeError if ``proc`` exits first or ``timeout_s`` passes.
     """
     path = endpoint.split("/", 1)[1]
     t0 = time.monotonic()
@@ -77,7 +77,7 @@ def wait_for_endpoint(proc: subprocess.Popen, endpoint: str, timeout_s: float | 
         if proc.poll() is not None:
             raise RuntimeError(f"process exited with code {proc.returncode} before listening: {proc.args}")
         now = time.monotonic()
-        if timeout_s is not None and now - t0 > timeout_s:
+        if now - t0 > timeout_s:
             raise RuntimeError(f"no listener on {endpoint} after {timeout_s} s")
         if report is not None and now >= next_report:
             report(now - t0)

@@ -328,14 +328,14 @@ def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):
     assert "field_of_view" in names
 
 
-def test_the_supervisor_waits_for_a_slow_world_to_listen_as_long_as_it_lives(tmp_path):
-    # No start-up deadline: a busy machine can take minutes to import; the wait is reported meanwhile.
+def test_the_wait_for_a_slow_world_to_listen_is_reported_and_ends_when_it_dies(tmp_path):
+    # A busy machine can take minutes to import: the wait is reported meanwhile.
     sock = tmp_path / "router.sock"
     slow = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep(1.0); open({str(sock)!r}, 'w')"])
     reports = []
-    wait_for_endpoint(slow, f"unixsock-stream/{sock}", None, report=reports.append, report_every_s=0.2)
+    wait_for_endpoint(slow, f"unixsock-stream/{sock}", 60.0, report=reports.append, report_every_s=0.2)
     assert sock.exists() and reports and reports == sorted(reports)
     slow.wait(10)
     dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(4)"])
     with pytest.raises(RuntimeError, match="exited with code 4 before listening"):
-        wait_for_endpoint(dead, f"unixsock-stream/{tmp_path / 'never.sock'}", None)
+        wait_for_endpoint(dead, f"unixsock-stream/{tmp_path / 'never.sock'}", 600.0)
