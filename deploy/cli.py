@@ -73,7 +73,7 @@ def cmd_world(args) -> int:
         sc = scen.load(args.scenario)
         steps, robots = sc.steps, sc.mission.robots
     run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
-                           await_supervisor=args.await_supervisor is not None, supervisor_pid=args.await_supervisor)
+                           supervisor_pid=args.await_supervisor)
     stats = asyncio.run(run_world(world, run, settings_from_args(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "

@@ -5,7 +5,7 @@ rules of :class:`world.lockstep.LockStep`:
 
 1. Wait until every expected robot's liveliness token is present (a robot
    whose token vanished is retired; nothing is decided by a timeout) and,
-   with ``await_supervisor``, the supervisor's token too: the supervisor
+   with a ``supervisor_pid``, the supervisor's token too: the supervisor
    declares it after its subscriptions, so it sees every step from step 0.
 2. For each step: the readings are ready, a :class:`ClockTick` is
    published; each robot queries its :class:`SensorReading` on its sensor
@@ -17,7 +17,7 @@ rules of :class:`world.lockstep.LockStep`:
    the world waits until every live robot has left (its token vanished)
    before it goes: Zenoh does not order the world's own token vanishing
    after its last tick, so a robot could otherwise see the world die
-   before its final tick arrives. With ``await_supervisor`` it also waits
+   before its final tick arrives. With a supervisor it also waits
    until the supervisor has left: the world is the router of a local run,
    and the robots' last estimates may still be on their way through it.
 
@@ -58,10 +58,8 @@ class WorldRunSettings:
     steps: int  # number of lock-steps to simulate
     expected_robots: int  # robots 0..n-1 the world waits for at start-up
     report_every_s: float = 5.0  # while a step waits, publish a WaitReport this often [s] (never decides)
-    # Start only once the supervisor is live, and go only once it has left. The supervisor is the parent
-    # process of this pid: if the world's parent is no longer that process before the token appears, the
-    # supervisor is gone and the world gives up.
-    await_supervisor: bool = False
+    # With a supervisor (the pid of this process's parent), start only once it is live and go only once it
+    # has left; if the parent is gone before its token appears, the world gives up. None: no supervisor.
     supervisor_pid: int | None = None
 
 
@@ -156,16 +154,22 @@ class WorldServer:
             self.supervisor = "gone"
         self._changed.set()
 
+    @property
+    def _supervisor_absent(self) -> bool:
+        return self.run.supervisor_pid is not None and self.supervisor == "absent"
+
+    @property
+    def _supervisor_left(self) -> bool:
+        return self.run.supervisor_pid is None or self.supervisor == "gone"
+
     def _waiting_for(self) -> str:
         """What the world waits for now, in words (for its wait reports)."""
-        parts = []
-        if self.run.await_supervisor and self.supervisor == "absent":
-            parts.append("the supervisor to come alive")
+        parts = ["the supervisor to come alive"] if self._supervisor_absent else []
         what = self.gate.waiting_for()
-        if self.gate.state == STARTING or (what and self.supervisor != "absent") or not self.run.await_supervisor:
+        if what and not (self.gate.state == RUNNING and self._supervisor_absent):  # step 0 not yet ticked
             verb = {STARTING: "to come alive", RUNNING: "to command"}.get(self.gate.state, "to leave")
             parts.append(f"robots {what} {verb}")
-        if self.run.await_supervisor and self.gate.left and self.supervisor == "live":
+        if self.gate.left and not self._supervisor_left:
             parts.append("the supervisor to leave")
         return "; ".join(parts)
 
@@ -189,8 +193,7 @@ class WorldServer:
             try:
                 await asyncio.wait_for(self._changed.wait(), self.run.report_every_s)
             except TimeoutError:
-                if (self.run.await_supervisor and self.supervisor == "absent" and self.run.supervisor_pid is not None
-                        and os.getppid() != self.run.supervisor_pid):
+                if self._supervisor_absent and os.getppid() != self.run.supervisor_pid:
                     raise ScoutError("the supervisor that started this world exited before it came alive") from None
                 waited_s += self.run.report_every_s
                 text = self._waiting_for()[:3900] + f" (waited {waited_s:.0f} s)"
@@ -204,16 +207,14 @@ class WorldServer:
             asyncio.ensure_future(pump(bus.watch_liveliness(keys.alive_all(run.run_id, "robot")), self.on_liveliness)),
             asyncio.ensure_future(pump(bus.subscribe(keys.cmd_all(run.run_id)), self.on_command)),
         ]
-        if run.await_supervisor:
+        if run.supervisor_pid is not None:
             pumps.append(asyncio.ensure_future(pump(bus.watch_liveliness(
                 keys.alive_key(run.run_id, "supervisor", 0)), self.on_supervisor_liveliness)))
-        sup_ok = (lambda: self.supervisor != "absent") if run.await_supervisor else (lambda: True)
-        sup_left = (lambda: self.supervisor == "gone") if run.await_supervisor else (lambda: True)
         bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
         bus.declare_token(keys.alive_key(run.run_id, "world", 0))
         try:
-            await self._wait_until(lambda: gate.state != STARTING and sup_ok())
+            await self._wait_until(lambda: gate.state != STARTING and not self._supervisor_absent)
             for i in w.robots:
                 if i not in gate.live:
                     w.retire(i)
@@ -232,7 +233,7 @@ class WorldServer:
             self._prepare_replies()
             bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=True)))
             self._publish_truth()
-            await self._wait_until(lambda: gate.left and sup_left())
+            await self._wait_until(lambda: gate.left and self._supervisor_left)
             return self.stats
         finally:
             for p in pumps:
