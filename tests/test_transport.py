@@ -1,12 +1,17 @@
-"""The asyncio bridge of protocol.io.transport, without a Zenoh network."""
+"""The asyncio bridge of protocol.io.transport (without a Zenoh network), and its queries over one."""
 
 from __future__ import annotations
 
 import asyncio
 import sys
 import threading
+import time
 
-from protocol.io.transport import _Inbox
+import pytest
+
+from protocol import codec
+from protocol.messages import ErrorReply
+from protocol.io.transport import Bus, ZenohSettings, _Inbox, open_session, unix_endpoint
 
 
 def test_inbox_delivers_every_sample_pushed_from_several_threads_at_once_in_order():
@@ -76,3 +81,37 @@ def test_a_handler_that_raises_is_logged_and_the_next_samples_still_arrive(caplo
     asyncio.run(main())
     assert seen == [("k/1", b"a"), ("k/3", b"c")]
     assert "k/2" in caplog.text and "boom" in caplog.text
+
+
+@pytest.mark.process
+def test_a_query_that_times_out_returns_no_reply_and_a_rejection_returns_the_error(tmp_path):
+    """Zenoh answers a timed-out query with its own error reply ``Timeout``: that is not a malformed reply.
+
+    Under load the world answers a sensor query after the robot's query slice
+    ran out; the robot must see "no answer yet" and ask again, not log a bad
+    reply (``b"Timeout"`` is not msgpack).
+    """
+    endpoint = unix_endpoint("router", str(tmp_path))
+    rejection = codec.encode(ErrorReply(reason="no such robot"))
+
+    def answer(key: str, _payload: bytes) -> tuple[bool, bytes]:
+        if key.endswith("slow"):
+            time.sleep(0.6)  # past the query's timeout: the late reply goes nowhere
+            return True, b"late"
+        return False, rejection
+
+    async def main() -> tuple[list, list]:
+        with open_session(ZenohSettings(mode="router", listen=(endpoint,))) as server, \
+                open_session(ZenohSettings(mode="client", connect=(endpoint,))) as client:
+            Bus(server, asyncio.get_running_loop()).serve("t/*", answer)
+            bus = Bus(client, asyncio.get_running_loop())
+            deadline = time.monotonic() + 10.0
+            rejected = await bus.get("t/reject", b"", 5.0)
+            while not rejected and time.monotonic() < deadline:  # until the queryable is known here
+                rejected = await bus.get("t/reject", b"", 5.0)
+            return await bus.get("t/slow", b"", 0.2), rejected
+
+    slow, rejected = asyncio.run(main())
+    assert slow == []
+    assert rejected == [(False, rejection)]
+    assert codec.decode(rejected[0][1], ErrorReply).reason == "no such robot"

@@ -38,6 +38,10 @@ from protocol.errors import ConfigError
 log = logging.getLogger("scout.transport")
 
 MODES = ("peer", "client", "router")
+#: The encoding of every reply :meth:`Bus.serve` sends (msgpack, :mod:`protocol.codec`). Zenoh's own
+#: error replies (a query's ``Timeout``) are ``zenoh/string`` or ``zenoh/bytes``, so a reply of this
+#: encoding is one a queryable of ours sent.
+REPLY_ENCODING = zenoh.Encoding("application/msgpack")
 
 
 @dataclass(frozen=True)
@@ -276,9 +280,9 @@ class Bus:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             ok, data = answer(str(query.key_expr), payload)
             if ok:
-                query.reply(query.key_expr, data)
+                query.reply(query.key_expr, data, encoding=REPLY_ENCODING)
             else:
-                query.reply_err(data)
+                query.reply_err(data, encoding=REPLY_ENCODING)
 
         self._keep.append(self.session.declare_queryable(key, on_query))
 
@@ -300,11 +304,17 @@ class Bus:
         which cost three times the CPU and five times the latency here. Samples
         that arrive meanwhile wait in their inboxes. The wait ends at the
         timeout, or at once when the queried process (or the router) is gone.
+
+        Only replies a :meth:`serve` answer sent are returned. Zenoh's own
+        error replies (the string ``Timeout`` when the query times out, from
+        this session or from a router on the way) carry another encoding and
+        are dropped: a query that timed out returns no reply, not a malformed
+        one.
         """
         replies: list[tuple[bool, bytes]] = []
         for reply in self.session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is not None:
                 replies.append((True, reply.ok.payload.to_bytes()))
-            else:
+            elif str(reply.err.encoding) == str(REPLY_ENCODING):
                 replies.append((False, reply.err.payload.to_bytes()))
         return replies
