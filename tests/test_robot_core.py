@@ -181,14 +181,17 @@ def test_config_rejects_impossible_values():
 
 
 def test_paper_mission_explores_and_switches_strategies():
-    """20 robots, 20 targets on the paper map: the building gets explored and all strategies occur."""
+    """20 robots, 20 targets on the paper map: within 260 steps the building is explored and all strategies occur."""
     run = _run(map_name="paper", robots=20, targets=20, seed=0)
     seen = set()
+    every = {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK}
     for _ in range(260):
         m = run.step()
         seen |= set(m.strategies)
+        if m.explored >= 0.95 and every <= seen:
+            break
     assert m.explored >= 0.95, m.explored
-    assert {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK} <= seen
+    assert every <= seen
 
 
 def _known_map_run(config, unknown_to=None):
