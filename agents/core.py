@@ -114,6 +114,11 @@ anyone) gives exactly the mass of a hand-over of ``d``'s cells to the
 adopter. Not covered: a robot that dies in step 0 (no mirror yet), and
 links that saw different mirrors because ``d`` died between the puts of one
 message to several links.
+
+So the mass recovered after a death mid-step depends on how far ``d`` got
+in that step and on the phase each link is in when it learns of the death:
+two runs of one seed with the same death step can differ from that step on
+by a fraction of ``d``'s mass.
 """
 
 from __future__ import annotations
