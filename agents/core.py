@@ -24,16 +24,18 @@ symmetric so each robot knows whose messages to wait for:
   ``link_range_m`` (neighbours of neighbours); it tells both, so the new
   link is symmetric too;
 - a link whose robot dies (liveliness) is dropped at once;
-- links can only disagree when the robot that introduced two robots dies
-  before both heard it: the one that counts the other as a link sends it
-  its ``RobotState``, and the other answers :class:`Unlink` ("not linked
-  this step"), so neither waits for the other (should that ``RobotState`` be
-  lost, the other answers the same to the shell's ``Resend``, see
+- links never disagree (both members of an introduction hear it in the
+  same step, and a step whose introducer dies before it commands the step
+  is tried again). As a safeguard, a robot that counts another as a link
+  sends it its ``RobotState``, and the other, should it not count the
+  first as a link, answers :class:`Unlink` ("not linked this step"), so
+  neither waits for the other (should that ``RobotState`` be lost, the other
+  answers the same to the shell's ``Resend``, see
   :meth:`RobotCore.not_linked`).
 
 One step, in phases (the rules: :data:`STEP_PROTOCOL`; STATES and HANDOFFS
 send one message to every link and wait for one from every link, ESTIMATES
-waits for one from every cell neighbour):
+waits for one from every link of the next step):
 
 1. STATES, ``RobotState``: pose, NUSC U, beta, strategy, neighbour list, the map
    cells learned since the last delta that peer got (all of the known map
@@ -57,8 +59,9 @@ waits for one from every cell neighbour):
    from their LinkUpdate), frontiers, beta, strategy and goal (Algorithm 1,
    Eqs. 9-12), the next waypoint along the geodesic path; then the
    ``Checkpoint`` (the mass it holds now) to the links of the next step.
-5. ESTIMATES, ``Checkpoint``: with its cell neighbours' checkpoints in, the
-   robot extracts its estimates from its own PHD plus theirs near its cells
+5. ESTIMATES, ``Checkpoint``: with the checkpoints of all its links of the
+   next step in (its mirrors of them, "A robot that dies"), the robot
+   extracts its estimates from its own PHD plus theirs near its cells
    and reports only the peaks it holds, so a target on a cell border is
    reported once (:meth:`RobotCore._finish`).
 
@@ -87,42 +90,37 @@ cells each robot owns in its step-0 diagram; they partition the grid when
 the start-up radio graph links every pair of robots whose cells touch (all
 robots start together in the paper's scenario).
 
-PHD mass of a robot that dies
------------------------------
-Every link of robot ``d`` keeps a *mirror* of the mass ``d`` holds: the
-``Checkpoint`` ``d`` sends its links for step ``k`` when it finishes step
-``k - 1`` (all it holds as it begins step ``k``), replaced during step ``k``
-by the kept cells of its ``LinkUpdate`` (all it holds after its hand-offs).
-Each link also remembers what it handed ``d`` since that mirror. When ``d``
-dies (liveliness), every robot
+A robot that dies
+-----------------
+The world retires a robot when its liveliness token vanishes. If the
+robot had not commanded the step yet, the world ticks the same step again
+with the next ``attempt`` and without it, and every robot restarts the
+step from the state it began it with (kept by :meth:`RobotCore.start_step`);
+every message carries its step and try, and one of an earlier try is
+ignored. So what the dead robot had sent before it died, and when each
+robot learned of the death, change the wall time only: the step's outcome
+is that of the step begun without the dead robot. A robot that dies after
+it commanded its step had sent every message of the step (they went
+before its command, on its one link to the router), so the step stands
+and the robot is retired from the next one.
 
-- takes back what it handed ``d`` after ``d``'s latest mirror (``d`` never
-  passed that on: it is in no mirror);
-- if it is the lowest-id live robot of the links ``d`` announced with the
-  mirror, adds the mirrored mass to what it holds. That cell's mass is then
-  predicted, routed to its new owner and updated like its own.
-
-So the mass ``d`` held is neither lost nor counted twice. What ``d``
-computed after its latest mirror is lost: its birth and corrector update
-of that step, and the prediction of the step it died in when the adopter
-learns of the death after its own prediction. A robot that learns of a
-death during its corrector holds what it recovers from its next step on:
-what it holds decides which normalisers it waits for, and it has told its
-links so in its partial normalisers. A death learned before the
-adopter's prediction (``d`` dies between steps, or before its state reached
-anyone) gives exactly the mass of a hand-over of ``d``'s cells to the
-adopter. Not covered: a robot that dies in step 0 (no mirror yet), and
-links that saw different mirrors because ``d`` died between the puts of one
-message to several links.
-
-So the mass recovered after a death mid-step depends on how far ``d`` got
-in that step and on the phase each link is in when it learns of the death:
-two runs of one seed with the same death step can differ from that step on
-by a fraction of ``d``'s mass.
+A robot learns of retired robots from its reading (``retired``), at the
+start of a step and never during one. The mass a retired robot ``d``
+began the step with is then taken over: ``d`` sends its ``Checkpoint`` (all
+it holds after a step) to every link of the next step, and no robot
+finishes a step before the Checkpoints of all its links of the next step
+are in, so every link of ``d`` has it. The lowest-id live robot of the
+links it names adds that mass to what it holds, which is exactly a
+hand-over of ``d``'s cells to it at the start of the step: no mass is lost
+or counted twice, and the run is the same however far ``d`` got in the
+step it died in. A robot that dies in step 0 has no Checkpoint yet; step 0
+tried again without it gives its cells, with their prior mass, to the
+others' step-0 diagrams.
 """
 
 from __future__ import annotations
 
+import copy
 import enum
 import logging
 import math
@@ -161,6 +159,20 @@ _NO_FIELD.flags.writeable = False
 
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
+#: What trying a step again does not undo: fixed settings, caches of pure functions, the step itself
+#: (replaced), the messages that came (sorted by try on the new start), the log of rejections.
+_NOT_RESTORED = frozenset({"geometry", "config", "model", "_kernels", "cur", "early", "rejected", "_at_step_start"})
+#: Restored by reference, not copied: the free-space graph (replaced when the map changes; in place it
+#: only caches distance fields, which are the same whoever computed them) and the mirrors (replaced,
+#: never changed in place).
+_RESTORED_AS_IS = frozenset({"_graph"})
+
+
+def _epoch(msg) -> tuple[int, int]:
+    """``(step, attempt)``: the try of a step that produced ``msg`` (a Checkpoint: of the step before its own)."""
+    step = msg.step - 1 if isinstance(msg, Checkpoint) else msg.step
+    return step, msg.attempt
+
 
 class Phase(enum.IntEnum):
     """The phases of one step, in order (see :data:`STEP_PROTOCOL`)."""
@@ -182,13 +194,13 @@ class Phase(enum.IntEnum):
 #: CORRECTOR   every sensor applied, every normaliser of    ``_after_corrector``   a Checkpoint to each link
 #:             the step sent and received (the rules:                              of the next step
 #:             ``_CorrectorState``)
-#: ESTIMATES   a Checkpoint from every cell neighbour       ``_finish``            nothing (the result is
-#:             (its PHD after this step's corrector)                               ready)
+#: ESTIMATES   a Checkpoint from every link of the next     ``_finish``            nothing (the result is
+#:             step (its PHD after this step's corrector)                          ready)
 #: ==========  ===========================================  =====================  =========================
 #:
-#: At any phase, a link that is lost (``peer_lost``) or says it is not linked (``Unlink``) leaves the
-#: links, and the same rules then apply to the others. A message of the next step waits in
-#: ``early`` until that step begins; a Checkpoint is kept whatever the phase.
+#: At any phase, a link that says it is not linked (``Unlink``) leaves the links, and the same rules
+#: then apply to the others. A message of the next step (or of a later try of this one) waits in
+#: ``early`` until that step begins; a Checkpoint of this step's try is kept whatever the phase.
 STEP_PROTOCOL: dict[Phase, tuple[type | None, Phase]] = {
     Phase.STATES: (RobotState, Phase.HANDOFFS),
     Phase.HANDOFFS: (LinkUpdate, Phase.CORRECTOR),
@@ -223,11 +235,9 @@ class _Sensor:
 
 @dataclass
 class _Mirror:
-    """A link's PHD mass as last announced: at the start of ``step`` (stage 0, its Checkpoint) or after
-    the hand-offs of ``step`` (stage 1, its LinkUpdate), and the links it announced it to."""
+    """A link's PHD mass as it begins ``step`` (its Checkpoint), and its links of that step."""
 
     step: int
-    stage: int
     links: tuple[int, ...]
     cells: np.ndarray
     weights: np.ndarray
@@ -248,7 +258,6 @@ class _CorrectorState:
                     no cell of ``F_s``, else waits for ``s``'s total
     its own         waits for every link's partial, sums them with its own,        itself
                     sends the total to the links that hold cells of ``F_s``
-    a lost robot's  applies ``s`` if ``s``'s total came, else skips it              the total, if it came
     ==============  ===========================================================  =====================
 
     A robot computes its share of ``s`` only after applying every sensor
@@ -273,6 +282,7 @@ class _StepState:
 
     step: int
     reading: SensorReading
+    attempt: int = 0  # the try of the step (the world's, in the reading): messages of another try are ignored
     phase: Phase = Phase.STATES
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
     got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases STATES and HANDOFFS
@@ -328,70 +338,97 @@ class RobotCore:
         self._dist_self: np.ndarray | None = None
         self._started = False
         self.fields_adopted = 0  # over the run (see _StepState.fields_from)
-        # PHD mass of a robot that dies (module docstring): each link's mirror, and the hand-offs
-        # this robot sent each link that the link's latest mirror does not include yet (step -> mass).
+        # PHD mass of a robot that dies (module docstring): each link's mirror (its latest Checkpoint).
         self.mirrors: dict[int, _Mirror] = {}
-        self.handed: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
-        self.adopt_at_start: list[_Mirror] = []  # mirrors of steps this robot has not begun yet
-        self.hold_at_start: list[tuple[np.ndarray, np.ndarray]] = []  # recovered during a corrector: next step
         self.mass_adopted = 0.0  # over the run: mass taken over from dead robots' mirrors
-        self.mass_taken_back = 0.0  # over the run: own hand-offs to robots that died before keeping them
+        # The state this robot began its current step with, to try the step again (module docstring).
+        self._at_step_start: tuple[int, dict, list] | None = None  # (step, state, early messages)
 
     # ------------------------------------------------------------------ inputs
     def start_step(self, reading: SensorReading) -> list[Outgoing]:
         """Begin step ``reading.step`` with this robot's own sensor reading."""
         if reading.robot != self.id:
             raise ValueError(f"reading of robot {reading.robot} given to robot {self.id}")
-        if self.cur is not None and self.cur.result is None:
-            log.warning("robot %d: step %d abandoned unfinished", self.id, self.cur.step)
-        self.cur = _StepState(step=reading.step, reading=reading)
+        cur = self.cur
+        if cur is not None and reading.step == cur.step:
+            if reading.attempt <= cur.attempt:
+                raise ValueError(f"robot {self.id}: attempt {reading.attempt} of step {reading.step} after "
+                                 f"attempt {cur.attempt}")
+            self._restore_step_start()
+        else:
+            if cur is not None and cur.result is None:
+                log.warning("robot %d: step %d abandoned unfinished", self.id, cur.step)
+            self._save_step_start(reading.step)
+        self.cur = _StepState(step=reading.step, reading=reading, attempt=int(reading.attempt))
         self.pose_m = np.array(reading.pose_m, dtype=float)
+        for j in sorted(int(j) for j in reading.retired):
+            if j != self.id and j not in self.dead:
+                self._retire(j)
         if not self._started:
             self.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id} - self.dead
             self._started = True
             self.nusc_U = self._initial_nusc()
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
-        for cells, w in self.hold_at_start:
-            self._hold(cells, w)
-        self.hold_at_start = []
-        for m in [m for m in self.adopt_at_start if m.step <= reading.step]:
-            self.adopt_at_start.remove(m)
-            self._adopt(m)
-        for j in [j for j in set(self.mirrors) | set(self.handed) if j not in self.links]:
-            # Not linked this step: its mirror is kept by its links now (its Checkpoint went to them,
-            # with what this robot handed it; it was sent before this step could begin).
-            self.mirrors.pop(j, None)
-            self.handed.pop(j, None)
+        for j in [j for j in self.mirrors if j not in self.links]:
+            self.mirrors.pop(j)  # not linked this step: its mirror is kept by its links now
         out = self._send_phase1()
         early, self.early = self.early, []
+        now = (self.cur.step, self.cur.attempt)
         for msg in early:
-            out += self.receive(msg)
+            if _epoch(msg) >= now:  # (a message of an abandoned try is dropped)
+                out += self.receive(msg)
         out += self._advance()
         return out
+
+    def _save_step_start(self, step: int) -> None:
+        """Keep the state this robot begins step ``step`` with, so that the step can be tried again."""
+        self._at_step_start = (step, self._state_copy(self.__dict__), list(self.early))
+
+    @staticmethod
+    def _state_copy(state: dict) -> dict:
+        out = {k: v if k in _RESTORED_AS_IS else copy.deepcopy(v) for k, v in state.items()
+               if k not in _NOT_RESTORED and k != "mirrors"}
+        out["mirrors"] = dict(state["mirrors"])
+        return out
+
+    def _restore_step_start(self) -> None:
+        """Back to the state this robot began its current step with (the step is tried again).
+
+        What the step changed is undone; the messages of a later try that
+        came early are kept (the others are of the abandoned try).
+        """
+        step, state, early = self._at_step_start
+        assert step == self.cur.step, (step, self.cur.step)
+        came = self.early
+        self.__dict__.update(self._state_copy(state))
+        self.early = early + came
+        log.info("robot %d: tries step %d again", self.id, step)
 
     def receive(self, msg) -> list[Outgoing]:
         """A message addressed to this robot; bad or unexpected ones are ignored with a logged reason."""
         sender = getattr(msg, "sender", None)
-        step = getattr(msg, "step", None)
-        if isinstance(msg, Checkpoint):
-            return self._checkpoint(msg)
         cur = self.cur
-        if cur is None or step == cur.step + 1:
-            # A neighbour already in the next step (or before our first): keep it for then.
+        epoch = _epoch(msg)
+        if cur is None or epoch > (cur.step, cur.attempt):
+            # A neighbour already in the next step or try (or before our first step): keep it for then.
+            if cur is not None and epoch[0] > cur.step + 1:
+                return self._reject(msg, f"future step {epoch[0]} (now {cur.step})")
             if len(self.early) < 64 * max(1, len(self.links)):
                 self.early.append(msg)
                 return []
             return self._reject(msg, "too many early messages")
-        if step != cur.step:
-            return self._reject(msg, f"stale or future step {step} (now {cur.step})")
+        if epoch != (cur.step, cur.attempt):
+            return self._reject(msg, f"stale step {epoch[0]} try {epoch[1]} (now {cur.step} try {cur.attempt})")
+        if isinstance(msg, Checkpoint):
+            return self._checkpoint(msg)
         if isinstance(msg, Unlink):
             return self._unlinked(msg)
         if sender not in self.links:
             out = self._reject(msg, f"sender {sender} is not a linked neighbour")
             if isinstance(msg, RobotState) and sender not in self.dead:
                 # It counts us as a link (its introducer died before telling us): release it.
-                out.append((sender, Unlink(step=cur.step, sender=self.id)))
+                out.append((sender, Unlink(step=cur.step, sender=self.id, attempt=cur.attempt)))
             return out
         bad = self._check_content(msg)
         if bad:
@@ -409,38 +446,30 @@ class RobotCore:
             if key in cur.got:
                 return self._reject(msg, f"duplicate {type(msg).KIND}")
             cur.got[key] = msg
-            if isinstance(msg, LinkUpdate):
-                self._mirror(sender, _Mirror(cur.step, 1, tuple(msg.link_ids.tolist()), msg.kept_cells,
-                                             msg.kept_weights))
         return self._advance()
 
     def _checkpoint(self, msg: Checkpoint) -> list[Outgoing]:
-        """A link's mass as it begins step ``msg.step``: keep it as its mirror (whatever our own step)."""
+        """A link's mass as it begins step ``msg.step`` (sent in this step and try): its mirror."""
         if msg.sender == self.id or msg.sender in self.dead:
             return self._reject(msg, "checkpoint from itself or from a robot that died")
         bad = self._check_content(msg)
         if bad:
             return self._reject(msg, bad)
-        self._mirror(msg.sender, _Mirror(msg.step, 0, tuple(msg.link_ids.tolist()), msg.cells, msg.weights))
-        handed = self.handed.get(msg.sender)
-        if handed:  # what it was handed before this step is in its checkpoint now
-            for k in [k for k in handed if k < msg.step]:
-                del handed[k]
-        if self.cur is not None and self.cur.phase is Phase.ESTIMATES:
+        self.mirrors[msg.sender] = _Mirror(msg.step, tuple(msg.link_ids.tolist()), msg.cells, msg.weights)
+        if self.cur.phase is Phase.ESTIMATES:
             return self._advance()
         return []
 
-    def _mirror(self, j: int, m: _Mirror) -> None:
-        old = self.mirrors.get(j)
-        if old is None or (m.step, m.stage) > (old.step, old.stage):
-            self.mirrors[j] = m
-
-    def _recover(self, dead: int) -> None:
-        """Robot ``dead`` died: take back what it was handed after its latest mirror, and, if this robot
-        is the lowest-id live robot it announced that mirror to, take its mirrored mass over."""
-        for k, (cells, w) in sorted(self.handed.pop(dead, {}).items()):
-            self._hold(np.asarray(cells, dtype=np.int64), np.asarray(w))
-            self.mass_taken_back += float(np.sum(w))
+    def _retire(self, dead: int) -> None:
+        """Robot ``dead`` died before this step (the world retired it): it is never linked again, and if
+        this robot is the lowest-id live robot of its links, it takes over the mass ``dead`` began the
+        step with (its mirror: ``dead``'s Checkpoint of this step, which every link of the step has)."""
+        self.dead.add(dead)
+        if dead in self.links or dead in self.neighbours:
+            log.warning("robot %d: neighbour %d lost", self.id, dead)
+        self.links.discard(dead)
+        self.neighbours.discard(dead)
+        self.peers.pop(dead, None)
         m = self.mirrors.pop(dead, None)
         if m is None:
             return
@@ -449,24 +478,10 @@ class RobotCore:
             return
         log.info("robot %d: takes over the PHD mass %.3f of robot %d (its mirror of step %d)",
                  self.id, float(np.sum(m.weights)), dead, m.step)
-        if self.cur is not None and m.step > self.cur.step:
-            self.adopt_at_start.append(m)  # the mass it begins a step with that this robot has not begun
-        else:
-            self._adopt(m)
-
-    def _adopt(self, m: _Mirror) -> None:
-        self._hold(np.asarray(m.cells, dtype=np.int64), np.asarray(m.weights))
-        self.mass_adopted += float(np.sum(m.weights))
-
-    def _hold(self, cells: np.ndarray, w: np.ndarray) -> None:
-        """Hold recovered mass: now, or, during this robot's corrector, when its next step begins (what
-        it holds then decides which normalisers it waits for, and its links were told already)."""
-        cur = self.cur
-        if cur is not None and cur.phase is Phase.CORRECTOR:
-            self.hold_at_start.append((cells, w))
-            return
-        np.add.at(self.weights, cells, w)
+        cells = np.asarray(m.cells, dtype=np.int64)
+        np.add.at(self.weights, cells, np.asarray(m.weights))
         self.held[cells] = True
+        self.mass_adopted += float(np.sum(m.weights))
 
     def _unlinked(self, msg: Unlink) -> list[Outgoing]:
         """Robot ``msg.sender`` is not linked to us this step: stop waiting for it (links stay symmetric)."""
@@ -486,7 +501,7 @@ class RobotCore:
         cur = self.cur
         if cur is None or step != cur.step or robot in self.links or robot in self.dead or robot == self.id:
             return []
-        return [(robot, Unlink(step=cur.step, sender=self.id))]
+        return [(robot, Unlink(step=cur.step, sender=self.id, attempt=cur.attempt))]
 
     def waiting_for(self) -> list[tuple[int, str]]:
         """What this robot waits for in its current step: ``(robot, message kind)`` pairs, sorted.
@@ -498,7 +513,7 @@ class RobotCore:
         if cur is None or cur.result is not None:
             return []
         if cur.phase is Phase.ESTIMATES:
-            return [(j, Checkpoint.KIND) for j in self._border_missing()]
+            return [(j, Checkpoint.KIND) for j in self._checkpoints_missing()]
         kind = STEP_PROTOCOL[cur.phase][0]
         if kind is not None:
             return sorted((j, kind.KIND) for j in self.links if (kind, j) not in cur.got)
@@ -513,22 +528,6 @@ class RobotCore:
                 out.add((j, TotalNormaliser.KIND))
         return sorted(out)
 
-    def peer_lost(self, robot: int) -> list[Outgoing]:
-        """A robot died (its liveliness token vanished): recover its PHD mass, stop waiting for it."""
-        if robot in self.dead or robot == self.id:
-            return []
-        self.dead.add(robot)
-        self._recover(robot)
-        if robot not in self.links and robot not in self.neighbours:
-            return []
-        log.warning("robot %d: neighbour %d lost", self.id, robot)
-        self.links.discard(robot)
-        self.neighbours.discard(robot)  # (a cell neighbour of this step's diagram, which it may already have)
-        self.peers.pop(robot, None)
-        if self.cur is not None and self.cur.result is None:
-            return self._advance()  # the corrector skips a lost sensor whose total never came
-        return []
-
     def status(self, messages_sent: int, bytes_sent: int) -> RobotStatus:
         """The supervisor's report of the step just finished, with the shell's traffic counters."""
         r = self.result
@@ -538,12 +537,12 @@ class RobotCore:
                            neighbours=np.array(r.neighbours, dtype=np.int32),
                            next_links=np.array(r.next_links, dtype=np.int32),
                            messages_sent=messages_sent, bytes_sent=bytes_sent, phd_mass=self.phd_mass,
-                           phd_mass_adopted=self.mass_adopted, phd_mass_taken_back=self.mass_taken_back)
+                           phd_mass_adopted=self.mass_adopted, attempt=self.cur.attempt)
 
     @property
     def phd_mass(self) -> float:
         """The PHD mass this robot holds (its expected number of targets, unknown cells included)."""
-        return float(self.weights.sum()) + sum(float(np.sum(w)) for _, w in self.hold_at_start)
+        return float(self.weights.sum())
 
     @property
     def phase(self) -> Phase | None:
@@ -616,7 +615,8 @@ class RobotCore:
                 beta_m=float(self.beta_m), strategy=int(self.strategy),
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
                 neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
-                fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_m=field_m)
+                fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_m=field_m,
+                attempt=cur.attempt)
 
         no_delta: RobotState | None = None  # one message for every peer with nothing new: encoded once
         for j in sorted(self.links):
@@ -667,7 +667,7 @@ class RobotCore:
                     break
                 out += self._after_corrector()
             else:
-                if self._border_missing():
+                if self._checkpoints_missing():
                     break
                 self._finish()
             cur.phase = after
@@ -778,18 +778,15 @@ class RobotCore:
         keep = new_held & ~route
         kept = np.flatnonzero(keep)
         kept_cells, kept_weights = kept.astype(np.int32), new_w[kept]
-        link_ids = np.array(links, dtype=np.int32)
         for j in links:
             cells = np.flatnonzero(route & (owner == j))
-            if cells.size:
-                self.handed.setdefault(j, {})[cur.step] = (cells, new_w[cells])
             out.append((j, LinkUpdate(
                 step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
                 introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
                 introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
                 handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
-                link_ids=link_ids, kept_cells=kept_cells, kept_weights=kept_weights)))
+                kept_cells=kept_cells, kept_weights=kept_weights, attempt=cur.attempt)))
         self.held = keep
         cur.kept = keep
         self.weights = np.where(keep, new_w, 0.0)
@@ -848,16 +845,12 @@ class RobotCore:
             cells = self._held_cells()
             if len(s.Z) == 0:
                 eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
-            elif sid != self.id and sid not in self.links:  # lost
-                if sid not in c.totals_in:
-                    c.cursor += 1
-                    continue
-                eta = np.asarray(c.totals_in[sid].eta)
             elif sid != self.id:  # a link's
                 if sid not in c.partials_sent:
                     part = phdlib.partial_normalisers(self.model, cells, self.weights[cells], s.fov, s.Z)
                     out.append((sid, PartialNormaliser(step=self.cur.step, sender=self.id, sensor=sid,
-                                                       eta_partial=part, holds_fov_cells=self._touches(s))))
+                                                       eta_partial=part, holds_fov_cells=self._touches(s),
+                                                       attempt=self.cur.attempt)))
                     c.partials_sent.add(sid)
                 if not self._touches(s):
                     c.cursor += 1
@@ -885,7 +878,7 @@ class RobotCore:
         for j in sorted(self.links):
             summed = summed + np.asarray(c.partials_in[j].eta_partial)
         c.own_eta = phdlib.total_normalisers(self.model, s.area_m2, s.Z, summed)
-        total = TotalNormaliser(step=self.cur.step, sender=self.id, eta=c.own_eta)
+        total = TotalNormaliser(step=self.cur.step, sender=self.id, eta=c.own_eta, attempt=self.cur.attempt)
         return [(j, total) for j in sorted(self.links) if c.partials_in[j].holds_fov_cells]
 
     def _corrector_done(self) -> bool:
@@ -911,14 +904,17 @@ class RobotCore:
         held = np.flatnonzero(self.held)
         cur.next_links = tuple(sorted(self.links))
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(cur.next_links, dtype=np.int32),
-                        cells=held.astype(np.int32), weights=self.weights[held])
+                        cells=held.astype(np.int32), weights=self.weights[held], attempt=cur.attempt)
         return [(j, cp) for j in cur.next_links]
 
-    def _border_missing(self) -> list[int]:
-        """The cell neighbours whose Checkpoint of the next step has not come (a lost one is not waited for)."""
+    def _checkpoints_missing(self) -> list[int]:
+        """The links of the next step whose Checkpoint of it has not come (this step's try).
+
+        The cell neighbours' are the PHD at the border (the estimates); every
+        link's is its mirror, which a death in the next step may need.
+        """
         nxt = self.cur.step + 1
-        return [j for j in sorted(self.neighbours)
-                if not ((m := self.mirrors.get(j)) is not None and m.step == nxt and m.stage == 0)]
+        return [j for j in self.cur.next_links if not ((m := self.mirrors.get(j)) is not None and m.step == nxt)]
 
     def _finish(self) -> None:
         """Estimates, one per target across the team, and the step's result.
@@ -934,9 +930,10 @@ class RobotCore:
         pos, mass = phdlib.extract_estimates(g, cells, weights, min_mass=cfg.estimate_min_mass, owned_cells=own_cells)
         cur.result = StepResult(
             step=cur.step,
-            command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(cur.waypoint_m, dtype=float)),
+            command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(cur.waypoint_m, dtype=float),
+                                  attempt=cur.attempt),
             estimates=TargetEstimates(step=cur.step, sender=self.id, positions_m=pos.reshape(-1, 2),
-                                      weights=np.asarray(mass, dtype=float)),
+                                      weights=np.asarray(mass, dtype=float), attempt=cur.attempt),
             strategy=self.strategy, goal_m=self.goal_m.copy(), beta_m=self.beta_m, nusc_U=float(self.nusc_U),
             links=cur.links_at_start, neighbours=cur.neighbours, next_links=cur.next_links,
             fields_used=tuple(sorted(cur.fields_from | cur.fields_kept)))

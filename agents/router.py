@@ -36,15 +36,17 @@ class Delivery:
 
 @dataclass
 class InMemoryRouter:
-    """Delivers messages between cores; fault injection for tests: deaths at any moment, learned late.
+    """Delivers messages between cores; fault injection for tests: deaths at any moment of a step.
 
     ``on_delivery(router, count)`` (optional) is called after each delivered
     message, with the number delivered so far in this router's life: a test
-    kills a robot there, in the middle of a step. A death can be learned by
-    each robot at its own moment (``kill(robot, notify=False)`` and
-    ``notify``), as liveliness reaches processes at different times; a robot
-    still waiting for a dead robot learns it at the latest when nothing else
-    is left to deliver (the lease has run out).
+    kills a robot there, in the middle of a step. The router then does what
+    the world does (``world.io.process``): if the dead robot had not
+    finished the step, the step is tried again without it, with the
+    readings ``redo(dead)`` returns (the world's next attempt); if it had,
+    the step stands and the caller retires it before the next step. What
+    was still queued is delivered too (every core ignores a message of an
+    abandoned try).
     """
 
     cores: dict[int, RobotCore]
@@ -54,41 +56,21 @@ class InMemoryRouter:
     on_delivery: object = None
     watch: object = None  # optional watch(sender, addressee, message), called for every message sent
     delivered: int = 0
+    redone_steps: int = 0
     sent: dict[int, list[int]] = field(default_factory=dict)  # sender -> [messages, bytes] it sent, on the wire
-    unknown_deaths: dict[int, set[int]] = field(default_factory=dict)  # dead robot -> robots not told yet
     _queue: deque = field(default_factory=deque)  # (from, to, message) still to deliver
+    _died: list = field(default_factory=list)  # robots killed in this step before they finished it
+    _finished_dead: dict = field(default_factory=dict)  # robots killed in this step after they finished it
 
-    def kill(self, robot: int, notify: bool = True, unsent_to: set[int] | None = None) -> None:
-        """Robot ``robot`` dies: it is gone; its links learn it now, or each at its own ``notify``.
-
-        ``unsent_to``: its messages to these robots that are still queued are lost (it died while
-        sending); the rest of what it sent still arrives.
-        """
-        self.cores.pop(robot, None)
-        if unsent_to:
-            kept = [m for m in self._queue if not (m[0] == robot and m[1] in unsent_to)]
-            self._queue.clear()
-            self._queue.extend(kept)
-        self.unknown_deaths[robot] = set(self.cores)
-        if notify:
-            for i in sorted(self.cores):
-                self.notify(robot, i)
-
-    def notify(self, dead: int, to: int) -> None:
-        """Robot ``to`` learns that ``dead`` died (its liveliness token vanished); what it sends is queued."""
-        waiting = self.unknown_deaths.get(dead, set())
-        if to not in waiting or to not in self.cores:
+    def kill(self, robot: int) -> None:
+        """Robot ``robot`` dies now: it is gone, and what is addressed to it is lost."""
+        core = self.cores.pop(robot, None)
+        if core is None:
             return
-        waiting.discard(to)
-        for nxt_to, nxt in self.cores[to].peer_lost(dead):
-            self._queue.append((to, nxt_to, nxt))
-
-    def _notify_someone(self) -> bool:
-        for dead in sorted(self.unknown_deaths):
-            for to in sorted(self.unknown_deaths[dead] & set(self.cores)):
-                self.notify(dead, to)
-                return True
-        return False
+        if core.result is None or core.result.step != core.cur.step:
+            self._died.append(robot)
+        else:  # its step stands: its result counts, as the world counts its command
+            self._finished_dead[robot] = core.result
 
     def inject(self, to: int, data: bytes) -> list:
         """Hand raw bytes to a core as if they came off the wire (for fault injection)."""
@@ -101,17 +83,39 @@ class InMemoryRouter:
             return []
         return self.cores[to].receive(msg)
 
-    def run_step(self, readings: dict[int, SensorReading]) -> dict[int, StepResult]:
-        """Run one lock-step of every live core; returns each core's result."""
+    def run_step(self, readings: dict[int, SensorReading], redo=None) -> dict[int, StepResult]:
+        """Run one lock-step of every live core; returns each core's result.
+
+        ``redo(dead)``: the readings of the step's next try without the
+        robots ``dead`` (needed only when a robot dies during the step).
+        """
         queue = self._queue
-        for i in sorted(self.cores):
-            if i in self.cores:  # (an on_delivery hook may have killed it)
-                for to, msg in self.cores[i].start_step(readings[i]):
-                    queue.append((i, to, msg))
+        self._finished_dead = {}
+        while True:
+            self._died = []
+            for i in sorted(self.cores):
+                if i in self.cores:  # (an on_delivery hook may have killed it)
+                    for to, msg in self.cores[i].start_step(readings[i]):
+                        queue.append((i, to, msg))
+            self._deliver(queue)
+            if not self._died:
+                break
+            if redo is None:
+                raise Deadlock(f"robots {self._died} died during the step and no redo was given")
+            readings = redo(sorted(self._died))
+            self.redone_steps += 1
+        missing = [i for i in sorted(self.cores) if self.cores[i].result is None
+                   or self.cores[i].result.step != readings[i].step]
+        if missing:
+            detail = {i: self.cores[i].waiting_for() for i in missing}
+            raise Deadlock(f"robots {missing} did not finish step (waiting for: {detail})")
+        results = {i: self.cores[i].result for i in self.cores} | self._finished_dead
+        return {i: results[i] for i in sorted(results)}
+
+    def _deliver(self, queue: deque) -> None:
+        """Deliver until nothing is queued, or until a robot dies before it finished the step."""
         count = 0
-        while queue or self._notify_someone():
-            if not queue:
-                continue
+        while queue and not self._died:
             frm, to, msg = queue.popleft()
             count += 1
             if count > self.max_messages_per_step:
@@ -130,9 +134,3 @@ class InMemoryRouter:
             self.delivered += 1
             if self.on_delivery is not None:
                 self.on_delivery(self, self.delivered)
-        missing = [i for i in sorted(self.cores) if self.cores[i].result is None
-                   or self.cores[i].result.step != readings[i].step]
-        if missing:
-            detail = {i: self.cores[i].waiting_for() for i in missing}
-            raise Deadlock(f"robots {missing} did not finish step (waiting for: {detail})")
-        return {i: self.cores[i].result for i in sorted(self.cores)}

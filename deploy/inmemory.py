@@ -44,6 +44,13 @@ class InMemoryRun:
         cores = {i: RobotCore(i, world.geometry, config) for i in world.robots}
         return cls(world, InMemoryRouter(cores))
 
+    def redo(self, dead: list[int]) -> dict:
+        """The step's next try without the robots ``dead`` (what the world process does): its readings."""
+        for i in dead:
+            self.world.retire(i)
+        self.world.redo_step()
+        return {i: self.world.reading(i) for i in self.router.cores}
+
     def step(self, ospa_c_m: float = 10.0, ospa_p: float = 1.0) -> StepMetrics:
         w, r = self.world, self.router
         for i in w.robots:
@@ -51,7 +58,7 @@ class InMemoryRun:
                 w.retire(i)  # died (router.kill): it no longer senses or moves
         readings = {i: w.reading(i) for i in r.cores}
         t = time.perf_counter()
-        results = r.run_step(readings)
+        results = r.run_step(readings, redo=self.redo)
         self.core_seconds.append(time.perf_counter() - t)
         est = np.concatenate([res.estimates.positions_m for res in results.values()] or [np.zeros((0, 2))])
         truth = w.targets.positions_m

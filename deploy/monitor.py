@@ -50,10 +50,11 @@ class Monitor:
     truths: dict[int, GroundTruth] = field(default_factory=dict)
     estimates: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
     statuses: dict[int, dict[int, RobotStatus]] = field(default_factory=dict)
-    pending_nbr: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)  # (sender, step) -> [(to, kind)]
-    links_at: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> its links then
-    checkpoint_links: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # (sender, step) -> next links
-    pending_checkpoints: dict[tuple[int, int], list[tuple[int, str]]] = field(default_factory=dict)
+    # The audit, by (sender, step, attempt): messages not checked yet ([(to, kind)]), and its links then.
+    pending_nbr: dict[tuple[int, int, int], list[tuple[int, str]]] = field(default_factory=dict)
+    links_at: dict[tuple[int, int, int], set[int]] = field(default_factory=dict)
+    checkpoint_links: dict[tuple[int, int, int], set[int]] = field(default_factory=dict)  # its next links
+    pending_checkpoints: dict[tuple[int, int, int], list[tuple[int, str]]] = field(default_factory=dict)
     records: list[StepRecord] = field(default_factory=list)
     violations: list[str] = field(default_factory=list)
     messages: dict[int, int] = field(default_factory=dict)
@@ -66,7 +67,8 @@ class Monitor:
     waits: dict = field(default_factory=dict)  # (role, id) -> its latest WaitReport
     robots_lost: list = field(default_factory=list)  # (robot, step, PHD mass it last reported held)
     last_mass: dict = field(default_factory=dict)  # robot -> the PHD mass of its latest status
-    recovered: dict = field(default_factory=dict)  # robot -> (mass adopted, taken back) over the run, latest
+    recovered: dict = field(default_factory=dict)  # robot -> the mass it adopted over the run, latest
+    tries: dict = field(default_factory=dict)  # step -> its last try (attempt), for steps tried again
     _alive_before: set | None = None
 
     # --- inputs --------------------------------------------------------------
@@ -109,30 +111,40 @@ class Monitor:
         t = self._decode(key, data, GroundTruth)
         if t is None:
             return
-        self.truths[t.step] = t
+        old = self.truths.get(t.step)
+        if old is None or t.attempt >= old.attempt:  # a step's later try replaces the earlier
+            self.truths[t.step] = t
+            if t.attempt > 0:
+                self.tries[t.step] = t.attempt
         self._try_finalise()
 
     def on_estimates(self, key: str, data: bytes) -> None:
         e = self._decode(key, data, TargetEstimates)
         if e is None:
             return
-        self.estimates.setdefault(e.step, {})[e.sender] = np.asarray(e.positions_m).reshape(-1, 2)
+        got = self.estimates.setdefault(e.step, {})
+        if e.sender not in got or e.attempt >= got[e.sender][0]:
+            got[e.sender] = (e.attempt, np.asarray(e.positions_m).reshape(-1, 2))
         self._try_finalise()
 
     def on_status(self, key: str, data: bytes) -> None:
         s = self._decode(key, data, RobotStatus)
         if s is None:
             return
-        self.statuses.setdefault(s.step, {})[s.sender] = s
+        got = self.statuses.setdefault(s.step, {})
+        if s.sender in got and s.attempt < got[s.sender].attempt:
+            return
+        got[s.sender] = s
         self.reported[s.sender] = (s.messages_sent, s.bytes_sent)
         if s.step >= self.last_mass.get(s.sender, (-1, 0.0))[0]:
             self.last_mass[s.sender] = (s.step, s.phd_mass)
-            self.recovered[s.sender] = (s.phd_mass_adopted, s.phd_mass_taken_back)
-        links = self.links_at[(s.sender, s.step)] = set(s.links.tolist())
-        self._audit(s.sender, s.step, links, self.pending_nbr.pop((s.sender, s.step), []))
+            self.recovered[s.sender] = s.phd_mass_adopted
+        sk = (s.sender, s.step, s.attempt)
+        links = self.links_at[sk] = set(s.links.tolist())
+        self._audit(s.sender, s.step, links, self.pending_nbr.pop(sk, []))
         # Its checkpoint for the next step went to its next links (after the last step, no status says so).
-        self.checkpoint_links[(s.sender, s.step + 1)] = nxt = set(s.next_links.tolist())
-        self._audit(s.sender, s.step + 1, nxt, self.pending_checkpoints.pop((s.sender, s.step + 1), []))
+        self.checkpoint_links[sk] = nxt = set(s.next_links.tolist())
+        self._audit(s.sender, s.step + 1, nxt, self.pending_checkpoints.pop(sk, []))
         self._try_finalise()
 
     def on_nbr(self, key: str, data: bytes) -> None:
@@ -150,19 +162,23 @@ class Monitor:
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
         try:
-            step = codec.peek_step(codec.unseal(data))
+            raw = codec.unseal(data)
         except ProtocolError as e:
             self._bad(key, e)
             return
+        step = codec.peek_step(raw)
         if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
             self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
             return
-        if k.kind == Checkpoint.KIND:
-            links, pending = self.checkpoint_links.get((k.frm, step)), self.pending_checkpoints
+        attempt = codec.peek_attempt(raw)
+        if k.kind == Checkpoint.KIND:  # sent in the step before its own: to its sender's next links then
+            sk = (k.frm, step - 1, attempt)
+            links, pending = self.checkpoint_links.get(sk), self.pending_checkpoints
         else:
-            links, pending = self.links_at.get((k.frm, step)), self.pending_nbr
+            sk = (k.frm, step, attempt)
+            links, pending = self.links_at.get(sk), self.pending_nbr
         if links is None:
-            pending.setdefault((k.frm, step), []).append((k.to, k.kind))
+            pending.setdefault(sk, []).append((k.to, k.kind))
         else:
             self._audit(k.frm, step, links, [(k.to, k.kind)])
 
@@ -193,16 +209,17 @@ class Monitor:
             t = self.truths.get(k)
             if t is None:
                 return
-            got = self.estimates.get(k, {})
-            # Each robot publishes its estimates, then its status: wait for both (strategy counts) from
-            # every robot alive in step k, however late they come (estimates, statuses and truths arrive
-            # on separate zenoh threads, so a later truth can overtake them). Only a robot missing from
-            # the next step's truth (it died during step k) is not waited for.
-            nxt = self.truths.get(k + 1)
+            # Step k is over once the next step's truth has come (until then the world may try step k
+            # again: a robot died before it commanded). Each robot of step k's last try publishes its
+            # estimates, then its status: wait for both (strategy counts) of that try, however late they
+            # come (estimates, statuses and truths arrive on separate zenoh threads, so a later truth
+            # can overtake them). A robot that died in step k after it commanded is in that try too.
+            if k + 1 not in self.truths:
+                return
             awaited = set(t.robot_ids.tolist())
-            if nxt is not None:
-                awaited &= set(nxt.robot_ids.tolist())
-            if not (awaited <= set(got) and awaited <= set(self.statuses.get(k, {}))):
+            got = {i: p for i, (a, p) in self.estimates.get(k, {}).items() if a == t.attempt}
+            statuses = {i for i, s in self.statuses.get(k, {}).items() if s.attempt == t.attempt}
+            if not (awaited <= set(got) and awaited <= statuses):
                 return
             self._finalise(k, t, {i: got[i] for i in sorted(awaited)}, awaited)
 

@@ -480,11 +480,12 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
         for k in recovery:
             recovery[k] += d.get(k, 0)
     # From the robots' statuses: a killed robot writes no stats, but may have adopted mass before it died.
-    recovery["phd_mass_adopted"] = sum(a for a, _ in mon.recovered.values())
-    recovery["phd_mass_taken_back"] = sum(b for _, b in mon.recovered.values())
+    recovery["phd_mass_adopted"] = sum(mon.recovered.values())
     return {"specs": list(sc.faults.specs), "seed": sc.faults_seed,
             "process_faults": injector.done if injector is not None else [],
             "robots_lost": [{"robot": r, "step": k, "phd_mass_held": m} for r, k, m in mon.robots_lost],
+            # Steps the world began again because a robot died before it commanded them: step -> last try.
+            "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
             "messages": counts, "recovery": recovery,
             "retired_robots_said": {str(d["robot"]): d["retired"] for d in stats.values()
                                     if d.get("retired")}}

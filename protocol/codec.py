@@ -542,6 +542,16 @@ def peek_step(data: bytes) -> int | None:
     return step if type(step) is int and step >= 0 else None
 
 
+def peek_attempt(data: bytes) -> int:
+    """The ``attempt`` field (the try of its step) of an encoded message, 0 if there is none; never raises."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
+        attempt = obj["f"].get("attempt", 0)
+    except Exception:
+        return 0
+    return attempt if type(attempt) is int and attempt >= 0 else 0
+
+
 def seal(data: bytes) -> bytes:
     """``data`` with its CRC-32 appended: how neighbour messages travel, so corruption is detected."""
     return data + zlib.crc32(data).to_bytes(4, "little")
@@ -659,6 +669,7 @@ __all__ = [
     "check_message",
     "decode",
     "encode",
+    "peek_attempt",
     "peek_step",
     "seal",
     "unseal",

@@ -157,6 +157,9 @@ def wire(spec: Spec, *, default: Any = dataclasses.MISSING) -> Any:
 
 # Specs shared by many kinds.
 STEP = Int(min=0)
+#: Which try of its step a message belongs to: a step is tried again (its attempt + 1) when a robot dies
+#: before it commands it, and every message of an earlier try is stale (``agents.core``, "A robot that dies").
+ATTEMPT = Int(min=0)
 ROBOT_ID = Int(min=0, max=MAX_ROBOT_ID)
 POSITION_M = Arr("<f8", (2,), finite=True)
 RANGE_M = Float(min=0.0, exclusive_min=True)
@@ -240,6 +243,7 @@ class ClockTick(MessageBase):
     step: int = wire(STEP)
     time_s: float = wire(Float(min=0.0))
     final: bool = wire(Bool(), default=False)
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 @register
@@ -276,6 +280,8 @@ class SensorReading(MessageBase):
     detections_m: np.ndarray = wire(POINTS_M)
     radio_neighbours: np.ndarray = wire(ROBOT_IDS)
     sensor_range_m: float = wire(RANGE_M)
+    retired: np.ndarray = wire(ROBOT_IDS)  # every robot the world has retired (died) so far, sorted
+    attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "seen_cells", "seen_states")
@@ -303,6 +309,7 @@ class MotionCommand(MessageBase):
     step: int = wire(STEP)
     robot: int = wire(ROBOT_ID)
     waypoint_m: np.ndarray = wire(POSITION_M)
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 # --------------------------------------------------------------------------
@@ -367,6 +374,7 @@ class RobotState(MessageBase):
     map_digest: int = wire(Int(min=0))
     field_node: int = wire(Int(min=-1, max=2**31 - 1))
     field_m: np.ndarray = wire(DISTANCES_M)
+    attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
@@ -398,11 +406,9 @@ class LinkUpdate(MessageBase):
       receiver, the predicted mass (expected number of targets per cell) of
       the cells that left the sender's power cell for the receiver's; the
       receiver adds it to its own PHD, so no mass is lost when cells move.
-    - ``link_ids``/``kept_cells``/``kept_weights``: the sender's mirror
-      (``agents.core``, "PHD mass of a robot that dies"): its links of this
-      step, and the predicted mass of every cell it keeps after the
-      hand-offs. Every link gets the same, so should the sender die, the
-      lowest-id live robot of ``link_ids`` takes that mass over.
+    - ``kept_cells``/``kept_weights``: the predicted mass of every cell the
+      sender keeps after the hand-offs (a link needs it for the NUSC over a
+      shared field of view, and to add each cell's birth once).
     """
 
     KIND: ClassVar[str] = "link_update"
@@ -414,9 +420,9 @@ class LinkUpdate(MessageBase):
     introduce_U: np.ndarray = wire(Arr("<f8", (None,), finite=True))
     handoff_cells: np.ndarray = wire(CELLS)
     handoff_weights: np.ndarray = wire(WEIGHTS)
-    link_ids: np.ndarray = wire(ROBOT_IDS)
     kept_cells: np.ndarray = wire(CELLS)
     kept_weights: np.ndarray = wire(WEIGHTS)
+    attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
@@ -430,11 +436,12 @@ class Checkpoint(MessageBase):
     """The PHD mass the sender holds as it begins step ``step`` (it has finished ``step - 1``).
 
     Sent when the sender finishes a step to each of its links for the next
-    one (``link_ids``); a link keeps the latest one as the sender's mirror,
-    and should the sender die, the lowest-id live robot of ``link_ids``
-    takes the mass over (``agents.core``). ``cells`` are sorted flat cell
-    indices, ``weights`` the mass (expected targets) on each. No one waits
-    for it: it changes nothing unless the sender dies.
+    one (``link_ids``), and every one of them waits for it before it
+    finishes that step: the cell neighbours extract their estimates with it
+    (the PHD at the border), and a link keeps it as the sender's mirror:
+    should the sender die, the lowest-id live robot of ``link_ids`` takes the
+    mass over (``agents.core``, "A robot that dies"). ``cells`` are sorted
+    flat cell indices, ``weights`` the mass (expected targets) on each.
     """
 
     KIND: ClassVar[str] = "checkpoint"
@@ -443,6 +450,7 @@ class Checkpoint(MessageBase):
     link_ids: np.ndarray = wire(ROBOT_IDS)
     cells: np.ndarray = wire(CELLS)
     weights: np.ndarray = wire(WEIGHTS)
+    attempt: int = wire(ATTEMPT, default=0)  # of step ``step - 1``, the step that produced it
 
     def validate(self) -> None:
         _same_length(self, "cells", "weights")
@@ -465,6 +473,7 @@ class PartialNormaliser(MessageBase):
     sensor: int = wire(ROBOT_ID)
     eta_partial: np.ndarray = wire(WEIGHTS)
     holds_fov_cells: bool = wire(Bool())
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 @register
@@ -481,6 +490,7 @@ class TotalNormaliser(MessageBase):
     step: int = wire(STEP)
     sender: int = wire(ROBOT_ID)
     eta: np.ndarray = wire(WEIGHTS)
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 @register
@@ -498,6 +508,7 @@ class Unlink(MessageBase):
     KIND: ClassVar[str] = "unlink"
     step: int = wire(STEP)
     sender: int = wire(ROBOT_ID)
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 @register
@@ -513,6 +524,7 @@ class Resend(MessageBase):
     KIND: ClassVar[str] = "resend"
     step: int = wire(STEP)
     sender: int = wire(ROBOT_ID)
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 # --------------------------------------------------------------------------
@@ -545,9 +557,8 @@ class RobotStatus(MessageBase):
     messages_sent: int = wire(Int(min=0))
     bytes_sent: int = wire(Int(min=0))
     phd_mass: float = wire(Float(min=0.0), default=0.0)  # PHD mass it holds after the step (expected targets)
-    # Over the run: the mass it took over from dead robots' mirrors, and took back from its hand-offs to them.
-    phd_mass_adopted: float = wire(Float(min=0.0), default=0.0)
-    phd_mass_taken_back: float = wire(Float(min=0.0), default=0.0)
+    phd_mass_adopted: float = wire(Float(min=0.0), default=0.0)  # over the run: taken over from dead robots
+    attempt: int = wire(ATTEMPT, default=0)
 
 
 
@@ -564,6 +575,7 @@ class TargetEstimates(MessageBase):
     sender: int = wire(ROBOT_ID)
     positions_m: np.ndarray = wire(POINTS_M)
     weights: np.ndarray = wire(WEIGHTS)
+    attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "positions_m", "weights")
@@ -586,6 +598,7 @@ class GroundTruth(MessageBase):
     robot_ids: np.ndarray = wire(ROBOT_IDS)
     robot_poses_m: np.ndarray = wire(POINTS_M)
     explored_fraction: float = wire(Float(min=0.0, max=1.0))
+    attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "target_ids", "target_positions_m")

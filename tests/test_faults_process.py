@@ -63,6 +63,23 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
     assert s["faults"]["recovery"]["phd_mass_adopted"] == pytest.approx(held, rel=0.5)
 
 
+def test_a_death_mid_step_gives_the_same_run_whatever_its_moment(tmp_path):
+    """Robot 2 is killed in step 8 at three moments (fault seeds 1, 2 and 3 put it at 11, 32 and 46 % of
+    the previous step's wall time, before its command): each time the world begins step 8 again without
+    it, and the three runs' metrics.csv and targets.csv are byte-identical."""
+    outs = []
+    for seed in (1, 2, 3):
+        sc = scen.from_dict({"mission": dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2,
+                                              log_every_steps=20),
+                             "faults": {"inject": ["kill:2@8"], "seed": seed}})
+        s = run_mission(sc, tmp_path / f"s{seed}", run_id=f"moment{seed}")
+        assert s["stalled"] is None and s["steps_evaluated"] == 16
+        assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 8)]
+        assert s["faults"]["steps_tried_again"] == {"8": 1}, s["faults"]
+        outs.append([(tmp_path / f"s{seed}" / name).read_bytes() for name in ("metrics.csv", "targets.csv")])
+    assert outs[0] == outs[1] == outs[2]
+
+
 def test_message_faults_change_only_the_wall_time(tmp_path):
     sc = dict(robots=3, duration_s=20.0)
     clean = run_mission(_scenario(**sc), tmp_path / "clean", run_id="clean")

@@ -54,12 +54,14 @@ def test_death_is_the_only_way_to_stop_being_waited_for():
     for i in (0, 1, 2):
         g.alive(i)
     g.command(0, 0)
-    assert g.dead(2) and g.waiting_for() == [1]
+    assert g.dead(2) and g.waiting_for() == [0, 1]  # it had not commanded: the step is tried again
+    assert g.attempt == 1 and "attempt 0" in g.command(1, 0, 0)
     assert not g.dead(2)  # once
-    g.command(1, 0)
+    g.command(0, 0, 1)
+    g.command(1, 0, 1)
     assert g.ready
     g.advance()
-    assert g.waiting_for() == [0, 1]
+    assert g.waiting_for() == [0, 1] and g.attempt == 0
 
 
 def test_a_dead_robot_that_comes_back_stays_retired():
@@ -77,8 +79,8 @@ def test_a_command_that_arrived_before_a_death_does_not_count_twice():
     g.alive(0)
     g.alive(1)
     g.command(1, 0)
-    g.dead(1)
-    assert not g.ready and g.waiting_for() == [0]
+    g.dead(1)  # it had commanded: the step stands
+    assert not g.ready and g.waiting_for() == [0] and g.attempt == 0
     g.command(0, 0)
     g.advance()
     g.command(0, 1)
@@ -111,12 +113,17 @@ def test_random_event_orders_never_advance_without_a_live_robot(seed):
         while not g.ready:
             i = int(rng.integers(n))
             if rng.random() < 0.05 and i not in dead:
+                tried = g.attempt
                 g.dead(i)
                 dead.add(i)
+                assert g.attempt == (tried if i in sent else tried + 1)
+                if g.attempt != tried:
+                    sent = set()  # the step again: every command of the earlier try is void
                 continue
-            ok = g.command(i, g.step if rng.random() < 0.9 else g.step + 1) == ""
+            attempt = g.attempt if rng.random() < 0.9 else max(0, g.attempt - 1)
+            ok = g.command(i, g.step if rng.random() < 0.9 else g.step + 1, attempt) == ""
             if ok:
-                assert i not in dead and i not in sent
+                assert i not in dead and i not in sent and attempt == g.attempt
                 sent.add(i)
         assert (set(range(n)) - dead) <= sent | dead
         g.advance()
@@ -128,8 +135,8 @@ def test_after_the_last_step_the_world_waits_until_every_live_robot_has_left():
     for i in (0, 1, 2):
         g.alive(i)
     g.dead(2)  # died while running: retired, not waited for at the end
-    g.command(0, 0)
-    g.command(1, 0)
+    g.command(0, 0, 1)
+    g.command(1, 0, 1)
     g.advance()
     assert g.state == DONE and not g.left and g.waiting_for() == [0, 1]
     assert g.dead(0) is False  # leaving after the final tick is not a death

@@ -18,28 +18,29 @@ def _scenario(**mission):
     return scen.from_dict({"mission": {"map": "procedural:3", "robots": 2, "targets": 2, **mission}})
 
 
-def status(step, links, sender=1, strategy=1, mass=0.0):
+def status(step, links, sender=1, strategy=1, mass=0.0, attempt=0):
     return codec.encode(RobotStatus(step=step, sender=sender, pose_m=np.zeros(2), goal_m=np.zeros(2),
                                     strategy=strategy, beta_m=1.0, nusc_U=0.0, links=np.array(links, dtype=np.int32),
                                     neighbours=np.array(links, dtype=np.int32),
                                     next_links=np.array(links, dtype=np.int32), messages_sent=4, bytes_sent=40,
-                                    phd_mass=mass))
+                                    phd_mass=mass, attempt=attempt))
 
 
 def total(step):  # neighbour messages travel sealed (CRC-32)
     return codec.seal(codec.encode(TotalNormaliser(step=step, sender=1, eta=np.ones(1))))
 
 
-def truth(step, targets, robots=(0, 1)):
+def truth(step, targets, robots=(0, 1), attempt=0):
     return codec.encode(GroundTruth(step=step, time_s=float(step), target_ids=np.arange(len(targets)),
                                     target_positions_m=np.array(targets, dtype=float).reshape(-1, 2),
                                     robot_ids=np.array(robots, dtype=np.int32),
-                                    robot_poses_m=np.zeros((len(robots), 2)), explored_fraction=0.5))
+                                    robot_poses_m=np.zeros((len(robots), 2)), explored_fraction=0.5,
+                                    attempt=attempt))
 
 
-def estimates(step, sender, points):
+def estimates(step, sender, points, attempt=0):
     return codec.encode(TargetEstimates(step=step, sender=sender, positions_m=np.array(points, float).reshape(-1, 2),
-                                        weights=np.ones(len(points))))
+                                        weights=np.ones(len(points)), attempt=attempt))
 
 
 class _Rows:
@@ -50,7 +51,7 @@ class _Rows:
         self.rows.append((r, sorted(got)))
 
 
-def test_a_step_is_evaluated_once_every_robot_alive_through_it_reported_in_any_order(tmp_path):
+def test_a_step_is_evaluated_once_every_robot_of_its_last_try_reported_in_any_order(tmp_path):
     rows, sink = _Rows(), CsvSink(tmp_path)
     mon = Monitor(_scenario(), sinks=[rows, sink])
     targets = [(1.0, 1.0), (5.0, 5.0)]
@@ -58,20 +59,25 @@ def test_a_step_is_evaluated_once_every_robot_alive_through_it_reported_in_any_o
     mon.dispatch(keys.status_key("m", 1), status(0, [0], sender=1, strategy=3, mass=1.5))
     mon.dispatch(keys.truth_key("m"), truth(0, targets))
     mon.dispatch(keys.est_key("m", 0), estimates(0, 0, [(1.0, 1.5)]))
-    assert rows.rows == []  # robot 0's status is still missing
     mon.dispatch(keys.status_key("m", 0), status(0, [1], sender=0, strategy=1, mass=0.5))
+    assert rows.rows == []  # step 0 could still be tried again: over only once step 1's truth came
+    mon.dispatch(keys.truth_key("m"), truth(1, targets))
     assert len(rows.rows) == 1
     r, senders = rows.rows[0]
     expected = ospa(np.array(targets), np.array([(1.0, 1.5), (5.2, 5.0)]), 10.0, 1.0)
     assert senders == [0, 1] and r.ospa_m == pytest.approx(expected, rel=1e-12)
     assert (r.true_count, r.est_count, r.strategies, r.phd_mass) == (2, 2, {1: 1, 3: 1}, 2.0)
-    # Step 1: robot 1 died during it (missing from step 2's truth), so it is not waited for.
-    mon.dispatch(keys.truth_key("m"), truth(1, targets))
-    mon.dispatch(keys.est_key("m", 0), estimates(1, 0, []))
-    mon.dispatch(keys.status_key("m", 0), status(1, [], sender=0))
-    assert len(rows.rows) == 1
+    # Step 1: robot 1 dies before it commands, so the world tries the step again without it; robot 0's
+    # reports of the first try no longer count.
+    mon.dispatch(keys.est_key("m", 0), estimates(1, 0, [(9.0, 9.0)]))
+    mon.dispatch(keys.status_key("m", 0), status(1, [1], sender=0))
+    mon.dispatch(keys.truth_key("m"), truth(1, targets, robots=(0,), attempt=1))
     mon.dispatch(keys.truth_key("m"), truth(2, targets, robots=(0,)))
-    assert len(rows.rows) == 2 and rows.rows[1][1] == [0]
+    assert len(rows.rows) == 1  # robot 0's reports of the second try are still missing
+    mon.dispatch(keys.est_key("m", 0), estimates(1, 0, [], attempt=1))
+    mon.dispatch(keys.status_key("m", 0), status(1, [], sender=0, attempt=1))
+    mon.dispatch(keys.est_key("m", 0), estimates(1, 0, [(9.0, 9.0)]))  # late, of the first try: ignored
+    assert len(rows.rows) == 2 and rows.rows[1][1] == [0] and rows.rows[1][0].est_count == 0
     sink.close()
     metrics = list(csv.DictReader((tmp_path / "metrics.csv").read_text().splitlines()))
     assert [m["step"] for m in metrics] == ["0", "1"] and float(metrics[0]["ospa_m"]) == pytest.approx(expected)
@@ -126,6 +132,6 @@ def test_the_run_is_complete_only_once_every_step_is_evaluated_and_the_final_tru
         assert not mon.complete
         for i in (0, 1):
             mon.dispatch(keys.status_key("m", i), status(k, [1 - i], sender=i))
-    assert mon.done_step == 1 and not mon.complete  # the final truth is still on its way
+    assert mon.done_step == 0 and not mon.complete  # step 1 is over only with the final truth
     mon.dispatch(keys.truth_key("m"), truth(2, [(1.0, 1.0)]))
-    assert mon.complete
+    assert mon.done_step == 1 and mon.complete

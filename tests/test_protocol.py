@@ -97,6 +97,8 @@ def sensor_readings(draw):
         detections_m=draw(f8((m, 2))),
         radio_neighbours=draw(i4(k)),
         sensor_range_m=draw(positive),
+        retired=draw(i4(draw(lengths))),
+        attempt=draw(st.integers(0, 2**31)),
     )
 
 
@@ -181,7 +183,6 @@ def link_updates(draw):
         introduce_U=draw(f8(k, any_finite)),
         handoff_cells=draw(i4(n)),
         handoff_weights=draw(f8(n, nonneg)),
-        link_ids=draw(lengths.flatmap(i4)),
         kept_cells=draw(i4(k)),
         kept_weights=draw(f8(k, nonneg)),
     )
@@ -213,7 +214,6 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         bytes_sent=st.integers(0, 2**50),
         phd_mass=nonneg,
         phd_mass_adopted=nonneg,
-        phd_mass_taken_back=nonneg,
     ),
     ClockTick: st.builds(ClockTick, step=steps, time_s=nonneg, final=st.booleans()),
     SensorQuery: st.builds(SensorQuery, robot=robot_ids, step=steps),
@@ -328,6 +328,7 @@ def good_sensor_reading(n: int = 4) -> SensorReading:
         detections_m=np.zeros((2, 2)),
         radio_neighbours=np.array([1, 2], dtype=np.int32),
         sensor_range_m=3.0,
+        retired=np.array([3], dtype=np.int32),
     )
 
 
@@ -452,7 +453,7 @@ def test_encode_casts_safely_and_only_safely():
 
 
 def test_ints_are_accepted_for_float_fields():
-    back = decode(raw_payload("clock_tick", {"step": 1, "time_s": 3, "final": True}))
+    back = decode(raw_payload("clock_tick", {"step": 1, "time_s": 3, "final": True, "attempt": 0}))
     assert back.time_s == 3.0 and type(back.time_s) is float
 
 
@@ -530,7 +531,7 @@ def test_missing_and_extra_fields_are_named():
 
 
 def test_scalar_errors_are_named():
-    base = {"step": 1, "time_s": 1.0, "final": False}
+    base = {"step": 1, "time_s": 1.0, "final": False, "attempt": 0}
     assert error_field(raw_payload("clock_tick", {**base, "step": True})) == "step"
     assert error_field(raw_payload("clock_tick", {**base, "step": 1.0})) == "step"
     assert error_field(raw_payload("clock_tick", {**base, "step": -1})) == "step"
@@ -642,7 +643,7 @@ INVALID_MESSAGES = [
     ("handoff_weights", LinkUpdate(step=0, sender=0, neighbour_ids=np.zeros(0, np.int32),
                                  introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
                                  introduce_U=np.zeros(0), handoff_cells=np.zeros(2, np.int32),
-                                 handoff_weights=np.ones(1), link_ids=np.zeros(0, np.int32),
+                                 handoff_weights=np.ones(1),
                                  kept_cells=np.zeros(0, np.int32), kept_weights=np.zeros(0))),
     ("weights", Checkpoint(step=1, sender=0, link_ids=np.zeros(1, np.int32), cells=np.zeros(1, np.int32),
                            weights=np.array([-0.5]))),

@@ -1,4 +1,4 @@
-"""Robots that die at any moment of a step, learned by each neighbour at its own time (in memory).
+"""Robots that die at any moment of a step (in memory): the step is tried again without them.
 
 The process tests (``test_faults_process.py``) kill real processes at random
 wall times; here every moment of a step is reached deterministically.
@@ -23,24 +23,27 @@ def _run(robots=6, seed=3, map_name="paper", targets=8):
     return InMemoryRun.create(world)
 
 
-def _kill_when(run, victim: int, step: int, phase, notify=True):
-    """Kill ``victim`` at the first delivery of ``step`` at which its core is in ``phase``."""
+def _kill_when(run, victim: int, step: int, phase, after: int = 0):
+    """Kill ``victim`` at the ``after``-th delivery of ``step`` at which its core is in ``phase``."""
     done = []
+    seen = [0]
 
     def hook(router, _count):
         core = router.cores.get(victim)
         if done or core is None or core.cur is None or core.cur.step != step:
             return
         if phase == "finished" and core.result is not None and core.result.step == step or \
-                core.result is None and core.cur.phase == phase:
-            router.kill(victim, notify=notify)
-            done.append(phase)
+                core.result is None and (phase == "any" or core.cur.phase == phase):
+            seen[0] += 1
+            if seen[0] > after:
+                router.kill(victim)
+                done.append(phase)
 
     run.router.on_delivery = hook
     return done
 
 
-@pytest.mark.parametrize("phase", [1, 2, 3, "finished"])
+@pytest.mark.parametrize("phase", [1, 2, 3, 4, "finished"])
 def test_a_robot_killed_in_any_phase_does_not_stop_its_neighbours(phase):
     run = _run()
     for _ in range(6):
@@ -52,6 +55,7 @@ def test_a_robot_killed_in_any_phase_does_not_stop_its_neighbours(phase):
     assert done == [phase], "the kill never happened: the test proves nothing"
     assert victim not in run.router.cores and len(run.router.cores) == 5
     assert all(victim not in c.links for c in run.router.cores.values())
+    assert run.router.redone_steps == (0 if phase == "finished" else 1)
 
 
 def test_a_robot_killed_before_it_senses_is_not_waited_for():
@@ -64,9 +68,9 @@ def test_a_robot_killed_before_it_senses_is_not_waited_for():
     assert 2 not in run.world.robots
 
 
-@pytest.mark.parametrize("seed", range(12))
-def test_deaths_learned_late_and_in_any_order_never_deadlock(seed):
-    """A robot dies at a random delivery; each other robot learns it at its own random later delivery."""
+@pytest.mark.parametrize("seed", range(6))
+def test_deaths_at_random_moments_never_deadlock(seed):
+    """Two robots die at random deliveries, possibly in one step, possibly in a step's second try."""
     rng = np.random.default_rng(seed)
     run = _run(robots=7, seed=seed)
     for _ in range(5):
@@ -74,23 +78,103 @@ def test_deaths_learned_late_and_in_any_order_never_deadlock(seed):
     victims = [int(v) for v in rng.choice(sorted(run.router.cores), size=2, replace=False)]
     at = run.router.delivered + int(rng.integers(1, 400))
     at2 = at + int(rng.integers(0, 300))
-    notices: dict[int, list[tuple[int, int]]] = {}
 
     def hook(router, count):
         for k, victim in ((at, victims[0]), (at2, victims[1])):
             if count == k and victim in router.cores:
-                router.kill(victim, notify=False)
-                for i in sorted(router.cores):
-                    notices.setdefault(count + int(rng.integers(0, 120)), []).append((victim, i))
-        for dead, to in notices.pop(count, []):
-            router.notify(dead, to)
+                router.kill(victim)
 
     run.router.on_delivery = hook
     for _ in range(8):
         run.step()
     assert not any(v in run.router.cores for v in victims), "a kill never happened"
     for c in run.router.cores.values():
-        assert not set(victims) & c.links
+        assert not set(victims) & c.links and set(victims) <= c.dead
+
+
+# ------------------------------------------------------- a death gives the same run at any moment
+def _outcome(run) -> list:
+    """Everything a run computed so far that a user sees, exactly: metrics, and each robot's PHD and result."""
+    cores = run.router.cores
+    return [run.metrics, sorted(cores), [(cores[i].weights.tobytes(), cores[i].held.tobytes(),
+                                          cores[i].result.estimates.positions_m.tobytes(),
+                                          cores[i].result.command.waypoint_m.tobytes(), cores[i].strategy,
+                                          cores[i].mass_adopted) for i in sorted(cores)]]
+
+
+@pytest.fixture(scope="module")
+def six_steps():
+    run = _run()
+    for _ in range(6):
+        run.step()
+    victim = max(run.router.cores, key=lambda i: run.router.cores[i].phd_mass)  # most to lose
+    return run, victim
+
+
+@pytest.mark.parametrize("after", [0, 3, 11, 40, 90])
+def test_a_death_at_any_moment_of_a_step_gives_the_run_of_a_death_before_it(six_steps, after):
+    """Killed at the ``after``-th delivery of step 6 that finds it unfinished: step 6 is tried again
+    without it, and steps 6-9 are exactly those of a run where it died before step 6 began."""
+    base, victim = six_steps
+    ref = copy.deepcopy(base)
+    ref.router.kill(victim)
+    for _ in range(4):
+        ref.step()
+    run = copy.deepcopy(base)
+    done = _kill_when(run, victim, 6, "any", after=after)
+    for _ in range(4):
+        run.step()
+    assert done == ["any"], "the kill never happened: the test proves nothing"
+    assert run.router.redone_steps == 1 and ref.router.redone_steps == 0
+    assert _outcome(run) == _outcome(ref)
+
+
+def test_a_death_after_finishing_a_step_gives_the_run_of_a_death_after_it(six_steps):
+    """Killed once its step 6 is done (its Checkpoint of step 7 sent): step 6 stands, and steps 7-9 are
+    exactly those of a run where it died between steps 6 and 7."""
+    base, victim = six_steps
+    ref = copy.deepcopy(base)
+    ref.step()
+    ref.router.kill(victim)
+    for _ in range(3):
+        ref.step()
+    run = copy.deepcopy(base)
+    done = _kill_when(run, victim, 6, "finished")
+    for _ in range(4):
+        run.step()
+    assert done == ["finished"] and run.router.redone_steps == 0
+    assert _outcome(run) == _outcome(ref)
+
+
+def _fleet_mass(run) -> float:
+    return sum(c.phd_mass for c in run.router.cores.values())
+
+
+def test_a_dead_robots_phd_mass_is_taken_over_exactly(six_steps):
+    """Dead before step 6 (or, the same, at any moment of it): the team's PHD mass after step 6 equals
+    that of a run where its cells were handed over to its lowest-id link before the step (1e-9)."""
+    base, victim = six_steps
+    ref = copy.deepcopy(base)
+    cores = ref.router.cores
+    v = cores[victim]
+    heir = cores[min(v.links)]
+    heir.weights += v.weights
+    heir.held |= v.held
+    for c in cores.values():
+        c.mirrors.pop(victim, None)
+    ref.router.kill(victim)
+    ref.step()
+    lost = copy.deepcopy(base)
+    for c in lost.router.cores.values():  # the control: nothing recovered
+        c.mirrors.pop(victim, None)
+    lost.router.kill(victim)
+    lost.step()
+    assert _fleet_mass(ref) - _fleet_mass(lost) > 5.0, "the victim held little mass: the test proves nothing"
+    killed = copy.deepcopy(base)
+    _kill_when(killed, victim, 6, 3)
+    killed.step()
+    assert killed.router.redone_steps == 1
+    assert _fleet_mass(killed) == pytest.approx(_fleet_mass(ref), abs=1e-9)
 
 
 def test_unlink_resolves_a_one_sided_link():
@@ -126,141 +210,5 @@ def test_a_robot_asked_to_resend_by_a_robot_it_is_not_linked_to_answers_unlink()
     assert [(to, type(m).KIND, m.step, m.sender) for to, m in out] == [(stranger, "unlink", step, 0)]
     assert cores[0].not_linked(link, step) == []  # a link is answered with what was sent to it
     assert cores[0].not_linked(stranger, step + 1) == []  # not a step it is in
-    cores[0].peer_lost(stranger)
+    cores[0].dead.add(stranger)
     assert cores[0].not_linked(stranger, step) == []  # the dead get nothing
-
-
-# ----------------------------------------------------------------- PHD mass of a robot that dies
-def _fleet_mass(run) -> float:
-    return sum(c.phd_mass for c in run.router.cores.values())
-
-
-def _handed_over(run, victim: int) -> None:
-    """The reference: the victim's cells handed over to one live link before the step, by hand, and the
-    victim gone without any recovery (its mirrors and the hand-offs to it forgotten)."""
-    cores = run.router.cores
-    v = cores[victim]
-    heir = cores[min(v.links)]
-    heir.weights += v.weights
-    heir.held |= v.held
-    for c in cores.values():
-        c.mirrors.pop(victim, None)
-        c.handed.pop(victim, None)
-    run.router.kill(victim)
-
-
-@pytest.fixture(scope="module")
-def six_steps():
-    run = _run()
-    for _ in range(6):
-        run.step()
-    victim = max(run.router.cores, key=lambda i: run.router.cores[i].phd_mass)  # most to lose
-    return run, victim
-
-
-def _mass_after_step_6(base, victim, how) -> float:
-    run = copy.deepcopy(base)
-    if how == "between steps":
-        run.router.kill(victim)
-    elif how == "before its state reached anyone":
-        def hook(router, _count):
-            if victim in router.cores:
-                router.kill(victim, unsent_to=set(router.cores))
-
-        run.router.on_delivery = hook
-    else:
-        done = _kill_when(run, victim, 6, how)
-    run.step()
-    assert victim not in run.router.cores
-    if how not in ("between steps", "before its state reached anyone"):
-        assert done == [how]
-    return _fleet_mass(run)
-
-
-@pytest.mark.parametrize("how", ["between steps", "before its state reached anyone"])
-def test_a_dead_robots_phd_mass_is_taken_over_exactly(six_steps, how):
-    """Killed between steps or before its step-6 state reached anyone: the team's PHD mass after step 6
-    equals that of a run where its cells were handed over to a live link before the step (1e-9)."""
-    base, victim = six_steps
-    ref = copy.deepcopy(base)
-    _handed_over(ref, victim)
-    ref.step()
-    lost = copy.deepcopy(base)
-    for c in lost.router.cores.values():  # the control: nothing recovered
-        c.mirrors.pop(victim, None)
-        c.handed.pop(victim, None)
-    lost.router.kill(victim)
-    lost.step()
-    assert _fleet_mass(ref) - _fleet_mass(lost) > 5.0, "the victim held little mass: the test proves nothing"
-    assert _mass_after_step_6(base, victim, how) == pytest.approx(_fleet_mass(ref), abs=1e-9)
-
-
-@pytest.mark.parametrize("phase", [2, 3])
-def test_a_robot_dying_mid_step_loses_only_that_steps_update_of_its_mass(six_steps, phase):
-    """Killed after its state went out: the mirror of its kept cells is adopted and the hand-offs to it
-    taken back; only its step-6 birth and corrector update are missing (here under 0.5 % of the team's mass:
-    the update it missed would have lowered the mass on its field of view by up to p_d)."""
-    base, victim = six_steps
-    ref = copy.deepcopy(base)
-    _handed_over(ref, victim)
-    ref.step()
-    got = _mass_after_step_6(base, victim, phase)
-    assert got == pytest.approx(_fleet_mass(ref), rel=5e-3)
-    assert got != pytest.approx(_fleet_mass(ref), abs=1e-9)  # (the update it missed: not exact)
-
-
-def test_a_robot_killed_after_finishing_a_step_has_its_checkpoint_adopted(six_steps):
-    """Killed after step 6 ended for it, its checkpoint of step 7 sent (and delivered before the death is
-    learned, as on the network): same mass after step 7 as a hand-over of its cells before step 7."""
-    base, victim = six_steps
-    killed = copy.deepcopy(base)
-    done = _kill_when(killed, victim, 6, "finished", notify=False)
-    killed.step()
-    killed.step()
-    assert done == ["finished"]
-    ref = copy.deepcopy(base)
-    ref.router.on_delivery = None
-    ref.step()
-    _handed_over(ref, victim)
-    ref.step()
-    assert _fleet_mass(killed) == pytest.approx(_fleet_mass(ref), abs=1e-9)
-
-
-@pytest.mark.parametrize("seed", [5, 9, 11, 15, 16, 19, 20, 22, 23])  # the runs with such a moment
-def test_mass_recovered_during_a_corrector_never_makes_a_robot_wait_for_a_normaliser(seed):
-    """The victim dies just as its adopter, in its corrector, has passed a sensor whose view it held no
-    cell of (so it told the sensing robot so, and gets no total) while the victim's mirror holds cells of
-    that view. Held at once, that mass would make the adopter wait for that total for ever (seen under
-    load); it is held from the adopter's next step on."""
-    run = _run(robots=8, seed=seed, targets=12)
-    for _ in range(3):
-        run.step()
-    hit = []
-
-    def hook(router, _count):
-        if hit:
-            return
-        for a, core in router.cores.items():
-            cur = core.cur
-            if cur is None or core.result is not None or cur.phase != 3:
-                continue
-            for victim, m in core.mirrors.items():
-                live = sorted(j for j in m.links if j in router.cores and j != victim)
-                if victim not in router.cores or not live or live[0] != a:
-                    continue
-                for sid in cur.corrector.order[:cur.corrector.cursor]:
-                    s = cur.sensors[sid]
-                    if sid not in (a, victim) and len(s.Z) and not core._touches(s) and \
-                            np.isin(np.asarray(m.cells), s.fov).any():
-                        hit.append((victim, a, sid))
-                        router.kill(victim)
-                        return
-
-    run.router.on_delivery = hook
-    for _ in range(6):  # Deadlock if a robot waits for what never comes
-        run.step()
-        if hit:
-            break
-    assert hit, "no such moment in this run: the test proves nothing"
-    run.step()
-    assert hit[0][0] not in run.router.cores

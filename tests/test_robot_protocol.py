@@ -28,12 +28,14 @@ POSES_M = {0: (2.5, 3.5), 1: (7.5, 3.5)}
 TARGET_M = (3.2, 2.9)
 
 
-def _reading(robot: int, step: int = 0, detections=None) -> SensorReading:
+def _reading(robot: int, step: int = 0, detections=None, attempt: int = 0, retired=()) -> SensorReading:
     cells = np.arange(GEOMETRY.size, dtype=np.int32)
     Z = np.asarray(detections if detections is not None else np.zeros((0, 2)), dtype=float).reshape(-1, 2)
+    radio = [1 - robot] if 1 - robot not in retired else []
     return SensorReading(step=step, robot=robot, pose_m=np.array(POSES_M[robot]), seen_cells=cells,
                          seen_states=np.full(cells.size, FREE, dtype=np.int8), detections_m=Z,
-                         radio_neighbours=np.array([1 - robot], dtype=np.int32), sensor_range_m=12.0)
+                         radio_neighbours=np.array(radio, dtype=np.int32), sensor_range_m=12.0,
+                         retired=np.array(retired, dtype=np.int32), attempt=attempt)
 
 
 def _kinds(out):
@@ -117,26 +119,43 @@ def test_a_message_of_the_next_step_waits_and_a_duplicate_is_ignored():
     assert r0.receive(s1) == [] and "stale" in r0.rejected[-1]
 
 
-@pytest.mark.parametrize("phase", [Phase.STATES, Phase.HANDOFFS, Phase.CORRECTOR, Phase.ESTIMATES])
-def test_a_link_lost_in_any_phase_is_no_longer_waited_for(phase):
+@pytest.mark.parametrize("phase", [Phase.STATES, Phase.HANDOFFS, Phase.CORRECTOR, Phase.ESTIMATES, Phase.DONE])
+def test_a_step_tried_again_without_a_dead_link_is_the_step_begun_without_it(phase):
+    """Robot 1 dies while robot 0 is in ``phase`` of step 0: the world's next try of step 0 (attempt 1,
+    robot 1 retired) gives robot 0 exactly what a robot that never had robot 1 computes, and a message of
+    the abandoned try that comes late is ignored."""
     r0, r1 = _pair()
     s0 = _msg(r0.start_step(_reading(0, detections=[TARGET_M])), RobotState)
     s1 = _msg(r1.start_step(_reading(1)), RobotState)
+    late = s1
     if phase >= Phase.HANDOFFS:
         lu1 = r1.receive(s0)
         lu0 = r0.receive(s1)
+        late = _msg(lu1, LinkUpdate)
     if phase >= Phase.CORRECTOR:
         r0.receive(_msg(lu1, LinkUpdate))
     if phase >= Phase.ESTIMATES:
-        r0.receive(_msg(r1.receive(_msg(lu0, LinkUpdate)), PartialNormaliser))
-    assert r0.phase is phase and r0.waiting_for()
-    out = r0.peer_lost(1)
-    assert r0.phase is Phase.DONE and r0.waiting_for() == [] and out == []  # no link left to send to
-    if phase >= Phase.CORRECTOR:  # robot 1's mirror (its LinkUpdate) is adopted
-        assert r0.mass_adopted == pytest.approx(float(np.sum(lu1[0][1].kept_weights)), rel=1e-12)
-        assert r0.mass_adopted > 0
-    else:
-        assert r0.mass_adopted == 0.0  # no mirror of robot 1 yet (a death in step 0: module docstring)
+        cp1 = r1.receive(_msg(lu0, LinkUpdate))
+        r0.receive(_msg(cp1, PartialNormaliser))
+    if phase is Phase.DONE:  # the whole step, message by message, on a new pair
+        r0, r1 = _pair()
+        queue = [(0, to, m) for to, m in r0.start_step(_reading(0, detections=[TARGET_M]))]
+        queue += [(1, to, m) for to, m in r1.start_step(_reading(1))]
+        late = queue[-1][2]
+        cores = {0: r0, 1: r1}
+        while queue:
+            frm, to, m = queue.pop(0)
+            queue += [(to, t, x) for t, x in cores[to].receive(m)]
+    assert r0.phase is phase
+    out = r0.start_step(_reading(0, detections=[TARGET_M], attempt=1, retired=(1,)))
+    assert out == [] and r0.phase is Phase.DONE and r0.waiting_for() == []  # no link left
+    assert r0.receive(late) == [] and "stale" in r0.rejected[-1]
+    alone = RobotCore(0, GEOMETRY, r0.config)
+    alone.start_step(_reading(0, detections=[TARGET_M], retired=(1,)))
+    np.testing.assert_array_equal(r0.weights, alone.weights)
+    np.testing.assert_array_equal(r0.result.estimates.positions_m, alone.result.estimates.positions_m)
+    np.testing.assert_array_equal(r0.result.command.waypoint_m, alone.result.command.waypoint_m)
+    assert r0.result.command.attempt == 1 and r0.dead == {1}
 
 
 def _router_pair():

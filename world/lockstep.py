@@ -11,12 +11,17 @@ States and transitions (``event -> effect``)::
                                        joined -> RUNNING (step 0)
               dead(i) ................ i will never join: it is retired
                                        (so the start never waits for it)
-    RUNNING   command(i, step) ....... accepted if i is live, step is the
-                                       current step and i has not commanded
-                                       yet; otherwise refused with a reason
+    RUNNING   command(i, step, a) .... accepted if i is live, (step, a) is the
+                                       current step and attempt and i has
+                                       not commanded yet; otherwise refused
+                                       with a reason
               dead(i) ................ i retired for good (a later alive(i),
                                        e.g. a frozen robot that wakes up, is
-                                       ignored)
+                                       ignored); if i had not commanded the
+                                       step, the step is tried again without
+                                       it: attempt + 1, no commands yet (its
+                                       outcome must not depend on how far i
+                                       got, see ``agents.core``)
               ready ............... -> every live robot has commanded:
                                        the shell calls ``advance()``
               advance() .............. next step, no commands yet
@@ -49,6 +54,7 @@ class LockStep:
     steps: int
     state: str = STARTING
     step: int = 0
+    attempt: int = 0  # the try of the current step (a death before its command starts another)
     live: set[int] = field(default_factory=set)  # joined, not retired, not left after the end
     retired: set[int] = field(default_factory=set)  # dead, never live again
     commanded: set[int] = field(default_factory=set)  # live robots with a command for this step
@@ -78,18 +84,23 @@ class LockStep:
             return False
         self.retired.add(robot)
         self.live.discard(robot)
+        if self.state == RUNNING and robot not in self.commanded:
+            self.attempt += 1
+            self.commanded = set()
         self.commanded.discard(robot)
         self._check_started()
         return True
 
-    def command(self, robot: int, step: int) -> str:
-        """A motion command of ``robot`` for ``step``: ``""`` if accepted, else why it is refused."""
+    def command(self, robot: int, step: int, attempt: int = 0) -> str:
+        """A motion command of ``robot`` for ``step`` (its try ``attempt``): ``""`` if accepted, else why not."""
         if self.state != RUNNING:
             return f"the world is {self.state}"
         if robot not in self.live:
             return f"robot {robot} is not a live robot of this world"
         if step != self.step:
             return f"command for step {step}, world is at step {self.step}"
+        if attempt != self.attempt:
+            return f"command for attempt {attempt} of step {step}, the world is at attempt {self.attempt}"
         if robot in self.commanded:
             return f"robot {robot} already commanded step {step}"
         self.commanded.add(robot)
@@ -100,6 +111,7 @@ class LockStep:
         if not self.ready:
             raise RuntimeError(f"step {self.step} is not complete: waiting for {self.waiting_for()}")
         self.step += 1
+        self.attempt = 0
         self.commanded = set()
         if self.step >= self.steps:
             self.state = DONE

@@ -95,6 +95,8 @@ class World:
         self.targets = Targets.spawn(self.rng, self.config.targets, g, self.blocked,
                                      np.flatnonzero(self.reachable.ravel()))
         self.step = 0
+        self.attempt = 0  # the try of the current step (redo_step): the same truth, fewer robots
+        self.retired: list[int] = []  # robots that died, in the order they were retired
         self.scans: dict[int, Scan] = {}
         # robot -> (waypoint, new pose, field of view there): the step's motion worked out early (prepare).
         self._prepared: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -124,7 +126,8 @@ class World:
             step=self.step, robot=robot, pose_m=self.poses_m[robot].copy(),
             seen_cells=s.fov_flat.astype(np.int32), seen_states=s.states.astype(np.int8),
             detections_m=s.detections_m, radio_neighbours=self.radio_neighbours(robot),
-            sensor_range_m=self.config.sensor_range_m(robot))
+            sensor_range_m=self.config.sensor_range_m(robot),
+            retired=np.array(sorted(self.retired), dtype=np.int32), attempt=self.attempt)
 
     def explored_fraction(self) -> float:
         """Fraction of reachable free space some robot has seen so far."""
@@ -136,7 +139,7 @@ class World:
             step=self.step, time_s=self.time_s, target_ids=self.targets.ids.copy(),
             target_positions_m=self.targets.positions_m.copy(), robot_ids=np.array(ids, dtype=np.int32),
             robot_poses_m=np.array([self.poses_m[i] for i in ids]).reshape(-1, 2),
-            explored_fraction=self.explored_fraction())
+            explored_fraction=self.explored_fraction(), attempt=self.attempt)
 
     def world_map(self) -> WorldMap:
         g = self.geometry
@@ -147,9 +150,22 @@ class World:
     # --- time ----------------------------------------------------------
     def retire(self, robot: int) -> None:
         """Remove a robot that died: it no longer senses, moves or appears in the truth."""
+        if robot in self.poses_m:
+            self.retired.append(robot)
         self.poses_m.pop(robot, None)
         self.scans.pop(robot, None)
         self._prepared.pop(robot, None)
+
+    def redo_step(self) -> None:
+        """Try the current step again (``attempt + 1``): a robot died before it commanded the step.
+
+        The targets and the live robots' poses and readings stay those of
+        the step; only the retired robots are gone. Every robot restarts the
+        step from its own state at the step's start (``agents.core``), so
+        the step's outcome does not depend on the moment of the death.
+        """
+        self.attempt += 1
+        self._prepared.clear()
 
     def _move(self, robot: int, waypoint_m: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -195,6 +211,7 @@ class World:
                 self.poses_m[i] = self._move(i, wp)
         self.targets.step(self.rng, self.config.dt_s)
         self.step += 1
+        self.attempt = 0
         self._sense_all(fovs)
 
     def _sense_all(self, fovs: dict[int, np.ndarray] | None = None) -> None:

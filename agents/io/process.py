@@ -10,7 +10,10 @@ A thin shell. Each robot task
   whose key does not match its content, is dropped with a logged reason);
 - when the core finishes the step, publishes its target estimates, its
   status and then its motion command;
-- tells the core when a linked robot's liveliness token vanishes.
+- on a tick that begins the same step again (a robot died before it
+  commanded it), feeds the core that step's new reading: the core goes
+  back to the state it began the step with, so what the dead robot had
+  sent, and when each robot heard of the death, change nothing.
 
 Nothing here is decided by a clock. A step lasts until the core has
 everything it needs; a linked robot is given up only when its liveliness
@@ -18,8 +21,10 @@ token vanishes. Lost or corrupted neighbour messages are recovered: every
 neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
 robot that makes no progress for ``resend_after_s`` (doubling, up to 8x,
 while nothing comes) sends a :class:`Resend` to each robot it waits for,
-which sends again what it sent it in that step (duplicates are ignored by
-the core; a robot that does not count the asker as a link answers Unlink).
+which sends again what it sent it in that step's try (duplicates are
+ignored by the core; a robot that does not count the asker as a link
+answers Unlink). Robots learn of deaths from the world only (the
+``retired`` of their readings), never from each other's liveliness.
 A robot whose world moves past its unfinished step, or refuses its reading,
 has been retired (it was frozen past the lease): it stops, without
 rejoining with stale state.
@@ -48,7 +53,7 @@ from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
 from protocol.faults import MessageFaults
 from protocol.messages import ClockTick, Resend, WaitReport
-from protocol.io.transport import Bus, ZenohSettings, open_session, pump
+from protocol.io.transport import Bus, ZenohSettings, open_session
 
 log = logging.getLogger("scout.robot")
 
@@ -80,8 +85,10 @@ class RobotTask:
         self.progress = asyncio.Event()  # set whenever a message is taken in
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
+        self._last_step_done = -1
         self._parsed: dict[str, keys.ParsedKey] = {}  # inbox keys seen (a few per link), parsed once
-        self._outbox: tuple[int, dict[int, list[tuple[str, bytes]]]] = (-1, {})  # step, to -> [(key, frame)]
+        # (step, attempt) -> {to: [(key, frame)]}: what it sent in its current step's try
+        self._outbox: tuple[tuple[int, int], dict[int, list[tuple[str, bytes]]]] = ((-1, 0), {})
 
     @property
     def id(self) -> int:
@@ -106,9 +113,10 @@ class RobotTask:
 
     def send(self, out) -> None:
         encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
-        step = self.core.cur.step if self.core.cur is not None else -1
-        if self._outbox[0] != step:
-            self._outbox = (step, {})
+        cur = self.core.cur
+        step, epoch = (cur.step, (cur.step, cur.attempt)) if cur is not None else (-1, (-1, 0))
+        if self._outbox[0] != epoch:
+            self._outbox = (epoch, {})
         box = self._outbox[1]
         for to, msg in out:
             t = time.thread_time()
@@ -156,9 +164,9 @@ class RobotTask:
         self.send(out)
 
     def _resend(self, req: Resend) -> None:
-        """Send robot ``req.sender`` again what it was sent in step ``req.step`` (it ignores duplicates)."""
-        step, box = self._outbox
-        if req.step != step:
+        """Send robot ``req.sender`` again what it was sent in step ``req.step``'s try ``req.attempt``."""
+        epoch, box = self._outbox
+        if (req.step, req.attempt) != epoch:
             return
         frames = box.get(req.sender, [])
         if not frames:  # nothing sent to it: it counts us as a link and we do not (its state was lost)
@@ -167,10 +175,10 @@ class RobotTask:
             self._put(key, data)
             self.resent += 1
 
-    def _ask_again(self, step: int) -> str:
+    def _ask_again(self, step: int, attempt: int) -> str:
         """Ask every robot this one waits for to send again; what it waits for, as text."""
         waiting = self.core.waiting_for()
-        data = codec.seal(codec.encode(Resend(step=step, sender=self.id)))
+        data = codec.seal(codec.encode(Resend(step=step, sender=self.id, attempt=attempt)))
         for j in sorted({j for j, _kind in waiting}):
             self._wire(keys.nbr_key(self.run_id, j, self.id, Resend.KIND), data)
             self.resend_requests += 1
@@ -179,16 +187,23 @@ class RobotTask:
     async def step(self, tick: ClockTick, clock: lockstep.Clock) -> bool:
         """Run step ``tick.step`` to the end, however long it takes; False if the world is gone.
 
-        Raises :class:`Retired` when the world refuses this robot or moves
-        past the step before it is done (it only does that for a robot it has
-        retired). While the step waits, the robots awaited are asked again
-        every ``resend_after_s`` and a :class:`WaitReport` is published.
+        Returns early (True) when the world begins the step again: the next
+        tick is that try. Raises :class:`Retired` when the world refuses this
+        robot or moves past the step before it is done (it only does that for
+        a robot it has retired). While the step waits, the robots awaited are
+        asked again every ``resend_after_s`` and a :class:`WaitReport` is
+        published.
         """
         reading, _, refused = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, clock)
         if reading is None:
             if not clock.world_alive:
                 return False
             raise Retired(f"robot {self.id}: the world refused its reading of step {tick.step}: {refused}")
+        cur = self.core.cur
+        if cur is not None and cur.step == reading.step and reading.attempt <= cur.attempt:
+            return True  # this try is done already (the world's reading is of it)
+        if self.id in reading.retired.tolist():
+            raise Retired(f"robot {self.id}: the world has retired it (step {tick.step})")
         self.done.clear()
         t = time.thread_time()
         out = self.core.start_step(reading)
@@ -198,9 +213,11 @@ class RobotTask:
         report_s = 5.0
         quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
         while not self.done.is_set():
-            if clock.latest_step > tick.step:
-                raise Retired(f"robot {self.id}: the world is at step {clock.latest_step} while it is in step "
+            if clock.latest[0] > tick.step:
+                raise Retired(f"robot {self.id}: the world is at step {clock.latest[0]} while it is in step "
                               f"{tick.step}: it was retired")
+            if clock.latest > (reading.step, reading.attempt):
+                return True  # the world begins this step again: the next tick is that try
             if not clock.world_alive:
                 return False
             self.progress.clear()
@@ -214,7 +231,7 @@ class RobotTask:
             else:  # no progress for quiet_s: ask again (recovery, never a decision)
                 waited_s += quiet_s
                 quiet_s = min(2 * quiet_s, 8 * self.resend_after_s)
-                what = self._ask_again(tick.step)
+                what = self._ask_again(tick.step, reading.attempt)
                 if waited_s >= report_s:
                     report_s *= 2
                     log.info("robot %d: step %d waits for %s (%.0f s)", self.id, tick.step, what, waited_s)
@@ -227,7 +244,9 @@ class RobotTask:
         status = self.core.status(self.messages_sent, self.bytes_sent)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
-        self.steps_done += 1
+        if r.step != self._last_step_done:  # (a step tried again counts once)
+            self.steps_done += 1
+            self._last_step_done = r.step
         t2 = time.thread_time()
         self.cpu_s["publish"] += t2 - t
         if self.log is not None:
@@ -258,9 +277,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
         with open_session(zenoh_settings) as session:
             loop = asyncio.get_running_loop()
             bus = Bus(session, loop)
-            lives = bus.watch_liveliness(keys.alive_all(run_id, "robot"))
             clock = lockstep.Clock(bus, run_id, f"robots {ids}")  # before the tokens: no tick is missed
-            pumps = []
             for i in ids:
                 mf = faults.seeded(fault_seed, i) if faults is not None else None
                 task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every, faults=mf)
@@ -268,7 +285,6 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                 bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
                 bus.declare_token(keys.alive_key(run_id, "robot", i))
-            pumps.append(asyncio.ensure_future(pump(lives, _peer_watcher(tasks))))
             try:
                 async for tick in clock:
                     done = await asyncio.gather(*(t.step(tick, clock) for t in tasks.values()))
@@ -281,8 +297,6 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                 if not clock.final_seen:
                     retired = "the world vanished before its final tick (or this process was cut off from it)"
             finally:
-                for p in pumps:
-                    p.cancel()
                 clock.close()
     finally:
         if rec is not None:
@@ -306,19 +320,3 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
     return {i: t.steps_done for i, t in tasks.items()}
 
-
-def _peer_watcher(tasks: dict[int, RobotTask]):
-    """A liveliness handler: tell every robot task of this process that a robot's token vanished."""
-    def on_liveliness(key: str, kind: str) -> None:
-        if kind != "delete":
-            return
-        try:
-            robot = keys.parse_key(key).id
-        except ProtocolError:
-            return
-        for t in tasks.values():
-            if robot != t.id:
-                t.send(t.core.peer_lost(robot))
-                t.progress.set()
-
-    return on_liveliness

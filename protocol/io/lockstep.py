@@ -1,10 +1,11 @@
 """The robot side of the world's lock-step protocol, shared by every robot client.
 
 :class:`Clock` collects the world's clock ticks (and notices the world's
-death) in the background; robots iterate over the ticks in order and can
-ask, while a step runs, whether the world has already moved past it (then
-the world has retired them: it only advances once every live robot has
-commanded). ``query_reading`` asks the world for a robot's sensor reading
+death) in the background; robots iterate over the ticks in order (a tick
+of a try the world has begun again is skipped) and can ask, while a step
+runs, whether the world has begun the step again (a robot died before it
+commanded) or moved past it (then the world has retired them: it only
+advances once every live robot has commanded). ``query_reading`` asks the world for a robot's sensor reading
 of a step, as long as the world lives. Used by the real robot process
 (``agents.io.process``) and the scripted fleet (``world.io.scripted_fleet``).
 No timeout here decides anything: a query that gets no answer is asked
@@ -38,7 +39,7 @@ class Clock:
 
     def __init__(self, bus: Bus, run_id: str, who: str) -> None:
         self.who = who
-        self.latest_step = -1  # the newest step the world has announced
+        self.latest = (-1, 0)  # the newest (step, attempt) the world has announced
         self.world_alive = True
         self.final_seen = False  # the world's last tick arrived (else it vanished, or we were cut off)
         self.changed = asyncio.Event()  # set at every new tick and at the world's death
@@ -55,7 +56,7 @@ class Clock:
             except ProtocolError as e:
                 log.warning("%s: bad clock tick: %s", self.who, e)
                 continue
-            self.latest_step = max(self.latest_step, tick.step)
+            self.latest = max(self.latest, (tick.step, tick.attempt))
             self._ticks.put_nowait(tick)
             self.changed.set()
 
@@ -83,6 +84,8 @@ class Clock:
                 if tick.final:
                     self.final_seen = True
                     return
+                if (tick.step, tick.attempt) < self.latest:
+                    continue  # a try of a step the world has already begun again (or moved past)
                 yield tick
         finally:
             self.close()

@@ -12,7 +12,11 @@ rules of :class:`world.lockstep.LockStep`:
    key and answers with a :class:`MotionCommand` on its command key. When
    every live robot has commanded (a robot is dead only when its token
    vanishes: it is retired for good), the world moves robots and targets
-   and publishes :class:`GroundTruth`.
+   and publishes :class:`GroundTruth`. A robot that dies before it
+   commanded the step makes the world tick the same step again, with the
+   next ``attempt`` and without it: every robot restarts the step from its
+   state at the step's start, so the outcome does not depend on how far
+   the dead robot got.
 3. After the last step a final tick (``final=True``) is published, and
    the world waits until every live robot has left (its token vanished)
    before it goes: Zenoh does not order the world's own token vanishing
@@ -69,6 +73,7 @@ class StepStats:
     wall_s: float = 0.0
     bad_messages: int = 0
     retired: list = field(default_factory=list)  # (robot, step) in the order they died
+    redone_steps: int = 0  # steps tried again because a robot died before it commanded them
 
 
 class WorldServer:
@@ -111,7 +116,11 @@ class WorldServer:
             k = keys.parse_key(key)
             if k.robot != cmd.robot:
                 raise ProtocolError(f"command of robot {cmd.robot} on the key of robot {k.robot}", "robot")
-            refused = self.gate.command(cmd.robot, cmd.step)
+            if cmd.step == self.gate.step and cmd.attempt < self.gate.attempt:
+                log.info("ignored robot %d's command of attempt %d of step %d: the step is being tried again",
+                         cmd.robot, cmd.attempt, cmd.step)
+                return
+            refused = self.gate.command(cmd.robot, cmd.step, cmd.attempt)
             if refused:
                 raise ProtocolError(refused, "step")
             self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
@@ -135,12 +144,16 @@ class WorldServer:
             if not self.gate.alive(k.id) and k.id in self.gate.retired:
                 log.warning("robot %d is back after it was retired: ignored (it must not rejoin)", k.id)
         elif self.gate.dead(k.id):
-            log.warning("robot %d died at step %d: the world carries on without it", k.id, self.world.step)
+            redo = self.gate.attempt != self.world.attempt
+            log.warning("robot %d died at step %d: the world carries on without it%s", k.id, self.world.step,
+                        " (the step is tried again without it)" if redo else "")
             self.stats.retired.append((k.id, self.world.step))
             self.commands.pop(k.id, None)
             if k.id in self.world.poses_m:
                 self.world.retire(k.id)
-                self._prepare_replies()
+            while self.world.attempt < self.gate.attempt:
+                self.world.redo_step()
+            self._prepare_replies()
         self._changed.set()
 
     def on_supervisor_liveliness(self, key: str, kind: str) -> None:
@@ -221,11 +234,16 @@ class WorldServer:
             t0 = time.perf_counter()
             clock_key = keys.clock_key(run.run_id)
             while gate.state == RUNNING:
+                attempt = gate.attempt
                 self.commands = {}
                 self._prepare_replies()
-                bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False)))
+                bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False,
+                                                          attempt=attempt)))
                 self._publish_truth()  # after the tick: the robots need not wait for it
-                await self._wait_until(lambda: gate.ready)
+                await self._wait_until(lambda: gate.ready or gate.attempt != attempt)
+                if gate.attempt != attempt:  # a robot died before it commanded: the step again, without it
+                    self.stats.redone_steps += 1
+                    continue
                 w.advance({i: self.commands[i] for i in sorted(self.commands) if i in gate.live})
                 gate.advance()
                 self.stats.steps_done += 1

@@ -63,7 +63,8 @@ async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
                     break
                 if start is None:
                     start = np.array(reading.pose_m)
-                cmd = MotionCommand(step=tick.step, robot=robot, waypoint_m=path.waypoint(start, tick.step))
+                cmd = MotionCommand(step=tick.step, robot=robot, waypoint_m=path.waypoint(start, tick.step),
+                                    attempt=reading.attempt)
                 cmd_bytes = codec.encode(cmd)
                 bus.put(keys.cmd_key(run_id, robot), cmd_bytes)
                 steps += 1
