@@ -490,6 +490,8 @@ class RobotCore:
             return self._reject(msg, "unlink from a robot that is not a link, or that sent its state")
         log.info("robot %d: robot %d is not linked to it in step %d", self.id, j, cur.step)
         self.sent_seq[j] = cur.sent_seq_before.get(j, -1)  # it dropped our state: its map delta is still due
+        if cur.phase >= Phase.ESTIMATES:  # (our links are those of the next step now: j is not one)
+            cur.next_links = tuple(k for k in cur.next_links if k != j)
         self.links.discard(j)
         self.neighbours.discard(j)
         self.peers.pop(j, None)
@@ -497,9 +499,16 @@ class RobotCore:
 
     def not_linked(self, robot: int, step: int) -> list[Outgoing]:
         """Robot ``robot`` asks us to send again what we sent it in ``step``, but we do not count it as a
-        link: tell it so (its RobotState to us was lost, so no Unlink went back yet)."""
+        link: tell it so (its RobotState to us was lost, so no Unlink went back yet).
+
+        Not before this robot's corrector is done: until then it does not know
+        its links of the next step, and the asker may be one of them, waiting
+        for its Checkpoint (it asks again, and gets that or the Unlink).
+        """
         cur = self.cur
         if cur is None or step != cur.step or robot in self.links or robot in self.dead or robot == self.id:
+            return []
+        if cur.phase < Phase.ESTIMATES:
             return []
         return [(robot, Unlink(step=cur.step, sender=self.id, attempt=cur.attempt))]
 

@@ -23,7 +23,7 @@ import numpy as np
 from deploy import scenario as scen
 from protocol import codec, keys
 from protocol.errors import ProtocolError
-from protocol.messages import Checkpoint, GroundTruth, RobotStatus, TargetEstimates, Unlink, WaitReport
+from protocol.messages import Checkpoint, GroundTruth, Resend, RobotStatus, TargetEstimates, Unlink, WaitReport
 from world.metrics import ospa
 
 log = logging.getLogger("scout.run")
@@ -141,9 +141,9 @@ class Monitor:
             self.recovered[s.sender] = s.phd_mass_adopted
         sk = (s.sender, s.step, s.attempt)
         links = self.links_at[sk] = set(s.links.tolist())
-        self._audit(s.sender, s.step, links, self.pending_nbr.pop(sk, []))
         # Its checkpoint for the next step went to its next links (after the last step, no status says so).
         self.checkpoint_links[sk] = nxt = set(s.next_links.tolist())
+        self._audit(s.sender, s.step, links, self.pending_nbr.pop(sk, []), nxt)
         self._audit(s.sender, s.step + 1, nxt, self.pending_checkpoints.pop(sk, []))
         self._try_finalise()
 
@@ -180,14 +180,17 @@ class Monitor:
         if links is None:
             pending.setdefault(sk, []).append((k.to, k.kind))
         else:
-            self._audit(k.frm, step, links, [(k.to, k.kind)])
+            self._audit(k.frm, step, links, [(k.to, k.kind)], self.checkpoint_links.get(sk, set()))
 
-    def _audit(self, sender: int, step: int, links: set[int], sent: list[tuple[int, str]]) -> None:
+    def _audit(self, sender: int, step: int, links: set[int], sent: list[tuple[int, str]],
+               next_links: set[int] = frozenset()) -> None:
         if not sent:
             return
         self.audited_messages += len(sent)
         self.audited_steps.add(step)
         for to, kind in sent:
+            if kind == Resend.KIND and to in next_links:  # it waits for their Checkpoint of the next step
+                continue
             if to not in links and kind != Unlink.KIND:  # an Unlink answers a robot that is not a link
                 self.violations.append(f"step {step}: robot {sender} sent {kind} to {to}, "
                                        f"not one of its links {sorted(links)}")

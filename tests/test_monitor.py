@@ -10,7 +10,7 @@ import pytest
 from deploy import scenario as scen
 from deploy.monitor import CsvSink, Monitor, audit_window
 from protocol import codec, keys
-from protocol.messages import GroundTruth, RobotStatus, TargetEstimates, TotalNormaliser, Unlink
+from protocol.messages import GroundTruth, Resend, RobotStatus, TargetEstimates, TotalNormaliser, Unlink
 from world.metrics import ospa
 
 
@@ -93,10 +93,15 @@ def test_a_bad_report_is_counted_and_nothing_evaluated_is_lost():
     assert mon.bad == 2 and rows.rows == [] and mon.summary()["bad_messages_seen"] == 2
 
 
-def test_the_audit_does_not_count_an_unlink_as_a_violation():
+def test_the_audit_does_not_count_an_unlink_or_a_resend_to_a_next_link_as_a_violation():
     mon = Monitor(_scenario(neighbour_audit="full"))
-    mon.dispatch(keys.status_key("m", 1), status(5, [1]))
+    mon.dispatch(keys.status_key("m", 1), codec.encode(RobotStatus(
+        step=5, sender=1, pose_m=np.zeros(2), goal_m=np.zeros(2), strategy=1, beta_m=1.0, nusc_U=0.0,
+        links=np.array([1], np.int32), neighbours=np.array([1], np.int32), next_links=np.array([1, 4], np.int32),
+        messages_sent=4, bytes_sent=40)))
     mon.dispatch(keys.nbr_key("m", 2, 1, "unlink"), codec.seal(codec.encode(Unlink(step=5, sender=1))))
+    # It waits for the Checkpoint of robot 4, a link of its next step.
+    mon.dispatch(keys.nbr_key("m", 4, 1, "resend"), codec.seal(codec.encode(Resend(step=5, sender=1))))
     assert mon.violations == []
     mon.dispatch(keys.nbr_key("m", 2, 1, "total_normaliser"), total(5))
     assert len(mon.violations) == 1

@@ -212,3 +212,30 @@ def test_a_robot_asked_to_resend_by_a_robot_it_is_not_linked_to_answers_unlink()
     assert cores[0].not_linked(stranger, step + 1) == []  # not a step it is in
     cores[0].dead.add(stranger)
     assert cores[0].not_linked(stranger, step) == []  # the dead get nothing
+
+
+def test_a_resend_from_a_link_of_the_next_step_is_never_answered_with_unlink():
+    """Robot a waits in ESTIMATES for the Checkpoint of b, a link of the next step only, while b is still in
+    its corrector: b must not tell a "not linked" (that would drop the new link from a's next step only);
+    once b's corrector is done, what a asks for is b's Checkpoint, which b sends again."""
+    run = _run(robots=10, seed=2)
+    seen = []
+
+    def hook(router, _count):
+        for a, ca in router.cores.items():
+            cur = ca.cur
+            if seen or cur is None or ca.result is not None or cur.phase != 4:
+                continue
+            for b in ca._checkpoints_missing():
+                cb = router.cores.get(b)
+                if b not in cur.links_at_start and cb is not None and cb.cur.step == cur.step and cb.phase < 4:
+                    seen.append((a, b, cb.not_linked(a, cur.step)))
+                    return
+
+    run.router.on_delivery = hook
+    for _ in range(40):
+        run.step()
+        if seen:
+            break
+    assert seen, "no robot waited for a new link's Checkpoint: the test proves nothing"
+    assert seen[0][2] == []
