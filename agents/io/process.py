@@ -16,8 +16,8 @@ A thin shell. Each robot task
   sent, and when each robot heard of the death, change nothing.
 
 Nothing here is decided by a clock. A step lasts until the core has
-everything it needs; a linked robot is given up only when its liveliness
-token vanishes. Lost or corrupted neighbour messages are recovered: every
+everything it needs; a linked robot is given up only when the world
+retires it (its liveliness token vanished). Lost or corrupted neighbour messages are recovered: every
 neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
 robot that makes no progress for ``resend_after_s`` (doubling, up to 8x,
 while nothing comes) sends a :class:`Resend` to each robot it waits for,
