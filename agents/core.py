@@ -163,9 +163,10 @@ Outgoing = tuple[int, object]  # (addressee robot id, message)
 #: (replaced), the messages that came (sorted by try on the new start), the log of rejections.
 _NOT_RESTORED = frozenset({"geometry", "config", "model", "_kernels", "cur", "early", "rejected", "_at_step_start"})
 #: Restored by reference, not copied: the free-space graph (replaced when the map changes; in place it
-#: only caches distance fields, which are the same whoever computed them) and the mirrors (replaced,
-#: never changed in place).
+#: only caches distance fields, which are the same whoever computed them).
 _RESTORED_AS_IS = frozenset({"_graph"})
+#: Restored as a copy of the container only: its items are replaced, never changed in place.
+_RESTORED_SHALLOW = frozenset({"mirrors"})
 
 
 def _epoch(msg) -> tuple[int, int]:
@@ -387,10 +388,8 @@ class RobotCore:
 
     @staticmethod
     def _state_copy(state: dict) -> dict:
-        out = {k: v if k in _RESTORED_AS_IS else copy.deepcopy(v) for k, v in state.items()
-               if k not in _NOT_RESTORED and k != "mirrors"}
-        out["mirrors"] = dict(state["mirrors"])
-        return out
+        return {k: v if k in _RESTORED_AS_IS else copy.copy(v) if k in _RESTORED_SHALLOW else copy.deepcopy(v)
+                for k, v in state.items() if k not in _NOT_RESTORED}
 
     def _restore_step_start(self) -> None:
         """Back to the state this robot began its current step with (the step is tried again).
