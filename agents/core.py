@@ -23,7 +23,10 @@ symmetric so each robot knows whose messages to wait for:
   when their cells share an edge in ``j``'s diagram or they are within
   ``link_range_m`` (neighbours of neighbours); it tells both, so the new
   link is symmetric too;
-- a link whose robot dies (liveliness) is dropped at once;
+- a link is also kept for ``link_hold_steps`` steps after the last step that
+  justified it, so a link that flickers does not come and go;
+- a link whose robot the world retires (``SensorReading.retired``) is
+  dropped at the start of the next step, never within one;
 - links never disagree (both members of an introduction hear it in the
   same step, and a step whose introducer dies before it commands the step
   is tried again). As a safeguard, a robot that counts another as a link
@@ -181,7 +184,7 @@ class Phase(enum.IntEnum):
     STATES = 1  # exchanging RobotState
     HANDOFFS = 2  # exchanging LinkUpdate
     CORRECTOR = 3  # exchanging normalisers, one sensor at a time
-    ESTIMATES = 4  # waiting for the cell neighbours' Checkpoint (their PHD at the border)
+    ESTIMATES = 4  # waiting for the Checkpoint of every next link (the estimate uses the cell neighbours')
     DONE = 5  # the step's result is ready
 
 
@@ -322,7 +325,7 @@ class RobotCore:
         self.sent_seq: dict[int, int] = {}  # peer -> learned_seq already sent to it
         self.links: set[int] = set()
         self.justified: dict[int, int] = {}  # link -> the last step its link was justified (_update_links)
-        self.dead: set[int] = set()  # robots whose liveliness vanished: never linked again
+        self.dead: set[int] = set()  # robots the world retired: never linked again
         self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
         self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
         self.beta_m = math.inf
@@ -372,7 +375,7 @@ class RobotCore:
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(self.links))
         for j in [j for j in self.mirrors if j not in self.links]:
-            self.mirrors.pop(j)  # not linked this step: its mirror is kept by its links now
+            self.mirrors.pop(j)  # not linked this step: its own links hold its Checkpoint
         out = self._send_phase1()
         early, self.early = self.early, []
         now = (self.cur.step, self.cur.attempt)
@@ -426,7 +429,7 @@ class RobotCore:
         if sender not in self.links:
             out = self._reject(msg, f"sender {sender} is not a linked neighbour")
             if isinstance(msg, RobotState) and sender not in self.dead:
-                # It counts us as a link (its introducer died before telling us): release it.
+                # It counts us as a link and we do not (links disagree only if a message was lost): release it.
                 out.append((sender, Unlink(step=cur.step, sender=self.id, attempt=cur.attempt)))
             return out
         bad = self._check_content(msg)

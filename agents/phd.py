@@ -51,8 +51,9 @@ Prediction, Eq. (1): ``nu_bar(x) = b(x) + sum_xi K(x | xi) p_s nu(xi)``.
     itself: ``r^2 / 3 = 0.75`` m^2, plus the cells' quantisation), and it
     leaves the source cell 1/9 of the mass instead of 0.33.
 - Birth ``b(x) = birth_per_step`` on every known free cell (uniform).
-  Default ``1e-4`` per m^2 per step times the cell area, i.e. TempleRAIL's
-  ``1e-4`` per step per 1 m grid point.
+  Default ``1e-5`` per m^2 per step times the cell area, a tenth of
+  TempleRAIL's ``1e-4`` per step per 1 m grid point (see
+  ``DEFAULT_BIRTH_DENSITY_M2``).
 - A cell that becomes known free gets ``prior_per_cell`` (the initial,
   uniform PHD). Default ``0.002`` per m^2 times the cell area: the paper's
   20 targets over its 100 m x 100 m map. A known free cell that turns out to
@@ -150,9 +151,8 @@ __all__ = [
 DEFAULT_PRIOR_DENSITY_M2 = 0.002
 #: Default birth density [targets / m^2 / step]. Lower than TempleRAIL's 1e-4 per 1 m cell: in
 #: Strategy 3 a robot heads for the PHD-weighted centroid of its cell, and too much birth mass in its
-#: unobserved part pulls trackers off their targets. Tuned on the tuning seeds 100-104 (800 s
-#: missions, mean OSPA over 300-800 s): 1e-7, 1e-6, 1e-5 and 3e-5 gave 2.27, 2.04, 1.94 and 2.00 m
-#: (docs/benchmarks.md). At 1e-5 a cell left unobserved reaches the estimator's peak density 0.02 per
+#: unobserved part pulls trackers off their targets. Tuned on the tuning seeds 100-104 (the
+#: figures are in docs/benchmarks.md). At 1e-5 a cell left unobserved reaches the estimator's peak density 0.02 per
 #: m^2 after about 1800 steps, if the motion model did not spread its mass to observed cells.
 DEFAULT_BIRTH_DENSITY_M2 = 1e-5
 #: Weightings of the motion kernel over R(xi) (see the module docstring).

@@ -21,6 +21,7 @@ import asyncio
 import logging
 import os
 import sys
+from dataclasses import replace
 
 from protocol.errors import ScoutError
 from protocol.io.transport import ZenohSettings, add_zenoh_args, settings_from_args
@@ -42,7 +43,6 @@ def _world_parser(p: argparse.ArgumentParser) -> None:
 
 def build_world(args):
     """The pure World a ``scout world`` invocation simulates (also used by tests)."""
-    from dataclasses import replace
 
     from deploy.maps import fleet_starts, load_map
     from world.sim import World, WorldConfig
@@ -62,6 +62,14 @@ def build_world(args):
     return World(grid, fleet_starts(grid, args.robots), cfg, seed=args.seed)
 
 
+def world_zenoh_settings(args) -> ZenohSettings:
+    """The world's Zenoh settings: a router on ``DEFAULT_ENDPOINT`` (loopback) unless told where to listen or connect."""
+    settings = settings_from_args(args)
+    if settings.mode == "router" and not settings.listen and not settings.connect:
+        settings = replace(settings, listen=(DEFAULT_ENDPOINT,))
+    return settings
+
+
 def cmd_world(args) -> int:
     from world.io.process import WorldRunSettings, run_world
 
@@ -74,7 +82,7 @@ def cmd_world(args) -> int:
         steps, robots = sc.steps, sc.mission.robots
     run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
                            supervisor_pid=args.await_supervisor)
-    stats = asyncio.run(run_world(world, run, settings_from_args(args), args.rrd, args.connect_url))
+    stats = asyncio.run(run_world(world, run, world_zenoh_settings(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "
           f"explored {world.explored_fraction():.3f}, bad messages {stats.bad_messages}", flush=True)
@@ -308,7 +316,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--targets", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="simulated seconds")
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--out", default=None, help="output folder (default runs/<date>-seed<K>)")
+    p.add_argument("--out", default=None, help="output folder (default runs/<date>-<time>-seed<K>)")
     p.add_argument("--partition", choices=["power", "voronoi"], default=None)
     p.add_argument("--d-f", type=float, default=None, help="frontier distance threshold d_f [m] (inf allowed)")
     p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None)

@@ -1,6 +1,6 @@
 """``scout demo``: the world and a scripted fleet as separate processes, watched live.
 
-This is the main job until the robots of "The robot" exist: it starts the
+It exercises the world process alone, without the robots' filter: it starts the
 world process (a Zenoh router on a private unix socket) and one process
 per scripted robot, follows the ground truth the world publishes, prints a
 progress line, and stops every process it started, whatever happens.

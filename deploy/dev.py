@@ -6,6 +6,7 @@ Usage::
     python3 deploy/dev.py run [scout arguments]   # set up, then run the main job
     python3 deploy/dev.py test [pytest arguments] # set up, then run the test suite
     python3 deploy/dev.py scout ARGS...           # set up, then any scout command
+    python3 deploy/dev.py setup                   # set up only
 
 The environment lives in ``.venv`` beside ``pyproject.toml``. It is (re)installed
 with the pinned dependencies of ``pyproject.toml`` whenever that file changes, so

@@ -48,11 +48,10 @@ from protocol.messages import (
     Str,
 )
 
-#: Version carried in every message as ``"v"``; bump on incompatible changes.
-#: 2: PartialNormaliser carries ``holds_fov_cells``; 3: RobotState carries a distance field;
-#: 4: Unlink, Resend and WaitReport; 5: Checkpoint, LinkUpdate carries the sender's mirror, no
-#: HaloRequest/HaloReply (never sent).
-PROTOCOL_VERSION = 5
+#: Version carried in every message as ``"v"``; bump on incompatible changes. Version 6: every
+#: step message carries the step's ``attempt``, SensorReading the ``retired`` robots, and a robot's
+#: PHD at the border travels in its Checkpoint.
+PROTOCOL_VERSION = 6
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1

@@ -4,7 +4,8 @@ The system follows Chen, Ma and Dames, *Distributed multi-robot search and
 tracking in unknown, non-convex spaces*: every robot runs one piece of a
 distributed grid PHD (probability hypothesis density) filter over the cells
 of its power cell (geodesic power diagram weighted by the NUSC, normalised
-unused sensing capacity, ``U``), talks only to its cell neighbours, and
+unused sensing capacity, ``U``), talks only to its links (its cell
+neighbours and the robots whose fields of view can reach its cell), and
 switches between three strategies: *explore* (the frontier-density peak,
 Eqs. 9-10), *cover* (the cell's geodesic centre, Eq. 11) and *track* (the
 PHD-weighted centroid, Eq. 12).
@@ -237,6 +238,9 @@ class ClockTick(MessageBase):
     Robots sense, exchange with their neighbours and move once per step; the
     tick is the common time base of the otherwise asynchronous fleet.
     ``final`` marks the last tick of a run (robots stop after it).
+    ``attempt`` counts the tries of the step: a robot that dies before it
+    commands the step makes the world tick the same step again, one attempt
+    higher and without it, and the robots start it over from its beginning.
     """
 
     KIND: ClassVar[str] = "clock_tick"
@@ -269,6 +273,9 @@ class SensorReading(MessageBase):
       clutter, may miss targets), the measurement set of the PHD update.
     - ``radio_neighbours``: ids of the robots within communication range.
     - ``sensor_range_m``: the sensing radius [m].
+    - ``retired``: every robot the world has retired so far (it died), sorted;
+      the robot drops these links at the start of the step.
+    - ``attempt``: the try of the step this reading belongs to (see ClockTick).
     """
 
     KIND: ClassVar[str] = "sensor_reading"
@@ -320,7 +327,7 @@ class MotionCommand(MessageBase):
 @register
 @dataclass(frozen=True, eq=False)
 class RobotState(MessageBase):
-    """A robot's periodic state broadcast to its radio neighbours.
+    """A robot's state of the step, sent to each of its links.
 
     Neighbours use it to build their power cells (positions and NUSC
     weights) and to agree on a strategy:
@@ -353,7 +360,7 @@ class RobotState(MessageBase):
       running the same Dijkstra itself (it is bit-identical). No field:
       ``field_node = -1``, ``field_m`` empty, ``map_digest`` 0.
 
-    One message per link per step carries all of this (it used to be three).
+    One message per link per step carries all of this.
     """
 
     KIND: ClassVar[str] = "robot_state"
@@ -498,11 +505,11 @@ class TotalNormaliser(MessageBase):
 class Unlink(MessageBase):
     """The sender is not linked to the receiver in step ``step``: do not wait for it this step.
 
-    Links are symmetric by construction, except when the robot that
-    introduced two robots dies before both heard the introduction. A robot
-    that gets a RobotState from a robot it is not linked to answers with
-    this (also to a Resend from it, if its RobotState was lost), so the
-    other stops waiting for it (``agents.core``).
+    Links are symmetric by construction (a step whose introducer dies before
+    it commands the step is tried again without it), so this is a safeguard
+    for a lost message: a robot that gets a RobotState from a robot it is
+    not linked to answers with this (also to a Resend from it, if its
+    RobotState was lost), so the other stops waiting for it (``agents.core``).
     """
 
     KIND: ClassVar[str] = "unlink"

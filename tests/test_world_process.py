@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.cli import build_world, make_parser
+from deploy.cli import DEFAULT_ENDPOINT, build_world, make_parser, world_zenoh_settings
 from protocol import codec, keys
 from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, WaitReport, messages_equal
 from protocol.io.transport import Bus, open_session
@@ -52,6 +52,16 @@ def test_world_and_fleet_readings_match_the_pure_world(procs):
             assert messages_equal(reading, pure.reading(i)), f"robot {i} step {k}"
         pure.advance({i: records[i][k][1].waypoint_m for i in range(n)})
     assert len(records[0][3][0].seen_cells) > 0
+
+
+def test_the_world_alone_is_a_loopback_router_and_keeps_given_endpoints():
+    alone = world_zenoh_settings(make_parser().parse_args(["world"]))
+    assert (alone.mode, alone.listen, alone.connect, alone.multicast_scouting) == ("router", (DEFAULT_ENDPOINT,), (), False)
+    assert DEFAULT_ENDPOINT.startswith("tcp/127.0.0.1:")
+    given = world_zenoh_settings(make_parser().parse_args(["world", "--listen", "unixsock-stream//tmp/w.sock"]))
+    assert given.listen == ("unixsock-stream//tmp/w.sock",)
+    client = world_zenoh_settings(make_parser().parse_args(["world", "--zenoh-mode", "client", "--connect", "tcp/127.0.0.1:1"]))
+    assert (client.listen, client.connect) == ((), ("tcp/127.0.0.1:1",))
 
 
 async def _follow_truth_and_poke(procs, until_step: int, kill=None, timeout_s=60.0):

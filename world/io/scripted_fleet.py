@@ -1,4 +1,4 @@
-"""A scripted fleet: fake robots on fixed paths, for testing the world before the real robot.
+"""A scripted fleet: fake robots on fixed paths, to exercise the world without the real robot.
 
 Each fake robot is its own process (``scout fake-robot``): it declares its
 liveliness token, waits for each clock tick, queries its sensor reading,
