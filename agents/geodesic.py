@@ -281,33 +281,19 @@ class FreeSpaceGraph:
         return out.reshape(*lead, *self.geometry.shape)
 
 
-def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray, limit_m: float | np.ndarray = np.inf) -> np.ndarray:
+def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray) -> np.ndarray:
     """Geodesic distance fields ``(k, ny, nx)`` [m] from each of ``k`` points ``(k, 2)`` [m].
 
     Field ``i`` holds, for every free cell, the shortest-path length from the
     centre of the cell ``points_m[i]`` snaps to (see :meth:`FreeSpaceGraph.snap`)
     to that cell's centre. It is ``inf`` at cells that are not free, not
-    reachable, or farther than the limit.
-
-    ``limit_m`` (a scalar, or one value per point) only saves time: Dijkstra
-    stops expanding past it, every distance ``<= limit`` is exact and every
-    larger one reads ``inf``. With an empty graph every field is all ``inf``.
+    reachable. With an empty graph every field is all ``inf``.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
-    limits = np.broadcast_to(np.asarray(limit_m, dtype=float), (k,))
-    if not np.all(limits >= 0):  # also rejects NaN
-        raise ConfigError(f"must be >= 0, got {limit_m!r}", "limit_m")
     if k == 0 or graph.n_nodes == 0:
         return np.full((k, *graph.geometry.shape), np.inf)
-    sources = graph.snap(pts)
-    if np.all(np.isinf(limits)):
-        return graph.to_field(graph.fields(sources))
-    out = np.empty((k, graph.n_nodes))
-    for lim in np.unique(limits):
-        rows = np.flatnonzero(limits == lim)
-        out[rows] = dijkstra(graph.csr, directed=True, indices=sources[rows], limit=float(lim))
-    return graph.to_field(out)
+    return graph.to_field(graph.fields(graph.snap(pts)))
 
 
 def shortest_path_m(
@@ -364,12 +350,6 @@ def shortest_path_m(
     keep = np.ones(poly.shape[0], dtype=bool)
     keep[1:] = np.any(poly[1:] != poly[:-1], axis=1)
     return poly[keep]
-
-
-def path_length_m(polyline_m: np.ndarray) -> float:
-    """Total length [m] of an ``(m, 2)`` polyline."""
-    poly = np.asarray(polyline_m, dtype=float).reshape(-1, 2)
-    return float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
 
 
 def segment_box_free(graph: FreeSpaceGraph, a_m: np.ndarray, b_m: np.ndarray) -> bool:

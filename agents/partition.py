@@ -26,13 +26,7 @@ Conventions:
 - Adjacency is 4-adjacency (shared cell edge): cells touching only at a
   corner are not neighbours.
 
-Distance limits. A Dijkstra limit ``L_j`` on generator ``j``'s field keeps
-every distance ``<= L_j`` exact and turns the rest into ``inf``; it saves
-time in proportion to the area left out. Whether the owner computed from
-such fields is still the exact one is decided cell by cell by
-:func:`certified_mask` (a sound test: True only where it provably is). No
-limit is applied implicitly: :func:`power_diagram` is exact with its
-default ``limit_m = inf``. All functions are pure.
+Distances are exact (no Dijkstra search limit). All functions are pure.
 """
 
 from __future__ import annotations
@@ -127,38 +121,6 @@ def power_cells(
     return owner
 
 
-def certified_mask(
-    dist_m: np.ndarray,
-    radii_m: np.ndarray,
-    limits_m: np.ndarray | float,
-    free_mask: np.ndarray,
-    tie_tol_m2: float = DEFAULT_TIE_TOL_M2,
-) -> np.ndarray:
-    """Cells ``(ny, nx)`` whose :func:`power_cells` owner is provably the unlimited one.
-
-    ``dist_m[j]`` must be generator ``j``'s exact field cut at ``limits_m[j]``
-    (``inf`` beyond; a scalar applies to all). A generator that reads ``inf``
-    at ``x`` has true power ``>= L_j^2 - r_j^2`` there, so it cannot change
-    the owner if that bound, rounded, is strictly above the best rounded
-    power found at ``x``. A cell is certified when that holds for every such
-    generator (always for cells not free, whose owner is ``-1`` anyway, and
-    everywhere when all limits are ``inf``). Cells no generator reached are
-    certified only if no limit could have hidden one.
-    """
-    dist, radii, _, free = _check(dist_m, radii_m, None, free_mask)
-    k = dist.shape[0]
-    limits = np.broadcast_to(np.asarray(limits_m, dtype=float), (k,))
-    _check_tol(tie_tol_m2)
-    cut = np.isfinite(limits)
-    if not cut.any():
-        return np.ones(free.shape, dtype=bool)
-    best = _power(dist, radii, tie_tol_m2).min(axis=0)
-    bound = _quantise(limits[cut] ** 2 - radii[cut] ** 2, tie_tol_m2)
-    hidden = ~np.isfinite(dist[cut])  # (c, ny, nx): that field says inf here
-    safe = ~hidden | (bound[:, None, None] > best[None])
-    return safe.all(axis=0) | ~free
-
-
 def adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
     """Ordered pairs ``(a, b)``, ``a != b``, of owners (>= 0) whose cells share a cell edge (4-adjacency)."""
     pairs = set()
@@ -175,60 +137,16 @@ def adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
     return pairs
 
 
-def cell_neighbours(owner: np.ndarray, cell_id: int) -> set[int]:
-    """Ids whose cells share a cell edge with ``cell_id``'s cell (4-adjacency; corners don't count).
-
-    ``-1`` (unowned) is never a neighbour; an absent ``cell_id`` has none.
-    """
-    return {b for a, b in adjacent_pairs(owner) if a == cell_id}
-
-
-def cell_boundary(owner: np.ndarray, cell_id: int) -> np.ndarray:
-    """Cells ``(ny, nx)`` of ``cell_id`` with a 4-neighbour not owned by ``cell_id``.
-
-    "Not owned" includes other robots' cells, unowned cells (unknown,
-    occupied, unreached) and the outside of the grid, so the grid's edge
-    counts as boundary. This is "the edge of P_i" where the planner looks for
-    frontier points.
-    """
-    owner = np.asarray(owner)
-    mine = owner == cell_id
-    padded = np.zeros((mine.shape[0] + 2, mine.shape[1] + 2), dtype=bool)
-    padded[1:-1, 1:-1] = mine
-    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
-    return mine & ~interior
-
-
 @dataclass(frozen=True)
 class PowerDiagram:
     """A robot's power diagram (see :func:`power_diagram`).
 
     ``owner``: ``(ny, nx)`` robot ids or ``-1``. ``dist_m``: the ``(k, ny, nx)``
-    geodesic fields used (row 0 = the robot itself). ``certified``: cells
-    whose owner is provably the one unlimited fields would give (all of them
-    when ``limit_m`` is ``inf``).
+    geodesic fields used (row 0 = the robot itself).
     """
 
     owner: np.ndarray
     dist_m: np.ndarray
-    certified: np.ndarray
-    self_id: int
-
-    @property
-    def own_cell(self) -> np.ndarray:
-        return self.owner == self.self_id
-
-    @property
-    def cell_radius_m(self) -> float:
-        """Largest geodesic distance [m] from the robot to a cell of its own cell (0 if empty)."""
-        d = self.dist_m[0][self.own_cell]
-        return float(d.max()) if d.size else 0.0
-
-    def neighbours(self) -> set[int]:
-        return cell_neighbours(self.owner, self.self_id)
-
-    def boundary(self) -> np.ndarray:
-        return cell_boundary(self.owner, self.self_id)
 
 
 def power_diagram(
@@ -236,30 +154,20 @@ def power_diagram(
     points_m: np.ndarray,
     radii_m: np.ndarray,
     ids: np.ndarray | None = None,
-    limit_m: float = np.inf,
     tie_tol_m2: float = DEFAULT_TIE_TOL_M2,
 ) -> PowerDiagram:
-    """Robot ``ids[0]``'s power diagram from generators at ``points_m`` ``(k, 2)`` [m].
+    """Robot ``ids[0]``'s power diagram from generators at ``points_m`` ``(k, 2)`` [m] (Eq. 8).
 
     Row 0 is the robot itself, the others its neighbours, ``radii_m`` their
-    power radii [m]. One pass: :func:`distances_from` (every field cut at
-    ``limit_m``), :func:`power_cells`, :func:`certified_mask`.
-
-    With the default ``limit_m = inf`` the diagram is exact. A finite limit
-    is an explicit approximation: a cell is then owned by the best generator
-    within ``limit_m`` of it (none beyond every generator's reach), which is
-    the exact owner wherever ``certified`` is True. Measured on 100 x 100
-    maps, a limit small enough to save time leaves the robot's own cell
-    uncertified (its cell is only bounded by the other fields reaching the
-    far cells), so the robot layer should keep ``inf`` there unless it wants
-    that approximation.
+    power radii [m]. One pass: :func:`distances_from` (exact fields, no
+    search limit: a limit small enough to save time leaves the robot's own
+    cell bounded only by fields that do not reach its far cells), then
+    :func:`power_cells`.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
     if k == 0:
         raise ConfigError("need at least the robot itself", "points_m")
     radii, id_arr = _check_radii_ids(k, radii_m, ids)
-    dist = distances_from(graph, pts, limit_m)
-    owner = power_cells(dist, radii, graph.free, id_arr, tie_tol_m2)
-    certified = certified_mask(dist, radii, limit_m, graph.free, tie_tol_m2)
-    return PowerDiagram(owner=owner, dist_m=dist, certified=certified, self_id=int(id_arr[0]))
+    dist = distances_from(graph, pts)
+    return PowerDiagram(owner=power_cells(dist, radii, graph.free, id_arr, tie_tol_m2), dist_m=dist)

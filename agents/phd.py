@@ -92,8 +92,8 @@ Update of sensor ``i``:
 1. every robot linked to the sensing robot knows ``(F_i, Z)`` from its
    ``RobotState``;
 2. each returns ``eta_z^j`` (:func:`partial_normalisers`) over the cells it
-   holds (zeros when it holds none of the measurements' support,
-   :func:`measurement_support`);
+   holds (zeros when it holds none of the measurements' support: the cells
+   within ``gate_radius_m`` of a measurement);
 3. the sensing robot sums them and adds the clutter term
    (:func:`total_normalisers`) and sends ``eta`` to every robot whose cells
    meet ``F_i`` (they need it even without support cells: their
@@ -136,8 +136,6 @@ __all__ = [
     "centralised_step",
     "displacement_weights",
     "extract_estimates",
-    "fov_free_area",
-    "measurement_support",
     "motion_kernel",
     "partial_normalisers",
     "predict_grid",
@@ -365,6 +363,9 @@ def _displacement_weights(radius_cells: float, half_width: int) -> np.ndarray:
     return (ty @ tx.T) / dx.size
 
 
+_WEIGHTS_MEMO: OrderedDict = OrderedDict()
+
+
 def displacement_weights(model: PhdModel) -> np.ndarray:
     """The offset weights ``a`` of the motion kernel over the disc window of :func:`_disc`.
 
@@ -374,15 +375,8 @@ def displacement_weights(model: PhdModel) -> np.ndarray:
     in the cell at that offset after moving for ``dt_s`` in a uniformly random
     direction at a speed uniform in ``[0, max_speed_mps)``; over *all*
     offsets these sum to 1, over the disc to a little less (the rest is
-    redistributed by the kernel's normalisation).
+    redistributed by the kernel's normalisation). Memoised; the array is read-only.
     """
-    return _offset_weights(model).copy()
-
-
-_WEIGHTS_MEMO: OrderedDict = OrderedDict()
-
-
-def _offset_weights(model: PhdModel) -> np.ndarray:
     r, disc = _disc(model)
     key = (model.kernel_weighting, model.motion_radius_m, model.geometry.resolution_m, r)
     hit = _WEIGHTS_MEMO.get(key)
@@ -411,7 +405,7 @@ def _kernel_entries(model: PhdModel, free: np.ndarray, src: np.ndarray):
     free cells.
     """
     r, disc = _disc(model)
-    a_flat = _offset_weights(model).reshape(-1)
+    a_flat = displacement_weights(model).reshape(-1)
     pad = r + 1
     nx = model.geometry.nx
     pw = nx + 2 * pad
@@ -528,28 +522,6 @@ def _psi(model: PhdModel, cells: np.ndarray, Z: np.ndarray) -> np.ndarray:
     psi = (model.p_d / (2.0 * math.pi * var)) * np.exp(-0.5 * d2 / var)
     psi[d2 > model.gate_radius_m**2] = 0.0
     return psi
-
-
-def measurement_support(model: PhdModel, sensor_fov, z) -> np.ndarray:
-    """FOV cells where ``p_d g(z|x) > 0`` for a measurement ``z`` (2,) or any of ``Z`` (M, 2).
-
-    Only cells of ``sensor_fov`` are listed; pass the free part of the FOV
-    (non-free cells hold no PHD and have no owner).
-    """
-    fov = _fov(sensor_fov)
-    Z = _measurements(z)
-    if fov.size == 0 or Z.shape[0] == 0:
-        return np.zeros(0, np.int64)
-    centres = model.geometry.cell_to_world(model.geometry.unflat(fov))
-    d2 = np.sum((Z[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
-    return fov[np.any(d2 <= model.gate_radius_m**2, axis=0)]
-
-
-def fov_free_area(model: PhdModel, free_mask, sensor_fov) -> float:
-    """Area [m^2] of the known free cells of a field of view (the clutter's support)."""
-    free = _free_mask(model, free_mask).reshape(-1)
-    fov = _fov(sensor_fov)
-    return float(np.count_nonzero(free[fov])) * model.cell_area_m2
 
 
 def partial_normalisers(model: PhdModel, own_cells, own_weights, sensor_fov, Z) -> np.ndarray:

@@ -85,7 +85,8 @@ def cmd_world(args) -> int:
     stats = asyncio.run(run_world(world, run, world_zenoh_settings(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "
-          f"explored {world.explored_fraction():.3f}, bad messages {stats.bad_messages}", flush=True)
+          f"explored {world.explored_fraction():.3f}, bad messages {stats.bad_messages}, "
+          f"robots retired {len(stats.retired)}, steps tried again {stats.redone_steps}", flush=True)
     return 0
 
 

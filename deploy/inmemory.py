@@ -37,7 +37,6 @@ class InMemoryRun:
     world: World
     router: InMemoryRouter
     metrics: list[StepMetrics] = field(default_factory=list)
-    core_seconds: list[float] = field(default_factory=list)  # wall time of all cores per step
 
     @classmethod
     def create(cls, world: World, config: RobotConfig | None = None) -> "InMemoryRun":
@@ -57,9 +56,7 @@ class InMemoryRun:
             if i not in r.cores:
                 w.retire(i)  # died (router.kill): it no longer senses or moves
         readings = {i: w.reading(i) for i in r.cores}
-        t = time.perf_counter()
         results = r.run_step(readings, redo=self.redo)
-        self.core_seconds.append(time.perf_counter() - t)
         est = np.concatenate([res.estimates.positions_m for res in results.values()] or [np.zeros((0, 2))])
         truth = w.targets.positions_m
         m = StepMetrics(time_s=w.time_s, explored=w.explored_fraction(), ospa_m=ospa(truth, est, ospa_c_m, ospa_p),

@@ -566,11 +566,6 @@ def unseal(frame: bytes) -> bytes:
     return data
 
 
-def check_message(msg: Any) -> None:
-    """Raise ProtocolError (naming the field) unless ``msg`` would encode."""
-    _normalise(msg)
-
-
 def encode(msg: Message) -> bytes:
     """The wire bytes of ``msg``; raises ProtocolError if ``msg`` is invalid."""
     codec, values = _normalise(msg)
@@ -665,7 +660,6 @@ __all__ = [
     "MAX_MESSAGE_BYTES",
     "MAX_NDIM",
     "PROTOCOL_VERSION",
-    "check_message",
     "decode",
     "encode",
     "peek_attempt",

@@ -1,4 +1,5 @@
-"""Helpers of the process tests: find, watch and stop the processes of a run (by its output folder)."""
+"""Helpers of the tests: find, watch and stop the processes of a run (by its output folder), and
+plain reference versions of quantities the PHD tests need."""
 
 from __future__ import annotations
 
@@ -7,6 +8,24 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
+
+
+def measurement_support(model, fov_cells, z) -> np.ndarray:
+    """Cells of ``fov_cells`` within the PHD's gate of a measurement ``z`` (2,) or of any of ``Z`` (M, 2)."""
+    fov = np.asarray(fov_cells, dtype=np.int64).reshape(-1)
+    Z = np.asarray(z, dtype=float).reshape(-1, 2)
+    keep = [c for c in fov.tolist()
+            if any(np.hypot(*(zz - model.geometry.cell_to_world(model.geometry.unflat(np.array([c])))[0]))
+                   <= model.gate_radius_m for zz in Z)]
+    return np.array(keep, dtype=np.int64)
+
+
+def fov_free_area_m2(model, free_mask, fov_cells) -> float:
+    """Area [m^2] of the free cells of a field of view (the clutter's support)."""
+    free = np.asarray(free_mask, dtype=bool).reshape(-1)
+    return float(sum(bool(free[c]) for c in np.asarray(fov_cells, dtype=np.int64).tolist())) * model.cell_area_m2
 
 
 def run_processes(text: str) -> dict[int, str]:

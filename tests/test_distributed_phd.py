@@ -21,6 +21,7 @@ from agents import phd as phdlib
 from agents.config import RobotConfig
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
+from helpers import measurement_support
 from protocol.grid import FREE, OCCUPIED, UNKNOWN
 from world.sensing import SensorModel
 from world.sim import World, WorldConfig
@@ -75,7 +76,7 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
                    for i, r in readings.items()]
         for i, fov, z in sensors:
             for zz in z:
-                support = phdlib.measurement_support(model, fov, zz)
+                support = measurement_support(model, fov, zz)
                 owners = {int(run.router.cores[0].owner.reshape(-1)[c]) for c in support}
                 spans += len(owners) > 1
         results = run.router.run_step(readings)

@@ -13,7 +13,6 @@ from agents.geodesic import (
     FreeSpaceGraph,
     distances_from,
     next_waypoint,
-    path_length_m,
     segment_box_free,
     shortest_path_m,
 )
@@ -21,6 +20,11 @@ from protocol.errors import ConfigError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 
 SQ2 = math.sqrt(2.0)
+
+
+def path_length_m(polyline_m: np.ndarray) -> float:
+    """Total length [m] of an ``(m, 2)`` polyline."""
+    return float(np.linalg.norm(np.diff(np.asarray(polyline_m, dtype=float), axis=0), axis=1).sum())
 
 
 # ---------------------------------------------------------------- oracle
@@ -148,33 +152,9 @@ def test_distances_equal_plain_python_dijkstra(states, res, data):
         np.testing.assert_allclose(f[fin], want[fin], rtol=0, atol=1e-9)
 
 
-@settings(max_examples=60, deadline=None)
-@given(states=maps, data=st.data())
-def test_limited_distances_are_exact_up_to_the_limit(states, data):
-    g = _geom(states, 1.0)
-    graph = FreeSpaceGraph(states, g)
-    free_cells = np.argwhere(states == FREE)
-    if len(free_cells) == 0:
-        return
-    iy, ix = free_cells[data.draw(st.integers(0, len(free_cells) - 1))]
-    limit = data.draw(st.floats(0.0, 15.0))
-    got = distances_from(graph, [_centre(g, iy, ix)], limit_m=limit)[0]
-    want = oracle_distances(states, 1.0, (int(iy), int(ix)))
-    clear = np.abs(want - limit) > 1e-9  # skip cells right at the limit
-    inside = clear & (want <= limit)
-    np.testing.assert_allclose(got[inside], want[inside], rtol=0, atol=1e-9)
-    assert np.all(np.isinf(got[clear & ~inside]))
-
-
-def test_per_point_limits():
+def test_a_point_that_is_not_finite_is_rejected():
     g = GridGeometry(1.0, (0.0, 0.0), (1, 10))
     graph = FreeSpaceGraph(np.zeros((1, 10), np.int8), g)
-    f = distances_from(graph, [[0.5, 0.5], [0.5, 0.5]], limit_m=np.array([3.0, np.inf]))
-    assert np.isfinite(f[0]).sum() == 4 and np.isfinite(f[1]).sum() == 10
-    with pytest.raises(ConfigError):
-        distances_from(graph, [[0.5, 0.5]], limit_m=-1.0)
-    with pytest.raises(ConfigError):
-        distances_from(graph, [[0.5, 0.5]], limit_m=np.nan)
     with pytest.raises(ConfigError):
         distances_from(graph, [[np.nan, 0.5]])
 

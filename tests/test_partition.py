@@ -9,14 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from agents.geodesic import FreeSpaceGraph, distances_from
-from agents.partition import (
-    DEFAULT_TIE_TOL_M2,
-    certified_mask,
-    cell_boundary,
-    cell_neighbours,
-    power_cells,
-    power_diagram,
-)
+from agents.partition import DEFAULT_TIE_TOL_M2, adjacent_pairs, power_cells, power_diagram
 from protocol.errors import ConfigError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 
@@ -236,43 +229,10 @@ def test_validation():
         power_cells(d, [1.0, 1.0], free, tie_tol_m2=-1.0)
 
 
-# ---------------------------------------------------------------- limits
-
-
-@settings(max_examples=80, deadline=None)
-@given(states=maps, seed=st.integers(0, 2**32 - 1), data=st.data())
-def test_certified_cells_keep_the_unlimited_owner(states, seed, data):
-    if not np.any(states == FREE):
-        return
-    graph, pts, radii, ids = _setup(states, seed)
-    limits = np.array(data.draw(st.lists(st.floats(0.0, 12.0) | st.just(np.inf), min_size=len(ids), max_size=len(ids))))
-    exact = power_cells(distances_from(graph, pts), radii, graph.free, ids)
-    cut = distances_from(graph, pts, limits)
-    owner = power_cells(cut, radii, graph.free, ids)
-    ok = certified_mask(cut, radii, limits, graph.free)
-    np.testing.assert_array_equal(owner[ok], exact[ok])
-    assert np.all(ok[~graph.free])
-    assert np.all(certified_mask(cut, radii, np.inf, graph.free))  # nothing hidden if nothing was cut
-
-
-def test_certificate_covers_the_cells_near_the_generators():
-    g = GridGeometry(1.0, (0.0, 0.0), (40, 40))
-    graph = FreeSpaceGraph(np.zeros((40, 40), np.int8), g)
-    pts = np.array([[10.5, 10.5], [14.5, 10.5]])
-    cut = distances_from(graph, pts, 12.0)
-    ok = certified_mask(cut, [0.0, 0.0], 12.0, graph.free)
-    assert ok[10, 5:20].all()  # close to both: everything is known
-    assert not ok[39, 39]  # nobody reached it: unknown
-    owner = power_cells(cut, [0.0, 0.0], graph.free)
-    exact = power_cells(distances_from(graph, pts), [0.0, 0.0], graph.free)
-    assert not np.array_equal(owner, exact)
-    np.testing.assert_array_equal(owner[ok], exact[ok])
-
-
 # ---------------------------------------------------------------- adjacency
 
 
-def test_cell_neighbours_use_shared_edges_only():
+def test_adjacent_pairs_use_shared_edges_only():
     owner = np.array(
         [
             [1, 1, -1, 3],
@@ -281,65 +241,31 @@ def test_cell_neighbours_use_shared_edges_only():
             [5, -1, -1, 4],
         ]
     )
-    assert cell_neighbours(owner, 1) == {2}
-    assert cell_neighbours(owner, 2) == {1, 4}  # 3 touches 2 only at a corner
-    assert cell_neighbours(owner, 3) == set()
-    assert cell_neighbours(owner, 4) == {2}
-    assert cell_neighbours(owner, 5) == set()
-    assert cell_neighbours(owner, 9) == set()  # absent id
-    assert all(isinstance(v, int) for v in cell_neighbours(owner, 2))
+    pairs = adjacent_pairs(owner)
+    assert pairs == {(1, 2), (2, 1), (2, 4), (4, 2)}  # 3 touches 2 only at a corner; -1 is nobody
+    assert all(isinstance(v, int) for pair in pairs for v in pair)
 
 
-def test_cell_boundary_marks_cells_next_to_anything_else_or_the_grid_edge():
-    owner = np.array(
-        [
-            [1, 1, 1, 1, 1],
-            [1, 1, 1, 1, 2],
-            [1, 1, 1, 1, 1],
-            [1, 1, -1, 1, 1],
-        ]
-    )
-    b = cell_boundary(owner, 1)
-    expected = np.array(
-        [
-            [1, 1, 1, 1, 1],
-            [1, 0, 0, 1, 0],
-            [1, 0, 1, 0, 1],
-            [1, 1, 0, 1, 1],
-        ],
-        bool,
-    )
-    np.testing.assert_array_equal(b, expected)
-    assert cell_boundary(owner, 2).tolist() == (owner == 2).tolist()
-    assert not cell_boundary(owner, 7).any()
-    # A cell touching another only diagonally is interior on that side.
+def test_cells_touching_only_at_a_corner_are_not_adjacent():
     diag = np.array([[2, 1, 2], [1, 1, 1], [2, 1, 2]])
-    assert not cell_boundary(diag, 1)[1, 1]
-    assert cell_neighbours(diag, 1) == {2}  # through the edge cells, not the centre
+    assert adjacent_pairs(diag) == {(1, 2), (2, 1)}  # through the edge cells, not the centre
+    assert adjacent_pairs(np.array([[1, 2], [2, 1]])) == {(1, 2), (2, 1)}
+    assert adjacent_pairs(np.array([[1, -1], [-1, 2]])) == set()
 
 
 # ---------------------------------------------------------------- wrapper
 
 
 @settings(max_examples=30, deadline=None)
-@given(states=maps, seed=st.integers(0, 2**32 - 1), limit=st.floats(0.0, 10.0) | st.just(np.inf))
-def test_power_diagram_is_the_composition(states, seed, limit):
+@given(states=maps, seed=st.integers(0, 2**32 - 1))
+def test_power_diagram_is_the_composition(states, seed):
     if not np.any(states == FREE):
         return
     graph, pts, radii, ids = _setup(states, seed)
-    pd = power_diagram(graph, pts, radii, ids, limit_m=limit)
-    dist = distances_from(graph, pts, limit)
+    pd = power_diagram(graph, pts, radii, ids)
+    dist = distances_from(graph, pts)
     np.testing.assert_array_equal(pd.dist_m, dist)
     np.testing.assert_array_equal(pd.owner, power_cells(dist, radii, graph.free, ids))
-    np.testing.assert_array_equal(pd.certified, certified_mask(dist, radii, limit, graph.free))
-    assert pd.self_id == ids[0]
-    np.testing.assert_array_equal(pd.own_cell, pd.owner == ids[0])
-    assert pd.neighbours() == cell_neighbours(pd.owner, ids[0])
-    np.testing.assert_array_equal(pd.boundary(), cell_boundary(pd.owner, ids[0]))
-    if pd.own_cell.any():
-        assert pd.cell_radius_m == dist[0][pd.own_cell].max()
-    else:
-        assert pd.cell_radius_m == 0.0
 
 
 def test_power_diagram_needs_the_robot_itself():

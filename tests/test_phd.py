@@ -12,6 +12,7 @@ from hypothesis import given, settings, strategies as st
 from agents import phd
 from agents.config import RobotConfig
 from agents.phd import PhdModel
+from helpers import fov_free_area_m2, measurement_support
 from protocol.errors import ConfigError
 from protocol.grid import GridGeometry
 
@@ -108,7 +109,7 @@ def distributed_update(model, free, owner, parts, sensors):
     parts = dict(parts)
     for _, fov, Z in sorted(sensors, key=lambda s: s[0]):
         free_fov = fov[free.reshape(-1)[fov]]
-        support = phd.measurement_support(model, free_fov, Z)
+        support = measurement_support(model, free_fov, Z)
         asked = set(owner.reshape(-1)[support].tolist()) - {-1}
         partial = np.zeros(len(Z))
         for o, (cells, w) in parts.items():
@@ -117,7 +118,7 @@ def distributed_update(model, free, owner, parts, sensors):
                 partial = partial + p
             else:
                 assert np.all(p == 0.0), "an owner without support cells must contribute nothing"
-        eta = phd.total_normalisers(model, phd.fov_free_area(model, free, fov), Z, partial)
+        eta = phd.total_normalisers(model, fov_free_area_m2(model, free, fov), Z, partial)
         meets = set(owner.reshape(-1)[fov].tolist()) - {-1}
         for o in meets:
             cells, w = parts[o]
@@ -411,7 +412,7 @@ def test_distributed_equals_centralised(seed, res, n_owners, n_sensors):
     w = np.where(free, rng.random(g.shape) * rng.choice([0.01, 1.0]), 0.0)
     sensors = make_sensors(rng, g, free, owner, n_sensors)
     # the scripted border measurements really do span several owners
-    spans = [len(set(owner.reshape(-1)[phd.measurement_support(model, f[free.reshape(-1)[f]], z)].tolist()) - {-1})
+    spans = [len(set(owner.reshape(-1)[measurement_support(model, f[free.reshape(-1)[f]], z)].tolist()) - {-1})
              for _, f, Z in sensors for z in Z]
     assert max(spans) >= 2
 
@@ -561,7 +562,7 @@ def test_update_pieces_edge_cases():
     out = phd.apply_update(model, own, w, [7, 9, 40], np.zeros((0, 2)), np.zeros(0))
     np.testing.assert_allclose(out, [1, 0.2, 1, 0.2, 1, 1])
     assert np.all(w == 1.0)
-    support = phd.measurement_support(model, fov, Z)
+    support = measurement_support(model, fov, Z)
     c = g.cell_to_world(g.unflat(support))
     assert np.all(np.linalg.norm(c - Z[0], axis=1) <= model.gate_radius_m)
-    assert phd.measurement_support(model, fov, np.zeros((0, 2))).size == 0
+    assert measurement_support(model, fov, np.zeros((0, 2))).size == 0

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from protocol import codec
-from protocol.codec import MAX_ARRAY_ELEMENTS, PROTOCOL_VERSION, check_message, decode, encode
+from protocol.codec import MAX_ARRAY_ELEMENTS, PROTOCOL_VERSION, decode, encode
 from protocol.errors import ProtocolError
 from protocol.messages import (
     MAX_ROBOT_ID,
@@ -658,8 +658,6 @@ def test_encode_rejects_invalid_messages(field, msg):
     with pytest.raises(ProtocolError) as info:
         encode(msg)
     assert info.value.field == field
-    with pytest.raises(ProtocolError):
-        check_message(msg)
 
 
 def test_encode_rejects_non_messages():

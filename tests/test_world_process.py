@@ -101,7 +101,7 @@ def test_world_survives_bad_messages_and_a_killed_robot(procs):
     assert last.step == steps
     np.testing.assert_array_equal(last.robot_ids, [0, 1])  # the killed robot left the ground truth
     log = procs.log("world")
-    assert "robot 2 died" in log and f"world: {steps} steps" in log
+    assert "robot 2 died" in log and f"world: {steps} steps" in log and "robots retired 1," in log
     assert "bad sensor query" in log and "dropped bad command" in log
     for r in robots[:2]:
         assert r.wait(30) == 0
