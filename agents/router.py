@@ -26,15 +26,6 @@ class Deadlock(RuntimeError):
 
 
 @dataclass
-class Delivery:
-    step: int
-    sender: int
-    to: int
-    kind: str
-    nbytes: int
-
-
-@dataclass
 class InMemoryRouter:
     """Delivers messages between cores; fault injection for tests: deaths at any moment of a step.
 
@@ -50,8 +41,6 @@ class InMemoryRouter:
     """
 
     cores: dict[int, RobotCore]
-    deliveries: list[Delivery] = field(default_factory=list)
-    record: bool = True
     max_messages_per_step: int = 1_000_000
     on_delivery: object = None
     watch: object = None  # optional watch(sender, addressee, message), called for every message sent
@@ -126,8 +115,6 @@ class InMemoryRouter:
             counts[1] += len(data)
             if self.watch is not None:
                 self.watch(frm, to, msg)
-            if self.record:
-                self.deliveries.append(Delivery(getattr(msg, "step", -1), frm, to, type(msg).KIND, len(data)))
             if to in self.cores:  # else the addressee is dead: the message is lost, as on a network
                 for nxt_to, nxt in self.inject(to, data):
                     queue.append((to, nxt_to, nxt))

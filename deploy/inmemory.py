@@ -98,7 +98,7 @@ def run_inmemory(sc, out: Path) -> dict:
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
-    router = InMemoryRouter(cores, record=False)
+    router = InMemoryRouter(cores)
     csv_sink = CsvSink(out)
     mon = Monitor(sc, sinks=[csv_sink])
     run_id = f"inmemory{m.seed}"

@@ -32,7 +32,7 @@ validates before anything goes on the wire and :func:`protocol.codec.decode`
 validates everything it returns.
 
 Messages carry numpy arrays, so the dataclasses use identity equality
-(``eq=False``); compare contents with :func:`messages_equal`.
+(``eq=False``): compare their fields, or their encodings.
 
 Adding a kind: write a frozen dataclass deriving from :class:`MessageBase`
 with a unique ``KIND``, declare every field with :func:`wire`, decorate it
@@ -42,7 +42,6 @@ with :func:`register` and add it to the :data:`Message` union.
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar, Union
@@ -672,34 +671,6 @@ Message = Union[
 ]
 
 
-# --------------------------------------------------------------------------
-# Comparison
-# --------------------------------------------------------------------------
-
-
-def _values_equal(x: Any, y: Any) -> bool:
-    if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-        if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray)):
-            return False
-        if x.dtype != y.dtype or x.shape != y.shape:
-            return False
-        return bool(np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"))
-    if isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y):
-        return True
-    return bool(x == y)
-
-
-def messages_equal(a: Any, b: Any) -> bool:
-    """True when ``a`` and ``b`` are the same kind with equal fields.
-
-    Arrays must have the same dtype and shape and equal elements (NaNs
-    compare equal); scalars compare with ``==`` (so ``5 == 5.0``).
-    """
-    if type(a) is not type(b) or type(a) not in MESSAGE_TYPES.values():
-        return False
-    return all(_values_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
-
-
 __all__ = [
     "ALLOWED_DTYPES",
     "Arr",
@@ -732,7 +703,6 @@ __all__ = [
     "Unlink",
     "WaitReport",
     "WorldMap",
-    "messages_equal",
     "register",
     "wire",
 ]

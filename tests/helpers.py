@@ -1,8 +1,10 @@
 """Helpers of the tests: find, watch and stop the processes of a run (by its output folder), and
-plain reference versions of quantities the PHD tests need."""
+plain reference versions of quantities the PHD tests need, and a ROS map writer for map fixtures."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -10,6 +12,60 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
+from PIL import Image
+
+from protocol.grid import FREE, OCCUPIED
+
+
+@dataclasses.dataclass(frozen=True)
+class Delivery:
+    step: int
+    sender: int
+    to: int
+    kind: str
+
+
+def record_deliveries(router) -> list[Delivery]:
+    """From now on, every message an InMemoryRouter delivers, in order (it becomes the router's ``watch``)."""
+    log: list[Delivery] = []
+    router.watch = lambda frm, to, msg: log.append(Delivery(getattr(msg, "step", -1), frm, to, type(msg).KIND))
+    return log
+
+
+def messages_equal(a, b) -> bool:
+    """True when ``a`` and ``b`` are the same message kind with equal fields (arrays: same dtype, shape
+    and elements, NaNs equal; scalars with ``==``)."""
+    if type(a) is not type(b) or not dataclasses.is_dataclass(a):
+        return False
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray)) or x.dtype != y.dtype or x.shape != y.shape:
+                return False
+            if not np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"):
+                return False
+        elif not (x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))):
+            return False
+    return True
+
+
+def save_ros_map(grid, yaml_path, image_name: str | None = None) -> Path:
+    """Write an OccupancyGrid as a ROS map, as ROS's map_saver does: a trinary image (free 254,
+    occupied 0, unknown 205) and its YAML file (thresholds 0.65 / 0.196). Returns the image's path."""
+    yaml_path = Path(yaml_path)
+    image_name = image_name if image_name is not None else yaml_path.stem + ".pgm"
+    image_path = yaml_path.parent / image_name
+    pixels = np.full(grid.cells.shape, 205, dtype=np.uint8)
+    pixels[grid.cells == FREE] = 254
+    pixels[grid.cells == OCCUPIED] = 0
+    meta = {"image": image_name, "resolution": float(grid.geometry.resolution_m),
+            "origin": [float(grid.geometry.origin_m[0]), float(grid.geometry.origin_m[1]), 0.0],
+            "negate": 0, "occupied_thresh": 0.65, "free_thresh": 0.196, "mode": "trinary"}
+    image_format = "PPM" if image_path.suffix.lower() in (".pgm", ".pnm") else None  # None: from the suffix
+    Image.fromarray(np.ascontiguousarray(np.flipud(pixels))).save(image_path, format=image_format)
+    yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False), encoding="utf-8")
+    return image_path
 
 
 def measurement_support(model, fov_cells, z) -> np.ndarray:

@@ -21,7 +21,7 @@ from agents import phd as phdlib
 from agents.config import RobotConfig
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
-from helpers import measurement_support
+from helpers import measurement_support, record_deliveries
 from protocol.grid import FREE, OCCUPIED, UNKNOWN
 from world.sensing import SensorModel
 from world.sim import World, WorldConfig
@@ -60,6 +60,7 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
                                             radio_range_m=200.0), seed=3)
     cfg = RobotConfig(partition=partition, birth_per_m2=1e-3, clutter_rate=0.3)
     run = InMemoryRun.create(world, cfg)
+    sent = record_deliveries(run.router)
     for c in run.router.cores.values():
         c.states[:] = grid.cells
     model = run.router.cores[0].model
@@ -88,7 +89,7 @@ def test_union_of_robot_phds_equals_the_centralised_filter(partition):
     assert spans >= 5, "too few measurements spanned several robots' cells"
     # Each link with a share sent a partial normaliser; the total went back only to those holding
     # cells of the sensor's field of view, and still the union equals the centralised filter.
-    kinds = [d.kind for d in run.router.deliveries]
+    kinds = [d.kind for d in sent]
     assert 0 < kinds.count("total_normaliser") < kinds.count("partial_normaliser")
 
 

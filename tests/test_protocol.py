@@ -17,6 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
+from helpers import messages_equal
 from protocol import codec
 from protocol.codec import MAX_ARRAY_ELEMENTS, PROTOCOL_VERSION, decode, encode
 from protocol.errors import ProtocolError
@@ -48,7 +49,6 @@ from protocol.messages import (
     Resend,
     WaitReport,
     WorldMap,
-    messages_equal,
     register,
 )
 

@@ -19,10 +19,9 @@ from deploy import scenario as scen
 from deploy.maps import fleet_starts, load_mission_map
 from protocol.errors import ConfigError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
-from helpers import assert_nothing_left, pids_of_role, stop_all, wait_for_steps
+from helpers import assert_nothing_left, pids_of_role, save_ros_map, stop_all, wait_for_steps
 from world.grid import OccupancyGrid
 from world.resolution import building, check_start, coarsen, coarsest_keeping, cut_off
-from world.rosmap import save_ros_map
 from world.sim import World, WorldConfig
 from world.targets import TargetModel
 

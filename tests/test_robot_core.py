@@ -10,6 +10,7 @@ from agents.core import RobotCore
 from agents.planner import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
+from helpers import record_deliveries
 from protocol import codec
 from protocol.errors import ConfigError
 from protocol.grid import UNKNOWN
@@ -36,11 +37,12 @@ def test_neighbour_only_traffic_and_information_flow():
     seen_by = {i: set() for i in run.router.cores}
     checkpoints = []
     last_justified: dict = {}  # (i, j) -> the last step that justified their link
+    sent = record_deliveries(run.router)
     for k in range(60):
         readings = {i: run.world.reading(i) for i in run.router.cores}
         for i, r in readings.items():
             seen_by[i] |= set(r.seen_cells.tolist())
-        start = len(run.router.deliveries)
+        start = len(sent)
         results = run.router.run_step(readings)
         links = {i: set(res.links) for i, res in results.items()}
         nbrs = {i: set(res.neighbours) for i, res in results.items()}
@@ -48,8 +50,8 @@ def test_neighbour_only_traffic_and_information_flow():
         assert all(d.step == k for d in checkpoints)
         if k:
             assert {(d.sender, d.to) for d in checkpoints} == {(i, j) for i in links for j in links[i]}
-        checkpoints = [d for d in run.router.deliveries[start:] if d.kind == "checkpoint"]
-        for d in run.router.deliveries[start:]:
+        checkpoints = [d for d in sent[start:] if d.kind == "checkpoint"]
+        for d in sent[start:]:
             if d.kind != "checkpoint":
                 assert d.step == k and d.to in links[d.sender], f"step {k}: {d.sender}->{d.to} {d.kind} not a link"
         for i in links:

@@ -13,6 +13,7 @@ import pytest
 
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
+from helpers import record_deliveries
 from world.sim import World, WorldConfig
 from world.targets import TargetModel
 
@@ -188,9 +189,9 @@ def test_unlink_resolves_a_one_sided_link():
     cores[a].links.add(b)  # what a's _update_links does with an introduction
     cores[a].peers[b] = (cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
     mark = cores[a].sent_seq.get(b, -1)
-    start = len(run.router.deliveries)
+    sent = record_deliveries(run.router)
     run.step()  # Deadlock if a waited for b
-    unlinks = [(d.sender, d.to) for d in run.router.deliveries[start:] if d.kind == "unlink"]
+    unlinks = [(d.sender, d.to) for d in sent if d.kind == "unlink"]
     assert unlinks == [(b, a)]
     assert b not in cores[a].links and a not in cores[b].links
     assert cores[a].sent_seq.get(b, -1) == mark  # b dropped a's map delta: it is still due when they link

@@ -9,10 +9,11 @@ import pytest
 import yaml
 from PIL import Image
 
+from helpers import save_ros_map
 from protocol.errors import MapError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from world.grid import OccupancyGrid
-from world.rosmap import load_ros_map, save_ros_map
+from world.rosmap import load_ros_map
 
 DATA = Path(__file__).parent / "data"
 INTEL_YAML = DATA / "intel" / "intel.yaml"
@@ -404,9 +405,3 @@ def test_save_round_trip_of_intel_and_png_name(tmp_path):
     loaded = load_ros_map(tmp_path / "copy.yaml")
     assert loaded.geometry == grid.geometry
     np.testing.assert_array_equal(loaded.cells, grid.cells)
-
-
-def test_save_to_missing_folder_raises_map_error(tmp_path):
-    grid = OccupancyGrid(GridGeometry(1.0, (0, 0), (2, 2)), np.zeros((2, 2), dtype=np.int8))
-    with pytest.raises(MapError, match="cannot write map"):
-        save_ros_map(grid, tmp_path / "no" / "such" / "m.yaml")

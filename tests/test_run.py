@@ -44,6 +44,8 @@ def test_run_is_the_same_whatever_the_placement_and_only_neighbours_talk(tmp_pat
         assert audit["messages_seen_per_robot"] == s["messages_per_robot"]
         assert audit["bytes_seen_per_robot"] == s["bytes_per_robot"]
         assert audit["messages_checked"] == sum(s["messages_per_robot"].values())
+        assert sorted(s["robot_stats"]) == ["0", "1", "2", "3"]
+        assert sum(r["fields_adopted"] for r in s["robot_stats"].values()) > 0  # shared distance fields were used
     assert len(two["robot_exit_codes"]) == 2
     assert {k: one[k] for k in DETERMINISTIC} == {k: two[k] for k in DETERMINISTIC}
     # Output files: metrics per step, targets per step, scenario copy, merged recording.

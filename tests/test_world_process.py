@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from deploy.cli import DEFAULT_ENDPOINT, build_world, make_parser, world_zenoh_settings
+from helpers import messages_equal
 from protocol import codec, keys
-from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, WaitReport, messages_equal
+from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, WaitReport
 from protocol.io.transport import Bus, open_session
 from world.io.scripted_fleet import read_record
 

@@ -1,4 +1,4 @@
-"""Load and save maps in the ROS ``map_server`` format (a YAML file plus an image).
+"""Load maps in the ROS ``map_server`` format (a YAML file plus an image).
 
 The YAML file names the image and says how to read it::
 
@@ -49,17 +49,10 @@ from protocol.errors import ConfigError, MapError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from world.grid import OccupancyGrid
 
-__all__ = ["load_ros_map", "save_ros_map", "MODES", "SAVE_FREE_VALUE", "SAVE_OCCUPIED_VALUE", "SAVE_UNKNOWN_VALUE"]
+__all__ = ["load_ros_map", "MODES"]
 
 MODES = ("trinary", "scale", "raw")
 REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
-
-#: Pixel values :func:`save_ros_map` writes (the values ROS's map_saver uses).
-SAVE_FREE_VALUE = 254
-SAVE_OCCUPIED_VALUE = 0
-SAVE_UNKNOWN_VALUE = 205
-SAVE_OCCUPIED_THRESH = 0.65
-SAVE_FREE_THRESH = 0.196
 
 #: Tolerance on the origin's yaw [rad]: larger means a rotated map, unsupported.
 YAW_TOLERANCE_RAD = 1e-9
@@ -110,42 +103,6 @@ def load_ros_map(yaml_path: str | os.PathLike[str], start_m: tuple[float, float]
     except ConfigError as exc:  # pragma: no cover - inputs are validated above
         raise MapError(f"{yaml_path}: {exc}") from exc
     return OccupancyGrid(geometry, cells, start_m=start_m, name=yaml_path.stem)
-
-
-def save_ros_map(
-    grid: OccupancyGrid, yaml_path: str | os.PathLike[str], image_name: str | None = None
-) -> Path:
-    """Write ``grid`` as a ROS map: a trinary PGM plus its YAML file.
-
-    Free cells are written as 254, occupied as 0, unknown as 205, with
-    thresholds 0.65 / 0.196 (what ROS's map_saver writes), so
-    :func:`load_ros_map` gives back the same cells and geometry. The image is
-    ``image_name`` (default: the YAML file's stem + ``.pgm``; a ``.png`` name
-    writes a PNG) next to the YAML file. Returns the image's path. ``start_m`` is not saved (ROS has no key
-    for it). Raises :class:`MapError` if the files cannot be written.
-    """
-    yaml_path = Path(yaml_path)
-    image_name = image_name if image_name is not None else yaml_path.stem + ".pgm"
-    image_path = yaml_path.parent / image_name
-    pixels = np.full(grid.cells.shape, SAVE_UNKNOWN_VALUE, dtype=np.uint8)
-    pixels[grid.cells == FREE] = SAVE_FREE_VALUE
-    pixels[grid.cells == OCCUPIED] = SAVE_OCCUPIED_VALUE
-    meta = {
-        "image": image_name,
-        "resolution": float(grid.geometry.resolution_m),
-        "origin": [float(grid.geometry.origin_m[0]), float(grid.geometry.origin_m[1]), 0.0],
-        "negate": 0,
-        "occupied_thresh": SAVE_OCCUPIED_THRESH,
-        "free_thresh": SAVE_FREE_THRESH,
-        "mode": "trinary",
-    }
-    try:
-        image_format = "PPM" if image_path.suffix.lower() in (".pgm", ".pnm") else None  # None: from suffix
-        Image.fromarray(np.ascontiguousarray(np.flipud(pixels))).save(image_path, format=image_format)
-        yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False), encoding="utf-8")
-    except (OSError, ValueError) as exc:
-        raise MapError(f"{yaml_path}: cannot write map: {exc}") from exc
-    return image_path
 
 
 # -- YAML fields ------------------------------------------------------------

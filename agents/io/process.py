@@ -315,6 +315,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              robots_in_process=len(tasks),
                              bad_messages=t.bad_messages, rejected=len(t.core.rejected),
                              resend_requests=t.resend_requests, resent=t.resent,
+                             fields_adopted=t.core.fields_adopted,
                              faults=dict(t.faults.counts) if t.faults is not None else {},
                              retired=retired)
                 (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
