@@ -240,8 +240,8 @@ class Monitor:
         r = StepRecord(k, t.time_s, d, t.explored_fraction, len(t.target_ids), len(est), strategies, mass)
         self.records.append(r)
         alive = set(t.robot_ids.tolist())
-        if self._alive_before is not None:
-            self.robots_lost += [(i, k, self.last_mass.get(i, (-1, 0.0))[1]) for i in sorted(self._alive_before - alive)]
+        before = set(range(m.robots)) if self._alive_before is None else self._alive_before  # (step 0: the fleet)
+        self.robots_lost += [(i, k, self.last_mass.get(i, (-1, 0.0))[1]) for i in sorted(before - alive)]
         self._alive_before = alive
         for sink in self.sinks:
             sink.write(r, t, got)

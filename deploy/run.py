@@ -14,11 +14,14 @@ supervises the run:
   neighbour traffic in 10 steps of every 100 only, since every message the
   supervisor receives is one more the router forwards;
 - it carries out the scenario's process faults (:class:`FaultInjector`);
-- it watches the processes: a robot process that dies does not stop the
-  mission (it is reported, and never restarted); a world that dies, or a
-  robot process that dies before the first step, ends it as failed; the
-  watchdog ends a run in which no step completes for
-  ``mission.stall_timeout_s`` as stalled.
+- it watches the processes: a robot process that dies, at any moment
+  (before the first step too), does not stop the mission: it is never
+  restarted, and the world retires its robots (the supervisor declares an
+  ``exited`` token for each, so a process killed before it could declare
+  its robots' own tokens is retired too). One that exits
+  with an error is reported, and the run has failed. A world that dies
+  ends the run as failed; the watchdog ends a run in which no step
+  completes for ``mission.stall_timeout_s`` as stalled.
 
 The world waits for the supervisor (its liveliness token) before step 0
 and after the final tick. When every step is evaluated (or on Ctrl-C, a
@@ -151,6 +154,7 @@ class Fleet:
     world_log: Path
     robots: list[subprocess.Popen] = field(default_factory=list)
     robot_logs: list[Path] = field(default_factory=list)
+    robot_ids: list[list[int]] = field(default_factory=list)  # the robots each robot process holds
 
     @property
     def processes(self) -> list[subprocess.Popen]:
@@ -209,7 +213,7 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                     elif auditing and not want:
                         bus.unsubscribe(keys.nbr_all(run_id))
                     auditing = want
-                _check_robot_processes(fleet, mon, injector, outcome, dead_reported)
+                _check_robot_processes(fleet, bus, run_id, outcome, dead_reported)
                 if outcome.failed:
                     print(f"\nscout run: failed: {outcome.failed}", file=sys.stderr, flush=True)
                     break
@@ -245,19 +249,21 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                 p.cancel()
 
 
-def _check_robot_processes(fleet: Fleet, mon: Monitor, injector: FaultInjector, outcome: Outcome,
-                           reported: set[int]) -> None:
-    """A robot process that exited with an error is reported once; before the first step, the run fails."""
+def _check_robot_processes(fleet: Fleet, bus: Bus, run_id: str, outcome: Outcome, reported: set[int]) -> None:
+    """A robot process that exited: an ``exited`` token for each of its robots says so to the world, which
+    retires them (a process killed before it could declare its robots' tokens too: the world would wait
+    for them forever); an exit with an error is reported once, and the run has failed."""
     for i, p in enumerate(fleet.robots):
-        if p.poll() is None or p.returncode == 0 or i in reported:
+        if p.poll() is None or i in reported:
             continue
         reported.add(i)
+        for r in fleet.robot_ids[i]:
+            bus.declare_token(keys.alive_key(run_id, "exited", r))
+        if p.returncode == 0:
+            continue
         log.warning("robot process %d exited (code %s): the mission goes on without it", i, p.returncode)
-        killed = any(f["process"] == i for f in injector.done)
         why = f"exited with code {p.returncode}: {_last_line(fleet.robot_logs[i])}"
-        if mon.done_step < 0 and not killed:  # the world would wait for it forever
-            outcome.failed[f"robot process {i}"] = f"{why} (before the first step)"
-        elif p.returncode > 0:  # an error, not a kill: the team goes on, the run has failed
+        if p.returncode > 0:  # an error, not a kill: the team goes on, the run has failed
             outcome.errors[f"robot process {i}"] = why
             print(f"\nscout run: robot process {i} died: {why}", file=sys.stderr, flush=True)
 
@@ -390,6 +396,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
                 "robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
                 "--stats-dir", str(parts), *rec_args(name), *client.as_args()), str(out / f"{name}.log")))
             fleet.robot_logs.append(out / f"{name}.log")
+            fleet.robot_ids.append(g)
         injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
                                  m.agents_per_process, sc.faults_seed)
         if world_up:

@@ -19,6 +19,11 @@ key                                                what
 ``scout/<run>/alive/<role>/<id>``                  liveliness token of a process
 =================================================  ===========================
 
+The supervisor of a local run declares ``alive/exited/<robot>`` once the
+process holding that robot has exited: the world learns so of a robot
+process that died before it could declare its own token
+(``alive/robot/<robot>``), which it would otherwise wait for.
+
 ``<kind>`` is a message ``KIND`` (see :data:`protocol.messages.MESSAGE_TYPES`)
 and ``<role>`` one of :data:`ROLES`. Builders validate their inputs and
 :func:`parse_key` rejects anything else, both with
@@ -39,7 +44,7 @@ from protocol.messages import MAX_ROBOT_ID, MESSAGE_TYPES
 PREFIX = "scout"
 
 #: Roles a process can declare a liveliness token for.
-ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor")
+ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor", "exited")
 
 #: Families :func:`parse_key` reports.
 FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive", "wait")

@@ -183,23 +183,64 @@ def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
     assert after_tmp - before_tmp == set()
 
 
-def test_a_robot_process_that_dies_before_the_first_step_fails_the_run_at_once(tmp_path):
+def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_without_it(tmp_path):
+    """Robot 1's process is SIGKILLed as soon as it exists, long before it can declare its liveliness
+    token: the supervisor's spawned token for it vanishes, the world retires it before step 0, and the run
+    is byte for byte the run in which robot 1 is killed inside step 0."""
+    from helpers import run_processes, start_cli_run
+
+    out = tmp_path / "startup"
+    out.mkdir()
+    proc = start_cli_run(out, "--duration", "12", "--agents-per-process", "1")
+    try:
+        deadline = time.monotonic() + 60
+        victim = None
+        while victim is None and time.monotonic() < deadline:
+            victim = next((pid for pid, line in run_processes(str(out)).items()
+                           if " deploy.cli robot " in line and " --ids 1 " in line), None)
+            time.sleep(0.01)
+        assert victim is not None, "robot 1's process never appeared"
+        os.kill(victim, signal.SIGKILL)
+        assert proc.wait(180) == 0, (tmp_path / "supervisor.log").read_text()[-2000:]
+        assert_nothing_left(out)
+    finally:
+        stop_all(proc, out)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stalled"] is None and s["failed"] is None and s["steps_evaluated"] == 12
+    assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(1, 0)]
+    assert s["robot_exit_codes"][1] == -signal.SIGKILL and s["robot_exit_codes"][0] == 0
+    world_log = (out / "world.log").read_text()
+    assert "robot 1 died at step 0" in world_log and "tried again" not in world_log.split("robot 1 died")[1][:80]
+
+    ref = tmp_path / "at0"
+    ref.mkdir()
+    proc = start_cli_run(ref, "--duration", "12", "--agents-per-process", "1", "--fault", "kill:1@0")
+    try:
+        assert proc.wait(180) == 0
+    finally:
+        stop_all(proc, ref)
+    r = json.loads((ref / "summary.json").read_text())
+    assert [(d["robot"], d["step"]) for d in r["faults"]["robots_lost"]] == [(1, 0)]
+    for name in ("metrics.csv", "targets.csv"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), name
+
+
+def test_a_run_whose_robots_all_die_before_the_first_step_fails(tmp_path):
     from helpers import start_cli_run
 
     out = tmp_path / "run"
     out.mkdir()
-    proc = start_cli_run(out)
+    proc = start_cli_run(out, "--agents-per-process", "3")  # one process holds all three robots
     try:
         deadline = time.monotonic() + 60
         while not pids_of_role(out, "robot") and time.monotonic() < deadline:
-            time.sleep(0.02)
-        os.kill(pids_of_role(out, "robot")[0], signal.SIGKILL)  # as a crash at start-up would
+            time.sleep(0.01)
+        os.kill(pids_of_role(out, "robot")[0], signal.SIGKILL)
         assert proc.wait(120) == 1
         assert_nothing_left(out)
         summary = json.loads((out / "summary.json").read_text())
         assert summary["stalled"] is None
-        (name, why), = summary["failed"].items()
-        assert name.startswith("robot process") and "before the first step" in why
+        assert "every robot (3) died before the first step" in summary["failed"]["world"]
         assert "FAILED" in (tmp_path / "supervisor.log").read_text()
     finally:
         stop_all(proc, out)

@@ -7,6 +7,10 @@ rules of :class:`world.lockstep.LockStep`:
    whose token vanished is retired; nothing is decided by a timeout) and,
    with a ``supervisor_pid``, the supervisor's token too: the supervisor
    declares it after its subscriptions, so it sees every step from step 0.
+   When a robot's process exits, the supervisor declares an ``exited``
+   token for the robot, and the world retires it as if its own token had
+   vanished: a robot process killed before it could declare its token is
+   retired before step 0, and the fleet starts without it.
 2. For each step: the readings are ready, a :class:`ClockTick` is
    published; each robot queries its :class:`SensorReading` on its sensor
    key and answers with a :class:`MotionCommand` on its command key. When
@@ -140,10 +144,13 @@ class WorldServer:
         except ProtocolError as e:
             log.warning("ignored liveliness key %s: %s", key, e)
             return
-        if kind == "put":
+        # A robot's own token vanished, or the supervisor's ``exited`` token for it appeared (its process
+        # has exited: the only word of a robot killed before it declared its token).
+        gone = kind == "put" if k.role == "exited" else kind != "put"
+        if k.role == "robot" and kind == "put":
             if not self.gate.alive(k.id) and k.id in self.gate.retired:
                 log.warning("robot %d is back after it was retired: ignored (it must not rejoin)", k.id)
-        elif self.gate.dead(k.id):
+        elif gone and self.gate.dead(k.id):
             redo = self.gate.attempt != self.world.attempt
             log.warning("robot %d died at step %d: the world carries on without it%s", k.id, self.world.step,
                         " (the step is tried again without it)" if redo else "")
@@ -223,11 +230,15 @@ class WorldServer:
         if run.supervisor_pid is not None:
             pumps.append(asyncio.ensure_future(pump(bus.watch_liveliness(
                 keys.alive_key(run.run_id, "supervisor", 0)), self.on_supervisor_liveliness)))
+            pumps.append(asyncio.ensure_future(pump(bus.watch_liveliness(
+                keys.alive_all(run.run_id, "exited")), self.on_liveliness)))
         bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
         bus.declare_token(keys.alive_key(run.run_id, "world", 0))
         try:
             await self._wait_until(lambda: gate.state != STARTING and not self._supervisor_absent)
+            if gate.expected and not gate.live:
+                raise ScoutError(f"every robot ({len(gate.expected)}) died before the first step")
             for i in w.robots:
                 if i not in gate.live:
                     w.retire(i)
