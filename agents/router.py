@@ -27,11 +27,12 @@ class Deadlock(RuntimeError):
 
 @dataclass
 class InMemoryRouter:
-    """Delivers messages between cores; fault injection for tests: deaths at any moment of a step.
+    """Delivers messages between cores; deaths at any moment of a step.
 
     ``on_delivery(router, count)`` (optional) is called after each delivered
-    message, with the number delivered so far in this router's life: a test
-    kills a robot there, in the middle of a step. The router then does what
+    message, with the number delivered so far in this router's life: the
+    in-memory engine's kills (``deploy.inmemory.InMemoryKills``) and the
+    tests kill a robot there, in the middle of a step. The router then does what
     the world does (``world.io.process``): if the dead robot had not
     finished the step, the step is tried again without it, with the
     readings ``redo(dead)`` returns (the world's next attempt); if it had,

@@ -67,6 +67,57 @@ class InMemoryRun:
         return m
 
 
+@dataclass
+class InMemoryKills:
+    """The scenario's kills (``kill``, ``kill-random``), carried out under the in-memory router.
+
+    A kill of step ``S`` acts at a delivery of that step drawn, from the
+    faults' own seeded generator, uniformly among as many deliveries as the
+    previous step had (the first delivery in step 0), as the process engine
+    draws a moment inside the previous step's wall time. A step that is over
+    before that moment ends with the robot still alive: it is killed then,
+    having finished the step, so the step stands and it is retired from the
+    next (a process killed after its command). With no processes, a kill
+    takes that one robot only. What was done is listed in ``done``.
+    """
+
+    faults: list  # (kind, robot, step, seconds), by step
+    seed: int
+    done: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 0x5EED])
+        self._pending: list[tuple[int, int]] = []  # (delivery count, robot) of this step's kills
+        self._step = -1
+        self._step_began = 0  # router.delivered when this step began
+
+    def begin_step(self, step: int, router: InMemoryRouter) -> None:
+        """Step ``step`` begins: draw the moments of its kills."""
+        span = max(1, router.delivered - self._step_began) if step > 0 else 1
+        self._step, self._step_began = step, router.delivered
+        self._pending = [(router.delivered + 1 + int(self._rng.uniform(0.0, span)), robot)
+                         for _kind, robot, at, _s in self.faults if at == step]
+
+    def on_delivery(self, router: InMemoryRouter, count: int) -> None:
+        for at, robot in [p for p in self._pending if p[0] <= count]:
+            self._pending.remove((at, robot))
+            self._kill(router, robot, count)
+
+    def end_step(self, router: InMemoryRouter) -> None:
+        """The step is over: its kills whose moment never came act now."""
+        for _at, robot in self._pending:
+            self._kill(router, robot, router.delivered)
+        self._pending = []
+
+    def _kill(self, router: InMemoryRouter, robot: int, count: int) -> None:
+        if robot not in router.cores:
+            self.done.append(dict(kind="kill", robot=robot, step=self._step, result="already dead"))
+            return
+        router.kill(robot)
+        self.done.append(dict(kind="kill", robot=robot, step=self._step, planned_step=self._step,
+                              delivery=count - self._step_began))
+
+
 def run_inmemory(sc, out: Path) -> dict:
     """``scout run --engine inmemory``: the mission with every robot core in this process.
 
@@ -76,8 +127,11 @@ def run_inmemory(sc, out: Path) -> dict:
     codec), and the supervisor's :class:`~deploy.monitor.Monitor` evaluates
     the same ground truth, estimates and statuses. So ``metrics.csv`` and
     ``targets.csv`` are byte-identical to the process engine's for the same
-    scenario. There is no recording and no process: process and message
-    faults are refused.
+    scenario, and for the same deaths: kills are carried out at a delivery
+    inside their step (:class:`InMemoryKills`), and a robot that dies
+    before it finished its step makes the step be tried again without it,
+    as the world does. There is no recording and no process: freezes and
+    message faults (which act on processes and the network) are refused.
     """
     from dataclasses import asdict
 
@@ -89,8 +143,10 @@ def run_inmemory(sc, out: Path) -> dict:
     from protocol.errors import ConfigError
 
     sc, mission_map = scen.resolve_map(sc)
-    if sc.faults.specs:
-        raise ConfigError(f"the in-memory engine injects no faults, got {list(sc.faults.specs)}", "faults")
+    f = sc.faults
+    if f.freezes or f.messages.active:
+        raise ConfigError(f"the in-memory engine carries out kills only (no processes to freeze, no network "
+                          f"to fault), got {list(f.specs)}", "faults")
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(sc.to_toml())
     sc = scen.load(out / "scenario.toml")  # what every process of the process engine reads
@@ -98,22 +154,38 @@ def run_inmemory(sc, out: Path) -> dict:
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
-    router = InMemoryRouter(cores)
+    kills = InMemoryKills(f.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)
+    router = InMemoryRouter(dict(cores), on_delivery=kills.on_delivery)  # (a kill takes a core out of it)
     csv_sink = CsvSink(out)
     mon = Monitor(sc, sinks=[csv_sink])
     run_id = f"inmemory{m.seed}"
     code = code_version()
+
+    def publish_truth() -> None:  # what the world publishes after each tick (a step's every try)
+        mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
+
+    def redo(dead: list[int]) -> dict:  # the world's next try of the step, without the dead
+        for i in dead:
+            world.retire(i)
+        world.redo_step()
+        publish_truth()
+        return {i: world.reading(i) for i in sorted(router.cores)}
+
     t0 = time.perf_counter()
     try:
-        for _ in range(sc.steps):
-            mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
-            results = router.run_step({i: world.reading(i) for i in sorted(cores)})
+        for step in range(sc.steps):
+            for i in [i for i in world.robots if i not in router.cores]:
+                world.retire(i)  # killed after it finished the previous step
+            kills.begin_step(step, router)
+            publish_truth()
+            results = router.run_step({i: world.reading(i) for i in sorted(router.cores)}, redo=redo)
             for i, r in results.items():
                 mon.on_estimates(keys.est_key(run_id, i), codec.encode(r.estimates))
                 status = cores[i].status(*router.sent.get(i, (0, 0)))
                 mon.on_status(keys.status_key(run_id, i), codec.encode(status))
+            kills.end_step(router)
             world.advance({i: r.command.waypoint_m for i, r in results.items()})
-        mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
+        publish_truth()
     finally:
         csv_sink.close()
         wall = time.perf_counter() - t0
@@ -126,6 +198,9 @@ def run_inmemory(sc, out: Path) -> dict:
             "stalled": None,
             "failed": None,
             "map": mission_map.report(),
+            "faults": {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
+                       "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],
+                       "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())}},
             **mon.summary(),
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,

@@ -181,3 +181,16 @@ def test_a_series_that_is_not_the_runs_own_is_refused_by_name(tmp_path):
     (tmp_path / ex.SERIES).write_bytes(gzip.compress(b"# scenario sha256 0000\ntime_s\n"))
     with pytest.raises(ConfigError, match="another scenario.*targets.csv is gone"):
         ex.load_series(tmp_path)
+
+
+@pytest.mark.parametrize("fault", ["freeze:1@3:5", "drop:0.1", "delay:50", "duplicate:0.1", "corrupt:0.1"])
+def test_the_in_memory_engine_refuses_the_faults_that_need_processes_or_a_network(tmp_path, fault):
+    from deploy import scenario as scen
+    from deploy.inmemory import run_inmemory
+    from protocol.errors import ConfigError
+
+    sc = scen.from_dict({"mission": dict(map="procedural:3", robots=3, targets=2, duration_s=5.0),
+                         "faults": {"inject": ["kill:0@2", fault]}})
+    with pytest.raises(ConfigError, match="kills only"):
+        run_inmemory(sc, tmp_path / "out")
+    assert not (tmp_path / "out" / "metrics.csv").exists()

@@ -8,6 +8,7 @@ run that stops making progress is reported as stalled, never waited out.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import os
 import signal
@@ -63,21 +64,29 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
     assert s["faults"]["recovery"]["phd_mass_adopted"] == pytest.approx(held, rel=0.5)
 
 
-def test_a_death_mid_step_gives_the_same_run_whatever_its_moment(tmp_path):
+def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_path):
     """Robot 2 is killed in step 8 at three moments (fault seeds 1, 2 and 3 put it at 11, 32 and 46 % of
     the previous step's wall time, before its command): each time the world begins step 8 again without
-    it, and the three runs' metrics.csv and targets.csv are byte-identical."""
+    it, and the three runs' metrics.csv and targets.csv are byte-identical; so are those of the in-memory
+    engine, whose kills (the same seeds) act at deliveries 5, 15 and 21 of step 8, before robot 2 finished."""
+    from deploy.inmemory import run_inmemory
+
     outs = []
-    for seed in (1, 2, 3):
+    for engine, seed in itertools.product(("processes", "inmemory"), (1, 2, 3)):
         sc = scen.from_dict({"mission": dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2,
                                               log_every_steps=20),
                              "faults": {"inject": ["kill:2@8"], "seed": seed}})
-        s = run_mission(sc, tmp_path / f"s{seed}", run_id=f"moment{seed}")
+        out = tmp_path / f"{engine}{seed}"
+        if engine == "processes":
+            s = run_mission(sc, out, run_id=f"moment{seed}")
+        else:
+            s = run_inmemory(sc, out)
+            assert [f["delivery"] for f in s["faults"]["process_faults"]] == [{1: 5, 2: 15, 3: 21}[seed]]
         assert s["stalled"] is None and s["steps_evaluated"] == 16
         assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 8)]
         assert s["faults"]["steps_tried_again"] == {"8": 1}, s["faults"]
-        outs.append([(tmp_path / f"s{seed}" / name).read_bytes() for name in ("metrics.csv", "targets.csv")])
-    assert outs[0] == outs[1] == outs[2]
+        outs.append([(out / name).read_bytes() for name in ("metrics.csv", "targets.csv")])
+    assert all(o == outs[0] for o in outs)
 
 
 def test_message_faults_change_only_the_wall_time(tmp_path):
@@ -186,7 +195,7 @@ def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
 def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_without_it(tmp_path):
     """Robot 1's process is SIGKILLed as soon as it exists, long before it can declare its liveliness
     token: the supervisor's spawned token for it vanishes, the world retires it before step 0, and the run
-    is byte for byte the run in which robot 1 is killed inside step 0."""
+    is byte for byte the run in which robot 1 is killed inside step 0, by either engine."""
     from helpers import run_processes, start_cli_run
 
     out = tmp_path / "startup"
@@ -221,6 +230,13 @@ def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_
         stop_all(proc, ref)
     r = json.loads((ref / "summary.json").read_text())
     assert [(d["robot"], d["step"]) for d in r["faults"]["robots_lost"]] == [(1, 0)]
+    mem = tmp_path / "inmemory"
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--map", "procedural:3", "--robots", "3",
+                          "--targets", "4", "--duration", "12", "--seed", "1", "--engine", "inmemory",
+                          "--fault", "kill:1@0", "--out", str(mem)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    for name in ("metrics.csv", "targets.csv"):
+        assert (mem / name).read_bytes() == (ref / name).read_bytes(), name
     for name in ("metrics.csv", "targets.csv"):
         assert (out / name).read_bytes() == (ref / name).read_bytes(), name
 
