@@ -130,14 +130,16 @@ def run_inmemory(sc, out: Path) -> dict:
     scenario, and for the same deaths: kills are carried out at a delivery
     inside their step (:class:`InMemoryKills`), and a robot that dies
     before it finished its step makes the step be tried again without it,
-    as the world does. There is no recording and no process: freezes and
-    message faults (which act on processes and the network) are refused.
+    as the world does. The monitor audits the neighbour traffic as the
+    supervisor does (every message, or the sampled steps). There is no
+    recording and no process: freezes and message faults (which act on
+    processes and the network) are refused.
     """
     from dataclasses import asdict
 
     from deploy import scenario as scen
     from deploy.maps import fleet_starts, load_map
-    from deploy.monitor import CsvSink, Monitor
+    from deploy.monitor import CsvSink, Monitor, audit_window
     from deploy.run import _finite, _json_default, code_version
     from protocol import codec, keys
     from protocol.errors import ConfigError
@@ -160,6 +162,14 @@ def run_inmemory(sc, out: Path) -> dict:
     mon = Monitor(sc, sinks=[csv_sink])
     run_id = f"inmemory{m.seed}"
     code = code_version()
+
+    full_audit = m.neighbour_audit == "full"
+
+    def audit(frm: int, to: int, msg) -> None:  # the supervisor's neighbour audit, on the same steps
+        if full_audit or audit_window(msg.step):
+            mon.on_nbr(keys.nbr_key(run_id, to, frm, msg.KIND), codec.seal(codec.encode(msg)))
+
+    router.watch = audit
 
     def publish_truth() -> None:  # what the world publishes after each tick (a step's every try)
         mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
@@ -200,7 +210,8 @@ def run_inmemory(sc, out: Path) -> dict:
             "map": mission_map.report(),
             "faults": {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
                        "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],
-                       "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())}},
+                       "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
+                       "redone_steps": router.redone_steps},
             **mon.summary(),
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,

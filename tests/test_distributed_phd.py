@@ -22,7 +22,7 @@ from agents.config import RobotConfig
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
 from helpers import measurement_support, record_deliveries
-from protocol.grid import FREE, OCCUPIED, UNKNOWN
+from protocol.grid import FREE, UNKNOWN
 from world.sensing import SensorModel
 from world.sim import World, WorldConfig
 from world.targets import TargetModel

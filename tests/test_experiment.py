@@ -32,6 +32,11 @@ def test_the_in_memory_engine_writes_the_same_metrics_and_targets_as_the_process
     for column in ("robots_explore", "robots_cover", "robots_track"):
         assert any(int(r[column]) > 0 for r in rows), column
     assert any(float(r["ospa_m"]) < 10.0 for r in rows)  # targets were seen and estimated
+    import json
+
+    audit = json.loads((outs["inmemory"] / "summary.json").read_text())
+    assert audit["neighbour_audit"]["steps_checked"] == 10 and audit["neighbour_audit"]["messages_checked"] > 100
+    assert audit["neighbour_violations"] == 0
 
 
 STUDY = ["fig4", "--configs", "full,voronoi", "--seeds", "0,1", "--duration", "60", "--robots", "4",

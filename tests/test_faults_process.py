@@ -82,6 +82,7 @@ def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_
         else:
             s = run_inmemory(sc, out)
             assert [f["delivery"] for f in s["faults"]["process_faults"]] == [{1: 5, 2: 15, 3: 21}[seed]]
+            assert s["faults"]["redone_steps"] == 1
         assert s["stalled"] is None and s["steps_evaluated"] == 16
         assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 8)]
         assert s["faults"]["steps_tried_again"] == {"8": 1}, s["faults"]
