@@ -237,8 +237,12 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     optimal assignment, distances cut at c); a matched pair counts as a
     track when it is closer than 3 m. Along-track error: the component of
     (estimate - target) along the target's motion of the last step
-    (negative: the estimate lags behind).
+    (negative: the estimate lags behind). For the targets out of view: who
+    holds their cell (the robot whose held PHD cells contain it), how many
+    targets that robot's cell holds, and how far the target is from it.
     """
+    from collections import Counter
+
     from scipy.optimize import linear_sum_assignment
 
     from deploy.experiment import oracle_estimates
@@ -248,7 +252,8 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     sc, world, run = _paper_mission(seed)
     g = world.geometry
     parts, counts, in_view, tracks_by_id = [], [], [], {}
-    rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track)
+    rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track,
+    #             targets in its holder's cell (0: no holder), distance to its holder [m], holder's strategy)
     prev = world.targets.positions_m.copy()
     for k in range(steps):
         truth = world.targets.positions_m.copy()
@@ -275,7 +280,15 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
             moved = truth - prev if len(prev) == len(truth) else np.zeros_like(truth)
             speed = np.linalg.norm(moved, axis=1) / sc.world.dt_s
             along = np.einsum("ij,ij->i", signed, moved) / np.maximum(np.linalg.norm(moved, axis=1), 1e-12)
-            rows += list(zip(view, err < near_m, err, speed, along))
+            holder = np.full(g.size, -1)
+            for i in sorted(run.router.cores):
+                holder[run.router.cores[i].held] = i
+            h = holder[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, int)
+            per_holder = Counter(h.tolist())
+            sharing = [per_holder[x] if x >= 0 else 0 for x in h]
+            d_holder = [np.linalg.norm(readings[x].pose_m - p) if x >= 0 else np.nan for x, p in zip(h, truth)]
+            strategy = [results[x].strategy if x >= 0 else -1 for x in h]
+            rows += list(zip(view, err < near_m, err, speed, along, sharing, d_holder, strategy))
         prev = truth
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
     P, C, R = np.array(parts), np.array(counts), np.array(rows, dtype=float)
@@ -301,6 +314,18 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
         if len(tracked):
             line += f" (error mean {tracked[:, 2].mean():.3f} m, median {np.median(tracked[:, 2]):.3f} m)"
         print(line)
+    lost = R[(R[:, 0] == 0) & (R[:, 1] == 0)]
+    if len(lost):
+        share = Counter(min(int(k), 3) for k in lost[:, 5])
+        names = {0: "no holder", 1: "alone in its holder's cell", 2: "with 1 other target", 3: "with 2 or more others"}
+        print(f"  out of view and untracked: {len(lost) / len(P):.2f} targets per step; "
+              + ", ".join(f"{names[k]} {share[k] / len(lost):.3f}" for k in sorted(share)))
+        held = lost[lost[:, 5] > 0]
+        if len(held):
+            strat = Counter(int(x) for x in held[:, 7])
+            print(f"    distance to its holder: mean {np.nanmean(held[:, 6]):.1f} m, median "
+                  f"{np.nanmedian(held[:, 6]):.1f} m; holder's strategy (1 explore, 2 cover, 3 track): "
+                  + ", ".join(f"{k}: {strat[k] / len(held):.3f}" for k in sorted(strat)))
     r = R[(R[:, 0] > 0) & (R[:, 1] > 0)]
     for lo, hi in ((0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.2), (1.2, np.inf)):
         b = r[(r[:, 3] >= lo) & (r[:, 3] < hi)]
