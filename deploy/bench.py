@@ -240,6 +240,9 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     (negative: the estimate lags behind). For the targets out of view: who
     holds their cell (the robot whose held PHD cells contain it), how many
     targets that robot's cell holds, and how far the target is from it.
+    For the targets in view without an estimate within 3 m: whether some
+    robot detected them (a detection within 1.5 m, 3 sigma) in this step and
+    the one before, and the team's PHD mass within 3 m of them.
     """
     from collections import Counter
 
@@ -255,12 +258,18 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track,
     #             targets in its holder's cell (0: no holder), distance to its holder [m], holder's strategy)
     prev = world.targets.positions_m.copy()
+    detected_before: dict[int, bool] = {}
+    untracked = Counter()  # in view, no estimate within near_m: (detected now, detected the step before), mass
     for k in range(steps):
         truth = world.targets.positions_m.copy()
         for tid, p in zip(world.targets.ids.tolist(), truth):
             tracks_by_id.setdefault(tid, []).append((world.time_s, p))
         readings = {i: world.reading(i) for i in run.router.cores}
         results = run.router.run_step(readings)
+        dets = np.concatenate([r.detections_m.reshape(-1, 2) for r in readings.values()])
+        ids = world.targets.ids.tolist()
+        detected = {t: bool(len(dets)) and float(np.min(np.linalg.norm(dets - p, axis=1))) < 1.5
+                    for t, p in zip(ids, truth)}
         if k >= skip:
             est = np.concatenate([r.estimates.positions_m.reshape(-1, 2) for r in results.values()])
             parts.append(ospa_components(truth, est, c_m, 1.0))
@@ -289,7 +298,18 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
             d_holder = [np.linalg.norm(readings[x].pose_m - p) if x >= 0 else np.nan for x, p in zip(h, truth)]
             strategy = [results[x].strategy if x >= 0 else -1 for x in h]
             rows += list(zip(view, err < near_m, err, speed, along, sharing, d_holder, strategy))
-        prev = truth
+            nearest = (np.min(np.linalg.norm(truth[:, None] - est[None], axis=-1), axis=1) if len(est)
+                       else np.full(len(truth), np.inf))
+            team = np.zeros(g.size)
+            for i in sorted(run.router.cores):
+                c = run.router.cores[i]
+                team[c.held] += c.weights[c.held]
+            centres = g.cell_to_world(g.unflat(np.arange(g.size)))
+            for t, p, v, d in zip(ids, truth, view, nearest):
+                if v and d >= near_m:
+                    untracked[(detected[t], detected_before.get(t, False))] += 1
+                    untracked["mass"] += float(team[np.sum((centres - p) ** 2, axis=1) < near_m**2].sum())
+        prev, detected_before = truth, detected
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
     P, C, R = np.array(parts), np.array(counts), np.array(rows, dtype=float)
     tracks = {t: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for t, v in tracks_by_id.items()}
@@ -314,6 +334,13 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
         if len(tracked):
             line += f" (error mean {tracked[:, 2].mean():.3f} m, median {np.median(tracked[:, 2]):.3f} m)"
         print(line)
+    n_un = sum(v for key, v in untracked.items() if key != "mass")
+    if n_un:
+        print(f"  in view without an estimate within {near_m:g} m: {n_un / len(P):.2f} targets per step; detected "
+              f"(this step, the one before): " + ", ".join(
+                  f"{'yes' if a else 'no'}/{'yes' if b else 'no'} {untracked[(a, b)] / n_un:.3f}"
+                  for a in (True, False) for b in (True, False))
+              + f"; the team's PHD mass within {near_m:g} m: mean {untracked['mass'] / n_un:.3f}")
     lost = R[(R[:, 0] == 0) & (R[:, 1] == 0)]
     if len(lost):
         share = Counter(min(int(k), 3) for k in lost[:, 5])
@@ -341,19 +368,34 @@ ESTIMATOR_VARIANTS = ((0.02, 2.0, 0.05),) + tuple(
     if (pk, rr, mn) != (0.02, 2.0, 0.05))
 
 
+#: The "hold" variant of ``scout bench estimators``: (peak density [1/m^2], minimum mass) of the peaks it keeps
+#: near the team's previous estimates, and how near [m] (a target moves at most 1.5 m a step).
+HOLD_SETTING = (0.002, 0.005)
+HOLD_RADIUS_M = 2.5
+
+
 def bench_estimators(seed: int, steps: int, skip: int) -> None:
     """Mean OSPA (c = 10 m, p = 1) of each extraction setting over steps ``skip``..``steps-1`` and its second half.
 
     Each robot's estimates are re-extracted from its own PHD and its
     neighbours' near its cells, as :meth:`agents.core.RobotCore._finish`
     does, with a halo of the region radius plus the 1 m merge radius.
+
+    One more variant, "hold" (not a robot option): the robots' setting,
+    plus the peaks down to :data:`HOLD_SETTING` that lie within
+    :data:`HOLD_RADIUS_M` of one of the team's "hold" estimates of the step
+    before (and not within the 1 m merge radius of one it reports anyway):
+    a target whose PHD mass collapsed after missed detections keeps its
+    estimate. It uses the whole team's previous estimates, which no robot
+    has.
     """
     from agents import phd as phdlib
     from world.metrics import ospa
 
     sc, world, run = _paper_mission(seed)
     g = world.geometry
-    score = np.zeros((max(0, steps - skip), len(ESTIMATOR_VARIANTS), 2))
+    score = np.zeros((max(0, steps - skip), len(ESTIMATOR_VARIANTS) + 1, 2))
+    held_before = np.zeros((0, 2))
     same_as_robots = True
     for k in range(steps):
         truth = world.targets.positions_m.copy()
@@ -369,6 +411,18 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
                     same_as_robots &= all(np.array_equal(a, b) for a, b in zip(est, own_est))
                 est_all = np.concatenate(est)
                 score[k - skip, v] = (ospa(truth, est_all, 10.0, 1.0), len(est_all))
+                if v == 0:
+                    pk_h, mn_h = HOLD_SETTING
+                    low = np.concatenate([phdlib.extract_estimates(g, cells, w, min_mass=mn_h, peak_density_m2=pk_h,
+                                                                   region_radius_m=rr, owned_cells=own)[0].reshape(-1, 2)
+                                          for cells, w, own in inputs[rr + 1.0]])
+                    keep = np.zeros(len(low), bool)
+                    if len(low) and len(held_before):
+                        keep = _min_distance(low, held_before) < HOLD_RADIUS_M
+                    if len(low) and len(est_all):
+                        keep &= _min_distance(low, est_all) > 1.0
+                    held_before = np.concatenate([est_all, low[keep]])
+                    score[k - skip, -1] = (ospa(truth, held_before, 10.0, 1.0), len(held_before))
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
     half = score[len(score) // 2:]
     print(f"estimate extraction settings, paper mission, seed {seed}, steps {skip}-{steps - 1} and the second half "
@@ -378,6 +432,14 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
     for v, (pk, rr, mn) in enumerate(ESTIMATOR_VARIANTS):
         print(f"  {pk:11.4f}  {rr:10.1f}  {mn:8.2f}  {score[:, v, 0].mean():6.3f}  {score[:, v, 1].mean():10.2f}"
               f"  {half[:, v, 0].mean():15.3f}  {half[:, v, 1].mean():9.2f}")
+    print(f"  hold ({HOLD_SETTING[0]:g}, {HOLD_SETTING[1]:g} within {HOLD_RADIUS_M:g} m)    "
+          f"{score[:, -1, 0].mean():6.3f}  {score[:, -1, 1].mean():10.2f}  {half[:, -1, 0].mean():15.3f}"
+          f"  {half[:, -1, 1].mean():9.2f}")
+
+
+def _min_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For each point of ``a``, the distance to the nearest point of ``b`` [m]."""
+    return np.min(np.linalg.norm(a[:, None] - b[None], axis=-1), axis=1)
 
 
 def main(args) -> int:
