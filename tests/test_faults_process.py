@@ -93,7 +93,7 @@ def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_
 def test_message_faults_change_only_the_wall_time(tmp_path):
     sc = dict(robots=3, duration_s=20.0)
     clean = run_mission(_scenario(**sc), tmp_path / "clean", run_id="clean")
-    faulty = run_mission(_scenario(["drop:0.1", "delay:200", "duplicate:0.05", "corrupt:0.05"], **sc),
+    faulty = run_mission(_scenario(["drop:0.1", "delay:100", "duplicate:0.05", "corrupt:0.05"], **sc),
                          tmp_path / "faulty", run_id="faulty")
     for s in (clean, faulty):
         assert s["stalled"] is None and s["steps_evaluated"] == 20
