@@ -43,7 +43,8 @@ from protocol.messages import MAX_ROBOT_ID, MESSAGE_TYPES
 #: First chunk of every key.
 PREFIX = "scout"
 
-#: Roles a process can declare a liveliness token for.
+#: Roles of liveliness tokens: a process declares its own (``exited`` is the supervisor's, for a robot
+#: whose process has exited).
 ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor", "exited")
 
 #: Families :func:`parse_key` reports.
