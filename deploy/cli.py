@@ -337,7 +337,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=["processes", "inmemory"], default="processes",
                    help="processes (default): the world and each robot a process over Zenoh; inmemory: every "
                         "robot core in this process under the in-memory router, the same metrics.csv and "
-                        "targets.csv, no recording, no faults")
+                        "targets.csv, no recording, kills only (no freezes or message faults)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("experiment", help="a study: many seeded runs from a TOML study file, resumable, "
