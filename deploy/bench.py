@@ -259,6 +259,7 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     #             targets in its holder's cell (0: no holder), distance to its holder [m], holder's strategy)
     prev = world.targets.positions_m.copy()
     detected_before: dict[int, bool] = {}
+    centres = g.cell_to_world(g.unflat(np.arange(g.size)))
     untracked = Counter()  # in view, no estimate within near_m: (detected now, detected the step before), mass
     for k in range(steps):
         truth = world.targets.positions_m.copy()
@@ -289,9 +290,11 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
             moved = truth - prev if len(prev) == len(truth) else np.zeros_like(truth)
             speed = np.linalg.norm(moved, axis=1) / sc.world.dt_s
             along = np.einsum("ij,ij->i", signed, moved) / np.maximum(np.linalg.norm(moved, axis=1), 1e-12)
-            holder = np.full(g.size, -1)
+            holder, team = np.full(g.size, -1), np.zeros(g.size)  # who holds each cell; the team's PHD
             for i in sorted(run.router.cores):
-                holder[run.router.cores[i].held] = i
+                c = run.router.cores[i]
+                holder[c.held] = i
+                team[c.held] += c.weights[c.held]
             h = holder[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, int)
             per_holder = Counter(h.tolist())
             sharing = [per_holder[x] if x >= 0 else 0 for x in h]
@@ -300,11 +303,6 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
             rows += list(zip(view, err < near_m, err, speed, along, sharing, d_holder, strategy))
             nearest = (np.min(np.linalg.norm(truth[:, None] - est[None], axis=-1), axis=1) if len(est)
                        else np.full(len(truth), np.inf))
-            team = np.zeros(g.size)
-            for i in sorted(run.router.cores):
-                c = run.router.cores[i]
-                team[c.held] += c.weights[c.held]
-            centres = g.cell_to_world(g.unflat(np.arange(g.size)))
             for t, p, v, d in zip(ids, truth, view, nearest):
                 if v and d >= near_m:
                     untracked[(detected[t], detected_before.get(t, False))] += 1

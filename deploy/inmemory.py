@@ -50,13 +50,16 @@ class InMemoryRun:
         self.world.redo_step()
         return {i: self.world.reading(i) for i in self.router.cores}
 
+    def readings(self) -> dict:
+        """The readings of a new step; robots that died (router.kill) after their last step are retired first:
+        they no longer sense or move."""
+        for i in [i for i in self.world.robots if i not in self.router.cores]:
+            self.world.retire(i)
+        return {i: self.world.reading(i) for i in self.router.cores}
+
     def step(self, ospa_c_m: float = 10.0, ospa_p: float = 1.0) -> StepMetrics:
         w, r = self.world, self.router
-        for i in w.robots:
-            if i not in r.cores:
-                w.retire(i)  # died (router.kill): it no longer senses or moves
-        readings = {i: w.reading(i) for i in r.cores}
-        results = r.run_step(readings, redo=self.redo)
+        results = r.run_step(self.readings(), redo=self.redo)
         est = np.concatenate([res.estimates.positions_m for res in results.values()] or [np.zeros((0, 2))])
         truth = w.targets.positions_m
         m = StepMetrics(time_s=w.time_s, explored=w.explored_fraction(), ospa_m=ospa(truth, est, ospa_c_m, ospa_p),
@@ -174,21 +177,20 @@ def run_inmemory(sc, out: Path) -> dict:
     def publish_truth() -> None:  # what the world publishes after each tick (a step's every try)
         mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
 
+    run = InMemoryRun(world, router)
+
     def redo(dead: list[int]) -> dict:  # the world's next try of the step, without the dead
-        for i in dead:
-            world.retire(i)
-        world.redo_step()
+        readings = run.redo(dead)
         publish_truth()
-        return {i: world.reading(i) for i in sorted(router.cores)}
+        return readings
 
     t0 = time.perf_counter()
     try:
         for step in range(sc.steps):
-            for i in [i for i in world.robots if i not in router.cores]:
-                world.retire(i)  # killed after it finished the previous step
+            readings = run.readings()  # (a robot killed after it finished the previous step is retired)
             kills.begin_step(step, router)
             publish_truth()
-            results = router.run_step({i: world.reading(i) for i in sorted(router.cores)}, redo=redo)
+            results = router.run_step(readings, redo=redo)
             for i, r in results.items():
                 mon.on_estimates(keys.est_key(run_id, i), codec.encode(r.estimates))
                 status = cores[i].status(*router.sent.get(i, (0, 0)))
