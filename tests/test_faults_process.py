@@ -8,7 +8,6 @@ run that stops making progress is reported as stalled, never waited out.
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import os
 import signal
@@ -65,29 +64,98 @@ def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_
 
 
 def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_path):
-    """Robot 2 is killed in step 8 at three moments (fault seeds 1, 2 and 3 put it at 11, 32 and 46 % of
-    the previous step's wall time, before its command): each time the world begins step 8 again without
-    it, and the three runs' metrics.csv and targets.csv are byte-identical; so are those of the in-memory
-    engine, whose kills (the same seeds) act at deliveries 5, 15 and 21 of step 8, before robot 2 finished."""
+    """Robot 2 is killed in step 8 at three moments of each engine; every run equals the in-memory run in
+    which robot 2 dies before its command in the first step it is missing from.
+
+    The in-memory kills (fault seeds 1-3) act at deliveries 5, 15 and 21 of step 8, before robot 2
+    finished: step 8 is tried again without it, and the three runs are byte-identical. The process kills
+    act at a wall time (11, 32 and 46 % of the previous step's wall time): usually before robot 2's command
+    (step 8 tried again), but on a busy moment after it (step 8 stands, robot 2 is missing from step 9) or
+    in step 9. Whichever it was, the outcome depends only on that first step without robot 2."""
     from deploy.inmemory import run_inmemory
 
-    outs = []
-    for engine, seed in itertools.product(("processes", "inmemory"), (1, 2, 3)):
-        sc = scen.from_dict({"mission": dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2,
-                                              log_every_steps=20),
-                             "faults": {"inject": ["kill:2@8"], "seed": seed}})
-        out = tmp_path / f"{engine}{seed}"
-        if engine == "processes":
-            s = run_mission(sc, out, run_id=f"moment{seed}")
-        else:
-            s = run_inmemory(sc, out)
-            assert [f["delivery"] for f in s["faults"]["process_faults"]] == [{1: 5, 2: 15, 3: 21}[seed]]
-            assert s["faults"]["redone_steps"] == 1
+    def scenario(step, seed):
+        return scen.from_dict({"mission": dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2,
+                                                log_every_steps=20),
+                               "faults": {"inject": [f"kill:2@{step}"], "seed": seed}})
+
+    def outputs(out):
+        return [(out / name).read_bytes() for name in ("metrics.csv", "targets.csv")]
+
+    references = {}
+    for seed in (1, 2, 3):
+        out = tmp_path / f"inmemory{seed}"
+        s = run_inmemory(scenario(8, seed), out)
+        assert [f["delivery"] for f in s["faults"]["process_faults"]] == [{1: 5, 2: 15, 3: 21}[seed]]
         assert s["stalled"] is None and s["steps_evaluated"] == 16
         assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 8)]
-        assert s["faults"]["steps_tried_again"] == {"8": 1}, s["faults"]
-        outs.append([(out / name).read_bytes() for name in ("metrics.csv", "targets.csv")])
-    assert all(o == outs[0] for o in outs)
+        assert s["faults"]["steps_tried_again"] == {"8": 1} and s["faults"]["redone_steps"] == 1
+        references.setdefault(8, outputs(out))
+        assert outputs(out) == references[8]
+
+    for seed in (1, 2, 3):
+        out = tmp_path / f"processes{seed}"
+        s = run_mission(scenario(8, seed), out, run_id=f"moment{seed}")
+        assert s["stalled"] is None and s["steps_evaluated"] == 16
+        [(robot, missing_from)] = [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]]
+        assert robot == 2 and missing_from in (8, 9), s["faults"]
+        tried_again = s["faults"]["steps_tried_again"]
+        # Killed before its command in the step it is missing from, or after its command in the step before.
+        assert tried_again in ({str(missing_from): 1}, {}) and (tried_again or missing_from == 9), s["faults"]
+        if missing_from not in references:
+            ref = run_inmemory(scenario(missing_from, 1), tmp_path / f"inmemory-at{missing_from}")
+            assert [(d["robot"], d["step"]) for d in ref["faults"]["robots_lost"]] == [(2, missing_from)]
+            references[missing_from] = outputs(tmp_path / f"inmemory-at{missing_from}")
+        assert outputs(out) == references[missing_from], (seed, s["faults"])
+
+
+def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in_the_next_step(tmp_path, monkeypatch):
+    """The first robot to report step 8 is killed at once, and the others are frozen for 0.5 s (below the
+    3 s lease), so that its death reaches the world while step 8 still waits for them: its command stands,
+    and it is retired at the end of step 8. The run equals the in-memory run in which that robot dies
+    before its command in step 9 (step 9 tried again without it): its move of step 8 and its sensing at
+    step 9's start are the same in both."""
+    from deploy import run as runmod
+    from deploy.inmemory import run_inmemory
+    from deploy.monitor import Monitor
+    from protocol import codec
+
+    fleet = {}
+    on_step = runmod.FaultInjector.on_step
+
+    def capture(self, step, loop, t0):
+        fleet.update(injector=self, loop=loop)
+        on_step(self, step, loop, t0)
+
+    dispatch = Monitor.dispatch
+
+    def kill_at_first_report_of_step_8(self, key, data):
+        dispatch(self, key, data)
+        if "/est/" in key and codec.peek_step(data) == 8 and "killed" not in fleet:
+            fleet["killed"] = robot = int(key.rsplit("/", 1)[1])
+            procs = fleet["injector"].robots
+            others = [p for i, p in enumerate(procs) if i != robot]
+            for p in others:
+                p.send_signal(signal.SIGSTOP)
+            procs[robot].send_signal(signal.SIGKILL)
+            fleet["loop"].call_later(0.5, lambda: [p.send_signal(signal.SIGCONT) for p in others])
+
+    monkeypatch.setattr(runmod.FaultInjector, "on_step", capture)
+    monkeypatch.setattr(Monitor, "dispatch", kill_at_first_report_of_step_8)
+    mission = dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2, log_every_steps=20)
+    s = run_mission(scen.from_dict({"mission": mission}), tmp_path / "processes", run_id="after")
+    robot = fleet["killed"]
+    assert s["stalled"] is None and s["steps_evaluated"] == 16
+    assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(robot, 9)]
+    assert s["faults"]["steps_tried_again"] == {}, "the death came before its command: the test proves nothing"
+    assert f"robot {robot} died at step 8" in (tmp_path / "processes" / "world.log").read_text()
+
+    ref = run_inmemory(scen.from_dict({"mission": mission, "faults": {"inject": [f"kill:{robot}@9"], "seed": 1}}),
+                       tmp_path / "inmemory")
+    assert [(d["robot"], d["step"]) for d in ref["faults"]["robots_lost"]] == [(robot, 9)]
+    assert ref["faults"]["steps_tried_again"] == {"9": 1}
+    for name in ("metrics.csv", "targets.csv"):
+        assert (tmp_path / "processes" / name).read_bytes() == (tmp_path / "inmemory" / name).read_bytes(), name
 
 
 def test_message_faults_change_only_the_wall_time(tmp_path):

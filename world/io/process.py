@@ -20,7 +20,9 @@ rules of :class:`world.lockstep.LockStep`:
    commanded the step makes the world tick the same step again, with the
    next ``attempt`` and without it: every robot restarts the step from its
    state at the step's start, so the outcome does not depend on how far
-   the dead robot got.
+   the dead robot got. A robot that dies after its command is retired at
+   the end of the step: its command is applied and the next step starts
+   without it, just as a step tried again without it would be.
 3. After the last step a final tick (``final=True``) is published, and
    the world waits until every live robot has left (its token vanished)
    before it goes: Zenoh does not order the world's own token vanishing
@@ -94,6 +96,9 @@ class WorldServer:
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
         self._changed = asyncio.Event()
         self.supervisor = "absent"  # its liveliness token: "absent" (never seen), "live" (present) or "gone"
+        # Robots that died after their command of the current step: the step stands with them (their move,
+        # their sensing at the next step's start, as in a step that is tried again), then they are retired.
+        self._retire_after_step: set[int] = set()
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -155,9 +160,12 @@ class WorldServer:
             log.warning("robot %d died at step %d: the world carries on without it%s", k.id, self.world.step,
                         " (the step is tried again without it)" if redo else "")
             self.stats.retired.append((k.id, self.world.step))
-            self.commands.pop(k.id, None)
-            if k.id in self.world.poses_m:
-                self.world.retire(k.id)
+            if redo or k.id not in self.commands:
+                self.commands.pop(k.id, None)
+                if k.id in self.world.poses_m:
+                    self.world.retire(k.id)
+            else:  # it died after its command: the step stands with it, and it is retired from the next
+                self._retire_after_step.add(k.id)
             while self.world.attempt < self.gate.attempt:
                 self.world.redo_step()
             self._prepare_replies()
@@ -255,7 +263,11 @@ class WorldServer:
                 if gate.attempt != attempt:  # a robot died before it commanded: the step again, without it
                     self.stats.redone_steps += 1
                     continue
-                w.advance({i: self.commands[i] for i in sorted(self.commands) if i in gate.live})
+                w.advance({i: self.commands[i] for i in sorted(self.commands)
+                           if i in gate.live or i in self._retire_after_step})
+                for i in sorted(self._retire_after_step):
+                    w.retire(i)
+                self._retire_after_step.clear()
                 gate.advance()
                 self.stats.steps_done += 1
             self.stats.wall_s = time.perf_counter() - t0
