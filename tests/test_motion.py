@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -129,3 +131,54 @@ def test_world_prepare_only_saves_time():
             np.testing.assert_array_equal(a.pose_m, b.pose_m)
             np.testing.assert_array_equal(a.seen_cells, b.seen_cells)
             np.testing.assert_array_equal(a.detections_m, b.detections_m)
+
+
+def test_a_robot_retired_after_its_command_leaves_the_world_a_death_in_the_next_step_leaves():
+    """Robot 2 dies after its command of step 6 (``retire(after_step=True)``), or in step 7 before its command
+    (``retire`` then ``redo_step``): from step 7 on, the two worlds are the same, truth and readings."""
+    from deploy.maps import fleet_starts, load_map
+    from helpers import messages_equal
+    from world.sim import World, WorldConfig
+
+    def first_try(msg):
+        return dataclasses.replace(msg, attempt=0)
+
+    grid = load_map("procedural:2")
+    after, before, still = (World(grid, fleet_starts(grid, 4), WorldConfig(targets=TargetModel(count=6)), seed=3)
+                            for _ in range(3))
+    rng = np.random.default_rng(1)
+    for step in range(12):
+        if step == 7:  # step 7's first try began with robot 2
+            assert 2 in before.robots
+            before.retire(2)
+            before.redo_step()
+        if step >= 7:
+            assert after.robots == before.robots == [0, 1, 3] and after.retired == before.retired == [2]
+            assert messages_equal(after.truth(), first_try(before.truth()))  # (its step 7: the second try)
+            assert not messages_equal(after.truth(), still.truth())  # (robot 2 is in that one's truth)
+            for i in after.robots:
+                assert messages_equal(after.reading(i), first_try(before.reading(i))), (step, i)
+        else:
+            assert messages_equal(after.truth(), still.truth())
+        wps = {i: still.poses_m[i] + rng.normal(0, 3, 2) for i in still.robots}
+        if step == 6:
+            after.retire(2, after_step=True)
+            assert 2 in after.robots  # the step stands with it
+        after.advance(wps)
+        before.advance(wps)
+        still.advance(wps)
+
+
+def test_a_robot_retired_after_its_command_of_a_step_tried_again_is_retired_at_once():
+    """Its command was of the try given up: it neither moves nor senses in the step's next try."""
+    from deploy.maps import fleet_starts, load_map
+    from world.sim import World, WorldConfig
+
+    grid = load_map("procedural:2")
+    w = World(grid, fleet_starts(grid, 3), WorldConfig(targets=TargetModel(count=2)), seed=0)
+    w.retire(1, after_step=True)
+    w.retire(0)  # robot 0 died before its command: the step again, without 0 and without 1
+    w.redo_step()
+    assert w.robots == [2] and w.retired == [0, 1]
+    w.advance({2: w.poses_m[2]})
+    assert w.robots == [2] and w.retired == [0, 1]

@@ -100,6 +100,7 @@ class World:
         self.scans: dict[int, Scan] = {}
         # robot -> (waypoint, new pose, field of view there): the step's motion worked out early (prepare).
         self._prepared: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._retire_after_step: set[int] = set()  # died after their command of this step (retire)
         self._sense_all()
 
     # --- queries -------------------------------------------------------
@@ -148,8 +149,19 @@ class World:
                         cells=self.grid.cells.copy(), start_m=np.array(start, dtype=float))
 
     # --- time ----------------------------------------------------------
-    def retire(self, robot: int) -> None:
-        """Remove a robot that died: it no longer senses, moves or appears in the truth."""
+    def retire(self, robot: int, after_step: bool = False) -> None:
+        """Remove a robot that died: it no longer senses, moves or appears in the truth.
+
+        ``after_step``: it died after its command of the current step, so the
+        step stands with it: :meth:`advance` still applies its command and
+        senses for it at the next step's start, then retires it. The next step
+        thus begins as it would if the robot had died in it before its
+        command (:meth:`redo_step`), whatever side of the step's end the
+        death fell on.
+        """
+        if after_step and robot in self.poses_m:
+            self._retire_after_step.add(robot)
+            return
         if robot in self.poses_m:
             self.retired.append(robot)
         self.poses_m.pop(robot, None)
@@ -166,6 +178,9 @@ class World:
         """
         self.attempt += 1
         self._prepared.clear()
+        for i in sorted(self._retire_after_step):  # their command was of the try that is given up
+            self.retire(i)
+        self._retire_after_step.clear()
 
     def _move(self, robot: int, waypoint_m: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -213,6 +228,9 @@ class World:
         self.step += 1
         self.attempt = 0
         self._sense_all(fovs)
+        for i in sorted(self._retire_after_step):
+            self.retire(i)
+        self._retire_after_step.clear()
 
     def _sense_all(self, fovs: dict[int, np.ndarray] | None = None) -> None:
         cfg = self.config

@@ -96,9 +96,6 @@ class WorldServer:
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
         self._changed = asyncio.Event()
         self.supervisor = "absent"  # its liveliness token: "absent" (never seen), "live" (present) or "gone"
-        # Robots that died after their command of the current step: the step stands with them (their move,
-        # their sensing at the next step's start, as in a step that is tried again), then they are retired.
-        self._retire_after_step: set[int] = set()
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -160,12 +157,10 @@ class WorldServer:
             log.warning("robot %d died at step %d: the world carries on without it%s", k.id, self.world.step,
                         " (the step is tried again without it)" if redo else "")
             self.stats.retired.append((k.id, self.world.step))
-            if redo or k.id not in self.commands:
+            # After its command the step stands with it (its move too), and it is retired from the next.
+            self.world.retire(k.id, after_step=not redo and k.id in self.commands)
+            if redo:
                 self.commands.pop(k.id, None)
-                if k.id in self.world.poses_m:
-                    self.world.retire(k.id)
-            else:  # it died after its command: the step stands with it, and it is retired from the next
-                self._retire_after_step.add(k.id)
             while self.world.attempt < self.gate.attempt:
                 self.world.redo_step()
             self._prepare_replies()
@@ -263,11 +258,7 @@ class WorldServer:
                 if gate.attempt != attempt:  # a robot died before it commanded: the step again, without it
                     self.stats.redone_steps += 1
                     continue
-                w.advance({i: self.commands[i] for i in sorted(self.commands)
-                           if i in gate.live or i in self._retire_after_step})
-                for i in sorted(self._retire_after_step):
-                    w.retire(i)
-                self._retire_after_step.clear()
+                w.advance({i: self.commands[i] for i in sorted(self.commands)})
                 gate.advance()
                 self.stats.steps_done += 1
             self.stats.wall_s = time.perf_counter() - t0
