@@ -20,6 +20,9 @@
   of the estimate extraction (peak density, region radius, minimum mass),
   re-extracted in every step from the very PHD each robot holds. The
   estimates do not steer the robots, so one run scores every setting.
+- ``scout bench phd-floor``: the paper's filter, centralised, seeing every
+  target in every step (the targets of the paper mission, no robots): the
+  floor of the PHD itself, beside the oracle Kalman filters' floors.
 """
 
 from __future__ import annotations
@@ -435,6 +438,101 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
           f"  {half[:, -1, 1].mean():9.2f}")
 
 
+def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
+    """The paper's filter seeing every target in every step: the floor of the PHD itself (c = 10 m, p = 1).
+
+    The targets move as in the paper mission (seed ``seed``). A centralised
+    grid PHD with the robots' model (their motion kernel, survival, birth,
+    p_d and noise) starts from the prior on the true map, and each step
+    takes one scan of a sensor whose field of view is all the free space:
+    the robots' p_d and noise, and false alarms at the robots' density (the
+    clutter rate per mean free area of a 12 m field of view over the map's
+    free cells) or none. No planner is involved: this is what the filter
+    can reach once every target is in view. Its estimates use the robots'
+    extraction, and the "hold" variant of ``scout bench estimators``.
+    Beside it, over the same true tracks: the study's oracle (a
+    constant-velocity Kalman filter on the true associations, every target
+    measured in every step) and the same oracle with the sensor's misses
+    (it coasts through them), the limit of a filter that never loses a
+    missed target.
+    """
+    import dataclasses
+
+    from agents import phd as phdlib
+    from agents.core import RobotCore
+    from deploy.experiment import oracle_estimates
+    from protocol.grid import FREE
+    from world.metrics import ospa, ospa_components
+    from world.sensing import detect, field_of_view
+
+    c_m = 10.0
+    sc, world, run = _paper_mission(seed)
+    g, cells = world.geometry, world.grid.cells
+    cfg = sc.robot_config()
+    model = RobotCore(0, g, cfg).model
+    free = cells == FREE
+    free_flat = np.flatnonzero(free.ravel())
+    sensor = sc.world_config().sensor
+    rng = np.random.default_rng([seed, 7])
+    poses = g.cell_to_world(g.unflat(rng.choice(free_flat, size=200, replace=False)))
+    fov_area_m2 = np.mean([np.count_nonzero(cells.ravel()[field_of_view(world.occupied, g, q, sensor.range_m)] == FREE)
+                           for q in poses]) * g.resolution_m**2
+    lam = sensor.clutter_rate * free_flat.size * g.resolution_m**2 / fov_area_m2
+    kernel = phdlib.motion_kernel(model, free)
+    variants = {"clutter as the robots' density": lam, "no clutter": 0.0}
+    filters = {name: (dataclasses.replace(model, clutter_rate=rate), phdlib.prior_grid(model, free))
+               for name, rate in variants.items()}
+    sensors = {name: dataclasses.replace(sensor, clutter_rate=rate) for name, rate in variants.items()}
+    scores = {name: {"robots' extraction": [], "hold": []} for name in variants}
+    counts = {name: {"robots' extraction": [], "hold": []} for name in variants}
+    held = {name: np.zeros((0, 2)) for name in variants}
+    tracks_by_id: dict[int, list] = {}
+    for k in range(steps):
+        truth = world.targets.positions_m.copy()
+        for tid, q in zip(world.targets.ids.tolist(), truth):
+            tracks_by_id.setdefault(tid, []).append((world.time_s, q))
+        for name, (m, w) in filters.items():
+            z = detect(rng, sensors[name], g, cells, free_flat, truth)
+            w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
+            filters[name] = (m, w)
+            if k < skip:
+                continue
+            weights = w.ravel()[free_flat]
+            est = phdlib.extract_estimates(g, free_flat, weights, min_mass=cfg.estimate_min_mass)[0].reshape(-1, 2)
+            pk_h, mn_h = HOLD_SETTING
+            low = phdlib.extract_estimates(g, free_flat, weights, min_mass=mn_h, peak_density_m2=pk_h)[0].reshape(-1, 2)
+            keep = np.zeros(len(low), bool)
+            if len(low) and len(held[name]):
+                keep = _min_distance(low, held[name]) < HOLD_RADIUS_M
+            if len(low) and len(est):
+                keep &= _min_distance(low, est) > 1.0
+            held[name] = np.concatenate([est, low[keep]])
+            for label, e in (("robots' extraction", est), ("hold", held[name])):
+                scores[name][label].append(ospa_components(truth, e, c_m, 1.0))
+                counts[name][label].append(len(e))
+        world.advance({})
+    tracks = {t: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for t, v in tracks_by_id.items()}
+    truth_at: dict[float, list] = {}
+    for tid, (ts, ps) in tracks.items():
+        for t, q in zip(ts, ps):
+            truth_at.setdefault(float(t), []).append(q)
+    print(f"the PHD's own floor, paper mission's targets, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, "
+          f"p = 1), every free cell in view, p_d {sensor.p_d:g}, noise {sensor.noise_var_m2:g} m^2:")
+    print(f"  clutter at the robots' density: {lam:.2f} false alarms per scan of the whole map "
+          f"({sensor.clutter_rate:g} per {fov_area_m2:.0f} m^2 of mean free field of view)")
+    for name in variants:
+        for label in ("robots' extraction", "hold"):
+            P = np.array(scores[name][label])
+            print(f"  PHD, {name:31s} {label:19s} OSPA {P[:, 0].mean():.3f} m = localisation {P[:, 1].mean():.3f}"
+                  f" + cardinality {P[:, 2].mean():.3f}; estimates {np.mean(counts[name][label]):.2f}"
+                  f" for {np.mean([len(truth_at[t]) for t in sorted(truth_at)[skip:]]):.2f} targets")
+    for p_d in (1.0, sensor.p_d):
+        oracle = oracle_estimates(tracks, sensor.noise_var_m2, sc.world.dt_s, np.random.default_rng([seed, 4]), p_d=p_d)
+        floor = np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in sorted(oracle)[skip:]])
+        print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"
+              f": OSPA {floor:.3f} m")
+
+
 def _min_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """For each point of ``a``, the distance to the nearest point of ``b`` [m]."""
     return np.min(np.linalg.norm(a[:, None] - b[None], axis=-1), axis=1)
@@ -451,6 +549,8 @@ def main(args) -> int:
         bench_tracking(args.seed, args.steps, args.skip)
     elif args.which == "estimators":
         bench_estimators(args.seed, args.steps, args.skip)
+    elif args.which == "phd-floor":
+        bench_phd_floor(args.seed, args.steps, args.skip)
     else:
         bench_world(args.robots, args.steps)
     return 0

@@ -11,7 +11,7 @@ Subcommands:
 - ``scout demo``: the world with a scripted fleet of fake robots.
 - ``scout router``: a plain Zenoh router (for multi-host set-ups).
 - ``scout experiment STUDY --out DIR``: a study of many runs and its figures.
-- ``scout bench visibility|world|robot|phd-gap|tracking|estimators``: benchmarks that print figures.
+- ``scout bench visibility|world|robot|phd-gap|tracking|estimators|phd-floor``: benchmarks that print figures.
 """
 
 from __future__ import annotations
@@ -366,14 +366,14 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators"])
+    p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor"])
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=200)
     p.add_argument("--warmup", type=int, default=20, help="robot: mission steps before measuring")
     p.add_argument("--plot", help="phd-gap: write the gap against the step to this PNG")
-    p.add_argument("--seed", type=int, default=0, help="tracking, estimators: the mission's seed")
-    p.add_argument("--skip", type=int, default=0, help="tracking, estimators: steps run before the figures are taken")
+    p.add_argument("--seed", type=int, default=0, help="tracking, estimators, phd-floor: the mission's seed")
+    p.add_argument("--skip", type=int, default=0, help="tracking, estimators, phd-floor: steps run before the figures are taken")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -364,9 +364,13 @@ def truth_tracks(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
 
 
 def oracle_estimates(tracks: dict[int, tuple[np.ndarray, np.ndarray]], noise_var_m2: float, dt_s: float,
-                     rng: np.random.Generator, accel_psd: float = ORACLE_ACCEL_PSD) -> dict[float, np.ndarray]:
+                     rng: np.random.Generator, accel_psd: float = ORACLE_ACCEL_PSD,
+                     p_d: float = 1.0) -> dict[float, np.ndarray]:
     """The floor: every target measured in every step (noise covariance ``noise_var_m2`` I), each filtered by
-    a constant-velocity Kalman filter on its true associations. Returns {time_s: (K, 2) estimates}."""
+    a constant-velocity Kalman filter on its true associations. Returns {time_s: (K, 2) estimates}.
+
+    With ``p_d < 1`` each measurement is missed with probability ``1 - p_d`` (drawn after the noise), and
+    the filter predicts through the miss: a tracker that never loses a missed target."""
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt_s
     q1 = accel_psd * np.array([[dt_s**3 / 3, dt_s**2 / 2], [dt_s**2 / 2, dt_s]])
@@ -379,11 +383,13 @@ def oracle_estimates(tracks: dict[int, tuple[np.ndarray, np.ndarray]], noise_var
     for tid in sorted(tracks):
         times, pos = tracks[tid]
         z = pos + rng.normal(0.0, math.sqrt(noise_var_m2), pos.shape)
+        seen = rng.random(len(pos)) < p_d if p_d < 1.0 else np.ones(len(pos), bool)
         x = np.array([z[0, 0], z[0, 1], 0.0, 0.0])
         P = np.diag([noise_var_m2, noise_var_m2, 1.0, 1.0])  # speed below 1.5 m/s: about 1 m/s a priori
         for k, t in enumerate(times):
             if k:
                 x, P = F @ x, F @ P @ F.T + Q
+            if k and seen[k]:
                 S = H @ P @ H.T + R
                 K = P @ H.T @ np.linalg.inv(S)
                 x = x + K @ (z[k] - H @ x)
