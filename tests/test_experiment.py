@@ -171,6 +171,28 @@ def test_the_oracle_filters_each_true_track_below_its_measurement_noise():
     assert 0.0 < np.mean(err) < 0.8 * raw
 
 
+def test_the_oracle_with_misses_predicts_through_them():
+    """p_d = 0: no measurement after the first, so a target at rest keeps the first measurement as its
+    estimate (velocity 0 a priori); p_d = 0.8: a moving target's mean error is above the one with every
+    measurement, and still below a raw measurement's (it coasts at its estimated velocity)."""
+    from deploy import experiment as ex
+
+    t = np.arange(100.0)
+    rest = {3: (t, np.c_[np.full(100, 4.0), np.full(100, 2.0)])}
+    rng = np.random.default_rng(5)
+    z0 = np.array([4.0, 2.0]) + rng.normal(0.0, 0.5, (100, 2))[0]
+    est = ex.oracle_estimates(rest, 0.25, 1.0, np.random.default_rng(5), p_d=0.0)
+    for s in t:
+        np.testing.assert_allclose(est[s][0], z0, atol=1e-12)
+    moving = {7: (t, np.c_[1.0 + 0.8 * t, 5.0 - 0.3 * t])}
+    full = ex.oracle_estimates(moving, 0.25, 1.0, np.random.default_rng(1))
+    missed = ex.oracle_estimates(moving, 0.25, 1.0, np.random.default_rng(1), p_d=0.8)
+    err = {name: np.mean([np.linalg.norm(e[s][0] - moving[7][1][int(s)]) for s in t[50:]])
+           for name, e in (("full", full), ("missed", missed))}
+    raw = 0.5 * np.sqrt(np.pi / 2)  # mean distance of a measurement from the truth
+    assert err["full"] < err["missed"] < raw, err
+
+
 def test_a_series_that_is_not_the_runs_own_is_refused_by_name(tmp_path):
     from deploy import experiment as ex
     from protocol.errors import ConfigError
