@@ -165,8 +165,10 @@ def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in
 
 
 def test_message_faults_change_only_the_wall_time(tmp_path):
+    from deploy.inmemory import run_inmemory
+
     sc = dict(robots=3, duration_s=20.0)
-    clean = run_mission(_scenario(**sc), tmp_path / "clean", run_id="clean")
+    clean = run_inmemory(_scenario(**sc), tmp_path / "clean")  # (the engines agree byte for byte: test_experiment.py)
     faulty = run_mission(_scenario(["drop:0.1", "delay:100", "duplicate:0.05", "corrupt:0.05"], **sc),
                          tmp_path / "faulty", run_id="faulty")
     for s in (clean, faulty):
@@ -234,8 +236,10 @@ def _load(out: Path, after_s: float, hogs: list) -> None:
 
 
 def test_a_loaded_machine_changes_only_the_wall_time(tmp_path):
+    from deploy.inmemory import run_inmemory
+
     sc = dict(map="paper", robots=8, targets=8, duration_s=40.0, seed=1)
-    quiet = run_mission(_scenario(**sc), tmp_path / "quiet", run_id="quiet")
+    quiet = run_inmemory(_scenario(**sc), tmp_path / "quiet")  # (the engines agree byte for byte: test_experiment.py)
     hogs: list = []
     loader = threading.Thread(target=_load, args=(tmp_path / "loaded", 6.0, hogs))
     loader.start()
