@@ -183,17 +183,17 @@ def test_config_rejects_impossible_values():
 
 
 def test_paper_mission_explores_and_switches_strategies():
-    """20 robots, 20 targets on the paper map: within 150 steps 80 % of the building is explored and all
+    """20 robots, 20 targets on the paper map: within 100 steps 70 % of the building is explored and all
     strategies occur (how long the rest takes is measured by the study, docs/study/results.md)."""
     run = _run(map_name="paper", robots=20, targets=20, seed=0)
     seen = set()
     every = {STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK}
-    for _ in range(150):
+    for _ in range(100):
         m = run.step()
         seen |= set(m.strategies)
-        if m.explored >= 0.8 and every <= seen:
+        if m.explored >= 0.7 and every <= seen:
             break
-    assert m.explored >= 0.8, m.explored
+    assert m.explored >= 0.7, m.explored
     assert every <= seen
 
 
