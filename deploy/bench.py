@@ -539,6 +539,11 @@ def _min_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def main(args) -> int:
+    if args.which in ("tracking", "estimators", "phd-floor") and not 0 <= args.skip < args.steps:
+        from protocol.errors import ConfigError
+
+        raise ConfigError(f"the figures are taken over steps --skip..--steps-1: need 0 <= skip < steps, "
+                          f"got skip {args.skip} and steps {args.steps}", "bench.skip")
     if args.which == "visibility":
         bench_visibility(args.repeats)
     elif args.which == "robot":

@@ -330,6 +330,16 @@ def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):
     assert "field_of_view" in names
 
 
+@pytest.mark.parametrize("which", ["tracking", "estimators", "phd-floor"])
+def test_a_bench_with_no_step_to_measure_is_refused_in_one_line(which):
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", which, "--steps", "5", "--skip", "5"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "scout bench: error: bench.skip: the figures are taken over steps --skip..--steps-1: need 0 <= skip < "
+        "steps, got skip 5 and steps 5"]
+
+
 def test_the_wait_for_a_slow_world_to_listen_is_reported_and_ends_when_it_dies(tmp_path):
     # A busy machine can take minutes to import: the wait is reported meanwhile.
     sock = tmp_path / "router.sock"
