@@ -369,8 +369,8 @@ def oracle_estimates(tracks: dict[int, tuple[np.ndarray, np.ndarray]], noise_var
     """The floor: every target measured in every step (noise covariance ``noise_var_m2`` I), each filtered by
     a constant-velocity Kalman filter on its true associations. Returns {time_s: (K, 2) estimates}.
 
-    With ``p_d < 1`` each measurement is missed with probability ``1 - p_d`` (drawn after the noise), and
-    the filter predicts through the miss: a tracker that never loses a missed target."""
+    With ``p_d < 1`` each measurement after a track's first is missed with probability ``1 - p_d`` (drawn
+    after the noise), and the filter predicts through the miss: a tracker that never loses a missed target."""
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt_s
     q1 = accel_psd * np.array([[dt_s**3 / 3, dt_s**2 / 2], [dt_s**2 / 2, dt_s]])
