@@ -417,12 +417,7 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
                     low = np.concatenate([phdlib.extract_estimates(g, cells, w, min_mass=mn_h, peak_density_m2=pk_h,
                                                                    region_radius_m=rr, owned_cells=own)[0].reshape(-1, 2)
                                           for cells, w, own in inputs[rr + 1.0]])
-                    keep = np.zeros(len(low), bool)
-                    if len(low) and len(held_before):
-                        keep = _min_distance(low, held_before) < HOLD_RADIUS_M
-                    if len(low) and len(est_all):
-                        keep &= _min_distance(low, est_all) > 1.0
-                    held_before = np.concatenate([est_all, low[keep]])
+                    held_before = _hold(est_all, low, held_before)
                     score[k - skip, -1] = (ospa(truth, held_before, 10.0, 1.0), len(held_before))
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
     half = score[len(score) // 2:]
@@ -501,12 +496,7 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             est = phdlib.extract_estimates(g, free_flat, weights, min_mass=cfg.estimate_min_mass)[0].reshape(-1, 2)
             pk_h, mn_h = HOLD_SETTING
             low = phdlib.extract_estimates(g, free_flat, weights, min_mass=mn_h, peak_density_m2=pk_h)[0].reshape(-1, 2)
-            keep = np.zeros(len(low), bool)
-            if len(low) and len(held[name]):
-                keep = _min_distance(low, held[name]) < HOLD_RADIUS_M
-            if len(low) and len(est):
-                keep &= _min_distance(low, est) > 1.0
-            held[name] = np.concatenate([est, low[keep]])
+            held[name] = _hold(est, low, held[name])
             for label, e in (("robots' extraction", est), ("hold", held[name])):
                 scores[name][label].append(ospa_components(truth, e, c_m, 1.0))
                 counts[name][label].append(len(e))
@@ -531,6 +521,17 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
         floor = np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in sorted(oracle)[skip:]])
         print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"
               f": OSPA {floor:.3f} m")
+
+
+def _hold(est: np.ndarray, low: np.ndarray, held_before: np.ndarray) -> np.ndarray:
+    """The "hold" estimates: ``est``, plus the weak peaks ``low`` within :data:`HOLD_RADIUS_M` of one of
+    ``held_before`` (the hold estimates of the step before) and beyond the 1 m merge radius of ``est``."""
+    keep = np.zeros(len(low), bool)
+    if len(low) and len(held_before):
+        keep = _min_distance(low, held_before) < HOLD_RADIUS_M
+    if len(low) and len(est):
+        keep &= _min_distance(low, est) > 1.0
+    return np.concatenate([est, low[keep]])
 
 
 def _min_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
