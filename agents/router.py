@@ -67,9 +67,15 @@ class InMemoryRouter:
         try:
             msg = codec.decode(data)
         except ProtocolError as e:
-            log.info("robot %d: dropped undecodable message: %s", to, e)
+            msg = e
+        return self._receive(to, msg)
+
+    def _receive(self, to: int, msg) -> list:
+        """A decoded message (or the ProtocolError its bytes gave) for core ``to``."""
+        if isinstance(msg, ProtocolError):
+            log.info("robot %d: dropped undecodable message: %s", to, msg)
             if to in self.cores:
-                self.cores[to].rejected.append(f"undecodable: {e}")
+                self.cores[to].rejected.append(f"undecodable: {msg}")
             return []
         return self.cores[to].receive(msg)
 
@@ -103,21 +109,34 @@ class InMemoryRouter:
         return {i: results[i] for i in sorted(results)}
 
     def _deliver(self, queue: deque) -> None:
-        """Deliver until nothing is queued, or until a robot dies before it finished the step."""
+        """Deliver until nothing is queued, or until a robot dies before it finished the step.
+
+        A message a core sends to several links (one object, queued one
+        after the other) is encoded and decoded once, as a process encodes it
+        once: every addressee gets the same decoded, read-only message, and
+        each delivery counts its bytes.
+        """
         count = 0
+        last = None  # (message object, its bytes, the decoded message or the ProtocolError)
         while queue and not self._died:
             frm, to, msg = queue.popleft()
             count += 1
             if count > self.max_messages_per_step:
                 raise Deadlock("message storm: more than max_messages_per_step in one step")
-            data = codec.encode(msg)
+            if last is None or last[0] is not msg:
+                data = codec.encode(msg)
+                try:
+                    last = (msg, data, codec.decode(data))
+                except ProtocolError as e:
+                    last = (msg, data, e)
+            data, decoded = last[1], last[2]
             counts = self.sent.setdefault(frm, [0, 0])
             counts[0] += 1
             counts[1] += len(data)
             if self.watch is not None:
                 self.watch(frm, to, msg)
             if to in self.cores:  # else the addressee is dead: the message is lost, as on a network
-                for nxt_to, nxt in self.inject(to, data):
+                for nxt_to, nxt in self._receive(to, decoded):
                     queue.append((to, nxt_to, nxt))
             self.delivered += 1
             if self.on_delivery is not None:

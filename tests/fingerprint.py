@@ -1,0 +1,84 @@
+"""A seeded mission's fingerprint: one digest per step of everything a speed-up must leave unchanged.
+
+Each step's digest covers the step's OSPA, explored fraction, true and
+estimated counts and strategies, and for every robot (in id order) the PHD
+weights and the cells it holds, its waypoint, goal, beta, U, links, cell
+neighbours and estimates, all as exact bytes. Traffic (what travels and how
+many bytes) is not in it: a change of the wire may change that, never the
+results.
+
+``python tests/fingerprint.py --write`` records the fingerprints of
+:data:`MISSIONS` in ``tests/data/fingerprints.json`` (do so only for a change
+that is meant to change results, a named bug fix, and say so in its commit);
+``tests/test_fingerprint.py`` checks them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from agents.core import RobotCore
+from agents.router import InMemoryRouter
+from deploy import scenario as scen
+from deploy.inmemory import InMemoryRun
+from deploy.maps import fleet_starts, load_map
+from world.sim import World
+
+FILE = Path(__file__).parent / "data" / "fingerprints.json"
+
+#: name -> (mission overrides, robot overrides). The paper mission while it explores, and a small
+#: building explored early, whose late steps share distance fields (the steady state).
+MISSIONS = {
+    "paper-20-robots": (dict(map="paper", robots=20, targets=20, duration_s=30.0, seed=0), {}),
+    "procedural-6-robots": (dict(map="procedural:3", robots=6, targets=6, duration_s=220.0, seed=2), {}),
+}
+
+
+def _update(h, *arrays) -> None:
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+
+
+def mission_fingerprint(mission: dict, robot: dict | None = None) -> list[str]:
+    """The per-step digests (hex) of the in-memory mission with these scenario overrides."""
+    sc = scen.with_overrides(scen.Scenario(), mission=mission, robot=robot or {})
+    sc, _ = scen.resolve_map(sc)
+    m = sc.mission
+    grid = load_map(m.map, m.resolution_m, m.start_m)
+    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
+    run = InMemoryRun(world, InMemoryRouter(dict(cores)))
+    out = []
+    for _ in range(sc.steps):
+        met = run.step(m.ospa_c_m, m.ospa_p)
+        h = hashlib.blake2b(digest_size=16)
+        _update(h, np.array([met.time_s, met.explored, met.ospa_m]), np.array([met.true_count, met.est_count]),
+                np.array(sorted(met.strategies.items()), dtype=np.int64).reshape(-1, 2))
+        for i in sorted(cores):
+            c, r = cores[i], cores[i].result
+            _update(h, c.weights, c.held, r.command.waypoint_m, r.goal_m, np.array([r.beta_m, r.nusc_U]),
+                    np.array(r.links, dtype=np.int64), np.array(r.neighbours, dtype=np.int64),
+                    r.estimates.positions_m, r.estimates.weights, np.array([r.strategy]))
+        out.append(h.hexdigest())
+    return out
+
+
+def main(argv: list[str]) -> int:
+    if argv != ["--write"]:
+        print(__doc__)
+        return 2
+    data = {name: mission_fingerprint(*spec) for name, spec in MISSIONS.items()}
+    FILE.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {FILE}: " + ", ".join(f"{k} ({len(v)} steps)" for k, v in data.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

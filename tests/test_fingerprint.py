@@ -1,0 +1,24 @@
+"""Every speed-up leaves results byte-identical: seeded missions against their recorded fingerprints.
+
+The fingerprints (``tests/data/fingerprints.json``) were recorded with
+``python tests/fingerprint.py --write``; see ``tests/fingerprint.py`` for what
+each step's digest covers. A change meant to change results (a named bug
+fix) records them again in the same commit.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fingerprint import FILE, MISSIONS, mission_fingerprint
+
+
+@pytest.mark.parametrize("name", sorted(MISSIONS))
+def test_a_seeded_mission_matches_its_recorded_fingerprint_step_by_step(name):
+    expected = json.loads(FILE.read_text())[name]
+    got = mission_fingerprint(*MISSIONS[name])
+    assert len(got) == len(expected)
+    first = next((k for k, (a, b) in enumerate(zip(got, expected)) if a != b), None)
+    assert first is None, f"{name}: step {first} differs from the recorded fingerprint (and maybe later ones)"
