@@ -159,6 +159,8 @@ _ESTIMATE_HALO_M = 3.0
 
 _NO_FIELD = np.zeros(0)
 _NO_FIELD.flags.writeable = False
+_NO_CELLS = np.zeros(0, dtype=np.int64)
+_NO_CELLS.flags.writeable = False
 
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
@@ -278,6 +280,7 @@ class _CorrectorState:
     own_partial: np.ndarray | None = None  # its own share of its own sensor
     own_eta: np.ndarray | None = None  # its own sensor's total, once computed (and sent)
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)  # links' totals
+    held_cells: np.ndarray | None = None  # the known free cells it holds (fixed through the corrector)
 
 
 @dataclass
@@ -630,9 +633,13 @@ class RobotCore:
                 attempt=cur.attempt)
 
         no_delta: RobotState | None = None  # one message for every peer with nothing new: encoded once
+        deltas: dict[int, np.ndarray] = {}  # the cells learned after each mark (peers often share one)
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
-            cells = np.flatnonzero(self.learned_seq > self.sent_seq.get(j, -1))
+            mark = self.sent_seq.get(j, -1)
+            if mark not in deltas:
+                deltas[mark] = np.flatnonzero(self.learned_seq > mark) if mark < self.seq else _NO_CELLS
+            cells = deltas[mark]
             cur.sent_seq_before[j] = self.sent_seq.get(j, -1)
             self.sent_seq[j] = self.seq
             if cells.size == 0:
@@ -734,8 +741,16 @@ class RobotCore:
         diagram = power_diagram(graph, poses, radii, ids)
         self._dist_self = diagram.dist_m[0]
         owner = diagram.owner.reshape(-1).copy()
-        # Unknown cells (and known free cells no generator reaches): Euclidean power distance.
-        rest = np.flatnonzero((owner < 0) & (self.states.reshape(-1) != OCCUPIED))
+        # Unknown cells (and known free cells no generator reaches): Euclidean power distance. After the
+        # initial partition only the cells that can carry this robot's mass need an owner (free cells,
+        # and the unknown cells it holds), so the cost follows its holdings, not the building.
+        flat_states = self.states.reshape(-1)
+        need = owner < 0
+        if self.held.any():
+            need &= (flat_states == FREE) | (self.held & (flat_states == UNKNOWN))
+        else:
+            need &= flat_states != OCCUPIED
+        rest = np.flatnonzero(need)
         if rest.size:
             centres = g.cell_to_world(g.unflat(rest))
             power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
@@ -789,8 +804,10 @@ class RobotCore:
         keep = new_held & ~route
         kept = np.flatnonzero(keep)
         kept_cells, kept_weights = kept.astype(np.int32), new_w[kept]
+        routed = np.flatnonzero(route)
+        routed_to = owner[routed]
         for j in links:
-            cells = np.flatnonzero(route & (owner == j))
+            cells = routed[routed_to == j]
             out.append((j, LinkUpdate(
                 step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
@@ -850,10 +867,12 @@ class RobotCore:
         """
         c = self.cur.corrector
         out: list[Outgoing] = []
+        if c.held_cells is None:
+            c.held_cells = self._held_cells()
+        cells = c.held_cells
         while c.cursor < len(c.order):
             sid = c.order[c.cursor]
             s = self.cur.sensors[sid]
-            cells = self._held_cells()
             if len(s.Z) == 0:
                 eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
             elif sid != self.id:  # a link's
