@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import zlib
 from collections import OrderedDict
 
 import numpy as np
@@ -40,6 +41,10 @@ from protocol.grid import FREE, GridGeometry
 # (dy, dx) of the 8 neighbours, in increasing flat-offset order so that each
 # CSR row comes out with sorted column indices.
 _OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+#: The code of a node without a predecessor in a compact tree (the source, and unreachable nodes);
+#: codes 0-7 name the neighbour of :data:`_OFFSETS` the node's predecessor lies toward.
+NO_PREDECESSOR = 8
 
 
 class FreeSpaceGraph:
@@ -240,6 +245,66 @@ class FreeSpaceGraph:
         self._trim(1)
         return True
 
+    def tree_code(self, node: int) -> bytes:
+        """The shortest-path tree from ``node``, compact: what a peer needs to rebuild the exact field.
+
+        One code per node (:data:`NO_PREDECESSOR` or the direction 0-7 of
+        :data:`_OFFSETS` toward its predecessor on Dijkstra's tree), one byte
+        each, zlib-compressed. Directions repeat along corridors and rooms, so
+        on the paper map the 8532 codes take about 300 bytes, against 68 KB
+        for the float64 field. :meth:`adopt_tree` rebuilds the field from it.
+        """
+        node = int(node)
+        if node not in self._trees or self._trees[node][1] is None:
+            self._compute([node])
+        self._trees.move_to_end(node)
+        pred = self._trees[node][1]
+        self._trim(1)
+        code = np.full(self.n_nodes, NO_PREDECESSOR, dtype=np.uint8)
+        has = pred >= 0
+        vy, vx = np.divmod(self.flat_of_node[has], self.geometry.nx)
+        py, px = np.divmod(self.flat_of_node[pred[has]], self.geometry.nx)
+        k = (py - vy + 1) * 3 + (px - vx + 1)  # 0-8 over (dy, dx) in -1..1, 4 being (0, 0)
+        code[has] = k - (k > 4)  # the index in _OFFSETS
+        return zlib.compress(code.tobytes(), 6)
+
+    def adopt_tree(self, node: int, tree: bytes) -> bool:
+        """Rebuild and keep the distance field from ``node`` out of a peer's :meth:`tree_code`.
+
+        The field is rebuilt along the tree, root first, as Dijkstra builds
+        it: ``d[v] = d[pred[v]] + |edge|``, the same floating-point addition,
+        so on a graph of the same :attr:`digest` it is bit-identical to
+        :meth:`fields`' own. Checked: the codes decompress to one code per
+        node (at most that many bytes are inflated), ``node`` has no
+        predecessor, every other code names an edge of this graph, and the
+        predecessors form a tree (no cycle). Returns False (and keeps
+        nothing) when a check fails; True when the field is kept or that
+        node's field already was.
+        """
+        node = int(node)
+        n = self.n_nodes
+        if not 0 <= node < n:
+            return False
+        if node in self._trees:
+            return True
+        try:
+            inflate = zlib.decompressobj()
+            raw = inflate.decompress(bytes(tree), n + 1)
+        except (zlib.error, TypeError, ValueError):
+            return False
+        if len(raw) != n or inflate.unconsumed_tail or not inflate.eof:
+            return False
+        code = np.frombuffer(raw, dtype=np.uint8)
+        if int(code.max()) > NO_PREDECESSOR or code[node] != NO_PREDECESSOR:
+            return False
+        dist = _rebuild_field(self, code, node)
+        if dist is None:
+            return False
+        dist.flags.writeable = False
+        self._trees[node] = (dist, None)  # the newest entry: it is about to be used
+        self._trim(1)
+        return True
+
     def snap(self, points_m: np.ndarray) -> np.ndarray:
         """Node index of each point ``(k, 2)`` [m]; ``-1`` only if the graph is empty.
 
@@ -279,6 +344,59 @@ class FreeSpaceGraph:
         out = np.full((*lead, self.geometry.size), fill, dtype=float)
         out[..., self.flat_of_node] = node_values
         return out.reshape(*lead, *self.geometry.shape)
+
+
+def _rebuild_field(graph: FreeSpaceGraph, code: np.ndarray, root: int) -> np.ndarray | None:
+    """The distance field [m] of a compact tree (:meth:`FreeSpaceGraph.adopt_tree`), or None if it is
+    not a tree of this graph.
+
+    Each node's depth comes from pointer jumping (``log2`` of the deepest
+    path rounds over all nodes), then the field is filled depth by depth:
+    ``d[v] = d[pred[v]] + |edge|``, Dijkstra's own addition for ``v``.
+    Nodes without a predecessor other than ``root`` are unreachable (inf).
+    """
+    n, g = graph.n_nodes, graph.geometry
+    ny, nx = g.shape
+    flat = graph.flat_of_node
+    iy, ix = np.divmod(flat, nx)
+    has = code != NO_PREDECESSOR
+    offsets = np.array(_OFFSETS + ((0, 0),), dtype=np.int64)
+    dy, dx = offsets[code, 0], offsets[code, 1]
+    py, px = iy + dy, ix + dx
+    inside = (py >= 0) & (py < ny) & (px >= 0) & (px < nx)
+    if not bool(np.all(inside | ~has)):
+        return None
+    free = graph.free
+    py, px = np.where(inside, py, 0), np.where(inside, px, 0)
+    edge = free[py, px] & free[iy, px] & free[py, ix]  # a diagonal edge needs both cut-past cells free
+    if not bool(np.all(edge | ~has)):
+        return None
+    me = np.arange(n, dtype=np.int64)
+    pred = np.where(has, graph.node_of_flat[py * nx + px], me)  # a node without predecessor: itself
+    res = g.resolution_m
+    lengths_m = np.array([res * math.sqrt(2.0) if oy and ox else res for oy, ox in _OFFSETS] + [0.0])
+    w = lengths_m[code]
+    depth = has.astype(np.int64)
+    anc = pred
+    for _ in range(int(math.log2(max(n, 1))) + 2):
+        nxt = anc[anc]
+        if np.array_equal(nxt, anc):
+            break
+        depth = depth + depth[anc]
+        anc = nxt
+    else:
+        return None  # a cycle: pointers never settle
+    if bool(np.any(depth > n)) or not bool(np.all((anc == root) | ~has)):
+        return None  # a cycle, or a branch whose root is not the source
+    order = np.argsort(depth, kind="stable")
+    sorted_depth = depth[order]
+    dist = np.full(n, np.inf)
+    dist[root] = 0.0
+    bounds = np.flatnonzero(np.diff(sorted_depth)).tolist()
+    for a, b in zip([x + 1 for x in bounds], bounds[1:] + [n - 1]):
+        level = order[a : b + 1]
+        dist[level] = dist[pred[level]] + w[level]
+    return dist
 
 
 def distances_from(graph: FreeSpaceGraph, points_m: np.ndarray) -> np.ndarray:

@@ -48,6 +48,7 @@ class InMemoryRouter:
     delivered: int = 0
     redone_steps: int = 0
     sent: dict[int, list[int]] = field(default_factory=dict)  # sender -> [messages, bytes] it sent, on the wire
+    sent_by_kind: dict[str, list[int]] = field(default_factory=dict)  # message kind -> [messages, bytes] sent
     _queue: deque = field(default_factory=deque)  # (from, to, message) still to deliver
     _died: list = field(default_factory=list)  # robots killed in this step before they finished it
     _finished_dead: dict = field(default_factory=dict)  # robots killed in this step after they finished it
@@ -131,6 +132,9 @@ class InMemoryRouter:
                     last = (msg, data, e)
             data, decoded = last[1], last[2]
             counts = self.sent.setdefault(frm, [0, 0])
+            counts[0] += 1
+            counts[1] += len(data)
+            counts = self.sent_by_kind.setdefault(msg.KIND, [0, 0])
             counts[0] += 1
             counts[1] += len(data)
             if self.watch is not None:

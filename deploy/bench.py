@@ -23,6 +23,8 @@
 - ``scout bench phd-floor``: the paper's filter, centralised, seeing every
   target in every step (the targets of the paper mission, no robots): the
   floor of the PHD itself, beside the oracle Kalman filters' floors.
+- ``scout bench scale``: a robot's cost as the team and its building grow
+  together, in both engines (``deploy/scale.py``).
 """
 
 from __future__ import annotations
@@ -557,6 +559,22 @@ def main(args) -> int:
         bench_estimators(args.seed, args.steps, args.skip)
     elif args.which == "phd-floor":
         bench_phd_floor(args.seed, args.steps, args.skip)
+    elif args.which == "scale":
+        from pathlib import Path
+
+        from deploy import scale
+        from protocol.errors import ConfigError
+
+        sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
+        engines = [v.strip() for v in args.engines.split(",") if v.strip()]
+        if not sizes or min(sizes) < 1 or not engines or set(engines) - {"inmemory", "processes"}:
+            raise ConfigError(f"need sizes >= 1 and engines among inmemory, processes; got {args.sizes!r} "
+                              f"and {args.engines!r}", "bench.scale")
+        if not (0 < args.explored <= 1 and args.window >= 1 and args.max_steps >= 1 and args.agents_per_process >= 1):
+            raise ConfigError("need 0 < --explored <= 1, --window >= 1, --max-steps >= 1, --agents-per-process >= 1",
+                              "bench.scale")
+        return scale.main(sizes, engines, args.seed, args.explored, args.window, args.max_steps, Path(args.out),
+                          args.agents_per_process)
     else:
         bench_world(args.robots, args.steps)
     return 0

@@ -366,7 +366,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor"])
+    p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor",
+                                     "scale"])
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=200)
@@ -374,6 +375,14 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="phd-gap: write the gap against the step to this PNG")
     p.add_argument("--seed", type=int, default=0, help="tracking, estimators, phd-floor: the mission's seed")
     p.add_argument("--skip", type=int, default=0, help="tracking, estimators, phd-floor: steps run before the figures are taken")
+    p.add_argument("--sizes", default="10,20,50,100,200", help="scale: fleet sizes (comma-separated)")
+    p.add_argument("--engines", default="inmemory,processes", help="scale: inmemory, processes or both")
+    p.add_argument("--explored", type=float, default=0.95,
+                   help="scale: the window starts at the first step with this explored fraction")
+    p.add_argument("--window", type=int, default=30, help="scale: steps measured after exploration")
+    p.add_argument("--max-steps", type=int, default=1500, help="scale: give up on a size after this many steps")
+    p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")
+    p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -143,7 +143,7 @@ def run_inmemory(sc, out: Path) -> dict:
     from deploy import scenario as scen
     from deploy.maps import fleet_starts, load_map
     from deploy.monitor import CsvSink, Monitor, audit_window
-    from deploy.run import _finite, _json_default, code_version
+    from deploy.run import _finite, _json_default, code_version, traffic_by_kind
     from protocol import codec, keys
     from protocol.errors import ConfigError
 
@@ -184,7 +184,8 @@ def run_inmemory(sc, out: Path) -> dict:
         publish_truth()
         return readings
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    robot_steps = 0
     try:
         for step in range(sc.steps):
             readings = run.readings()  # (a robot killed after it finished the previous step is retired)
@@ -196,6 +197,7 @@ def run_inmemory(sc, out: Path) -> dict:
                 status = cores[i].status(*router.sent.get(i, (0, 0)))
                 mon.on_status(keys.status_key(run_id, i), codec.encode(status))
             kills.end_step(router)
+            robot_steps += len(results)
             world.advance({i: r.command.waypoint_m for i, r in results.items()})
         publish_truth()
     finally:
@@ -218,6 +220,9 @@ def run_inmemory(sc, out: Path) -> dict:
             "wall_time_s": wall,
             "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
             "speed_vs_real_time": (mon.records[-1].time_s / wall) if mon.records and wall > 0 else 0.0,
+            "cpu_s": time.process_time() - cpu0,
+            "robot_steps": robot_steps,
+            "traffic_by_kind": traffic_by_kind([router.sent_by_kind], robot_steps),
         }
         (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
                                                      allow_nan=False))

@@ -320,6 +320,7 @@ class CsvSink:
         s = r.strategies
         self.metrics.writerow([f"{r.time_s:.3f}", r.step, f"{r.ospa_m:.6f}", f"{r.explored:.6f}", r.true_count,
                                r.est_count, s.get(1, 0), s.get(2, 0), s.get(3, 0), f"{r.phd_mass:.9f}"])
+        self._metrics_f.flush()  # a row per step, readable as it comes (progress, scout bench scale)
         for tid, p in zip(t.target_ids.tolist(), t.target_positions_m):
             self.targets.writerow([f"{r.time_s:.3f}", "truth", tid, f"{p[0]:.4f}", f"{p[1]:.4f}"])
         n = 0

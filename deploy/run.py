@@ -441,6 +441,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "viewer_pid": viewer_proc.pid if viewer_proc is not None else None,
             "robot_stats": _robot_stats(parts),
         }
+        stats = summary["robot_stats"]
+        summary["traffic_by_kind"] = traffic_by_kind([d.get("sent_by_kind", {}) for d in stats.values()],
+                                                     sum(d.get("steps", 0) for d in stats.values()))
         (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
                                                      allow_nan=False))
         shutil.rmtree(sock_dir, ignore_errors=True)
@@ -496,6 +499,20 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
             "messages": counts, "recovery": recovery,
             "retired_robots_said": {str(d["robot"]): d["retired"] for d in stats.values()
                                     if d.get("retired")}}
+
+
+def traffic_by_kind(counters: list[dict], robot_steps: int) -> dict:
+    """Neighbour traffic per message kind, summed over robots: ``{kind: {messages, bytes,
+    messages_per_robot_step, bytes_per_robot_step}}`` from each robot's ``{kind: [messages, bytes]}``."""
+    total: dict[str, list[int]] = {}
+    for c in counters:
+        for kind, (m, b) in c.items():
+            t = total.setdefault(kind, [0, 0])
+            t[0] += int(m)
+            t[1] += int(b)
+    per = max(1, int(robot_steps))
+    return {k: {"messages": m, "bytes": b, "messages_per_robot_step": m / per, "bytes_per_robot_step": b / per}
+            for k, (m, b) in sorted(total.items())}
 
 
 def _robot_stats(parts: Path) -> dict:

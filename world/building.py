@@ -10,7 +10,7 @@ see through them.
 - :func:`procedural_building`: rooms made by recursive subdivision of a
   rectangle, one door in every dividing wall, optionally a main corridor.
 - :func:`builtin_map`: either of the above by name (``"paper"``,
-  ``"procedural:<seed>"``).
+  ``"procedural:<seed>"``, or ``"procedural:<seed>:<width>x<height>"`` with its size in metres).
 - :func:`start_poses`: a compact, deterministic block of distinct free start
   points for a fleet, around the map's start.
 """
@@ -338,17 +338,32 @@ def procedural_building(
 
 
 def builtin_map(name: str, resolution_m: float = 0.5) -> OccupancyGrid:
-    """A built-in map by name: ``"paper"`` or ``"procedural:<seed>"`` (seed a non-negative integer)."""
+    """A built-in map by name: ``"paper"``, ``"procedural:<seed>"`` (seed a non-negative integer; 60 m x
+    60 m) or ``"procedural:<seed>:<width>x<height>"`` (its size in metres, e.g. ``procedural:7:224x224``)."""
     if not isinstance(name, str):
         raise MapError(f"map name must be a string, got {name!r}")
     if name == "paper":
         return paper_map(resolution_m)
-    kind, sep, seed_text = name.partition(":")
+    kind, sep, rest = name.partition(":")
     if kind == "procedural" and sep:
+        seed_text, _, size_text = rest.partition(":")
         if not seed_text.strip().isdigit():
             raise MapError(f"built-in map {name!r}: seed must be a non-negative integer, got {seed_text!r}")
-        return procedural_building(int(seed_text), resolution_m=resolution_m)
-    raise MapError(f"unknown built-in map {name!r}; expected 'paper' or 'procedural:<seed>'")
+        if not size_text:
+            return procedural_building(int(seed_text), resolution_m=resolution_m)
+        try:
+            width_m, height_m = (float(v) for v in size_text.lower().split("x"))
+        except ValueError:
+            raise MapError(f"built-in map {name!r}: size must be <width>x<height> in metres, "
+                           f"got {size_text!r}") from None
+        if not (math.isfinite(width_m) and math.isfinite(height_m) and width_m > 0 and height_m > 0):
+            raise MapError(f"built-in map {name!r}: size must be positive and finite, got {size_text!r}")
+        try:
+            return procedural_building(int(seed_text), (width_m, height_m), resolution_m=resolution_m)
+        except ConfigError as e:
+            raise MapError(f"built-in map {name!r}: {e}") from None
+    raise MapError(f"unknown built-in map {name!r}; expected 'paper', 'procedural:<seed>' or "
+                   f"'procedural:<seed>:<width>x<height>'")
 
 
 # -- fleet start poses -----------------------------------------------------------------

@@ -39,7 +39,7 @@ import asyncio
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +77,7 @@ class RobotTask:
     steps_done: int = 0
     resend_requests: int = 0  # Resend messages it sent (recovery of lost messages)
     resent: int = 0  # messages it sent again on request
+    sent_by_kind: dict = field(default_factory=dict)  # message kind -> [frames, bytes] it put on neighbour keys
 
     def __post_init__(self) -> None:
         # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
@@ -99,6 +100,11 @@ class RobotTask:
         self.bus.put(key, frame)
         self.messages_sent += 1
         self.bytes_sent += len(frame)
+        counts = self.sent_by_kind.get(key.rpartition("/")[2])
+        if counts is None:
+            counts = self.sent_by_kind[key.rpartition("/")[2]] = [0, 0]
+        counts[0] += 1
+        counts[1] += len(frame)
 
     def _put(self, key: str, frame: bytes) -> None:
         """Send a neighbour frame through the injected message faults, if any."""
@@ -309,6 +315,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
         if stats_dir:
             for i, t in tasks.items():
                 stats = dict(robot=i, steps=t.steps_done, messages_sent=t.messages_sent, bytes_sent=t.bytes_sent,
+                             sent_by_kind={k: list(v) for k, v in sorted(t.sent_by_kind.items())},
                              cpu_s={k: round(v, 3) for k, v in t.cpu_s.items()},
                              process_cpu_s=round(time.process_time(), 3),
                              main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
