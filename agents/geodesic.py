@@ -109,7 +109,7 @@ class FreeSpaceGraph:
         data = np.broadcast_to(lengths_m, (n, 8))[valid]
         self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
         self._centres_m: np.ndarray | None = None
-        # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt).
+        # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
         self._digest: int | None = None
 
@@ -135,7 +135,7 @@ class FreeSpaceGraph:
         free cells at the same resolution (up to a 2**-63 chance of
         collision), so they are the same graph and Dijkstra gives them
         bit-identical trees. Robots use it to decide whether a peer's distance
-        field is the one they would compute themselves (:meth:`adopt`).
+        field is the one they would compute themselves (:meth:`adopt_tree`).
         """
         if self._digest is None:
             h = hashlib.blake2b(digest_size=8)
@@ -161,26 +161,12 @@ class FreeSpaceGraph:
         """Is a field from ``node`` kept (computed here or adopted)?"""
         return int(node) in self._trees
 
-    def field(self, node: int) -> np.ndarray:
-        """The read-only distance field ``(n_nodes,)`` [m] from node ``node``, computed on this graph.
-
-        A kept tree is reused; a field adopted from a peer is not (it is
-        recomputed), so what this returns never rests on another robot's word.
-        """
-        node = int(node)
-        if node not in self._trees or self._trees[node][1] is None:
-            self._compute([node])
-        self._trees.move_to_end(node)
-        d = self._trees[node][0]
-        self._trim(1)
-        return d
-
     def fields(self, sources: np.ndarray) -> np.ndarray:
         """Unlimited single-source distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``.
 
         ``inf`` at unreachable nodes. Kept trees and adopted fields are reused
         (see :meth:`trees`): a reused field is the very array computed before,
-        here or, for an adopted one, by a peer on a graph of the same digest.
+        here or, for an adopted one, rebuilt from a peer's tree (:meth:`adopt_tree`).
         """
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         missing = sorted({int(s) for s in src} - self._trees.keys())
@@ -204,7 +190,7 @@ class FreeSpaceGraph:
         kept and reused (a robot that stays on its cell, or a neighbour that
         does, costs no new Dijkstra). A reused tree is the very array computed
         before, so results never depend on what was cached. A source whose
-        field was adopted (:meth:`adopt`) has no predecessors: its tree is
+        field was adopted (:meth:`adopt_tree`) has no predecessors: its tree is
         computed here.
         """
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
@@ -219,31 +205,6 @@ class FreeSpaceGraph:
             out_d[row], out_p[row] = d, p
         self._trim(src.size)
         return out_d, out_p
-
-    def adopt(self, node: int, dist_m: np.ndarray) -> bool:
-        """Keep ``dist_m`` ``(n_nodes,)`` [m] as the distance field from ``node``, computed elsewhere.
-
-        Meant for a field a peer computed on a graph with the same
-        :attr:`digest` (it is then bit-identical to :meth:`fields`' own
-        result). Checked: ``node`` is a node, the field has one finite-or-inf
-        value ``>= 0`` per node (NaN rejected) and is 0 at ``node``. Returns
-        False (and keeps nothing) when a check fails; True when the field is
-        kept or that node's field already was.
-        """
-        node = int(node)
-        if not 0 <= node < self.n_nodes:
-            return False
-        d = np.asarray(dist_m)
-        if d.dtype != np.float64 or d.shape != (self.n_nodes,) or d[node] != 0.0 or not bool(np.all(d >= 0.0)):
-            return False
-        if node in self._trees:
-            return True
-        if d.flags.writeable:
-            d = d.copy()
-            d.flags.writeable = False
-        self._trees[node] = (d, None)  # the newest entry: it is about to be used
-        self._trim(1)
-        return True
 
     def tree_code(self, node: int) -> bytes:
         """The shortest-path tree from ``node``, compact: what a peer needs to rebuild the exact field.
@@ -346,6 +307,15 @@ class FreeSpaceGraph:
         return out.reshape(*lead, *self.geometry.shape)
 
 
+_CODE_DY = np.array([dy for dy, _ in _OFFSETS] + [0], dtype=np.int64)
+_CODE_DX = np.array([dx for _, dx in _OFFSETS] + [0], dtype=np.int64)
+
+
+def _code_lengths_m(resolution_m: float) -> np.ndarray:
+    """The edge length [m] toward each code's neighbour (0 for :data:`NO_PREDECESSOR`), as ``__init__``."""
+    return np.array([resolution_m * math.sqrt(2.0) if dy and dx else resolution_m for dy, dx in _OFFSETS] + [0.0])
+
+
 def _rebuild_field(graph: FreeSpaceGraph, code: np.ndarray, root: int) -> np.ndarray | None:
     """The distance field [m] of a compact tree (:meth:`FreeSpaceGraph.adopt_tree`), or None if it is
     not a tree of this graph.
@@ -360,42 +330,40 @@ def _rebuild_field(graph: FreeSpaceGraph, code: np.ndarray, root: int) -> np.nda
     flat = graph.flat_of_node
     iy, ix = np.divmod(flat, nx)
     has = code != NO_PREDECESSOR
-    offsets = np.array(_OFFSETS + ((0, 0),), dtype=np.int64)
-    dy, dx = offsets[code, 0], offsets[code, 1]
+    dy, dx = _CODE_DY[code], _CODE_DX[code]
     py, px = iy + dy, ix + dx
     inside = (py >= 0) & (py < ny) & (px >= 0) & (px < nx)
     if not bool(np.all(inside | ~has)):
         return None
-    free = graph.free
-    py, px = np.where(inside, py, 0), np.where(inside, px, 0)
-    edge = free[py, px] & free[iy, px] & free[py, ix]  # a diagonal edge needs both cut-past cells free
+    free = graph.free.reshape(-1)
+    py, px = np.where(inside, py, iy), np.where(inside, px, ix)
+    pflat = py * nx + px
+    edge = free[pflat] & free[iy * nx + px] & free[py * nx + ix]  # a diagonal edge needs both cut-past cells free
     if not bool(np.all(edge | ~has)):
         return None
     me = np.arange(n, dtype=np.int64)
-    pred = np.where(has, graph.node_of_flat[py * nx + px], me)  # a node without predecessor: itself
-    res = g.resolution_m
-    lengths_m = np.array([res * math.sqrt(2.0) if oy and ox else res for oy, ox in _OFFSETS] + [0.0])
-    w = lengths_m[code]
+    pred = np.where(has, graph.node_of_flat[pflat], me)  # a node without predecessor: itself
+    w = _code_lengths_m(g.resolution_m)[code]
     depth = has.astype(np.int64)
     anc = pred
     for _ in range(int(math.log2(max(n, 1))) + 2):
         nxt = anc[anc]
-        if np.array_equal(nxt, anc):
+        if not bool((nxt != anc).any()):
             break
-        depth = depth + depth[anc]
+        depth += depth[anc]
         anc = nxt
     else:
         return None  # a cycle: pointers never settle
-    if bool(np.any(depth > n)) or not bool(np.all((anc == root) | ~has)):
+    if int(depth.max()) > n or not bool(np.all((anc == root) | ~has)):
         return None  # a cycle, or a branch whose root is not the source
-    order = np.argsort(depth, kind="stable")
+    order = np.argsort(depth.astype(np.uint16) if n < 2**16 else depth, kind="stable")  # (radix sort)
     sorted_depth = depth[order]
+    pred_o, w_o = pred[order], w[order]
     dist = np.full(n, np.inf)
     dist[root] = 0.0
-    bounds = np.flatnonzero(np.diff(sorted_depth)).tolist()
-    for a, b in zip([x + 1 for x in bounds], bounds[1:] + [n - 1]):
-        level = order[a : b + 1]
-        dist[level] = dist[pred[level]] + w[level]
+    starts = (np.flatnonzero(sorted_depth[1:] != sorted_depth[:-1]) + 1).tolist()
+    for a, b in zip(starts, starts[1:] + [n]):  # level by level from depth 1 (depth 0: the roots)
+        dist[order[a:b]] = dist[pred_o[a:b]] + w_o[a:b]
     return dist
 
 

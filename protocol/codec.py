@@ -48,13 +48,22 @@ from protocol.messages import (
     Str,
 )
 
-#: Version carried in every message as ``"v"``; bump on incompatible changes. Version 6: every
-#: step message carries the step's ``attempt``, SensorReading the ``retired`` robots, and a robot's
-#: PHD at the border travels in its Checkpoint.
-PROTOCOL_VERSION = 6
+#: Version carried in every message as ``"v"``; bump on incompatible changes. Version 7: integer
+#: arrays may travel packed (:data:`EXT_PACKED`), and RobotState carries its distance field as a
+#: compact shortest-path tree (``field_tree``).
+PROTOCOL_VERSION = 7
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1
+
+#: msgpack ExtType code of a packed integer array: ``[dtype.str, shape, zlib(shuffle(delta))]``, the
+#: differences of consecutive values (wrapping, in the dtype's width) with their bytes grouped by
+#: significance, then deflated. Sorted cell lists (a field of view, a map delta, a robot's cells) come
+#: out a tenth of their size or less; the values are the same, bit for bit.
+EXT_PACKED = 2
+
+#: Integer arrays of at least this many bytes travel packed (when that is smaller).
+PACK_MIN_BYTES = 256
 
 #: Most elements one array may declare (checked before anything is allocated).
 MAX_ARRAY_ELEMENTS = 4_000_000
@@ -341,8 +350,52 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
             return arr
         return check_values_numpy(arr)
 
+    packable = dt.kind in "iu" and itemsize >= 2
+    unsigned = np.dtype(f"<u{itemsize}") if packable else None
+
+    def pack(arr: np.ndarray) -> bytes:
+        """zlib(shuffle(delta)) of an integer array (see :data:`EXT_PACKED`)."""
+        u = np.ascontiguousarray(arr).reshape(-1).view(unsigned)
+        d = np.empty_like(u)
+        d[:1] = u[:1]
+        np.subtract(u[1:], u[:-1], out=d[1:])  # wraps in the unsigned width: undone exactly by cumsum
+        return zlib.compress(d.view(np.uint8).reshape(-1, itemsize).T.tobytes(), 1)
+
+    def unpack(v: Any) -> np.ndarray:
+        try:
+            payload = msgpack.unpackb(v.data, raw=False, strict_map_key=True, use_list=True, **_ARRAY_LIMITS)
+        except Exception as exc:
+            raise ProtocolError(f"packed array payload is not valid msgpack ({type(exc).__name__})", name) from None
+        if type(payload) is not list or len(payload) != 3 or payload[0] != dt_str or not packable:
+            raise ProtocolError(f"packed array payload must be [{dt_str!r}, shape, bytes] of an integer dtype", name)
+        _, shape, raw = payload
+        if type(shape) is not list or any(type(d) is not int or not 0 <= d <= MAX_ARRAY_ELEMENTS for d in shape):
+            raise ProtocolError(f"array shape must be a list of integers >= 0, got {_describe(shape)}", name)
+        shape_t = tuple(shape)
+        check_shape(shape_t)
+        count = math.prod(shape_t)
+        if count > MAX_ARRAY_ELEMENTS:
+            raise ProtocolError(f"array of {count} elements exceeds {MAX_ARRAY_ELEMENTS}", name)
+        if type(raw) is not bytes:
+            raise ProtocolError(f"array data must be bytes, got {_describe(raw)}", name)
+        want = count * itemsize
+        try:
+            inflate = zlib.decompressobj()
+            flat = inflate.decompress(raw, want + 1)  # never more than the shape allows
+        except zlib.error:
+            raise ProtocolError("packed array data is not valid zlib", name) from None
+        if len(flat) != want or not inflate.eof or inflate.unconsumed_tail or inflate.unused_data:
+            raise ProtocolError(f"packed array data inflates to {len(flat)} bytes, shape {shape_t} needs {want}",
+                                name)
+        d = np.frombuffer(flat, dtype=np.uint8).reshape(itemsize, count).T.copy().view(unsigned).reshape(-1)
+        arr = np.cumsum(d, dtype=unsigned).view(dt).reshape(shape_t)
+        arr.flags.writeable = False
+        return check_values(arr)
+
     def dec(v: Any) -> np.ndarray:
         t = type(v)
+        if (t is _Ext or t is msgpack.ExtType) and v.code == EXT_PACKED:
+            return unpack(v)
         if (t is not _Ext and t is not msgpack.ExtType) or v.code != EXT_NDARRAY:
             raise ProtocolError(f"must be an array (msgpack ext type {EXT_NDARRAY}), got {_describe(v)}", name)
         data = v.data
@@ -425,6 +478,11 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
         return check_values(arr)
 
     def to_wire(arr: np.ndarray) -> msgpack.ExtType:
+        if packable and arr.nbytes >= PACK_MIN_BYTES:
+            packed = pack(arr)
+            if len(packed) < arr.nbytes:
+                return msgpack.ExtType(EXT_PACKED, msgpack.packb([dt_str, list(arr.shape), packed],
+                                                                 use_bin_type=True))
         payload = msgpack.packb([dt_str, list(arr.shape), arr.tobytes(order="C")], use_bin_type=True)
         return msgpack.ExtType(EXT_NDARRAY, payload)
 
@@ -655,6 +713,7 @@ def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None) -> Any:
 
 __all__ = [
     "EXT_NDARRAY",
+    "EXT_PACKED",
     "MAX_ARRAY_BYTES",
     "MAX_ARRAY_ELEMENTS",
     "MAX_MESSAGE_BYTES",

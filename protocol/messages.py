@@ -169,6 +169,7 @@ WEIGHTS = Arr("<f8", (None,), finite=True, min=0.0)
 POINTS_M = Arr("<f8", (None, 2), finite=True)
 ROBOT_IDS = Arr("<i4", (None,), min=0)
 DISTANCES_M = Arr("<f8", (None,), min=0.0)  # >= 0, inf allowed, NaN never
+FIELD_TREE = Arr("|u1", (None,))  # a deflated shortest-path tree (agents.geodesic.FreeSpaceGraph.tree_code)
 
 # Strategy codes carried by RobotState.strategy.
 STRATEGY_NONE = 0
@@ -350,14 +351,17 @@ class RobotState(MessageBase):
       ``pose_m``), for the distributed PHD update: every robot holding cells
       in the field of view computes its share of the normalisers
       (PartialNormaliser).
-    - ``map_digest``/``field_node``/``field_m``: the sender's geodesic
+    - ``map_digest``/``field_node``/``field_tree``: the sender's geodesic
       distance field (Sec. III-A) from its own cell, when it has one for this
       step: the digest of the known free space it was computed on
       (``FreeSpaceGraph.digest``), the graph node of the sender's cell, and
-      the distance [m] to every node (``inf`` where unreachable). A receiver
-      whose own known free space has the same digest uses it instead of
-      running the same Dijkstra itself (it is bit-identical). No field:
-      ``field_node = -1``, ``field_m`` empty, ``map_digest`` 0.
+      its shortest-path tree, compact (``FreeSpaceGraph.tree_code``: the
+      direction of every node's predecessor, deflated; about 300 bytes on the
+      paper map where the float64 field takes 68 KB). A receiver whose own
+      known free space has the same digest rebuilds the field from it
+      (bit-identical to its own Dijkstra, in about half its time) instead of
+      running that Dijkstra. No field: ``field_node = -1``, ``field_tree``
+      empty, ``map_digest`` 0.
 
     One message per link per step carries all of this.
     """
@@ -379,17 +383,16 @@ class RobotState(MessageBase):
     measurements_m: np.ndarray = wire(POINTS_M)
     map_digest: int = wire(Int(min=0))
     field_node: int = wire(Int(min=-1, max=2**31 - 1))
-    field_m: np.ndarray = wire(DISTANCES_M)
+    field_tree: np.ndarray = wire(FIELD_TREE)
     attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
         _same_length(self, "map_cells", "map_states")
-        if self.field_node < 0:
-            if self.field_m.size:
-                raise ProtocolError("has values but field_node is -1", "field_m")
-        elif not (self.field_node < self.field_m.size and self.field_m[self.field_node] == 0.0):
-            raise ProtocolError(f"is not a distance field from node {self.field_node}", "field_m")
+        if self.field_node < 0 and self.field_tree.size:
+            raise ProtocolError("has bytes but field_node is -1", "field_tree")
+        if self.field_node >= 0 and not self.field_tree.size:
+            raise ProtocolError(f"is empty but field_node is {self.field_node}", "field_tree")
 
 
 @register

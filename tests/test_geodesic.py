@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import heapq
 import math
+import zlib
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from agents.geodesic import (
+    _OFFSETS,
     FreeSpaceGraph,
     distances_from,
     next_waypoint,
@@ -388,18 +390,20 @@ def test_a_stale_distance_field_only_costs_time():
 
 @settings(max_examples=40, deadline=None)
 @given(states=maps, data=st.data())
-def test_digest_names_the_free_space_and_an_adopted_field_is_the_computed_one(states, data):
-    g = _geom(states, 1.0)
+def test_digest_names_the_free_space_and_a_field_rebuilt_from_a_tree_is_the_computed_one(states, data):
+    res = data.draw(resolutions)
+    g = _geom(states, res)
     a, b = FreeSpaceGraph(states, g), FreeSpaceGraph(states.copy(), g)
     assert a.digest == b.digest and 0 <= a.digest < 2**63
     if a.n_nodes == 0:
         return
     node = data.draw(st.integers(0, a.n_nodes - 1))
-    field = a.field(node)
-    assert b.adopt(node, field)
-    np.testing.assert_array_equal(b.fields(np.array([node]))[0], field)
+    field = a.fields(np.array([node]))[0]
+    tree = a.tree_code(node)
+    assert b.adopt_tree(node, tree)
+    np.testing.assert_array_equal(b.fields(np.array([node]))[0], field)  # bit for bit, inf included
     free_iy, free_ix = np.unravel_index(a.flat_of_node[node], states.shape)
-    np.testing.assert_array_equal(a.to_field(field), oracle_distances(states, 1.0, (free_iy, free_ix)))
+    np.testing.assert_array_equal(a.to_field(field), oracle_distances(states, res, (free_iy, free_ix)))
     # The adopted field has no tree: asking for the path computes one, with the same distances.
     d, pred = b.trees(np.array([node]))
     np.testing.assert_array_equal(d[0], field)
@@ -409,35 +413,83 @@ def test_digest_names_the_free_space_and_an_adopted_field_is_the_computed_one(st
     assert FreeSpaceGraph(changed, g).digest != a.digest
 
 
-def test_adopt_rejects_what_cannot_be_a_field_from_that_node():
-    g = GridGeometry(1.0, (0.0, 0.0), (4, 5))
-    graph = FreeSpaceGraph(np.zeros((4, 5), np.int8), g)
-    good = FreeSpaceGraph(np.zeros((4, 5), np.int8), g).field(3)
+def test_a_tree_is_a_few_hundred_bytes_on_the_paper_map_and_rebuilds_its_field_exactly():
+    from world.building import paper_map
+
+    grid = paper_map(1.0)
+    a, b = FreeSpaceGraph(grid.cells, grid.geometry), FreeSpaceGraph(grid.cells, grid.geometry)
+    for node in (0, 1234, 4000, a.n_nodes - 1):
+        tree = a.tree_code(node)
+        assert len(tree) < 1000 < 8 * a.n_nodes, len(tree)
+        assert b.adopt_tree(node, tree)
+        np.testing.assert_array_equal(b.fields(np.array([node]))[0], a.fields(np.array([node]))[0])
+
+
+def _codes(graph: FreeSpaceGraph, node: int) -> np.ndarray:
+    return np.frombuffer(zlib.decompress(graph.tree_code(node)), dtype=np.uint8).copy()
+
+
+def test_adopt_tree_rejects_what_cannot_be_a_tree_of_this_graph():
+    states = np.zeros((4, 5), np.int8)
+    states[1, 2] = OCCUPIED
+    g = GridGeometry(1.0, (0.0, 0.0), states.shape)
+    graph, ref = FreeSpaceGraph(states, g), FreeSpaceGraph(states, g)
+    good = _codes(ref, 3)  # (the graph under test keeps no field yet)
+    n = graph.n_nodes
+
+    def with_code(node_flat: int, code: int) -> bytes:
+        c = good.copy()
+        c[graph.node_of_flat[node_flat]] = code
+        return zlib.compress(c.tobytes())
+
+    left, right, down_right = 3, 4, 7  # indices in geodesic._OFFSETS: (0,-1), (0,1), (1,1)
+    cycle = good.copy()
+    a, b = graph.node_of_flat[2 * 5 + 0], graph.node_of_flat[2 * 5 + 1]  # (iy 2, ix 0) and (iy 2, ix 1)
+    cycle[a], cycle[b] = right, left  # each the other's predecessor
+    # A node that is some node's predecessor loses its own: that branch ends at a root that is not 3.
+    orphan = good.copy()
+    v = int(np.argmax(ref.fields(np.array([3]))[0]))  # the farthest node, whose predecessor is not 3
+    dy, dx = _OFFSETS[good[v]]
+    orphan[graph.node_of_flat[graph.flat_of_node[v] + dy * 5 + dx]] = 8
     bad = {
-        "node out of range": (graph.n_nodes, good),
-        "negative node": (-1, good),
-        "too short": (3, good[:-1]),
-        "float32": (3, good.astype(np.float32)),
-        "not 0 at the node": (4, good),
-        "NaN": (3, np.where(np.arange(good.size) == 7, np.nan, good)),
-        "negative": (3, np.where(np.arange(good.size) == 7, -1.0, good)),
+        "node out of range": (n, zlib.compress(good.tobytes())),
+        "negative node": (-1, zlib.compress(good.tobytes())),
+        "not zlib": (3, b"garbage"),
+        "one code short": (3, zlib.compress(good[:-1].tobytes())),
+        "one code too many": (3, zlib.compress(np.r_[good, 8].astype(np.uint8).tobytes())),
+        "a code above 8": (3, zlib.compress(np.where(np.arange(n) == 5, 9, good).astype(np.uint8).tobytes())),
+        "the node has a predecessor": (3, with_code(3, left)),
+        "a predecessor off the grid": (3, with_code(0, left)),
+        "a predecessor on a wall": (3, with_code(1 * 5 + 1, right)),
+        "a diagonal past a wall's corner": (3, with_code(1 * 5 + 1, down_right)),
+        "a cycle": (3, zlib.compress(cycle.tobytes())),
+        "a branch that does not reach the node": (3, zlib.compress(orphan.tobytes())),
+        "a zlib bomb": (3, zlib.compress(bytes(10_000_000))),
     }
-    for reason, (node, field) in bad.items():
-        assert not graph.adopt(node, field), reason
+    for reason, (node, tree) in bad.items():
+        assert not graph.adopt_tree(node, tree), reason
         assert node not in graph._trees, reason
-    writable = good.copy()
-    assert graph.adopt(3, writable)
-    writable[0] = 99.0  # the graph kept its own read-only copy
-    assert graph.field(3)[0] == good[0] and not graph.field(3).flags.writeable
+    assert graph.adopt_tree(3, zlib.compress(good.tobytes()))
+    assert not graph._trees[3][0].flags.writeable  # kept read-only, as a computed field
 
 
-def test_own_field_is_never_an_adopted_one_and_the_digest_knows_the_resolution():
+def test_a_peer_s_tree_is_taken_on_its_word_but_what_a_robot_sends_on_is_its_own():
     states = np.zeros((6, 7), np.int8)
     g = GridGeometry(1.0, (0.0, 0.0), states.shape)
     graph = FreeSpaceGraph(states, g)
-    true = FreeSpaceGraph(states, g).field(2)
-    fake = true * 2.0  # passes adopt's checks (0 at the node, >= 0) but is not this graph's field
-    assert graph.adopt(2, fake) and graph.has_field(2)
-    np.testing.assert_array_equal(graph.fields(np.array([2]))[0], fake)  # taken on the peer's word...
-    np.testing.assert_array_equal(graph.field(2), true)  # ...but what it sends on is its own
+    true = FreeSpaceGraph(states, g).fields(np.array([2]))[0]
+    # A tree of this graph that is not a shortest-path tree: along the source's row, then straight up.
+    codes = np.full(graph.n_nodes, 8, np.uint8)
+    src_iy, src_ix = divmod(int(graph.flat_of_node[2]), 7)
+    for v in range(graph.n_nodes):
+        iy, ix = divmod(int(graph.flat_of_node[v]), 7)
+        if iy > src_iy:
+            codes[v] = 1  # (-1, 0): the predecessor is the cell below
+        elif ix != src_ix:
+            codes[v] = 3 if ix > src_ix else 4  # toward the source along its row
+    assert graph.adopt_tree(2, zlib.compress(codes.tobytes())) and graph.has_field(2)
+    fake = graph.fields(np.array([2]))[0]
+    assert (fake >= true).all() and (fake > true).any()  # taken on the peer's word...
+    assert zlib.decompress(graph.tree_code(2)) == zlib.decompress(FreeSpaceGraph(states, g).tree_code(2))
+    np.testing.assert_array_equal(graph.fields(np.array([2]))[0], true)  # ...but what it sends on is its own
     assert FreeSpaceGraph(states, GridGeometry(0.5, (0.0, 0.0), states.shape)).digest != graph.digest

@@ -10,6 +10,7 @@ import dataclasses
 import math
 import tracemalloc
 import typing
+import zlib
 
 import msgpack
 import numpy as np
@@ -127,14 +128,12 @@ def robot_states(draw):
 
 @st.composite
 def distance_fields(draw):
-    """RobotState's field part: none, or a field (inf allowed) that is 0 at its node."""
-    n = draw(lengths)
-    if n == 0:
-        return dict(map_digest=0, field_node=-1, field_m=np.zeros(0))
-    field_m = draw(f8(n, st.one_of(nonneg, st.just(math.inf))))
-    node = draw(st.integers(0, n - 1))
-    field_m[node] = 0.0
-    return dict(map_digest=draw(st.integers(0, 2**63 - 1)), field_node=node, field_m=field_m)
+    """RobotState's field part: none, or a node with a non-empty compact tree (checked by the graph)."""
+    if draw(st.booleans()):
+        return dict(map_digest=0, field_node=-1, field_tree=np.zeros(0, np.uint8))
+    tree = np.frombuffer(draw(st.binary(min_size=1, max_size=64)), dtype=np.uint8)
+    return dict(map_digest=draw(st.integers(0, 2**63 - 1)), field_node=draw(st.integers(0, 2**31 - 1)),
+                field_tree=tree)
 
 
 @st.composite
@@ -314,7 +313,7 @@ def good_robot_state(k: int = 3) -> RobotState:
         measurements_m=np.zeros((1, 2)),
         map_digest=12345,
         field_node=1,
-        field_m=np.array([1.5, 0.0, math.inf]),
+        field_tree=np.frombuffer(zlib.compress(bytes([4, 8, 3])), dtype=np.uint8),
     )
 
 
@@ -403,7 +402,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 6
+    assert obj["v"] == PROTOCOL_VERSION == 7
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -595,10 +594,9 @@ def test_cross_field_checks_are_named():
     rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_U": np.ones(2)})) == "neighbour_U"
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_poses_m": np.ones((4, 2))})) == "neighbour_poses_m"
-    # A distance field is 0 at its node, has none without a node, never NaN or negative.
-    for bad in ({"field_node": 0}, {"field_node": 3}, {"field_node": -1},
-                {"field_m": np.array([1.0, 0.0, np.nan])}, {"field_m": np.array([-1.0, 0.0, 1.0])}):
-        assert error_field(raw_payload("robot_state", {**rs, **bad})) == "field_m", bad
+    # A tree comes with its node, and a node with its tree.
+    for bad in ({"field_node": -1}, {"field_tree": np.zeros(0, np.uint8)}):
+        assert error_field(raw_payload("robot_state", {**rs, **bad})) == "field_tree", bad
     assert error_field(raw_payload("robot_state", {**rs, "field_node": -2})) == "field_node"
     gt = GroundTruth(
         step=0,
@@ -909,3 +907,67 @@ def test_hot_path_message_is_compact():
     assert messages_equal(decode(wire), msg)
     raw = sum(getattr(msg, f.name).nbytes for f in dataclasses.fields(msg) if isinstance(getattr(msg, f.name), np.ndarray))
     assert len(wire) - raw < 24 * len(dataclasses.fields(msg))  # name, type tag and length per field
+
+
+# ---------------------------------------------------------------- packed integer arrays
+
+
+def _packed_ext(dtype: str, shape, data: bytes) -> msgpack.ExtType:
+    return msgpack.ExtType(codec.EXT_PACKED, msgpack.packb([dtype, shape, data], use_bin_type=True))
+
+
+@FAST
+@given(values=hnp.arrays(np.int32, st.integers(0, 3000), elements=st.integers(-2**31, 2**31 - 1)),
+       sort=st.booleans())
+def test_integer_arrays_travel_packed_and_decode_to_the_same_values(values, sort):
+    cells = np.sort(values) if sort else values
+    msg = LinkUpdate(step=1, sender=0, neighbour_ids=np.zeros(0, np.int32), introduce_ids=np.zeros(0, np.int32),
+                     introduce_poses_m=np.zeros((0, 2)), introduce_U=np.zeros(0),
+                     handoff_cells=np.abs(cells.astype(np.int64)).clip(0, 2**31 - 1).astype(np.int32),
+                     handoff_weights=np.ones(cells.size), kept_cells=np.zeros(0, np.int32),
+                     kept_weights=np.zeros(0), attempt=0)
+    got = decode(encode(msg))
+    np.testing.assert_array_equal(got.handoff_cells, msg.handoff_cells)
+    assert got.handoff_cells.dtype == np.int32 and not got.handoff_cells.flags.writeable
+
+
+def test_a_sorted_cell_list_travels_in_a_tenth_of_its_bytes():
+    fov = np.flatnonzero(np.hypot(*np.mgrid[-50:50, -50:50]).reshape(-1) <= 12).astype(np.int32)  # a 12 m disc
+    msg = dataclasses.replace(good_robot_state(), fov_cells=fov)
+    ext = unpack(encode(msg))["f"]["fov_cells"]
+    assert ext.code == codec.EXT_PACKED and len(ext.data) < fov.nbytes / 10, len(ext.data)
+    np.testing.assert_array_equal(decode(encode(msg)).fov_cells, fov)
+
+
+def test_hostile_packed_arrays_are_rejected_by_name_before_anything_large_is_allocated():
+    rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
+    good = np.arange(100, dtype="<i4")
+    bomb = zlib.compress(bytes(400_000_000))  # 400 MB of zeros in about 400 KB
+    cases = {
+        "not zlib": _packed_ext("<i4", [100], b"not zlib at all"),
+        "inflates beyond its shape": _packed_ext("<i4", [100], bomb),
+        "inflates short of its shape": _packed_ext("<i4", [100], zlib.compress(bytes(399))),
+        "trailing bytes": _packed_ext("<i4", [100], zlib.compress(bytes(400)) + b"xx"),
+        "another dtype": _packed_ext("<i8", [100], zlib.compress(bytes(800))),
+        "a float array": _packed_ext("<f8", [100], zlib.compress(bytes(800))),
+        "a bad shape": _packed_ext("<i4", [-1], zlib.compress(bytes(400))),
+        "a shape of the wrong rank": _packed_ext("<i4", [10, 10], zlib.compress(bytes(400))),
+        "not a list": msgpack.ExtType(codec.EXT_PACKED, msgpack.packb({"a": 1})),
+        "not msgpack": msgpack.ExtType(codec.EXT_PACKED, b"\xc1\xc1"),
+    }
+    tracemalloc.start()
+    try:
+        for reason, ext in cases.items():
+            data = msgpack.packb({"v": PROTOCOL_VERSION, "k": "robot_state",
+                                  "f": {**{k: ext_array(v) if isinstance(v, np.ndarray) else v for k, v in rs.items()},
+                                        "map_cells": ext, "map_states": ext_array(np.zeros(100, np.int8))}})
+            assert error_field(data) == "map_cells", reason
+        assert tracemalloc.get_traced_memory()[1] < 50_000_000
+    finally:
+        tracemalloc.stop()
+    ok = {**{k: ext_array(v) if isinstance(v, np.ndarray) else v for k, v in rs.items()},
+          "map_cells": _packed_ext("<i4", [100], zlib.compress(np.diff(good, prepend=0).astype("<i4").view(np.uint8)
+                                                             .reshape(-1, 4).T.tobytes())),
+          "map_states": ext_array(np.zeros(100, np.int8))}
+    np.testing.assert_array_equal(decode(msgpack.packb({"v": PROTOCOL_VERSION, "k": "robot_state", "f": ok}))
+                                  .map_cells, good)

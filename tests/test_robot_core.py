@@ -100,7 +100,7 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
                       neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0),
                       map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8),
                       fov_cells=np.zeros(0, np.int32), measurements_m=np.zeros((0, 2)),
-                      map_digest=0, field_node=-1, field_m=np.zeros(0))
+                      map_digest=0, field_node=-1, field_tree=np.zeros(0, np.uint8))
     # Start the step for robot 0 only, then feed it faults before the real traffic flows.
     outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
     before = len(core.rejected)
