@@ -574,7 +574,7 @@ def main(args) -> int:
             raise ConfigError("need 0 < --explored <= 1, --window >= 1, --max-steps >= 1, --agents-per-process >= 1",
                               "bench.scale")
         return scale.main(sizes, engines, args.seed, args.explored, args.window, args.max_steps, Path(args.out),
-                          args.agents_per_process)
+                          args.agents_per_process, args.map)
     else:
         bench_world(args.robots, args.steps)
     return 0

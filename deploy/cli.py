@@ -383,6 +383,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1500, help="scale: give up on a size after this many steps")
     p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
+    p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -65,7 +65,10 @@ def main(argv: list[str]) -> int:
     if cmd == "setup":
         return 0
     if cmd == "test":
-        args = [str(py), "-m", "pytest", *rest]
+        # The tests run in parallel, one worker per core (pytest-xdist): each test's processes talk on
+        # sockets and folders of its own. `-n 0` (or any -n) given here wins.
+        parallel = [] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest) else ["-n", "auto"]
+        args = [str(py), "-m", "pytest", *parallel, *rest]
     elif cmd == "run":
         args = [str(py), "-m", "deploy.cli", "run", *rest]
     else:

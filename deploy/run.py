@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -290,7 +291,7 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
     # few rows per step); compacted, the full mission's recording went from 717 MB to 21 MB, same rows.
     cmd = [str(exe) if exe.exists() else "rerun", "rrd", "optimize", *map(str, parts), "-o", str(target)]
     env = dict(os.environ)
-    cfg = tempfile.mkdtemp(prefix="scout-rerun-")
+    cfg = tempfile.mkdtemp(prefix=f"scout-rerun-{_safe_name(target.parent.name)}-")
     env.setdefault("XDG_CONFIG_HOME", cfg)
     env.setdefault("XDG_DATA_HOME", cfg)
     try:
@@ -340,7 +341,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     m = sc.mission
     code = code_version()  # before anything starts: a checkout changed during the run does not count
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
-    sock_dir = tempfile.mkdtemp(prefix="scout-")
+    sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
     if router_endpoint:
         endpoint = router_endpoint
         router = ZenohSettings(mode="client", connect=(endpoint,))  # the world joins the external router
@@ -513,6 +514,11 @@ def traffic_by_kind(counters: list[dict], robot_steps: int) -> dict:
     per = max(1, int(robot_steps))
     return {k: {"messages": m, "bytes": b, "messages_per_robot_step": m / per, "bytes_per_robot_step": b / per}
             for k, (m, b) in sorted(total.items())}
+
+
+def _safe_name(text: str) -> str:
+    """``text`` as a short file-name part (letters, digits, ``-`` and ``_``; at most 24 characters)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", text)[:24]
 
 
 def _robot_stats(parts: Path) -> dict:

@@ -24,7 +24,9 @@ it takes the figures over a window of steps after the exploration phase
   process's PSS divided by the robots.
 
 It writes ``scale.csv`` and ``scale.png`` (matplotlib) to ``--out`` and
-prints a table. Figures only: nothing is asserted.
+prints a table. ``--map`` runs every size on that map instead (e.g. the
+paper mission in both engines: ``--sizes 20 --map paper
+--agents-per-process 1``). Figures only: nothing is asserted.
 """
 
 from __future__ import annotations
@@ -54,10 +56,10 @@ def building_for(robots: int, seed: int) -> str:
     return f"procedural:{seed}:{side_m}x{side_m}"
 
 
-def _scenario(robots: int, seed: int, max_steps: int):
+def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = None):
     from deploy import scenario as scen
 
-    mission = dict(map=building_for(robots, seed), robots=robots, targets=robots, seed=seed,
+    mission = dict(map=map_spec or building_for(robots, seed), robots=robots, targets=robots, seed=seed,
                    duration_s=float(max_steps))
     return scen.with_overrides(scen.Scenario(), mission=mission)
 
@@ -82,7 +84,8 @@ def _cpu_s(pid: int) -> float:
         return 0.0
 
 
-def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps: int) -> dict:
+def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps: int,
+                 map_spec: str | None = None) -> dict:
     """One size in the in-memory engine: per-step CPU and wall, traffic by kind, links, PSS."""
     from agents.core import RobotCore
     from agents.router import InMemoryRouter
@@ -91,7 +94,7 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
     from deploy.maps import fleet_starts, load_map
     from world.sim import World
 
-    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps))
+    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec))
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
@@ -102,7 +105,8 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
     start = None
     pss = None
     for step in range(max_steps):
-        before = {k: list(v) for k, v in run.router.sent_by_kind.items()}
+        by_kind = getattr(run.router, "sent_by_kind", {})  # (absent from routers before the counter)
+        before = {k: list(v) for k, v in by_kind.items()}
         c0, w0 = time.process_time(), time.perf_counter()
         met = run.step()
         c1, w1 = time.process_time(), time.perf_counter()
@@ -114,7 +118,7 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
         cpu.append((c1 - c0) / n)
         wall.append(w1 - w0)
         links.append(statistics.median(len(c.result.links) for c in run.router.cores.values()))
-        for k, (msgs, nbytes) in run.router.sent_by_kind.items():
+        for k, (msgs, nbytes) in by_kind.items():
             b = before.get(k, [0, 0])
             t = kinds.setdefault(k, [0, 0])
             t[0] += msgs - b[0]
@@ -130,12 +134,12 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
 
 
 def run_processes(robots: int, seed: int, explored: float, window: int, max_steps: int, out: Path,
-                  agents_per_process: int) -> dict:
+                  agents_per_process: int, map_spec: str | None = None) -> dict:
     """One size as processes (``scout run``): CPU of every process over the window, wall per step, PSS."""
     from deploy import scenario as scen
     from deploy.launch import scout_command
 
-    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps))
+    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec))
     out.mkdir(parents=True, exist_ok=True)
     run_out = out / f"processes-{robots}"
     args = scout_command("run", "--map", sc.mission.map, "--robots", str(robots), "--targets", str(robots),
@@ -264,16 +268,16 @@ def _plot(rows: list[dict], path: Path) -> None:
 
 
 def main(sizes: list[int], engines: list[str], seed: int, explored: float, window: int, max_steps: int,
-         out: Path, agents_per_process: int) -> int:
+         out: Path, agents_per_process: int, map_spec: str | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for n in sizes:
         for engine in engines:
             t = time.perf_counter()
             if engine == "inmemory":
-                r = run_inmemory(n, seed, explored, window, max_steps)
+                r = run_inmemory(n, seed, explored, window, max_steps, map_spec)
             else:
-                r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process)
+                r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process, map_spec)
             r["bench_wall_s"] = time.perf_counter() - t
             rows.append(r)
             print(f"{engine:9s} {n:4d} robots {r['map']:26s} window from step {r['window_start_step']}: "

@@ -261,14 +261,19 @@ def test_a_loaded_machine_changes_only_the_wall_time(tmp_path):
 def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
     import tempfile
 
+    # The run's temporary folders are named by its run id and output folder, so runs of other tests
+    # (pytest-xdist runs them at once) do not count; shared memory is off for every run.
+    def ours() -> set[str]:
+        return {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")
+                if p.name.startswith(("scout-clean-", f"scout-rerun-{tmp_path.name[:24]}-"))}
+
     before_shm = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
-    before_tmp = {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")}
+    before_tmp = ours()
     s = run_mission(_scenario(["kill:1@5"], robots=3, duration_s=15.0), tmp_path, run_id="clean")
     assert s["steps_evaluated"] == 15
     after_shm = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
-    after_tmp = {p.name for p in Path(tempfile.gettempdir()).glob("scout-*")}
-    assert after_shm - before_shm == set()
-    assert after_tmp - before_tmp == set()
+    assert {n for n in after_shm - before_shm if "zenoh" in n.lower() or "scout" in n.lower()} == set()
+    assert ours() - before_tmp == set()
 
 
 def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_without_it(tmp_path):
