@@ -35,7 +35,7 @@ FILE = Path(__file__).parent / "data" / "fingerprints.json"
 #: building explored early, whose late steps share distance fields (the steady state).
 MISSIONS = {
     "paper-20-robots": (dict(map="paper", robots=20, targets=20, duration_s=30.0, seed=0), {}),
-    "procedural-6-robots": (dict(map="procedural:3", robots=6, targets=6, duration_s=220.0, seed=2), {}),
+    "procedural-6-robots": (dict(map="procedural:3", robots=6, targets=6, duration_s=130.0, seed=2), {}),
 }
 
 

@@ -494,7 +494,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 2, 3, 4, 5, 7, -1, "6", 6.0, True, None):
+    for bad in (0, 1, 2, 3, 4, 5, 6, 8, -1, "7", 7.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -843,7 +843,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 5, 7, 255, -1, "6", 6.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 5, 6, 8, 255, -1, "7", 7.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))
