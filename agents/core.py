@@ -789,10 +789,7 @@ class RobotCore:
         flat_states = self.states.reshape(-1)
         free = flat_states == FREE
         w = np.where(self.held & free, self.weights, 0.0)
-        kernel = self._kernels.full(self.model, free.reshape(g.shape))
-        pushed = np.zeros(g.size)
-        if kernel.free_cells.size:
-            pushed[kernel.free_cells] = self.model.survival_prob * (kernel.matrix @ w[kernel.free_cells])
+        pushed = self._kernels.push(self.model, free.reshape(g.shape), w, np.flatnonzero(self.held & free))
         unknown_held = self.held & (flat_states == UNKNOWN)
         return np.where(unknown_held, self.weights, 0.0) + pushed, unknown_held | (pushed > 0)
 

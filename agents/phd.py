@@ -431,7 +431,11 @@ def _kernel_entries(model: PhdModel, free: np.ndarray, src: np.ndarray):
     w = 2 * pad + 1
     reach = _reach_blocked(win[rest].reshape(-1, w, w), allowed[rest].reshape(-1, w, w), pad)
     reach = reach.reshape(rest.size, -1)
-    totals = reach.astype(np.float64) @ a_flat  # > 0: the source itself is always reached
+    # sum_{R(xi)} a, in a fixed order of offsets: a BLAS product here rounds by how the library splits the
+    # rows (their count, the machine's kernel), so a source's kernel would depend on the other sources.
+    totals = np.zeros(rest.size)
+    for o in np.flatnonzero(a_flat).tolist():
+        totals += np.where(reach[:, o], a_flat[o], 0.0)  # > 0: the source itself is always reached
     k, o = np.nonzero(reach)
     s = np.concatenate([s_full, rest[k]])
     t = np.concatenate([t_full, src[rest[k]] + flat_off[o]])
@@ -448,6 +452,23 @@ class MotionKernel:
 
     free_cells: np.ndarray  # sorted flat indices of the known free cells
     matrix: sparse.csr_matrix
+
+
+def push_from(model: PhdModel, free_mask, weights: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """``K @ w`` (flat, over the grid) for the mass ``weights`` (flat) on the free cells ``sources`` only.
+
+    The kernel's entries of those sources alone, each target's terms added
+    in increasing source order from 0, as the full kernel's CSR product adds
+    them (see :meth:`KernelCache.push`).
+    """
+    free = _free_mask(model, free_mask)
+    src = np.asarray(sources, dtype=np.int64)
+    if src.size == 0:
+        return np.zeros(model.geometry.size)
+    s, t, v = _kernel_entries(model, free, src)
+    order = np.lexsort((s, t))  # by target, then source
+    s, t = s[order], t[order]
+    return np.bincount(t, weights=v[order] * weights[src[s]], minlength=model.geometry.size)
 
 
 def motion_kernel(model: PhdModel, free_mask) -> MotionKernel:
@@ -475,6 +496,7 @@ class KernelCache:
     def __init__(self, max_entries: int = 8) -> None:
         self._max = int(max_entries)
         self._store: OrderedDict = OrderedDict()
+        self._last_key = None  # the mask of the last push (see push)
 
     def _get(self, key, build):
         hit = self._store.get(key)
@@ -490,6 +512,31 @@ class KernelCache:
     def full(self, model: PhdModel, free_mask) -> MotionKernel:
         free = _free_mask(model, free_mask)
         return self._get(("full", model, _mask_key(free)), lambda: motion_kernel(model, free))
+
+    def push(self, model: PhdModel, free_mask, weights: np.ndarray, sources: np.ndarray) -> np.ndarray:
+        """Eq. (1)'s ``sum_xi K(x | xi) p_s nu(xi)`` (flat, over the grid) of the mass ``weights`` (flat)
+        on the free cells ``sources`` (sorted flat indices; the mass elsewhere is zero).
+
+        Bit-identical to ``p_s * (K @ w)`` with the full kernel of this mask
+        (:meth:`full`), whichever way it is computed: the kernel's sparse
+        product adds each target's terms in increasing source order from 0,
+        and so does :func:`push_from`; the zero terms of other sources change
+        no sum. A mask seen in two calls in a row (a map that stopped
+        changing) gets its full kernel built and kept; a mask that changes
+        every call (a robot exploring) is pushed from its sources only,
+        without building the kernel of the whole known map.
+        """
+        free = _free_mask(model, free_mask)
+        key = ("full", model, _mask_key(free))
+        if key in self._store or key == self._last_key:
+            kernel = self._get(key, lambda: motion_kernel(model, free))
+            self._last_key = key
+            out = np.zeros(model.geometry.size)
+            if kernel.free_cells.size:
+                out[kernel.free_cells] = model.survival_prob * (kernel.matrix @ weights[kernel.free_cells])
+            return out
+        self._last_key = key
+        return model.survival_prob * push_from(model, free, weights, sources)
 
 # -- prediction (Eq. 1) -----------------------------------------------------------
 

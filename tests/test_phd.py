@@ -566,3 +566,29 @@ def test_update_pieces_edge_cases():
     c = g.cell_to_world(g.unflat(support))
     assert np.all(np.linalg.norm(c - Z[0], axis=1) <= model.gate_radius_m)
     assert measurement_support(model, fov, np.zeros((0, 2))).size == 0
+
+
+# -- pushing from the held cells only --------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), res=st.sampled_from([1.0, 0.5]), share=st.floats(0.01, 1.0),
+       weighting=st.sampled_from(["speed", "uniform"]))
+def test_pushing_from_the_held_cells_is_bit_identical_to_the_full_kernel(seed, res, share, weighting):
+    """K @ w from the kernel entries of the sources alone equals the full kernel's sparse product bit
+    for bit, on partial maps: a source's kernel does not depend on which other sources there are."""
+    rng = np.random.default_rng(seed)
+    g, free = random_map(rng, res)[:2]
+    free = free & (rng.random(free.shape) > 0.15)  # scattered unknown cells: blocked windows everywhere
+    model = PhdModel(g, kernel_weighting=weighting, survival_prob=0.97)
+    cells = np.flatnonzero(free)
+    src = np.sort(rng.choice(cells, max(1, int(share * cells.size)), replace=False))
+    w = np.zeros(g.size)
+    w[src] = rng.random(src.size) * 10.0 ** rng.integers(-30, 1, src.size)
+    k = phd.motion_kernel(model, free)
+    full = np.zeros(g.size)
+    full[k.free_cells] = model.survival_prob * (k.matrix @ w[k.free_cells])
+    assert np.array_equal(model.survival_prob * phd.push_from(model, free, w, src), full)
+    cache = phd.KernelCache(max_entries=2)
+    assert np.array_equal(cache.push(model, free, w, src), full)  # a new mask: from the sources
+    assert np.array_equal(cache.push(model, free, w, src), full)  # the same mask again: the full kernel
