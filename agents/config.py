@@ -18,6 +18,7 @@ from protocol.errors import ConfigError
 PARTITIONS = ("power", "voronoi")
 EXPLORE_GOALS = ("cell", "frontier")
 STRATEGY_MODES = ("full", "coverage", "tracking")
+FIELD_FORMATS = ("tree", "full")  # how a shared distance field travels (RobotConfig.field_format)
 
 
 @dataclass(frozen=True)
@@ -72,10 +73,14 @@ class RobotConfig:
     centre_sources: int = 6  # farthest-point sources used for the geodesic centre, Eq. (11)
     # Send this robot's own geodesic distance field to its links in RobotState, and use a link's
     # field instead of computing it when both know the same free space (the field is then
-    # bit-identical: results do not change). Trades ~68 KB per link and step on the paper map for
-    # the Dijkstra runs each robot would repeat for every link; off, this robot neither sends nor
-    # takes fields and computes them all.
+    # bit-identical: results do not change); off, this robot neither sends nor takes fields and
+    # computes them all (one Dijkstra per link and step).
     share_fields: bool = True
+    # How a shared field travels, which changes only bytes and CPU, never results (tested):
+    # "tree", its shortest-path tree, compact (about 300 bytes on the paper map), which the receiver
+    # rebuilds in about two thirds of a Dijkstra; "full", the float64 field (68 KB on the paper map),
+    # which costs the receiver almost nothing: for loopback and studies in memory, not for a radio.
+    field_format: str = "tree"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -106,6 +111,8 @@ class RobotConfig:
             raise ConfigError(f"must be one of {STRATEGY_MODES}, got {self.strategy!r}", "robot.strategy")
         if not isinstance(self.share_fields, bool):
             raise ConfigError(f"must be true or false, got {self.share_fields!r}", "robot.share_fields")
+        if self.field_format not in FIELD_FORMATS:
+            raise ConfigError(f"must be one of {FIELD_FORMATS}, got {self.field_format!r}", "robot.field_format")
         if not (isinstance(self.link_hold_steps, int) and self.link_hold_steps >= 0):
             raise ConfigError(f"must be an integer >= 0, got {self.link_hold_steps!r}", "robot.link_hold_steps")
         if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):

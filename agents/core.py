@@ -157,6 +157,8 @@ log = logging.getLogger("scout.robot")
 #: the ``region_radius_m`` (2 m) plus the ``merge_radius_m`` (1 m) of ``phd.extract_estimates``.
 _ESTIMATE_HALO_M = 3.0
 
+_NO_FIELD = np.zeros(0)
+_NO_FIELD.flags.writeable = False
 _NO_TREE = np.zeros(0, dtype=np.uint8)
 _NO_TREE.flags.writeable = False
 _NO_CELLS = np.zeros(0, dtype=np.int64)
@@ -621,7 +623,7 @@ class RobotCore:
         Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
         cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
         fov_wire = fov.astype(np.int32)
-        digest, node, tree = self._own_field()
+        digest, node, tree, field_m = self._own_field()
 
         def state(cells: np.ndarray) -> RobotState:
             return RobotState(
@@ -630,6 +632,7 @@ class RobotCore:
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
                 neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
                 fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_tree=tree,
+                field_m=field_m,
                 attempt=cur.attempt)
 
         no_delta: RobotState | None = None  # one message for every peer with nothing new: encoded once
@@ -649,12 +652,13 @@ class RobotCore:
                 out.append((j, state(cells)))
         return out
 
-    def _own_field(self) -> tuple[int, int, np.ndarray]:
+    def _own_field(self) -> tuple[int, int, np.ndarray, np.ndarray]:
         """This robot's geodesic field for its links, when its known map is unchanged since the last diagram.
 
-        ``(digest, node, tree)``: the digest of the graph of the last power
-        diagram, this robot's node and its shortest-path tree, compact
-        (``FreeSpaceGraph.tree_code``, as uint8), or ``(0, -1, empty)`` when
+        ``(digest, node, tree, field)``: the digest of the graph of the last
+        power diagram, this robot's node, and by ``field_format`` its
+        shortest-path tree, compact (``FreeSpaceGraph.tree_code``, as uint8)
+        or its field (the other one empty); or ``(0, -1, empty, empty)`` when
         this step's reading changed the map (the graph is rebuilt later;
         while exploring, maps change every step). The field is the one the
         power diagram of this step uses for this robot, so computing it here
@@ -662,9 +666,11 @@ class RobotCore:
         """
         graph = self._graph
         if graph is None or graph.n_nodes == 0 or not self.config.share_fields:
-            return 0, -1, _NO_TREE
+            return 0, -1, _NO_TREE, _NO_FIELD
         node = int(graph.snap(self.pose_m)[0])
-        return graph.digest, node, np.frombuffer(graph.tree_code(node), dtype=np.uint8)
+        if self.config.field_format == "full":
+            return graph.digest, node, _NO_TREE, graph.own_field(node)
+        return graph.digest, node, np.frombuffer(graph.tree_code(node), dtype=np.uint8), _NO_FIELD
 
     def _advance(self) -> list[Outgoing]:
         """Move through :data:`STEP_PROTOCOL` as far as what has arrived allows."""
@@ -736,7 +742,8 @@ class RobotCore:
                 continue
             if graph.has_field(st.field_node):
                 cur.fields_kept.add(j)  # already here (the link did not move, or another link was there)
-            elif graph.adopt_tree(st.field_node, st.field_tree.tobytes()):
+            elif graph.adopt_tree(st.field_node, st.field_tree.tobytes()) if st.field_tree.size else \
+                    graph.adopt(st.field_node, st.field_m):
                 cur.fields_from.add(j)
                 self.fields_adopted += 1
         diagram = power_diagram(graph, poses, radii, ids)

@@ -206,6 +206,45 @@ class FreeSpaceGraph:
         self._trim(src.size)
         return out_d, out_p
 
+    def own_field(self, node: int) -> np.ndarray:
+        """The read-only distance field ``(n_nodes,)`` [m] from node ``node``, computed on this graph.
+
+        A kept tree is reused; a field adopted from a peer is not (it is
+        recomputed), so what a robot sends on never rests on another robot's word.
+        """
+        node = int(node)
+        if node not in self._trees or self._trees[node][1] is None:
+            self._compute([node])
+        self._trees.move_to_end(node)
+        d = self._trees[node][0]
+        self._trim(1)
+        return d
+
+    def adopt(self, node: int, dist_m: np.ndarray) -> bool:
+        """Keep ``dist_m`` ``(n_nodes,)`` [m] as the distance field from ``node``, computed elsewhere.
+
+        Meant for a field a peer computed on a graph with the same
+        :attr:`digest` (it is then bit-identical to :meth:`fields`' own
+        result). Checked: ``node`` is a node, the field has one finite-or-inf
+        value ``>= 0`` per node (NaN rejected) and is 0 at ``node``. Returns
+        False (and keeps nothing) when a check fails; True when the field is
+        kept or that node's field already was.
+        """
+        node = int(node)
+        if not 0 <= node < self.n_nodes:
+            return False
+        d = np.asarray(dist_m)
+        if d.dtype != np.float64 or d.shape != (self.n_nodes,) or d[node] != 0.0 or not bool(np.all(d >= 0.0)):
+            return False
+        if node in self._trees:
+            return True
+        if d.flags.writeable:
+            d = d.copy()
+            d.flags.writeable = False
+        self._trees[node] = (d, None)  # the newest entry: it is about to be used
+        self._trim(1)
+        return True
+
     def tree_code(self, node: int) -> bytes:
         """The shortest-path tree from ``node``, compact: what a peer needs to rebuild the exact field.
 

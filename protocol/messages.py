@@ -351,16 +351,18 @@ class RobotState(MessageBase):
       ``pose_m``), for the distributed PHD update: every robot holding cells
       in the field of view computes its share of the normalisers
       (PartialNormaliser).
-    - ``map_digest``/``field_node``/``field_tree``: the sender's geodesic
-      distance field (Sec. III-A) from its own cell, when it has one for this
-      step: the digest of the known free space it was computed on
+    - ``map_digest``/``field_node``/``field_tree``/``field_m``: the sender's
+      geodesic distance field (Sec. III-A) from its own cell, when it has one
+      for this step: the digest of the known free space it was computed on
       (``FreeSpaceGraph.digest``), the graph node of the sender's cell, and
-      its shortest-path tree, compact (``FreeSpaceGraph.tree_code``: the
-      direction of every node's predecessor, deflated; about 300 bytes on the
-      paper map where the float64 field takes 68 KB). A receiver whose own
-      known free space has the same digest rebuilds the field from it
-      (bit-identical to its own Dijkstra, in about half its time) instead of
-      running that Dijkstra. No field: ``field_node = -1``, ``field_tree``
+      either its shortest-path tree, compact (``field_tree``,
+      ``FreeSpaceGraph.tree_code``: the direction of every node's
+      predecessor, deflated; about 300 bytes on the paper map), or the field
+      itself (``field_m``, the distance [m] to every node, ``inf`` where
+      unreachable; 68 KB on the paper map), by the sender's
+      ``field_format``. A receiver whose own known free space has the same
+      digest uses it (a tree it rebuilds, bit-identical to its own Dijkstra)
+      instead of running that Dijkstra. No field: ``field_node = -1``, both
       empty, ``map_digest`` 0.
 
     One message per link per step carries all of this.
@@ -384,15 +386,21 @@ class RobotState(MessageBase):
     map_digest: int = wire(Int(min=0))
     field_node: int = wire(Int(min=-1, max=2**31 - 1))
     field_tree: np.ndarray = wire(FIELD_TREE)
+    field_m: np.ndarray = wire(DISTANCES_M)
     attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
         _same_length(self, "map_cells", "map_states")
-        if self.field_node < 0 and self.field_tree.size:
-            raise ProtocolError("has bytes but field_node is -1", "field_tree")
-        if self.field_node >= 0 and not self.field_tree.size:
-            raise ProtocolError(f"is empty but field_node is {self.field_node}", "field_tree")
+        if self.field_node < 0:
+            for name in ("field_tree", "field_m"):
+                if getattr(self, name).size:
+                    raise ProtocolError("has values but field_node is -1", name)
+        elif bool(self.field_tree.size) == bool(self.field_m.size):
+            raise ProtocolError(f"field_node {self.field_node} needs its tree or its field, not both or none",
+                                "field_tree")
+        elif self.field_m.size and not (self.field_node < self.field_m.size and self.field_m[self.field_node] == 0.0):
+            raise ProtocolError(f"is not a distance field from node {self.field_node}", "field_m")
 
 
 @register

@@ -493,3 +493,37 @@ def test_a_peer_s_tree_is_taken_on_its_word_but_what_a_robot_sends_on_is_its_own
     assert zlib.decompress(graph.tree_code(2)) == zlib.decompress(FreeSpaceGraph(states, g).tree_code(2))
     np.testing.assert_array_equal(graph.fields(np.array([2]))[0], true)  # ...but what it sends on is its own
     assert FreeSpaceGraph(states, GridGeometry(0.5, (0.0, 0.0), states.shape)).digest != graph.digest
+
+
+def test_adopt_rejects_what_cannot_be_a_field_from_that_node():
+    g = GridGeometry(1.0, (0.0, 0.0), (4, 5))
+    graph = FreeSpaceGraph(np.zeros((4, 5), np.int8), g)
+    good = FreeSpaceGraph(np.zeros((4, 5), np.int8), g).own_field(3)
+    bad = {
+        "node out of range": (graph.n_nodes, good),
+        "negative node": (-1, good),
+        "too short": (3, good[:-1]),
+        "float32": (3, good.astype(np.float32)),
+        "not 0 at the node": (4, good),
+        "NaN": (3, np.where(np.arange(good.size) == 7, np.nan, good)),
+        "negative": (3, np.where(np.arange(good.size) == 7, -1.0, good)),
+    }
+    for reason, (node, field) in bad.items():
+        assert not graph.adopt(node, field), reason
+        assert node not in graph._trees, reason
+    writable = good.copy()
+    assert graph.adopt(3, writable)
+    writable[0] = 99.0  # the graph kept its own read-only copy
+    assert graph.own_field(3)[0] == good[0] and not graph.own_field(3).flags.writeable
+
+
+def test_a_full_field_is_taken_on_its_word_but_what_a_robot_sends_on_is_its_own():
+    states = np.zeros((6, 7), np.int8)
+    g = GridGeometry(1.0, (0.0, 0.0), states.shape)
+    graph = FreeSpaceGraph(states, g)
+    true = FreeSpaceGraph(states, g).own_field(2)
+    fake = true * 2.0  # passes adopt's checks (0 at the node, >= 0) but is not this graph's field
+    assert graph.adopt(2, fake) and graph.has_field(2)
+    np.testing.assert_array_equal(graph.fields(np.array([2]))[0], fake)  # taken on the peer's word...
+    np.testing.assert_array_equal(graph.own_field(2), true)  # ...but what it sends on is its own
+    assert FreeSpaceGraph(states, GridGeometry(0.5, (0.0, 0.0), states.shape)).digest != graph.digest

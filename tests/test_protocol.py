@@ -128,12 +128,21 @@ def robot_states(draw):
 
 @st.composite
 def distance_fields(draw):
-    """RobotState's field part: none, or a node with a non-empty compact tree (checked by the graph)."""
-    if draw(st.booleans()):
-        return dict(map_digest=0, field_node=-1, field_tree=np.zeros(0, np.uint8))
-    tree = np.frombuffer(draw(st.binary(min_size=1, max_size=64)), dtype=np.uint8)
-    return dict(map_digest=draw(st.integers(0, 2**63 - 1)), field_node=draw(st.integers(0, 2**31 - 1)),
-                field_tree=tree)
+    """RobotState's field part: none, a node with a non-empty compact tree (checked by the graph), or a
+    node with a field (inf allowed) that is 0 at the node."""
+    form = draw(st.sampled_from(["none", "tree", "full"]))
+    no_tree, no_field = np.zeros(0, np.uint8), np.zeros(0)
+    if form == "none":
+        return dict(map_digest=0, field_node=-1, field_tree=no_tree, field_m=no_field)
+    digest = draw(st.integers(0, 2**63 - 1))
+    if form == "tree":
+        tree = np.frombuffer(draw(st.binary(min_size=1, max_size=64)), dtype=np.uint8)
+        return dict(map_digest=digest, field_node=draw(st.integers(0, 2**31 - 1)), field_tree=tree, field_m=no_field)
+    n = draw(st.integers(1, 40))
+    field_m = draw(f8(n, st.one_of(nonneg, st.just(math.inf))))
+    node = draw(st.integers(0, n - 1))
+    field_m[node] = 0.0
+    return dict(map_digest=digest, field_node=node, field_tree=no_tree, field_m=field_m)
 
 
 @st.composite
@@ -314,6 +323,7 @@ def good_robot_state(k: int = 3) -> RobotState:
         map_digest=12345,
         field_node=1,
         field_tree=np.frombuffer(zlib.compress(bytes([4, 8, 3])), dtype=np.uint8),
+        field_m=np.zeros(0),
     )
 
 
@@ -594,9 +604,17 @@ def test_cross_field_checks_are_named():
     rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_U": np.ones(2)})) == "neighbour_U"
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_poses_m": np.ones((4, 2))})) == "neighbour_poses_m"
-    # A tree comes with its node, and a node with its tree.
-    for bad in ({"field_node": -1}, {"field_tree": np.zeros(0, np.uint8)}):
+    # A tree or a field comes with its node, and a node with its tree or its field (one of them).
+    for bad in ({"field_node": -1}, {"field_tree": np.zeros(0, np.uint8)},
+                {"field_m": np.array([1.5, 0.0, math.inf])}):
         assert error_field(raw_payload("robot_state", {**rs, **bad})) == "field_tree", bad
+    full = {**rs, "field_tree": np.zeros(0, np.uint8), "field_m": np.array([1.5, 0.0, math.inf])}
+    assert decode(raw_payload("robot_state", full)).field_m[1] == 0.0
+    assert error_field(raw_payload("robot_state", {**full, "field_node": -1})) == "field_m"
+    # A distance field is 0 at its node, never NaN or negative.
+    for bad in ({"field_node": 0}, {"field_node": 3}, {"field_m": np.array([1.0, 0.0, np.nan])},
+                {"field_m": np.array([-1.0, 0.0, 1.0])}):
+        assert error_field(raw_payload("robot_state", {**full, **bad})) == "field_m", bad
     assert error_field(raw_payload("robot_state", {**rs, "field_node": -2})) == "field_node"
     gt = GroundTruth(
         step=0,

@@ -100,7 +100,8 @@ def test_bad_messages_are_rejected_and_the_robot_keeps_working():
                       neighbour_poses_m=np.zeros((0, 2)), neighbour_U=np.zeros(0),
                       map_cells=np.zeros(0, np.int32), map_states=np.zeros(0, np.int8),
                       fov_cells=np.zeros(0, np.int32), measurements_m=np.zeros((0, 2)),
-                      map_digest=0, field_node=-1, field_tree=np.zeros(0, np.uint8))
+                      map_digest=0, field_node=-1, field_tree=np.zeros(0, np.uint8),
+                      field_m=np.zeros(0))
     # Start the step for robot 0 only, then feed it faults before the real traffic flows.
     outs = {i: run.router.cores[i].start_step(readings[i]) for i in sorted(run.router.cores)}
     before = len(core.rejected)
@@ -222,9 +223,13 @@ def _states_sent(run):
     return sent
 
 
-def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras():
-    """With share_fields a robot uses its links' own fields; the run is bit-identical to computing them."""
-    shared, alone = _known_map_run(RobotConfig()), _known_map_run(RobotConfig(share_fields=False))
+@pytest.mark.parametrize("field_format", ["tree", "full"])
+def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras(field_format):
+    """With share_fields a robot uses its links' own fields (sent as trees or in full); the run is
+    bit-identical to computing them."""
+    shared = _known_map_run(RobotConfig(field_format=field_format))
+    alone = _known_map_run(RobotConfig(share_fields=False))
+    sent = _states_sent(shared)
     link_steps = used = 0
     for _ in range(30):
         rs, ra = shared.router.run_step({i: shared.world.reading(i) for i in shared.router.cores}), \
@@ -244,6 +249,11 @@ def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras()
     assert sum(c.fields_adopted for c in alone.router.cores.values()) == 0
     # Step 0 has no graph yet to take a field from; from step 1 on every link's field is used.
     assert used >= 0.9 * link_steps * 29 / 30 and adopted > used - adopted, (adopted, used, link_steps)
+    st = next(m for m in sent.values() if m.field_node >= 0)
+    if field_format == "tree":  # a few hundred bytes instead of 8 per node
+        assert st.field_m.size == 0 and 0 < st.field_tree.size < 2000
+    else:
+        assert st.field_tree.size == 0 and st.field_m[st.field_node] == 0.0
 
 
 def test_a_field_from_another_map_is_not_used():
