@@ -587,6 +587,11 @@ class RobotCore:
             mine = self.cur.sensors.get(self.id)
             if mine is not None and msg.eta_partial.size != len(mine.Z):
                 return "partial normalisers do not match my measurements"
+        if isinstance(msg, LinkUpdate):
+            mine = self.cur.sensors.get(self.id)
+            in_view = int(np.isin(msg.kept_cells, mine.fov).sum()) if mine is not None else 0
+            if msg.kept_weights_in_view.size != in_view:
+                return f"{msg.kept_weights_in_view.size} kept weights for {in_view} kept cells in my view"
         if isinstance(msg, TotalNormaliser):
             s = self.cur.sensors.get(msg.sender)
             if s is not None and msg.eta.size != len(s.Z):
@@ -808,7 +813,7 @@ class RobotCore:
         route = new_held & (owner != self.id) & (owner >= 0)
         keep = new_held & ~route
         kept = np.flatnonzero(keep)
-        kept_cells, kept_weights = kept.astype(np.int32), new_w[kept]
+        kept_cells = kept.astype(np.int32)
         routed = np.flatnonzero(route)
         routed_to = owner[routed]
         for j in links:
@@ -819,7 +824,9 @@ class RobotCore:
                 introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
                 introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
                 handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
-                kept_cells=kept_cells, kept_weights=kept_weights, attempt=cur.attempt)))
+                kept_cells=kept_cells, kept_weights_in_view=new_w[kept[np.isin(kept, cur.sensors[j].fov,
+                                                                                 assume_unique=True)]],
+                attempt=cur.attempt)))
         self.held = keep
         cur.kept = keep
         self.weights = np.where(keep, new_w, 0.0)
@@ -1007,8 +1014,8 @@ class RobotCore:
         view = [self.weights[fov[self.held[fov]]]]
         for j in sorted(self.links):
             lu = cur.got.get((LinkUpdate, j))
-            if lu is not None and lu.kept_cells.size:
-                view.append(np.asarray(lu.kept_weights)[np.isin(lu.kept_cells, fov, assume_unique=True)])
+            if lu is not None and lu.kept_weights_in_view.size:
+                view.append(np.asarray(lu.kept_weights_in_view))  # (its kept cells in F_i, _check_content)
         return planner.nusc(np.concatenate(view), cfg.p_d, cfg.nusc_mu)[2]
 
     def _initial_nusc(self) -> float:

@@ -423,9 +423,12 @@ class LinkUpdate(MessageBase):
       receiver, the predicted mass (expected number of targets per cell) of
       the cells that left the sender's power cell for the receiver's; the
       receiver adds it to its own PHD, so no mass is lost when cells move.
-    - ``kept_cells``/``kept_weights``: the predicted mass of every cell the
-      sender keeps after the hand-offs (a link needs it for the NUSC over a
-      shared field of view, and to add each cell's birth once).
+    - ``kept_cells``: every cell the sender keeps after the hand-offs (a link
+      needs them to add each cell's birth once);
+      ``kept_weights_in_view``: the predicted mass of those of them that lie
+      in the receiver's field of view of this step (its RobotState's
+      ``fov_cells``), in ``kept_cells`` order: the receiver's NUSC over its
+      field of view needs no other (the rest would cost 8 bytes a cell).
     """
 
     KIND: ClassVar[str] = "link_update"
@@ -438,13 +441,15 @@ class LinkUpdate(MessageBase):
     handoff_cells: np.ndarray = wire(CELLS)
     handoff_weights: np.ndarray = wire(WEIGHTS)
     kept_cells: np.ndarray = wire(CELLS)
-    kept_weights: np.ndarray = wire(WEIGHTS)
+    kept_weights_in_view: np.ndarray = wire(WEIGHTS)
     attempt: int = wire(ATTEMPT, default=0)
 
     def validate(self) -> None:
         _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
         _same_length(self, "handoff_cells", "handoff_weights")
-        _same_length(self, "kept_cells", "kept_weights")
+        if self.kept_weights_in_view.size > self.kept_cells.size:
+            raise ProtocolError(f"has {self.kept_weights_in_view.size} values for {self.kept_cells.size} kept cells",
+                                "kept_weights_in_view")
 
 
 @register

@@ -192,7 +192,7 @@ def link_updates(draw):
         handoff_cells=draw(i4(n)),
         handoff_weights=draw(f8(n, nonneg)),
         kept_cells=draw(i4(k)),
-        kept_weights=draw(f8(k, nonneg)),
+        kept_weights_in_view=draw(f8(k, nonneg)),
     )
 
 
@@ -604,6 +604,13 @@ def test_cross_field_checks_are_named():
     rs = {f.name: getattr(good_robot_state(), f.name) for f in dataclasses.fields(RobotState)}
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_U": np.ones(2)})) == "neighbour_U"
     assert error_field(raw_payload("robot_state", {**rs, "neighbour_poses_m": np.ones((4, 2))})) == "neighbour_poses_m"
+    lu = {f.name: getattr(LinkUpdate(step=1, sender=0, neighbour_ids=np.zeros(0, np.int32),
+                                     introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
+                                     introduce_U=np.zeros(0), handoff_cells=np.zeros(0, np.int32),
+                                     handoff_weights=np.zeros(0), kept_cells=np.arange(2, dtype=np.int32),
+                                     kept_weights_in_view=np.ones(1)), f.name) for f in dataclasses.fields(LinkUpdate)}
+    assert decode(raw_payload("link_update", lu)).kept_weights_in_view.size == 1  # fewer in view than kept
+    assert error_field(raw_payload("link_update", {**lu, "kept_weights_in_view": np.ones(3)})) == "kept_weights_in_view"
     # A tree or a field comes with its node, and a node with its tree or its field (one of them).
     for bad in ({"field_node": -1}, {"field_tree": np.zeros(0, np.uint8)},
                 {"field_m": np.array([1.5, 0.0, math.inf])}):
@@ -660,7 +667,7 @@ INVALID_MESSAGES = [
                                  introduce_ids=np.zeros(0, np.int32), introduce_poses_m=np.zeros((0, 2)),
                                  introduce_U=np.zeros(0), handoff_cells=np.zeros(2, np.int32),
                                  handoff_weights=np.ones(1),
-                                 kept_cells=np.zeros(0, np.int32), kept_weights=np.zeros(0))),
+                                 kept_cells=np.zeros(0, np.int32), kept_weights_in_view=np.zeros(0))),
     ("weights", Checkpoint(step=1, sender=0, link_ids=np.zeros(1, np.int32), cells=np.zeros(1, np.int32),
                            weights=np.array([-0.5]))),
     ("map_states", dataclasses.replace(good_robot_state(), map_states=np.zeros(4, np.int8))),
@@ -943,7 +950,7 @@ def test_integer_arrays_travel_packed_and_decode_to_the_same_values(values, sort
                      introduce_poses_m=np.zeros((0, 2)), introduce_U=np.zeros(0),
                      handoff_cells=np.abs(cells.astype(np.int64)).clip(0, 2**31 - 1).astype(np.int32),
                      handoff_weights=np.ones(cells.size), kept_cells=np.zeros(0, np.int32),
-                     kept_weights=np.zeros(0), attempt=0)
+                     kept_weights_in_view=np.zeros(0), attempt=0)
     got = decode(encode(msg))
     np.testing.assert_array_equal(got.handoff_cells, msg.handoff_cells)
     assert got.handoff_cells.dtype == np.int32 and not got.handoff_cells.flags.writeable

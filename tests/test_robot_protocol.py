@@ -205,7 +205,7 @@ def test_nusc_is_over_the_whole_field_of_view_including_the_links_cells():
     _, sent = step()
     theirs = sent[(LinkUpdate, 1, 1)]  # robot 1's mass after its hand-offs of step 1 (the whole room is F_0)
     mu = r0.config.nusc_mu
-    whole = nusc(np.concatenate([r0.phd_grid().ravel(), theirs.kept_weights]), r0.model.p_d, mu)[2]
+    whole = nusc(np.concatenate([r0.phd_grid().ravel(), theirs.kept_weights_in_view]), r0.model.p_d, mu)[2]
     own_only = nusc(r0.phd_grid().ravel(), r0.model.p_d, mu)[2]
     assert r0.result.nusc_U == pytest.approx(whole, rel=1e-12) and whole > own_only + 1e-3
 
