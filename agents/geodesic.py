@@ -212,13 +212,17 @@ class FreeSpaceGraph:
         A kept tree is reused; a field adopted from a peer is not (it is
         recomputed), so what a robot sends on never rests on another robot's word.
         """
+        return self._own_tree(node)[0]
+
+    def _own_tree(self, node: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(dist_m, pred)`` from ``node`` computed on this graph (kept, or computed now)."""
         node = int(node)
         if node not in self._trees or self._trees[node][1] is None:
             self._compute([node])
         self._trees.move_to_end(node)
-        d = self._trees[node][0]
+        tree = self._trees[node]
         self._trim(1)
-        return d
+        return tree
 
     def adopt(self, node: int, dist_m: np.ndarray) -> bool:
         """Keep ``dist_m`` ``(n_nodes,)`` [m] as the distance field from ``node``, computed elsewhere.
@@ -254,12 +258,7 @@ class FreeSpaceGraph:
         on the paper map the 8532 codes take about 300 bytes, against 68 KB
         for the float64 field. :meth:`adopt_tree` rebuilds the field from it.
         """
-        node = int(node)
-        if node not in self._trees or self._trees[node][1] is None:
-            self._compute([node])
-        self._trees.move_to_end(node)
-        pred = self._trees[node][1]
-        self._trim(1)
+        pred = self._own_tree(node)[1]
         code = np.full(self.n_nodes, NO_PREDECESSOR, dtype=np.uint8)
         has = pred >= 0
         vy, vx = np.divmod(self.flat_of_node[has], self.geometry.nx)
