@@ -378,9 +378,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--sizes", default="10,20,50,100,200", help="scale: fleet sizes (comma-separated)")
     p.add_argument("--engines", default="inmemory,processes", help="scale: inmemory, processes or both")
     p.add_argument("--explored", type=float, default=0.95,
-                   help="scale: the window starts at the first step with this explored fraction")
+                   help="scale: the window starts at the first step with this explored fraction (or on a plateau)")
     p.add_argument("--window", type=int, default=30, help="scale: steps measured after exploration")
-    p.add_argument("--max-steps", type=int, default=1500, help="scale: give up on a size after this many steps")
+    p.add_argument("--max-steps", type=int, default=1000, help="scale: give up on a size after this many steps")
     p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")

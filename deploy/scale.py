@@ -7,8 +7,9 @@ fleet: a square building whose side keeps about the paper mission's free
 area per robot (427 m^2: 8532 m^2 of free space for 20 robots), with N
 targets, everything else as in the paper mission. For each size and engine
 it takes the figures over a window of steps after the exploration phase
-(the first step at which the explored fraction reaches ``--explored``, and
-``--window`` steps from there), and reports medians over the window:
+(from the first step at which the explored fraction reaches ``--explored``
+or stops growing, by :func:`exploration_over`, for ``--window`` steps), and
+reports medians over the window:
 
 - CPU per robot-step [ms] (the in-memory engine: this process's CPU for
   each step; processes: the CPU of every process of the run, world and
@@ -64,6 +65,21 @@ def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = Non
     return scen.with_overrides(scen.Scenario(), mission=mission)
 
 
+#: The exploration phase is over when the explored fraction reaches the threshold, or when it grew by
+#: less than PLATEAU_GAIN over the last PLATEAU_STEPS steps (Algorithm 1 does not always explore a
+#: building completely: a room whose frontiers are in no robot's cell can stay unseen).
+PLATEAU_STEPS = 50
+PLATEAU_GAIN = 0.002
+
+
+def exploration_over(explored_by_step: list[float], threshold: float) -> bool:
+    """Is the exploration phase over after these steps' explored fractions?"""
+    if explored_by_step and explored_by_step[-1] >= threshold:
+        return True
+    return len(explored_by_step) > PLATEAU_STEPS and \
+        explored_by_step[-1] - explored_by_step[-1 - PLATEAU_STEPS] < PLATEAU_GAIN
+
+
 def pss_mb(pid: int) -> float | None:
     """The proportional set size of process ``pid`` [MB], or None if it cannot be read."""
     try:
@@ -102,16 +118,18 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
     run = InMemoryRun(world, InMemoryRouter(dict(cores)))
     cpu, wall, links = [], [], []
     kinds: dict[str, list[int]] = {}
-    start = None
+    start = explored_at_start = None
     pss = None
+    history: list[float] = []
     for step in range(max_steps):
         by_kind = getattr(run.router, "sent_by_kind", {})  # (absent from routers before the counter)
         before = {k: list(v) for k, v in by_kind.items()}
         c0, w0 = time.process_time(), time.perf_counter()
         met = run.step()
         c1, w1 = time.process_time(), time.perf_counter()
-        if start is None and met.explored >= explored:
-            start = step
+        history.append(met.explored)
+        if start is None and exploration_over(history, explored):
+            start, explored_at_start = step, met.explored
         if start is None:
             continue
         n = len(run.router.cores)
@@ -129,7 +147,7 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
             break
     fig = _figures("inmemory", robots, m.map, grid, start, cpu, wall, links, kinds,
                    None if pss is None else pss / robots)
-    fig["robots_per_process"] = robots
+    fig.update(robots_per_process=robots, explored_at_window=explored_at_start)
     return fig
 
 
@@ -159,7 +177,7 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
 
     marks = []  # (step, wall, cpu) at the window's start and end
     pss: list[float] = []
-    start = None
+    start = explored_at_start = None
     try:
         while proc.poll() is None:
             time.sleep(0.05)
@@ -167,8 +185,8 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
             if not r:
                 continue
             step, frac = int(r[-1][1]), float(r[-1][3])
-            if start is None and frac >= explored:
-                start = step
+            if start is None and exploration_over([float(x[3]) for x in r], explored):
+                start, explored_at_start = step, frac
                 marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
             elif start is not None and step >= start + window // 2 and not pss:
                 pss = [v for pid, line in _processes_of(run_out).items() if " deploy.cli robot " in line
@@ -196,7 +214,7 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
         pass
     fig = _figures("processes", robots, sc.mission.map, None, start, [], [], [], {}, statistics.median(pss)
                    if pss else None)
-    fig.update(robots_per_process=agents_per_process, cpu_ms=1e3 * (c1 - c0) / robot_steps, wall_ms=1e3 * (w1 - w0) / steps,
+    fig.update(robots_per_process=agents_per_process, explored_at_window=explored_at_start, cpu_ms=1e3 * (c1 - c0) / robot_steps, wall_ms=1e3 * (w1 - w0) / steps,
                processes_total_bytes_per_robot_step=sum(v["bytes"] for v in summary.get("traffic_by_kind", {})
                                                         .values()) / max(1, summary.get("steps_evaluated", 1) * robots))
     return fig
@@ -280,7 +298,8 @@ def main(sizes: list[int], engines: list[str], seed: int, explored: float, windo
                 r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process, map_spec)
             r["bench_wall_s"] = time.perf_counter() - t
             rows.append(r)
-            print(f"{engine:9s} {n:4d} robots {r['map']:26s} window from step {r['window_start_step']}: "
+            print(f"{engine:9s} {n:4d} robots {r['map']:26s} window from step {r['window_start_step']} "
+                  f"({r['explored_at_window']:.1%} explored): "
                   f"CPU {r['cpu_ms']:7.2f} ms/robot-step, wall {r['wall_ms']:8.1f} ms/step, "
                   f"{r.get('kb', float('nan')):7.1f} KB/robot-step, links {r['links']}, "
                   f"PSS {r['pss_mb']:6.1f} MB per process of {r['robots_per_process']} ({r['bench_wall_s']:.0f} s)", flush=True)
