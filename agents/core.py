@@ -800,8 +800,9 @@ class RobotCore:
         g = self.geometry
         flat_states = self.states.reshape(-1)
         free = flat_states == FREE
-        w = np.where(self.held & free, self.weights, 0.0)
-        pushed = self._kernels.push(self.model, free.reshape(g.shape), w, np.flatnonzero(self.held & free))
+        held_free = self.held & free
+        w = np.where(held_free, self.weights, 0.0)
+        pushed = self._kernels.push(self.model, free.reshape(g.shape), w, np.flatnonzero(held_free))
         unknown_held = self.held & (flat_states == UNKNOWN)
         return np.where(unknown_held, self.weights, 0.0) + pushed, unknown_held | (pushed > 0)
 

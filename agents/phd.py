@@ -528,15 +528,14 @@ class KernelCache:
         """
         free = _free_mask(model, free_mask)
         key = ("full", model, _mask_key(free))
-        if key in self._store or key == self._last_key:
-            kernel = self._get(key, lambda: motion_kernel(model, free))
-            self._last_key = key
-            out = np.zeros(model.geometry.size)
-            if kernel.free_cells.size:
-                out[kernel.free_cells] = model.survival_prob * (kernel.matrix @ weights[kernel.free_cells])
-            return out
-        self._last_key = key
-        return model.survival_prob * push_from(model, free, weights, sources)
+        stable, self._last_key = key in self._store or key == self._last_key, key
+        if not stable:
+            return model.survival_prob * push_from(model, free, weights, sources)
+        kernel = self._get(key, lambda: motion_kernel(model, free))
+        out = np.zeros(model.geometry.size)
+        if kernel.free_cells.size:
+            out[kernel.free_cells] = model.survival_prob * (kernel.matrix @ weights[kernel.free_cells])
+        return out
 
 # -- prediction (Eq. 1) -----------------------------------------------------------
 
