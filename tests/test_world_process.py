@@ -100,8 +100,9 @@ def test_world_survives_bad_messages_and_a_killed_robot(procs):
         err = codec.decode(replies[0][1], ErrorReply)
         assert err.reason
     assert last.step == steps
-    np.testing.assert_array_equal(last.robot_ids, [0, 1])  # the killed robot left the ground truth
     log = procs.log("world")
+    robot_logs = "\n".join(procs.log(f"robot-{i}") for i in range(n))
+    assert list(last.robot_ids) == [0, 1], log + robot_logs  # the killed robot left the ground truth
     assert "robot 2 died" in log and f"world: {steps} steps" in log and "robots retired 1," in log
     assert "bad sensor query" in log and "dropped bad command" in log
     for r in robots[:2]:

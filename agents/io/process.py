@@ -87,6 +87,7 @@ class RobotTask:
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
         self._last_step_done = -1
+        self.finished = (-1, 0)  # the newest (step, attempt) this robot has commanded
         self._parsed: dict[str, keys.ParsedKey] = {}  # inbox keys seen (a few per link), parsed once
         # (step, attempt) -> {to: [(key, frame)]}: what it sent in its current step's try
         self._outbox: tuple[tuple[int, int], dict[int, list[tuple[str, bytes]]]] = ((-1, 0), {})
@@ -250,6 +251,7 @@ class RobotTask:
         status = self.core.status(self.messages_sent, self.bytes_sent)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
+        self.finished = (r.step, reading.attempt)
         if r.step != self._last_step_done:  # (a step tried again counts once)
             self.steps_done += 1
             self._last_step_done = r.step
@@ -296,6 +298,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                     done = await asyncio.gather(*(t.step(tick, clock) for t in tasks.values()))
                     if not all(done):
                         break
+                    clock.finish(*min(t.finished for t in tasks.values()))
             except Retired as e:
                 retired = str(e)
                 log.warning("%s: stopping without rejoining", e)

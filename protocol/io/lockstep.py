@@ -40,6 +40,7 @@ class Clock:
     def __init__(self, bus: Bus, run_id: str, who: str) -> None:
         self.who = who
         self.latest = (-1, 0)  # the newest (step, attempt) the world has announced
+        self.finished = (-1, 0)  # the newest (step, attempt) every robot of this process has commanded
         self.world_alive = True
         self.final_seen = False  # the world's last tick arrived (else it vanished, or we were cut off)
         self.changed = asyncio.Event()  # set at every new tick and at the world's death
@@ -69,6 +70,16 @@ class Clock:
                 self.changed.set()
                 return
 
+    def finish(self, step: int, attempt: int) -> None:
+        """Every robot of this process has commanded try ``attempt`` of ``step``: skip its tick if it comes.
+
+        A robot that asks for its reading after the world has begun a step
+        again gets the reading of the new try, so it can finish that try
+        before the try's own tick arrives; asking again on that tick would
+        find the world already at the next step.
+        """
+        self.finished = max(self.finished, (step, attempt))
+
     def close(self) -> None:
         for t in self._tasks:
             t.cancel()
@@ -86,6 +97,8 @@ class Clock:
                     return
                 if (tick.step, tick.attempt) < self.latest:
                     continue  # a try of a step the world has already begun again (or moved past)
+                if (tick.step, tick.attempt) <= self.finished:
+                    continue  # a try this process has already done (its reading came before its tick)
                 yield tick
         finally:
             self.close()

@@ -67,6 +67,7 @@ async def run_fake_robot(run_id: str, robot: int, zenoh_settings: ZenohSettings,
                                     attempt=reading.attempt)
                 cmd_bytes = codec.encode(cmd)
                 bus.put(keys.cmd_key(run_id, robot), cmd_bytes)
+                clock.finish(tick.step, reading.attempt)
                 steps += 1
                 if record:
                     record.write(msgpack.packb([reading_bytes, cmd_bytes]))
