@@ -135,7 +135,7 @@ from scipy import ndimage
 from agents import phd as phdlib
 from agents import planner
 from agents.config import RobotConfig
-from agents.geodesic import FreeSpaceGraph, next_waypoint
+from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint
 from agents.partition import adjacent_pairs, power_diagram
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
@@ -168,7 +168,8 @@ Outgoing = tuple[int, object]  # (addressee robot id, message)
 
 #: What trying a step again does not undo: fixed settings, caches of pure functions, the step itself
 #: (replaced), the messages that came (sorted by try on the new start), the log of rejections.
-_NOT_RESTORED = frozenset({"geometry", "config", "model", "_kernels", "cur", "early", "rejected", "_at_step_start"})
+_NOT_RESTORED = frozenset({"geometry", "config", "model", "_kernels", "graphs", "cur", "early", "rejected",
+                           "_at_step_start"})
 #: Restored by reference, not copied: the free-space graph (replaced when the map changes; in place it
 #: only caches distance fields, which are the same whoever computed them).
 _RESTORED_AS_IS = frozenset({"_graph"})
@@ -311,7 +312,8 @@ class _StepState:
 class RobotCore:
     """The state machine of robot ``robot_id`` (see the module docstring)."""
 
-    def __init__(self, robot_id: int, geometry: GridGeometry, config: RobotConfig | None = None) -> None:
+    def __init__(self, robot_id: int, geometry: GridGeometry, config: RobotConfig | None = None,
+                 graphs: GraphCache | None = None) -> None:
         self.id = int(robot_id)
         self.geometry = geometry
         self.config = cfg = config or RobotConfig()
@@ -343,6 +345,7 @@ class RobotCore:
         self.early: list = []  # messages of the next step that arrived before it began
         self.rejected: list[str] = []  # reasons of ignored messages (also logged)
         self._kernels = phdlib.KernelCache(max_entries=2)
+        self.graphs = graphs or GraphCache()  # shared with the other robots of this process, if it runs several
         self._graph: FreeSpaceGraph | None = None
         self._dist_self: np.ndarray | None = None
         self._started = False
@@ -589,7 +592,7 @@ class RobotCore:
                 return "partial normalisers do not match my measurements"
         if isinstance(msg, LinkUpdate):
             mine = self.cur.sensors.get(self.id)
-            in_view = int(np.isin(msg.kept_cells, mine.fov).sum()) if mine is not None else 0
+            in_view = int(_in_sorted(msg.kept_cells, mine.fov).sum()) if mine is not None else 0
             if msg.kept_weights_in_view.size != in_view:
                 return f"{msg.kept_weights_in_view.size} kept weights for {in_view} kept cells in my view"
         if isinstance(msg, TotalNormaliser):
@@ -737,7 +740,7 @@ class RobotCore:
         At step 0 the robot's initial holdings are its cell (module docstring).
         """
         cur, cfg, g = self.cur, self.config, self.geometry
-        graph = self._graph or FreeSpaceGraph(self.states, g)
+        graph = self._graph or self.graphs.graph(self.states, g)
         self._graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
         link_nodes = graph.snap(poses[1:]).tolist() if cfg.share_fields and links else []  # one call for all
@@ -825,8 +828,7 @@ class RobotCore:
                 introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
                 introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
                 handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
-                kept_cells=kept_cells, kept_weights_in_view=new_w[kept[np.isin(kept, cur.sensors[j].fov,
-                                                                                 assume_unique=True)]],
+                kept_cells=kept_cells, kept_weights_in_view=new_w[kept[_in_sorted(kept, cur.sensors[j].fov)]],
                 attempt=cur.attempt)))
         self.held = keep
         cur.kept = keep
@@ -1110,6 +1112,15 @@ def _sorted_unique(cells: np.ndarray) -> np.ndarray:
     if cells.size < 2 or bool(np.all(cells[1:] > cells[:-1])):
         return cells
     return np.unique(cells)
+
+
+def _in_sorted(values: np.ndarray, sorted_cells: np.ndarray) -> np.ndarray:
+    """``np.isin(values, sorted_cells)`` for an increasing ``sorted_cells`` (a sensor's view): one binary
+    search per value instead of sorting both."""
+    if sorted_cells.size == 0:
+        return np.zeros(np.shape(values), dtype=bool)
+    at = np.minimum(np.searchsorted(sorted_cells, values), sorted_cells.size - 1)
+    return sorted_cells[at] == values
 
 
 def _field_at(field_grid: np.ndarray, g: GridGeometry, p_m: np.ndarray) -> float:

@@ -22,12 +22,16 @@ The grid model used here:
 All lengths are in metres (names end in ``_m``). Everything is pure: no I/O,
 no global state; a graph is immutable once built and is cheap enough to
 rebuild every step as the known map grows (under 1 ms on 100 x 100).
+A :class:`GraphCache` lets the robots of one process that know the same
+free cells share one graph and its distance fields (a memo: what a robot
+computes never depends on it).
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+import weakref
 import zlib
 from collections import OrderedDict
 
@@ -60,9 +64,11 @@ class FreeSpaceGraph:
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees", "_digest")
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees", "_digest",
+                 "_users", "__weakref__")
 
-    #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100.
+    #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
+    #: that robots share (:class:`GraphCache`) keeps up to two per robot, if that is more.
     MAX_TREES = 64
 
     #: How the graph is built from the free mask (neighbours, corner rule, edge lengths); part of
@@ -112,6 +118,7 @@ class FreeSpaceGraph:
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
         self._digest: int | None = None
+        self._users = 1  # the robots that took it from a GraphCache
 
     @property
     def n_nodes(self) -> int:
@@ -138,11 +145,7 @@ class FreeSpaceGraph:
         field is the one they would compute themselves (:meth:`adopt_tree`).
         """
         if self._digest is None:
-            h = hashlib.blake2b(digest_size=8)
-            h.update(np.asarray([self.GRAPH_FORMAT, *self.free.shape], dtype="<i8").tobytes())
-            h.update(np.asarray([self.geometry.resolution_m], dtype="<f8").tobytes())
-            h.update(np.packbits(self.free).tobytes())
-            self._digest = int.from_bytes(h.digest(), "little") >> 1
+            self._digest = _graph_digest(self.free, self.geometry.resolution_m)
         return self._digest
 
     def _compute(self, nodes: list[int]) -> None:
@@ -154,7 +157,7 @@ class FreeSpaceGraph:
             self._trees[node] = (d, p)
 
     def _trim(self, keep: int) -> None:
-        while len(self._trees) > max(self.MAX_TREES, keep):
+        while len(self._trees) > max(self.MAX_TREES, 2 * self._users, keep):
             self._trees.popitem(last=False)
 
     def has_field(self, node: int) -> bool:
@@ -343,6 +346,49 @@ class FreeSpaceGraph:
         out = np.full((*lead, self.geometry.size), fill, dtype=float)
         out[..., self.flat_of_node] = node_values
         return out.reshape(*lead, *self.geometry.shape)
+
+
+def _graph_digest(free: np.ndarray, resolution_m: float) -> int:
+    """:attr:`FreeSpaceGraph.digest` of the graph over the free mask ``free`` ``(ny, nx)``."""
+    h = hashlib.blake2b(digest_size=8)
+    h.update(np.asarray([FreeSpaceGraph.GRAPH_FORMAT, *free.shape], dtype="<i8").tobytes())
+    h.update(np.asarray([resolution_m], dtype="<f8").tobytes())
+    h.update(np.packbits(free).tobytes())
+    return int.from_bytes(h.digest(), "little") >> 1
+
+
+class GraphCache:
+    """The free-space graphs of the robots of one process, shared by those that know the same free cells.
+
+    Robots whose known free cells are the same have the same graph, so the
+    distance fields one of them computes (or rebuilds from a peer's tree) are
+    bit-identical to those another would compute: sharing the graph shares
+    its fields, and a robot whose link's field is already kept neither
+    rebuilds nor computes it. After exploration every robot knows the same
+    map, and the robots of an in-memory run (or of a process that runs
+    several) compute each field once. A robot alone in its process gains
+    nothing and loses nothing. Graphs are held weakly: a graph lives while a
+    robot uses it.
+    """
+
+    def __init__(self) -> None:
+        self._graphs: weakref.WeakValueDictionary[int, FreeSpaceGraph] = weakref.WeakValueDictionary()
+
+    def graph(self, states: np.ndarray, geometry: GridGeometry) -> FreeSpaceGraph:
+        """The graph over ``states == FREE``: the one another robot uses if its free cells are the same."""
+        states = np.asarray(states)
+        if states.shape != geometry.shape:
+            raise ConfigError(f"have shape {states.shape}, geometry says {geometry.shape}", "states")
+        free = states == FREE
+        key = _graph_digest(free, geometry.resolution_m)
+        graph = self._graphs.get(key)
+        if graph is not None and graph.geometry == geometry and np.array_equal(graph.free, free):
+            graph._users += 1
+            return graph
+        graph = FreeSpaceGraph(states, geometry)
+        graph._digest = key
+        self._graphs[key] = graph
+        return graph
 
 
 _CODE_DY = np.array([dy for dy, _ in _OFFSETS] + [0], dtype=np.int64)

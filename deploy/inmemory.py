@@ -17,6 +17,7 @@ import numpy as np
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
+from agents.geodesic import GraphCache
 from agents.router import InMemoryRouter
 from world.metrics import ospa
 from world.sim import World
@@ -39,8 +40,11 @@ class InMemoryRun:
     metrics: list[StepMetrics] = field(default_factory=list)
 
     @classmethod
-    def create(cls, world: World, config: RobotConfig | None = None) -> "InMemoryRun":
-        cores = {i: RobotCore(i, world.geometry, config) for i in world.robots}
+    def create(cls, world: World, config: RobotConfig | None = None, share_graphs: bool = True) -> "InMemoryRun":
+        """The run of ``world``'s robots; their cores share one graph cache (``agents.geodesic.GraphCache``)
+        unless ``share_graphs`` is False (each then has its own, as a robot alone in its process)."""
+        graphs = GraphCache() if share_graphs else None
+        cores = {i: RobotCore(i, world.geometry, config, graphs) for i in world.robots}
         return cls(world, InMemoryRouter(cores))
 
     def redo(self, dead: list[int]) -> dict:
@@ -158,7 +162,8 @@ def run_inmemory(sc, out: Path) -> dict:
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
-    cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
+    graphs = GraphCache()  # the cores share graphs and fields (a memo: results are the same)
+    cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs) for i in world.robots}
     kills = InMemoryKills(f.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)
     router = InMemoryRouter(dict(cores), on_delivery=kills.on_delivery)  # (a kill takes a core out of it)
     csv_sink = CsvSink(out)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.core import RobotCore
+from agents.geodesic import GraphCache
 from agents.router import InMemoryRouter
 from deploy import scenario as scen
 from deploy.inmemory import InMemoryRun
@@ -46,14 +47,19 @@ def _update(h, *arrays) -> None:
         h.update(a.tobytes())
 
 
-def mission_fingerprint(mission: dict, robot: dict | None = None) -> list[str]:
-    """The per-step digests (hex) of the in-memory mission with these scenario overrides."""
+def mission_fingerprint(mission: dict, robot: dict | None = None, shared: bool = False) -> list[str]:
+    """The per-step digests (hex) of the in-memory mission with these scenario overrides.
+
+    ``shared``: the cores share one :class:`~agents.geodesic.GraphCache` (as the in-memory engine's do);
+    else each has its own, as a robot alone in its process.
+    """
     sc = scen.with_overrides(scen.Scenario(), mission=mission, robot=robot or {})
     sc, _ = scen.resolve_map(sc)
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
-    cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
+    graphs = GraphCache() if shared else None
+    cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs) for i in world.robots}
     run = InMemoryRun(world, InMemoryRouter(dict(cores)))
     out = []
     for _ in range(sc.steps):

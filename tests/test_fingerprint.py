@@ -22,3 +22,11 @@ def test_a_seeded_mission_matches_its_recorded_fingerprint_step_by_step(name):
     assert len(got) == len(expected)
     first = next((k for k, (a, b) in enumerate(zip(got, expected)) if a != b), None)
     assert first is None, f"{name}: step {first} differs from the recorded fingerprint (and maybe later ones)"
+
+
+@pytest.mark.parametrize("name", sorted(MISSIONS))
+def test_robots_sharing_their_graphs_and_fields_give_the_same_mission(name):
+    # The in-memory engine's cores share one GraphCache: after exploration each field is computed once
+    # instead of rebuilt by every link. A memo must not change a bit.
+    expected = json.loads(FILE.read_text())[name]
+    assert mission_fingerprint(*MISSIONS[name], shared=True) == expected

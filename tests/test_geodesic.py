@@ -527,3 +527,27 @@ def test_a_full_field_is_taken_on_its_word_but_what_a_robot_sends_on_is_its_own(
     np.testing.assert_array_equal(graph.fields(np.array([2]))[0], fake)  # taken on the peer's word...
     np.testing.assert_array_equal(graph.own_field(2), true)  # ...but what it sends on is its own
     assert FreeSpaceGraph(states, GridGeometry(0.5, (0.0, 0.0), states.shape)).digest != graph.digest
+
+
+def test_a_graph_cache_shares_a_graph_between_equal_free_masks_only():
+    import gc
+
+    from agents.geodesic import GraphCache
+    states = np.full((6, 7), FREE, dtype=np.int8)
+    states[2, 1:6] = OCCUPIED
+    g = _geom(states, 0.5)
+    cache = GraphCache()
+    a = cache.graph(states, g)
+    other = states.copy()
+    other[0, 0] = UNKNOWN
+    b = cache.graph(other, g)
+    assert cache.graph(states.copy(), g) is a and b is not a and cache.graph(other, g) is b
+    assert a.digest == FreeSpaceGraph(states, g).digest and b.digest != a.digest
+    np.testing.assert_array_equal(a.fields(np.array([0]))[0], FreeSpaceGraph(states, g).fields(np.array([0]))[0])
+    coarser = GridGeometry(1.0, g.origin_m, g.shape)
+    assert cache.graph(states, coarser) is not a  # the same cells at another resolution: another graph
+    del a, b
+    gc.collect()
+    assert len(cache._graphs) == 0  # held weakly: a graph no robot uses is gone
+    with pytest.raises(ConfigError):
+        cache.graph(states[:5], g)

@@ -19,10 +19,10 @@ from world.sim import World, WorldConfig
 from world.targets import TargetModel
 
 
-def _run(map_name="procedural:2", robots=4, targets=6, seed=1, config=None):
+def _run(map_name="procedural:2", robots=4, targets=6, seed=1, config=None, share_graphs=True):
     grid = load_map(map_name)
     world = World(grid, fleet_starts(grid, robots), WorldConfig(targets=TargetModel(count=targets)), seed=seed)
-    return InMemoryRun.create(world, config)
+    return InMemoryRun.create(world, config, share_graphs)
 
 
 def _total_mass(run):
@@ -198,9 +198,11 @@ def test_paper_mission_explores_and_switches_strategies():
     assert every <= seen
 
 
-def _known_map_run(config, unknown_to=None):
-    """Every robot knows the map before it starts (robot ``unknown_to`` all but its farthest free cell)."""
-    run = _run(robots=5, config=config)
+def _known_map_run(config, unknown_to=None, share_graphs=False):
+    """Every robot knows the map before it starts (robot ``unknown_to`` all but its farthest free cell).
+
+    By default each core has its own graph cache, as a robot alone in its process: fields travel."""
+    run = _run(robots=5, config=config, share_graphs=share_graphs)
     for c in run.router.cores.values():
         c.states[:] = run.world.grid.cells
     if unknown_to is not None:
@@ -256,6 +258,31 @@ def test_shared_distance_fields_change_nothing_and_replace_the_links_dijkstras(f
         assert st.field_tree.size == 0 and st.field_m[st.field_node] == 0.0
 
 
+def test_robots_of_one_process_share_the_fields_of_their_graph():
+    """Cores sharing a GraphCache and knowing the same map compute each field once: none is rebuilt from
+    a tree, every link's field is used, and the run equals that of cores alone."""
+    shared = _known_map_run(RobotConfig(), share_graphs=True)
+    alone = _known_map_run(RobotConfig())
+    for _ in range(8):
+        ms, ma = shared.step(), alone.step()
+        assert (ms.ospa_m, ms.est_count) == (ma.ospa_m, ma.est_count)
+        for i, c in shared.router.cores.items():
+            np.testing.assert_array_equal(c.weights, alone.router.cores[i].weights)
+            assert c.result.fields_used == alone.router.cores[i].result.fields_used
+    assert len({id(c._graph) for c in shared.router.cores.values()}) == 1
+    assert sum(c.fields_adopted for c in shared.router.cores.values()) == 0
+    assert sum(c.fields_adopted for c in alone.router.cores.values()) > 0
+
+
+def test_in_sorted_is_isin():
+    from agents.core import _in_sorted
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        cells = np.unique(rng.integers(0, 40, rng.integers(0, 15)))
+        values = rng.integers(-2, 45, rng.integers(0, 20)).astype(rng.choice([np.int32, np.int64]))
+        np.testing.assert_array_equal(_in_sorted(values, cells), np.isin(values, cells))
+
+
 def test_a_field_from_another_map_is_not_used():
     """A link that knows different free space sends a field with another digest: it is computed, not taken."""
     run = _known_map_run(RobotConfig(), unknown_to=1)
@@ -273,7 +300,7 @@ def test_a_field_from_another_map_is_not_used():
 
 def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
     """share_fields is per robot: off, a robot computes every field itself even when its links send theirs."""
-    run = _run(robots=5)
+    run = _run(robots=5, share_graphs=False)
     off = RobotConfig(share_fields=False)
     run.router.cores[0] = RobotCore(0, run.world.geometry, off)
     for c in run.router.cores.values():

@@ -46,6 +46,7 @@ import numpy as np
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
+from agents.geodesic import GraphCache
 from protocol import codec, keys
 from protocol.io import lockstep
 from protocol.io import recording as rec_mod
@@ -286,9 +287,10 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             loop = asyncio.get_running_loop()
             bus = Bus(session, loop)
             clock = lockstep.Clock(bus, run_id, f"robots {ids}")  # before the tokens: no tick is missed
+            graphs = GraphCache()  # the robots of this process share graphs and fields (a memo)
             for i in ids:
                 mf = faults.seeded(fault_seed, i) if faults is not None else None
-                task = RobotTask(RobotCore(i, geometry, config), bus, run_id, rec, log_every, faults=mf)
+                task = RobotTask(RobotCore(i, geometry, config, graphs), bus, run_id, rec, log_every, faults=mf)
                 tasks[i] = task
                 bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
