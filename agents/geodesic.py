@@ -62,10 +62,14 @@ class FreeSpaceGraph:
         flat_of_node: ``(n_nodes,)`` int64, flat cell index of each node
             (increasing).
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
+        node_toward: ``(n_nodes, 9)`` int32, the node a node's edge toward
+            each direction of :data:`_OFFSETS` leads to, ``-1`` where there is
+            no edge (column :data:`NO_PREDECESSOR` is all ``-1``): how a
+            compact tree's codes are read (:meth:`adopt_tree`).
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "_centres_m", "_trees", "_digest",
-                 "_users", "__weakref__")
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees",
+                 "_digest", "_users", "__weakref__")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
     #: that robots share (:class:`GraphCache`) keeps up to two per robot, if that is more.
@@ -114,6 +118,8 @@ class FreeSpaceGraph:
         lengths_m = np.array([res * math.sqrt(2.0) if dy and dx else res for dy, dx in _OFFSETS])
         data = np.broadcast_to(lengths_m, (n, 8))[valid]
         self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
+        self.node_toward = np.concatenate([neighbour, np.full((n, 1), -1, dtype=np.int32)], axis=1)
+        self.node_toward.flags.writeable = False
         self._centres_m: np.ndarray | None = None
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
@@ -391,8 +397,6 @@ class GraphCache:
         return graph
 
 
-_CODE_DY = np.array([dy for dy, _ in _OFFSETS] + [0], dtype=np.int64)
-_CODE_DX = np.array([dx for _, dx in _OFFSETS] + [0], dtype=np.int64)
 
 
 def _code_lengths_m(resolution_m: float) -> np.ndarray:
@@ -410,23 +414,12 @@ def _rebuild_field(graph: FreeSpaceGraph, code: np.ndarray, root: int) -> np.nda
     Nodes without a predecessor other than ``root`` are unreachable (inf).
     """
     n, g = graph.n_nodes, graph.geometry
-    ny, nx = g.shape
-    flat = graph.flat_of_node
-    iy, ix = np.divmod(flat, nx)
     has = code != NO_PREDECESSOR
-    dy, dx = _CODE_DY[code], _CODE_DX[code]
-    py, px = iy + dy, ix + dx
-    inside = (py >= 0) & (py < ny) & (px >= 0) & (px < nx)
-    if not bool(np.all(inside | ~has)):
-        return None
-    free = graph.free.reshape(-1)
-    py, px = np.where(inside, py, iy), np.where(inside, px, ix)
-    pflat = py * nx + px
-    edge = free[pflat] & free[iy * nx + px] & free[py * nx + ix]  # a diagonal edge needs both cut-past cells free
-    if not bool(np.all(edge | ~has)):
-        return None
     me = np.arange(n, dtype=np.int64)
-    pred = np.where(has, graph.node_of_flat[pflat], me)  # a node without predecessor: itself
+    toward = graph.node_toward.reshape(-1)[me * 9 + code]  # the node each code names (-1: no such edge)
+    if bool(np.any(has & (toward < 0))):
+        return None
+    pred = np.where(has, toward, me)  # a node without predecessor: itself
     w = _code_lengths_m(g.resolution_m)[code]
     depth = has.astype(np.int64)
     anc = pred
