@@ -380,6 +380,9 @@ class GraphCache:
     def __init__(self) -> None:
         self._graphs: weakref.WeakValueDictionary[int, FreeSpaceGraph] = weakref.WeakValueDictionary()
 
+    def __reduce__(self):
+        return GraphCache, ()  # a memo: a copy (pickled, deep-copied) starts empty
+
     def graph(self, states: np.ndarray, geometry: GridGeometry) -> FreeSpaceGraph:
         """The graph over ``states == FREE``: the one another robot uses if its free cells are the same."""
         states = np.asarray(states)

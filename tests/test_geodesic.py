@@ -551,3 +551,16 @@ def test_a_graph_cache_shares_a_graph_between_equal_free_masks_only():
     assert len(cache._graphs) == 0  # held weakly: a graph no robot uses is gone
     with pytest.raises(ConfigError):
         cache.graph(states[:5], g)
+
+
+def test_a_graph_cache_copies_empty():
+    import copy
+    import pickle
+
+    from agents.geodesic import GraphCache
+    states = np.full((3, 3), FREE, dtype=np.int8)
+    cache = GraphCache()
+    kept = cache.graph(states, _geom(states, 1.0))
+    for twin in (pickle.loads(pickle.dumps(cache)), copy.deepcopy(cache)):
+        assert isinstance(twin, GraphCache) and len(twin._graphs) == 0
+        assert twin.graph(states, kept.geometry) is not kept
