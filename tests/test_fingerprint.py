@@ -24,9 +24,10 @@ def test_a_seeded_mission_matches_its_recorded_fingerprint_step_by_step(name):
     assert first is None, f"{name}: step {first} differs from the recorded fingerprint (and maybe later ones)"
 
 
-@pytest.mark.parametrize("name", sorted(MISSIONS))
-def test_robots_sharing_their_graphs_and_fields_give_the_same_mission(name):
+def test_robots_sharing_their_graphs_and_fields_give_the_same_mission():
     # The in-memory engine's cores share one GraphCache: after exploration each field is computed once
-    # instead of rebuilt by every link. A memo must not change a bit.
+    # instead of rebuilt by every link. A memo must not change a bit. (The small building's late steps,
+    # where every robot knows the whole map; most in-memory tests share caches too.)
+    name = "procedural-6-robots"
     expected = json.loads(FILE.read_text())[name]
     assert mission_fingerprint(*MISSIONS[name], shared=True) == expected

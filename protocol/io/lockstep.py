@@ -2,7 +2,8 @@
 
 :class:`Clock` collects the world's clock ticks (and notices the world's
 death) in the background; robots iterate over the ticks in order (a tick
-of a try the world has begun again is skipped) and can ask, while a step
+of a try the world has begun again is skipped, and so is the tick of a try
+the process's robots have already commanded: see :meth:`Clock.finish`) and can ask, while a step
 runs, whether the world has begun the step again (a robot died before it
 commanded) or moved past it (then the world has retired them: it only
 advances once every live robot has commanded). ``query_reading`` asks the world for a robot's sensor reading
