@@ -114,9 +114,7 @@ class FreeSpaceGraph:
         # Row-major selection keeps rows grouped and columns increasing.
         indptr = np.zeros(n + 1, dtype=np.int32)
         np.cumsum(np.bitwise_count(valid.view(np.uint64).reshape(-1)), out=indptr[1:])
-        res = geometry.resolution_m
-        lengths_m = np.array([res * math.sqrt(2.0) if dy and dx else res for dy, dx in _OFFSETS])
-        data = np.broadcast_to(lengths_m, (n, 8))[valid]
+        data = np.broadcast_to(_code_lengths_m(geometry.resolution_m)[:8], (n, 8))[valid]
         self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
         self.node_toward = np.concatenate([neighbour, np.full((n, 1), -1, dtype=np.int32)], axis=1)
         self.node_toward.flags.writeable = False
@@ -403,7 +401,8 @@ class GraphCache:
 
 
 def _code_lengths_m(resolution_m: float) -> np.ndarray:
-    """The edge length [m] toward each code's neighbour (0 for :data:`NO_PREDECESSOR`), as ``__init__``."""
+    """The edge length [m] toward each direction of :data:`_OFFSETS` (then 0, for :data:`NO_PREDECESSOR`):
+    the graph's edges and the rebuilt fields add the very same values."""
     return np.array([resolution_m * math.sqrt(2.0) if dy and dx else resolution_m for dy, dx in _OFFSETS] + [0.0])
 
 

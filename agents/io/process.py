@@ -102,9 +102,7 @@ class RobotTask:
         self.bus.put(key, frame)
         self.messages_sent += 1
         self.bytes_sent += len(frame)
-        counts = self.sent_by_kind.get(key.rpartition("/")[2])
-        if counts is None:
-            counts = self.sent_by_kind[key.rpartition("/")[2]] = [0, 0]
+        counts = self.sent_by_kind.setdefault(key.rpartition("/")[2], [0, 0])
         counts[0] += 1
         counts[1] += len(frame)
 
