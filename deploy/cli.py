@@ -272,7 +272,7 @@ def make_parser() -> argparse.ArgumentParser:
     _world_parser(p)
     p.add_argument("--await-supervisor", type=int, default=None, metavar="PID",
                    help="start step 0 only once the supervisor is live, and go only once it has left; PID is the "
-                        "supervisor's, this process's parent (if the parent goes before its token appears, so does the world)")
+                        "supervisor's (if that process goes before its token appears, so does the world)")
     _recording_args(p)
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=cmd_world)

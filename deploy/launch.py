@@ -1,4 +1,4 @@
-"""Start and stop scout processes (spawned, never forked), and never leave one behind."""
+"""Start and stop scout processes, and never leave one behind (a run's world and robots: :mod:`deploy.zygote`)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,20 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def scout_command(*args: str) -> list[str]:
     """The command line that runs ``scout ARGS`` with this interpreter."""
     return [sys.executable, "-m", "deploy.cli", *args]
+
+
+def process_name(pid: int) -> str:
+    """A process's name (``comm``: ``scout-world``, ``scout-robot-3`` for a run's forked processes); "" if gone."""
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
 
 
 def spawn(args: Sequence[str], log_path: str | None = None, env: dict | None = None) -> subprocess.Popen:

@@ -51,7 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from deploy import scenario as scen
-from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
+from deploy.launch import spawn, stop, wait_for_endpoint
+from deploy.zygote import Forked, Zygote
 from deploy.monitor import CsvSink, Monitor, StepRecord, audit_window, progress_line
 from protocol import codec, keys
 from protocol.io import recording
@@ -151,14 +152,14 @@ class FaultInjector:
 class Fleet:
     """The processes of one run: the world (the Zenoh router unless one is given) and the robot processes."""
 
-    world: subprocess.Popen
+    world: Forked
     world_log: Path
-    robots: list[subprocess.Popen] = field(default_factory=list)
+    robots: list[Forked] = field(default_factory=list)
     robot_logs: list[Path] = field(default_factory=list)
     robot_ids: list[list[int]] = field(default_factory=list)  # the robots each robot process holds
 
     @property
-    def processes(self) -> list[subprocess.Popen]:
+    def processes(self) -> list[Forked]:
         return [self.world, *self.robots]
 
 
@@ -363,9 +364,16 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
     outcome = Outcome()
     t_start = time.monotonic()
-    world_cmd = scout_command("world", "--run", run_id, "--scenario", str(scenario_path),
-                              "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args())
-    fleet = Fleet(spawn(world_cmd, str(out / "world.log")), out / "world.log")
+    world_args = ["world", "--run", run_id, "--scenario", str(scenario_path),
+                  "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args()]
+    # The world and the robots are forked by the run's zygote, which imports their packages once.
+    spawn_limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
+    zygote = Zygote(str(out), str(out / "zygote.log"))
+    try:
+        fleet = Fleet(zygote.spawn(world_args, out / "world.log", "scout-world", spawn_limit_s), out / "world.log")
+    except RuntimeError as e:
+        zygote.close()
+        raise RuntimeError(f"{e}: {_last_line(out / 'zygote.log')}") from None
     injector = None
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
 
@@ -393,9 +401,10 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         ids = list(range(m.robots)) if world_up else []
         for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
             name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
-            fleet.robots.append(spawn(scout_command(
-                "robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
-                "--stats-dir", str(parts), *rec_args(name), *client.as_args()), str(out / f"{name}.log")))
+            fleet.robots.append(zygote.spawn(
+                ["robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
+                 "--stats-dir", str(parts), *rec_args(name), *client.as_args()], out / f"{name}.log",
+                f"scout-{name}", spawn_limit_s))
             fleet.robot_logs.append(out / f"{name}.log")
             fleet.robot_ids.append(g)
         injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
@@ -412,6 +421,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         signal.signal(signal.SIGINT, old_handlers[0])
         signal.signal(signal.SIGTERM, old_handlers[1])
         stop(fleet.processes)
+        zygote.close()
         wall = time.monotonic() - t_start
         csv_sink.close()
         recording.close_recording(sup_rec)

@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.launch import process_name
+
 #: Free area per robot of the paper mission [m^2] (8532 m^2 of free space, 20 robots).
 FREE_AREA_PER_ROBOT_M2 = 8532.0 / 20.0
 #: About the share of a procedural building's area that is free (its walls take the rest).
@@ -189,7 +191,7 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
                 start, explored_at_start = step, frac
                 marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
             elif start is not None and step >= start + window // 2 and not pss:
-                pss = [v for pid, line in _processes_of(run_out).items() if " deploy.cli robot " in line
+                pss = [v for pid, line in _processes_of(run_out).items() if process_name(pid).startswith("scout-robot")
                        if (v := pss_mb(pid)) is not None]
             if start is not None and step >= start + window:
                 marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
@@ -221,7 +223,7 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
 
 
 def _processes_of(out: Path) -> dict[int, str]:
-    """Live processes whose command line names ``out`` (every child of a run does): pid -> line."""
+    """Live processes whose command line names ``out`` (every process of a run does): pid -> line."""
     found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():

@@ -85,7 +85,7 @@ def fov_free_area_m2(model, free_mask, fov_cells) -> float:
 
 
 def run_processes(text: str) -> dict[int, str]:
-    """Live processes whose command line contains ``text`` (every child of a run names its folder): pid -> line."""
+    """Live processes whose command line contains ``text`` (every process of a run names its folder): pid -> line."""
     found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
@@ -105,8 +105,10 @@ def processes_mentioning(text: str) -> list[int]:
 
 
 def pids_of_role(out: Path, role: str) -> list[int]:
-    """Pids of the run's ``scout <role>`` processes (role: world, robot)."""
-    return [pid for pid, line in run_processes(str(out)).items() if f" deploy.cli {role} " in line]
+    """Pids of the run's ``scout <role>`` processes (role: world, robot): their names say (``scout-robot-1``)."""
+    from deploy.launch import process_name
+
+    return [pid for pid in run_processes(str(out)) if process_name(pid).startswith(f"scout-{role}")]
 
 
 def start_cli_run(out: Path, *extra: str) -> subprocess.Popen:

@@ -280,6 +280,7 @@ def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_
     """Robot 1's process is SIGKILLed as soon as it exists, long before it can declare its liveliness
     token: the supervisor's spawned token for it vanishes, the world retires it before step 0, and the run
     is byte for byte the run in which robot 1 is killed inside step 0, by either engine."""
+    from deploy.launch import process_name
     from helpers import run_processes, start_cli_run
 
     out = tmp_path / "startup"
@@ -289,8 +290,7 @@ def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_
         deadline = time.monotonic() + 60
         victim = None
         while victim is None and time.monotonic() < deadline:
-            victim = next((pid for pid, line in run_processes(str(out)).items()
-                           if " deploy.cli robot " in line and " --ids 1 " in line), None)
+            victim = next((pid for pid in run_processes(str(out)) if process_name(pid) == "scout-robot-1"), None)
             time.sleep(0.01)
         assert victim is not None, "robot 1's process never appeared"
         os.kill(victim, signal.SIGKILL)

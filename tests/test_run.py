@@ -283,7 +283,7 @@ def test_ctrl_c_stops_every_process_even_a_hung_one_and_keeps_what_was_recorded(
     proc = start_cli_run(out)
     try:
         wait_for_steps(out, proc, 15)
-        assert len(processes_mentioning(str(out))) == 5  # the supervisor, the world and 3 robots
+        assert len(processes_mentioning(str(out))) == 6  # the supervisor, its zygote, the world and 3 robots
         os.kill(pids_of_role(out, "robot")[0], 19)  # SIGSTOP: a robot that hangs must be killed too
         proc.send_signal(2)  # SIGINT, as Ctrl-C in a terminal
         assert proc.wait(60) == 130

@@ -60,6 +60,17 @@ from world.sim import World
 log = logging.getLogger("scout.world")
 
 
+
+def _process_exists(pid: int) -> bool:
+    """Whether process ``pid`` still exists (the supervisor need not be this process's parent: a zygote forks it)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
 @dataclass(frozen=True)
 class WorldRunSettings:
     """How the world process runs (not what it simulates)."""
@@ -68,8 +79,8 @@ class WorldRunSettings:
     steps: int  # number of lock-steps to simulate
     expected_robots: int  # robots 0..n-1 the world waits for at start-up
     report_every_s: float = 5.0  # while a step waits, publish a WaitReport this often [s] (never decides)
-    # With a supervisor (the pid of this process's parent), start only once it is live and go only once it
-    # has left; if the parent is gone before its token appears, the world gives up. None: no supervisor.
+    # With a supervisor (its pid), start only once it is live and go only once it has left; if that process
+    # is gone before its token appears, the world gives up. None: no supervisor.
     supervisor_pid: int | None = None
 
 
@@ -216,7 +227,7 @@ class WorldServer:
             try:
                 await asyncio.wait_for(self._changed.wait(), self.run.report_every_s)
             except TimeoutError:
-                if self._supervisor_absent and os.getppid() != self.run.supervisor_pid:
+                if self._supervisor_absent and not _process_exists(self.run.supervisor_pid):
                     raise ScoutError("the supervisor that started this world exited before it came alive") from None
                 waited_s += self.run.report_every_s
                 text = self._waiting_for()[:3900] + f" (waited {waited_s:.0f} s)"
