@@ -147,6 +147,15 @@ def serve(tag: str) -> int:
     return 0
 
 
+def _running(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie (an orphan's zombie waits for whoever adopted it)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):
+        return False
+
+
 class Forked:
     """A process the zygote forked, seen like a :class:`subprocess.Popen`: ``pid``, ``args``, ``returncode``,
     ``poll``, ``wait``, ``send_signal``, ``kill``, ``terminate``."""
@@ -225,7 +234,7 @@ class Zygote:
         with self._changed:
             if pid in self._codes:
                 return self._codes[pid]
-            if self._eof and not os.path.exists(f"/proc/{pid}"):
+            if self._eof and not _running(pid):
                 return 255
             return None
 
