@@ -110,12 +110,14 @@ def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_
 
 
 def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in_the_next_step(tmp_path, monkeypatch):
-    """The first robot to report step 8 is killed at once, and the others are frozen for 0.5 s (below the
-    3 s lease). Its report comes with its command, so its death usually reaches the world while step 8
-    still waits for the others: its command stands, and it is retired at the end of step 8 (when the others
-    had commanded too, it dies in step 9 before its command). Either way the run equals the in-memory run
-    in which it dies before its command in the first step it is missing from: its move of step 8 and its
-    sensing at step 9's start are the same in both (``World.retire``)."""
+    """The first robot whose command of step 8 the supervisor sees (the full audit subscribes to every key
+    of the run) is killed at once, and the others are frozen for 0.5 s (below the 3 s lease). Its command
+    is on its way to the world before its death, so its death usually reaches the world while step 8 still
+    waits for the others: its command stands, and it is retired at the end of step 8 (when the others had
+    commanded too, it dies in step 9 before its command). Either way the run equals the in-memory run in
+    which it dies before its command in the first step it is missing from: its move of step 8 and its
+    sensing at step 9's start are the same in both (``World.retire``). (Its estimates and status go before
+    its command, so a kill at their sight could come before the command.)"""
     from deploy import run as runmod
     from deploy.inmemory import run_inmemory
     from deploy.monitor import Monitor
@@ -130,9 +132,9 @@ def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in
 
     dispatch = Monitor.dispatch
 
-    def kill_at_first_report_of_step_8(self, key, data):
+    def kill_at_first_command_of_step_8(self, key, data):
         dispatch(self, key, data)
-        if "/est/" in key and codec.peek_step(data) == 8 and "killed" not in fleet:
+        if "/world/cmd/" in key and codec.peek_step(data) == 8 and "killed" not in fleet:
             fleet["killed"] = robot = int(key.rsplit("/", 1)[1])
             procs = fleet["injector"].robots
             others = [p for i, p in enumerate(procs) if i != robot]
@@ -142,8 +144,9 @@ def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in
             fleet["loop"].call_later(0.5, lambda: [p.send_signal(signal.SIGCONT) for p in others])
 
     monkeypatch.setattr(runmod.FaultInjector, "on_step", capture)
-    monkeypatch.setattr(Monitor, "dispatch", kill_at_first_report_of_step_8)
-    mission = dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2, log_every_steps=20)
+    monkeypatch.setattr(Monitor, "dispatch", kill_at_first_command_of_step_8)
+    mission = dict(map="procedural:3", robots=4, targets=6, duration_s=16.0, seed=2, log_every_steps=20,
+                   neighbour_audit="full")
     s = run_mission(scen.from_dict({"mission": mission}), tmp_path / "processes", run_id="after")
     robot = fleet["killed"]
     assert s["stalled"] is None and s["steps_evaluated"] == 16

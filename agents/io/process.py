@@ -84,7 +84,7 @@ class RobotTask:
         # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
-        self.progress = asyncio.Event()  # set whenever a message is taken in
+        self.taken_in = 0  # messages taken in (progress, looked at only when a wait times out)
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
         self._last_step_done = -1
@@ -166,7 +166,7 @@ class RobotTask:
             return
         out = self.core.receive(msg)
         self.cpu_s["core"] += time.thread_time() - t
-        self.progress.set()
+        self.taken_in += 1
         self.send(out)
 
     def _resend(self, req: Resend) -> None:
@@ -218,6 +218,7 @@ class RobotTask:
         waited_s = 0.0
         report_s = 5.0
         quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
+        seen = self.taken_in
         while not self.done.is_set():
             if clock.latest[0] > tick.step:
                 raise Retired(f"robot {self.id}: the world is at step {clock.latest[0]} while it is in step "
@@ -226,13 +227,15 @@ class RobotTask:
                 return True  # the world begins this step again: the next tick is that try
             if not clock.world_alive:
                 return False
-            self.progress.clear()
+            # Woken by the step's end or the clock only: messages that do not end the step are taken in
+            # by the inbox's callback without waking this loop; a timeout with none taken in is no progress.
             clock.changed.clear()
-            waits = [asyncio.ensure_future(e.wait()) for e in (self.done, self.progress, clock.changed)]
+            waits = [asyncio.ensure_future(e.wait()) for e in (self.done, clock.changed)]
             done, pending = await asyncio.wait(waits, timeout=quiet_s, return_when=asyncio.FIRST_COMPLETED)
             for w in pending:
                 w.cancel()
-            if done:
+            if done or self.taken_in != seen:
+                seen = self.taken_in
                 quiet_s = self.resend_after_s
             else:  # no progress for quiet_s: ask again (recovery, never a decision)
                 waited_s += quiet_s
