@@ -75,13 +75,17 @@ def cmd_world(args) -> int:
 
     world = build_world(args)
     steps, robots = args.steps, args.robots
+    fault_steps: frozenset[int] = frozenset()
     if args.scenario:
         from deploy import scenario as scen
 
         sc = scen.load(args.scenario)
         steps, robots = sc.steps, sc.mission.robots
+        if args.await_supervisor is not None:  # the supervisor carries out these (deploy.run.FaultInjector)
+            fault_steps = frozenset(at for _kind, _robot, at, _s in sc.faults.process_faults(robots, steps,
+                                                                                          sc.faults_seed))
     run = WorldRunSettings(run_id=args.run, steps=steps, expected_robots=robots,
-                           supervisor_pid=args.await_supervisor)
+                           supervisor_pid=args.await_supervisor, fault_steps=fault_steps)
     stats = asyncio.run(run_world(world, run, world_zenoh_settings(args), args.rrd, args.connect_url))
     rate = stats.steps_done / stats.wall_s if stats.wall_s > 0 else float("nan")
     print(f"world: {stats.steps_done} steps in {stats.wall_s:.2f} s ({rate:.1f} steps/s), "

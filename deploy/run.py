@@ -55,6 +55,7 @@ from deploy.launch import spawn, stop, wait_for_endpoint
 from deploy.zygote import Forked, Zygote
 from deploy.monitor import CsvSink, Monitor, StepRecord, audit_window, progress_line
 from protocol import codec, keys
+from protocol.messages import FaultsDone
 from protocol.io import recording
 from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 
@@ -92,7 +93,10 @@ class FaultInjector:
 
     The moment is drawn, from the faults' own seeded generator, uniformly
     inside the wall time the previous step took; a robot's faults act on the
-    process that holds it. What was done is listed in ``done``.
+    process that holds it. What was done is listed in ``done``. Once every
+    fault of a step is carried out, ``on_step_done(step)`` is called (the
+    supervisor then tells the world, which ends such a step only after that:
+    however late the supervisor sees a step begin, its faults act inside it).
     """
 
     faults: list  # (kind, robot, step, seconds), by step
@@ -100,11 +104,25 @@ class FaultInjector:
     per_process: int
     seed: int
     done: list = field(default_factory=list)
+    on_step_done: object = None  # callable(step), or None
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng([self.seed, 0x5EED])
         self._step_started: dict[int, float] = {}
         self._frozen: set = set()
+        self._left: dict[int, int] = {}  # step -> its faults not yet carried out
+        for _kind, _robot, at, _seconds in self.faults:
+            self._left[at] = self._left.get(at, 0) + 1
+
+    @property
+    def steps(self) -> frozenset[int]:
+        """The steps that have process faults."""
+        return frozenset(self._left)
+
+    def _carried_out(self, step: int) -> None:
+        self._left[step] -= 1
+        if self._left[step] == 0 and self.on_step_done is not None:
+            self.on_step_done(step)
 
     def on_step(self, step: int, loop: asyncio.AbstractEventLoop, t0: float) -> None:
         """Step ``step`` has begun (its ground truth arrived): schedule its faults."""
@@ -124,6 +142,7 @@ class FaultInjector:
         proc = self.robots[index]
         if proc.poll() is not None:
             self.done.append(dict(kind=kind, robot=robot, step=step, process=index, result="already exited"))
+            self._carried_out(step)
             return
         wall = round(time.monotonic() - t0, 3)
         now_step = max(self._step_started)  # the step in progress (a short step may be over already)
@@ -136,6 +155,7 @@ class FaultInjector:
         log.warning("fault injection: %s of robot %d (process %d) in step %d", kind, robot, index, now_step)
         self.done.append(dict(kind=kind, robot=robot, step=now_step, planned_step=step, process=index, wall_s=wall,
                               **({"seconds": seconds} if kind == "freeze" else {})))
+        self._carried_out(step)
 
     def _resume(self, proc) -> None:
         self._frozen.discard(proc)
@@ -183,6 +203,9 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
             bus.subscribe(keys.est_all(run_id), into=inbox)
             bus.subscribe(keys.truth_key(run_id), into=inbox)
             bus.subscribe(keys.wait_all(run_id), into=inbox)
+
+        # The world ends a step with process faults only once told they are carried out.
+        injector.on_step_done = lambda step: bus.put(keys.faults_key(run_id), codec.encode(FaultsDone(step=step)))
 
         def dispatch(key: str, data: bytes) -> None:
             if key.endswith("/world/truth"):

@@ -48,7 +48,8 @@ PREFIX = "scout"
 ROLES: tuple[str, ...] = ("world", "robot", "supervisor", "fleet", "monitor", "exited")
 
 #: Families :func:`parse_key` reports.
-FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive", "wait")
+FAMILIES: tuple[str, ...] = ("nbr", "sensor", "cmd", "clock", "truth", "map", "est", "status", "alive", "wait",
+                             "faults")
 
 #: Largest id in a key (robot ids also travel as int32).
 MAX_ID = MAX_ROBOT_ID
@@ -213,6 +214,11 @@ def wait_key(run: str, role: str, id: int) -> str:
     return f"{run_prefix(run)}/wait/{_check_role(role)}/{_check_id(id, 'id')}"
 
 
+def faults_key(run: str) -> str:
+    """``scout/<run>/faults``: the supervisor's FaultsDone (its process faults of a step carried out)."""
+    return f"{run_prefix(run)}/faults"
+
+
 def wait_all(run: str) -> str:
     """``scout/<run>/wait/**``: the WaitReports of every process (the supervisor's watchdog)."""
     return f"{run_prefix(run)}/wait/**"
@@ -275,6 +281,9 @@ def parse_key(key: str) -> ParsedKey:
     if family in ("est", "status"):
         _expect_len(chunks, 4, key)
         return ParsedKey(run, family, robot=_parse_id(chunks[3], "robot"))
+    if family == "faults":
+        _expect_len(chunks, 3, key)
+        return ParsedKey(run, family)
     if family in ("alive", "wait"):
         _expect_len(chunks, 5, key)
         role = _check_role(chunks[3])
@@ -296,6 +305,7 @@ __all__ = [
     "cmd_key",
     "est_all",
     "est_key",
+    "faults_key",
     "map_key",
     "nbr_all",
     "nbr_inbox",

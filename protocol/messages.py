@@ -665,6 +665,20 @@ class WaitReport(MessageBase):
     waiting_for: str = wire(Str(max_len=4096))
 
 
+@register
+@dataclass(frozen=True, eq=False)
+class FaultsDone(MessageBase):
+    """The supervisor has carried out every process fault (kill, freeze) planned for step ``step``.
+
+    A world started by a supervisor ends a step with planned process faults
+    only once this has come (or the supervisor is gone), so a fault acts
+    inside its step however late a busy supervisor sees the step begin.
+    """
+
+    KIND: ClassVar[str] = "faults_done"
+    step: int = wire(STEP)
+
+
 #: Any message kind.
 Message = Union[
     RobotStatus,
@@ -684,6 +698,7 @@ Message = Union[
     GroundTruth,
     WorldMap,
     WaitReport,
+    FaultsDone,
 ]
 
 
@@ -694,6 +709,7 @@ __all__ = [
     "Checkpoint",
     "ClockTick",
     "ErrorReply",
+    "FaultsDone",
     "Float",
     "GroundTruth",
     "Int",

@@ -69,9 +69,10 @@ def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_
 
     The in-memory kills (fault seeds 1-3) act at deliveries 5, 15 and 21 of step 8, before robot 2
     finished: step 8 is tried again without it, and the three runs are byte-identical. The process kills
-    act at a wall time (11, 32 and 46 % of the previous step's wall time): usually before robot 2's command
-    (step 8 tried again), but on a busy moment after it (step 8 stands, robot 2 is missing from step 9) or
-    in step 9. Whichever it was, the outcome depends only on that first step without robot 2."""
+    act at a wall time (11, 32 and 46 % of the previous step's wall time), always inside step 8 (the world
+    ends it only once the supervisor has carried out its faults): usually before robot 2's command (step 8
+    tried again), but on a busy moment after it (step 8 stands, robot 2 is missing from step 9). Whichever
+    it was, the outcome depends only on that first step without robot 2."""
     from deploy.inmemory import run_inmemory
 
     def scenario(step, seed):
@@ -107,6 +108,32 @@ def test_a_death_mid_step_gives_the_same_run_whatever_its_moment_and_engine(tmp_
             assert [(d["robot"], d["step"]) for d in ref["faults"]["robots_lost"]] == [(2, missing_from)]
             references[missing_from] = outputs(tmp_path / f"inmemory-at{missing_from}")
         assert outputs(out) == references[missing_from], (seed, s["faults"])
+
+
+def test_a_fault_acts_inside_its_step_however_late_the_supervisor_sees_the_step_begin(tmp_path, monkeypatch):
+    """The supervisor learns that a step has begun 1 s late (as on a starved machine), while a step takes
+    a few milliseconds: the world waits for the supervisor's word that step 10's kill is carried out, so the
+    kill still acts in step 10, and the run equals the in-memory run with robot 1 dying in the first step
+    it is missing from."""
+    from deploy import run as runmod
+    from deploy.inmemory import run_inmemory
+
+    on_step = runmod.FaultInjector.on_step
+
+    def late(self, step, loop, t0):
+        loop.call_later(1.0, on_step, self, step, loop, t0)
+
+    monkeypatch.setattr(runmod.FaultInjector, "on_step", late)
+    s = run_mission(_scenario(["kill:1@10"], robots=3, duration_s=20.0), tmp_path / "late", run_id="late")
+    assert s["stalled"] is None and s["steps_evaluated"] == 20
+    [fault] = s["faults"]["process_faults"]
+    assert fault["step"] == fault["planned_step"] == 10 and "result" not in fault, fault
+    [(robot, missing_from)] = [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]]
+    assert robot == 1 and missing_from in (10, 11), s["faults"]
+    ref = run_inmemory(_scenario([f"kill:1@{missing_from}"], robots=3, duration_s=20.0), tmp_path / "inmemory")
+    assert [(d["robot"], d["step"]) for d in ref["faults"]["robots_lost"]] == [(1, missing_from)]
+    for name in ("metrics.csv", "targets.csv"):
+        assert (tmp_path / "late" / name).read_bytes() == (tmp_path / "inmemory" / name).read_bytes(), name
 
 
 def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in_the_next_step(tmp_path, monkeypatch):

@@ -97,6 +97,7 @@ def test_families_are_all_reachable():
         keys.status_key("r", 0),
         keys.alive_key("r", "world", 0),
         keys.wait_key("r", "robot", 3),
+        keys.faults_key("r"),
     ]
     assert sorted(parse_key(k).family for k in built) == sorted(keys.FAMILIES)
 

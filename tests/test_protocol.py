@@ -49,6 +49,7 @@ from protocol.messages import (
     Unlink,
     Resend,
     WaitReport,
+    FaultsDone,
     WorldMap,
     register,
 )
@@ -242,6 +243,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     ),
     Unlink: st.builds(Unlink, step=steps, sender=robot_ids),
     Resend: st.builds(Resend, step=steps, sender=robot_ids),
+    FaultsDone: st.builds(FaultsDone, step=steps),
     WaitReport: st.builds(WaitReport, step=steps, role=st.sampled_from(["world", "robot"]), id=robot_ids,
                           waiting_for=st.text(max_size=60)),
     TargetEstimates: target_estimates(),

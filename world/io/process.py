@@ -22,7 +22,11 @@ rules of :class:`world.lockstep.LockStep`:
    state at the step's start, so the outcome does not depend on how far
    the dead robot got. A robot that dies after its command is retired at
    the end of the step: its command is applied and the next step starts
-   without it, just as a step tried again without it would be.
+   without it, just as a step tried again without it would be. With a
+   supervisor, a step in which it carries out process faults (kill,
+   freeze; ``fault_steps``, from the scenario) ends only once its
+   :class:`FaultsDone` has come: a fault drawn inside a step acts inside
+   it, however late a busy supervisor sees the step begin.
 3. After the last step a final tick (``final=True``) is published, and
    the world waits until every live robot has left (its token vanished)
    before it goes: Zenoh does not order the world's own token vanishing
@@ -52,7 +56,7 @@ import numpy as np
 from protocol import codec, keys
 from protocol.io import recording
 from protocol.errors import ProtocolError, ScoutError
-from protocol.messages import ClockTick, ErrorReply, MotionCommand, SensorQuery, WaitReport
+from protocol.messages import ClockTick, ErrorReply, FaultsDone, MotionCommand, SensorQuery, WaitReport
 from protocol.io.transport import Bus, ZenohSettings, open_session, pump
 from world.lockstep import RUNNING, STARTING, LockStep
 from world.sim import World
@@ -82,6 +86,9 @@ class WorldRunSettings:
     # With a supervisor (its pid), start only once it is live and go only once it has left; if that process
     # is gone before its token appears, the world gives up. None: no supervisor.
     supervisor_pid: int | None = None
+    # Steps with process faults the supervisor carries out (kill, freeze; from the scenario): with a
+    # supervisor, such a step ends only once its FaultsDone has come (or the supervisor is gone).
+    fault_steps: frozenset[int] = frozenset()
 
 
 @dataclass
@@ -107,6 +114,7 @@ class WorldServer:
         self._served: tuple[int, dict[int, bytes]] = (-1, {})  # (step, encoded readings)
         self._changed = asyncio.Event()
         self.supervisor = "absent"  # its liveliness token: "absent" (never seen), "live" (present) or "gone"
+        self.faults_done: set[int] = set()  # steps whose process faults the supervisor has carried out
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -177,6 +185,21 @@ class WorldServer:
             self._prepare_replies()
         self._changed.set()
 
+    def on_faults_done(self, key: str, payload: bytes) -> None:
+        try:
+            done = codec.decode(payload, FaultsDone)
+        except ScoutError as e:
+            log.warning("dropped bad message on %s: %s", key, e)
+            self.stats.bad_messages += 1
+            return
+        self.faults_done.add(done.step)
+        self._changed.set()
+
+    def _faults_carried_out(self, step: int) -> bool:
+        """Whether step ``step`` may end as far as the supervisor's process faults go."""
+        return (self.run.supervisor_pid is None or step not in self.run.fault_steps or step in self.faults_done
+                or self.supervisor == "gone")
+
     def on_supervisor_liveliness(self, key: str, kind: str) -> None:
         """The supervisor's token: the world goes at the end only while it is absent (a token that vanished
         when a starved router let its lease run out, and came back, still counts)."""
@@ -203,6 +226,8 @@ class WorldServer:
         if what and not (self.gate.state == RUNNING and self._supervisor_absent):  # step 0 not yet ticked
             verb = {STARTING: "to come alive", RUNNING: "to command"}.get(self.gate.state, "to leave")
             parts.append(f"robots {what} {verb}")
+        if self.gate.state == RUNNING and not self._faults_carried_out(self.gate.step):
+            parts.append(f"the supervisor's faults of step {self.gate.step}")
         if self.gate.left and not self._supervisor_left:
             parts.append("the supervisor to leave")
         return "; ".join(parts)
@@ -246,6 +271,8 @@ class WorldServer:
                 keys.alive_key(run.run_id, "supervisor", 0)), self.on_supervisor_liveliness)))
             pumps.append(asyncio.ensure_future(pump(bus.watch_liveliness(
                 keys.alive_all(run.run_id, "exited")), self.on_liveliness)))
+            if run.fault_steps:
+                bus.subscribe_handler(keys.faults_key(run.run_id), self.on_faults_done)
         bus.serve(keys.sensor_all(run.run_id), self.answer_sensor_query)
         bus.serve(keys.map_key(run.run_id), lambda _k, _p: (True, codec.encode(w.world_map())))
         bus.declare_token(keys.alive_key(run.run_id, "world", 0))
@@ -265,7 +292,8 @@ class WorldServer:
                 bus.put(clock_key, codec.encode(ClockTick(step=w.step, time_s=w.time_s, final=False,
                                                           attempt=attempt)))
                 self._publish_truth()  # after the tick: the robots need not wait for it
-                await self._wait_until(lambda: gate.ready or gate.attempt != attempt)
+                await self._wait_until(lambda: (gate.ready and self._faults_carried_out(w.step))
+                                       or gate.attempt != attempt)
                 if gate.attempt != attempt:  # a robot died before it commanded: the step again, without it
                     self.stats.redone_steps += 1
                     continue
