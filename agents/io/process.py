@@ -84,7 +84,7 @@ class RobotTask:
         # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
-        self.taken_in = 0  # messages taken in (progress, looked at only when a wait times out)
+        self.taken_in_at = 0.0  # time.monotonic() of the last message taken in (progress) [s]
         self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
         self._last_step_done = -1
@@ -166,7 +166,7 @@ class RobotTask:
             return
         out = self.core.receive(msg)
         self.cpu_s["core"] += time.thread_time() - t
-        self.taken_in += 1
+        self.taken_in_at = time.monotonic()
         self.send(out)
 
     def _resend(self, req: Resend) -> None:
@@ -218,7 +218,7 @@ class RobotTask:
         waited_s = 0.0
         report_s = 5.0
         quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
-        seen = self.taken_in
+        since = time.monotonic()  # the last progress [s]: a message taken in, the clock, the step's start
         while not self.done.is_set():
             if clock.latest[0] > tick.step:
                 raise Retired(f"robot {self.id}: the world is at step {clock.latest[0]} while it is in step "
@@ -227,26 +227,33 @@ class RobotTask:
                 return True  # the world begins this step again: the next tick is that try
             if not clock.world_alive:
                 return False
-            # Woken by the step's end or the clock only: messages that do not end the step are taken in
-            # by the inbox's callback without waking this loop; a timeout with none taken in is no progress.
+            # Woken by the step's end or the clock, and at least every resend_after_s to look for progress:
+            # messages that do not end the step are taken in by the inbox's callback without waking this
+            # loop. It asks again once quiet_s has passed since the last progress, as if every message had
+            # woken it (to within the scheduler's delay).
             clock.changed.clear()
             waits = [asyncio.ensure_future(e.wait()) for e in (self.done, clock.changed)]
-            done, pending = await asyncio.wait(waits, timeout=quiet_s, return_when=asyncio.FIRST_COMPLETED)
+            timeout_s = min(self.resend_after_s, max(0.0, since + quiet_s - time.monotonic()))
+            done, pending = await asyncio.wait(waits, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
             for w in pending:
                 w.cancel()
-            if done or self.taken_in != seen:
-                seen = self.taken_in
-                quiet_s = self.resend_after_s
-            else:  # no progress for quiet_s: ask again (recovery, never a decision)
-                waited_s += quiet_s
-                quiet_s = min(2 * quiet_s, 8 * self.resend_after_s)
-                what = self._ask_again(tick.step, reading.attempt)
-                if waited_s >= report_s:
-                    report_s *= 2
-                    log.info("robot %d: step %d waits for %s (%.0f s)", self.id, tick.step, what, waited_s)
-                    self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
-                        WaitReport(step=tick.step, role="robot", id=self.id,
-                                   waiting_for=f"{what[:3900]} (waited {waited_s:.0f} s)")))
+            if done:
+                since, quiet_s = time.monotonic(), self.resend_after_s
+            elif self.taken_in_at > since:
+                since, quiet_s = self.taken_in_at, self.resend_after_s
+            if done or time.monotonic() - since < quiet_s:
+                continue
+            # No progress for quiet_s: ask again (recovery, never a decision).
+            since = time.monotonic()
+            waited_s += quiet_s
+            quiet_s = min(2 * quiet_s, 8 * self.resend_after_s)
+            what = self._ask_again(tick.step, reading.attempt)
+            if waited_s >= report_s:
+                report_s *= 2
+                log.info("robot %d: step %d waits for %s (%.0f s)", self.id, tick.step, what, waited_s)
+                self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
+                    WaitReport(step=tick.step, role="robot", id=self.id,
+                               waiting_for=f"{what[:3900]} (waited {waited_s:.0f} s)")))
         r = self.core.result
         t = time.thread_time()
         self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))
