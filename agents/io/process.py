@@ -193,13 +193,23 @@ class RobotTask:
     async def step(self, tick: ClockTick, clock: lockstep.Clock) -> bool:
         """Run step ``tick.step`` to the end, however long it takes; False if the world is gone.
 
-        Returns early (True) when the world begins the step again: the next
-        tick is that try. Raises :class:`Retired` when the world refuses this
-        robot or moves past the step before it is done (it only does that for
-        a robot it has retired). While the step waits, the robots awaited are
-        asked again every ``resend_after_s`` and a :class:`WaitReport` is
-        published.
+        When the world begins the step again (a robot died before it
+        commanded), the robot begins the new try at once, with a new reading,
+        without waiting for that try's tick: another robot of this process may
+        have read the new try already and be waiting for this one's messages,
+        while the process takes its next tick only once all its robots are
+        done. Raises :class:`Retired` when the world refuses this robot or
+        moves past the step before it is done (it only does that for a robot
+        it has retired). While the step waits, the robots awaited are asked
+        again every ``resend_after_s`` and a :class:`WaitReport` is published.
         """
+        while True:
+            finished = await self._try(tick, clock)
+            if finished is not None:
+                return finished
+
+    async def _try(self, tick: ClockTick, clock: lockstep.Clock) -> bool | None:
+        """One try of step ``tick.step`` (the world's current one); None if the world began the step again."""
         reading, _, refused = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, clock)
         if reading is None:
             if not clock.world_alive:
@@ -224,7 +234,7 @@ class RobotTask:
                 raise Retired(f"robot {self.id}: the world is at step {clock.latest[0]} while it is in step "
                               f"{tick.step}: it was retired")
             if clock.latest > (reading.step, reading.attempt):
-                return True  # the world begins this step again: the next tick is that try
+                return None  # the world begins this step again
             if not clock.world_alive:
                 return False
             # Woken by the step's end or the clock, and at least every resend_after_s to look for progress:
