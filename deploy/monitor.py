@@ -177,6 +177,8 @@ class Monitor:
         else:
             sk = (k.frm, step, attempt)
             links, pending = self.links_at.get(sk), self.pending_nbr
+        if self.sc.mission.neighbour_audit != "full" and not audit_window(sk[1]):
+            return  # the sampled audit checks its windows' steps only (a subscription outlives its window a little)
         if links is None:
             pending.setdefault(sk, []).append((k.to, k.kind))
         else:
