@@ -212,7 +212,7 @@ def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
     # The default sampled audit checked the traffic of its first window (steps 0-9) only.
     audit = s["neighbour_audit"]
     assert audit["mode"] == "sampled" and "messages_seen_per_robot" not in audit
-    assert 5 <= audit["steps_checked"] <= 10  # steps 0-9, never a step after the window
+    assert 5 <= audit["steps_checked"] <= 11  # steps 0-9, and 10 for the checkpoints sent in step 9
     assert 0 < audit["messages_checked"] < sum(s["messages_per_robot"].values())
 
 
