@@ -52,8 +52,8 @@ import numpy as np
 
 from deploy import scenario as scen
 from deploy.launch import spawn, stop, wait_for_endpoint
-from deploy.zygote import Forked, Zygote
 from deploy.monitor import CsvSink, Monitor, StepRecord, audit_window, progress_line
+from deploy.zygote import Forked, Zygote
 from protocol import codec, keys
 from protocol.messages import FaultsDone
 from protocol.io import recording
@@ -113,11 +113,6 @@ class FaultInjector:
         self._left: dict[int, int] = {}  # step -> its faults not yet carried out
         for _kind, _robot, at, _seconds in self.faults:
             self._left[at] = self._left.get(at, 0) + 1
-
-    @property
-    def steps(self) -> frozenset[int]:
-        """The steps that have process faults."""
-        return frozenset(self._left)
 
     def _carried_out(self, step: int) -> None:
         self._left[step] -= 1
