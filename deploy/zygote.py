@@ -176,7 +176,7 @@ class Forked:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     raise subprocess.TimeoutExpired(self.args, timeout)
-                self._zygote._changed.wait(left if left is None else min(left, 1.0))
+                self._zygote._changed.wait(1.0 if left is None else min(left, 1.0))  # (an orphan's end is polled)
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
