@@ -399,7 +399,8 @@ class RobotCore:
 
     @staticmethod
     def _state_copy(state: dict) -> dict:
-        return {k: v if k in _RESTORED_AS_IS else copy.copy(v) if k in _RESTORED_SHALLOW else copy.deepcopy(v)
+        return {k: v if k in _RESTORED_AS_IS else v.copy() if type(v) is np.ndarray else
+                copy.copy(v) if k in _RESTORED_SHALLOW else copy.deepcopy(v)
                 for k, v in state.items() if k not in _NOT_RESTORED}
 
     def _restore_step_start(self) -> None:
@@ -993,13 +994,13 @@ class RobotCore:
         g = self.geometry
         free = self.states.reshape(-1) == FREE
         own = self.held & free
-        near = ndimage.binary_dilation(own.reshape(g.shape), iterations=int(math.ceil(halo_m / g.resolution_m)),
-                                       structure=np.ones((3, 3), bool)).reshape(-1)
-        cells, weights = [np.flatnonzero(own)], [self.weights[own]]
+        own_cells = np.flatnonzero(own)
+        near = _near(own_cells, g.shape, int(math.ceil(halo_m / g.resolution_m)))
+        cells, weights = [own_cells], [self.weights[own]]
         for j in sorted(self.neighbours):
             m = self.mirrors[j]
             c = np.asarray(m.cells, dtype=np.int64)
-            keep = free[c] & near[c] & ~self.held[c]
+            keep = free[c] & near(c) & ~self.held[c]
             cells.append(c[keep])
             weights.append(np.asarray(m.weights)[keep])
         return np.concatenate(cells), np.concatenate(weights), cells[0]
@@ -1105,6 +1106,31 @@ class RobotCore:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
         free_held = self.held & (self.states.reshape(-1) == FREE)
         return np.where(free_held, self.weights, 0.0).reshape(self.geometry.shape)
+
+
+def _near(cells: np.ndarray, shape: tuple[int, int], reach: int):
+    """``near(c)``: which flat cells ``c`` lie within ``reach`` cells (Chebyshev: the square of side
+    ``2 reach + 1``) of one of ``cells``: the binary dilation of ``cells`` by a 3x3 square ``reach``
+    times, computed on their bounding box grown by ``reach`` (no cell outside it is that near)."""
+    ny, nx = shape
+    if cells.size == 0:
+        return lambda c: np.zeros(np.shape(c), dtype=bool)
+    y, x = np.divmod(cells, nx)
+    y0, x0 = max(int(y.min()) - reach, 0), max(int(x.min()) - reach, 0)
+    y1, x1 = min(int(y.max()) + reach + 1, ny), min(int(x.max()) + reach + 1, nx)
+    box = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    box[y - y0, x - x0] = True
+    if reach > 0:
+        box = ndimage.binary_dilation(box, iterations=reach, structure=np.ones((3, 3), bool))
+
+    def near(c: np.ndarray) -> np.ndarray:
+        cy, cx = np.divmod(c, nx)
+        inside = (cy >= y0) & (cy < y1) & (cx >= x0) & (cx < x1)
+        out = np.zeros(c.shape, dtype=bool)
+        out[inside] = box[cy[inside] - y0, cx[inside] - x0]
+        return out
+
+    return near
 
 
 def _sorted_unique(cells: np.ndarray) -> np.ndarray:

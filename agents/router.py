@@ -49,7 +49,7 @@ class InMemoryRouter:
     redone_steps: int = 0
     sent: dict[int, list[int]] = field(default_factory=dict)  # sender -> [messages, bytes] it sent, on the wire
     sent_by_kind: dict[str, list[int]] = field(default_factory=dict)  # message kind -> [messages, bytes] sent
-    _queue: deque = field(default_factory=deque)  # (from, to, message) still to deliver
+    _queue: deque = field(default_factory=deque)  # (from, to, message, its bytes, decoded) still to deliver
     _died: list = field(default_factory=list)  # robots killed in this step before they finished it
     _finished_dead: dict = field(default_factory=dict)  # robots killed in this step after they finished it
 
@@ -92,8 +92,7 @@ class InMemoryRouter:
             self._died = []
             for i in sorted(self.cores):
                 if i in self.cores:  # (an on_delivery hook may have killed it)
-                    for to, msg in self.cores[i].start_step(readings[i]):
-                        queue.append((i, to, msg))
+                    self._post(i, self.cores[i].start_step(readings[i]))
             self._deliver(queue)
             if not self._died:
                 break
@@ -109,28 +108,37 @@ class InMemoryRouter:
         results = {i: self.cores[i].result for i in self.cores} | self._finished_dead
         return {i: results[i] for i in sorted(results)}
 
-    def _deliver(self, queue: deque) -> None:
-        """Deliver until nothing is queued, or until a robot dies before it finished the step.
+    def _post(self, frm: int, out: list) -> None:
+        """Queue what core ``frm`` sent, encoded now (as its process encodes it when it sends).
 
-        A message a core sends to several links (one object, queued one
-        after the other) is encoded and decoded once, as a process encodes it
-        once: every addressee gets the same decoded, read-only message, and
-        each delivery counts its bytes.
+        A message sent to several links (one object, queued one after the
+        other) is encoded and decoded once, as a process encodes it once:
+        every addressee gets the same decoded, read-only message. An array
+        in several of the batch's messages (the kept cells of every
+        LinkUpdate) is encoded, and decoded, once (the codec's memos).
         """
+        enc_memo: dict = {}
+        dec_memo: dict = {}
+        done: dict[int, tuple] = {}  # id(message) -> (its bytes, the decoded message or the ProtocolError)
+        for to, msg in out:
+            got = done.get(id(msg))
+            if got is None:
+                data = codec.encode(msg, enc_memo)
+                try:
+                    got = done[id(msg)] = (data, codec.decode(data, memo=dec_memo))
+                except ProtocolError as e:
+                    got = done[id(msg)] = (data, e)
+            self._queue.append((frm, to, msg, *got))
+
+    def _deliver(self, queue: deque) -> None:
+        """Deliver until nothing is queued, or until a robot dies before it finished the step; each delivery
+        counts its bytes."""
         count = 0
-        last = None  # (message object, its bytes, the decoded message or the ProtocolError)
         while queue and not self._died:
-            frm, to, msg = queue.popleft()
+            frm, to, msg, data, decoded = queue.popleft()
             count += 1
             if count > self.max_messages_per_step:
                 raise Deadlock("message storm: more than max_messages_per_step in one step")
-            if last is None or last[0] is not msg:
-                data = codec.encode(msg)
-                try:
-                    last = (msg, data, codec.decode(data))
-                except ProtocolError as e:
-                    last = (msg, data, e)
-            data, decoded = last[1], last[2]
             counts = self.sent.setdefault(frm, [0, 0])
             counts[0] += 1
             counts[1] += len(data)
@@ -140,8 +148,7 @@ class InMemoryRouter:
             if self.watch is not None:
                 self.watch(frm, to, msg)
             if to in self.cores:  # else the addressee is dead: the message is lost, as on a network
-                for nxt_to, nxt in self._receive(to, decoded):
-                    queue.append((to, nxt_to, nxt))
+                self._post(to, self._receive(to, decoded))
             self.delivered += 1
             if self.on_delivery is not None:
                 self.on_delivery(self, self.delivered)

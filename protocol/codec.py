@@ -566,23 +566,29 @@ for _cls in MESSAGE_TYPES.values():
 # --------------------------------------------------------------------------
 
 
-def _normalise(msg: Any) -> tuple[_KindCodec, dict[str, Any]]:
-    """Validate ``msg`` the way decode would; return its codec and normalised field values."""
+def _normalise(msg: Any, memo: dict | None = None) -> tuple[_KindCodec, dict[str, Any], dict[str, Any]]:
+    """Validate ``msg`` the way decode would; return its codec, normalised field values and the wire form of
+    the array fields found in ``memo`` (see :func:`encode`)."""
     codec = _codec_for_type(type(msg))
     if codec is None:
         raise ProtocolError(f"not a registered message kind: {type(msg).__name__}")
     values: dict[str, Any] = {}
+    wired: dict[str, Any] = {}
     changed = False
-    for name, enc, _ in codec.encoders:
+    for name, enc, to_wire in codec.encoders:
         raw = getattr(msg, name, _MISSING)
         if raw is _MISSING:
             raise ProtocolError("missing field", name)
-        value = enc(raw)
+        hit = memo.get((id(raw), to_wire)) if memo is not None and to_wire is not None else None
+        if hit is not None and hit[0] is raw:  # this very array, encoded for this field's spec before
+            value, wired[name] = hit[1], hit[2]
+        else:
+            value = enc(raw)
         changed = changed or value is not raw
         values[name] = value
     if codec.has_hook:
         (codec.cls(**values) if changed else msg).validate()
-    return codec, values
+    return codec, values, wired
 
 
 def peek_step(data: bytes) -> int | None:
@@ -624,13 +630,28 @@ def unseal(frame: bytes) -> bytes:
     return data
 
 
-def encode(msg: Message) -> bytes:
-    """The wire bytes of ``msg``; raises ProtocolError if ``msg`` is invalid."""
-    codec, values = _normalise(msg)
+def encode(msg: Message, memo: dict | None = None) -> bytes:
+    """The wire bytes of ``msg``; raises ProtocolError if ``msg`` is invalid.
+
+    ``memo`` (a dict the caller keeps for a batch of messages it sends at
+    once, and drops after): an array object found in several messages of the
+    batch (a robot's kept cells in the LinkUpdate to each link, its field of
+    view in each RobotState) is checked and packed once. The bytes are the
+    same as without it; the caller must not change an array in place while
+    it keeps the memo (the memo holds each array, so its id stays its own).
+    """
+    codec, values, wired = _normalise(msg, memo)
     fields = {}
     for name, _, to_wire in codec.encoders:
         value = values[name]
-        fields[name] = value if to_wire is None else to_wire(value)
+        if to_wire is None:
+            fields[name] = value
+        elif name in wired:
+            fields[name] = wired[name]
+        else:
+            fields[name] = wire = to_wire(value)
+            if memo is not None:
+                memo[(id(getattr(msg, name)), to_wire)] = (getattr(msg, name), value, wire)
     try:
         data = msgpack.packb({"v": PROTOCOL_VERSION, "k": codec.kind, "f": fields}, use_bin_type=True)
     except Exception as exc:  # pragma: no cover - every value was validated
@@ -640,8 +661,13 @@ def encode(msg: Message) -> bytes:
     return data
 
 
-def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Message:
+def decode(data: bytes, expected: type | tuple[type, ...] | None = None, memo: dict | None = None) -> Message:
     """The message in ``data``, fully validated.
+
+    ``memo`` (a dict kept for a batch of messages decoded together, e.g.
+    one sender's messages to several addressees in one process): an array
+    whose wire bytes are those of an array decoded before for the same field
+    spec is that array (arrays decode read-only, so they can be shared).
 
     ``expected`` restricts the accepted kinds (a message class or a tuple of
     them). Raises :class:`ProtocolError` and nothing else, whatever ``data``
@@ -665,14 +691,14 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Mess
     except Exception as exc:
         raise ProtocolError(f"not a valid msgpack payload ({type(exc).__name__})") from None
     try:
-        return _decode_obj(obj, expected)
+        return _decode_obj(obj, expected, memo)
     except ProtocolError:
         raise
     except Exception as exc:  # a validator bug must not leak other exception types
         raise ProtocolError(f"internal error while validating ({type(exc).__name__}: {exc})") from exc
 
 
-def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None) -> Any:
+def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None, memo: dict | None = None) -> Any:
     if type(obj) is not dict:
         raise ProtocolError(f"payload must be a msgpack map, got {_describe(obj)}")
     version = obj.get("v", _MISSING)
@@ -704,7 +730,21 @@ def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None) -> Any:
         for key in fields:
             if key not in codec.name_set:
                 raise ProtocolError(f"unexpected field for {kind}", _field_name(key))
-    values = {name: dec(fields[name]) for name, dec in codec.decoders}
+    if memo is None:
+        values = {name: dec(fields[name]) for name, dec in codec.decoders}
+    else:
+        values = {}
+        for name, dec in codec.decoders:
+            v = fields[name]
+            t = type(v)
+            if t is _Ext or t is msgpack.ExtType:
+                key = (dec, v.code, v.data)
+                arr = memo.get(key)
+                if arr is None:
+                    arr = memo[key] = dec(v)
+                values[name] = arr
+            else:
+                values[name] = dec(v)
     msg = codec.cls(**values)
     if codec.has_hook:
         msg.validate()

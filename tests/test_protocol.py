@@ -410,6 +410,56 @@ def test_round_trip(cls, data):
             assert not value.flags.writeable
 
 
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.KIND)
+@FAST
+@given(data=st.data())
+def test_a_batch_memo_changes_no_byte_and_no_value(cls, data):
+    """Messages encoded and decoded with the batch memos give the bytes and the values they give alone,
+    also when one array object is in several messages of the batch, or in two fields of one spec."""
+    msgs = [data.draw(STRATEGIES[cls]) for _ in range(3)]
+    arrays = [f.name for f in dataclasses.fields(cls) if isinstance(getattr(msgs[0], f.name), np.ndarray)]
+    if arrays:  # the first message's array in the same field of the others (one object in several messages)
+        name = data.draw(st.sampled_from(arrays))
+        shared = getattr(msgs[0], name)
+        msgs += [m for m in (dataclasses.replace(m, **{name: shared}) for m in msgs[1:]) if _encodes(m)]
+    enc_memo, dec_memo = {}, {}
+    for m in msgs:
+        wire = encode(m)
+        assert encode(m, enc_memo) == wire
+        back = decode(wire, memo=dec_memo)
+        assert messages_equal(back, decode(wire)) and messages_equal(back, m)
+        for f in dataclasses.fields(cls):
+            value = getattr(back, f.name)
+            if isinstance(value, np.ndarray):
+                assert not value.flags.writeable
+
+
+def _encodes(msg) -> bool:
+    """Does ``msg`` pass encode's checks (a shared array can break another message's cross-field check)?"""
+    try:
+        encode(msg)
+    except ProtocolError:
+        return False
+    return True
+
+
+def test_the_decode_memo_shares_an_array_between_messages_only_for_the_same_field_spec():
+    cells = np.arange(300, dtype=np.int32) * 7
+    a = LinkUpdate(step=1, sender=0, neighbour_ids=np.zeros(0, np.int32), introduce_ids=np.zeros(0, np.int32),
+                   introduce_poses_m=np.zeros((0, 2)), introduce_U=np.zeros(0), handoff_cells=cells,
+                   handoff_weights=np.ones(300), kept_cells=cells, kept_weights_in_view=np.zeros(0))
+    b = dataclasses.replace(a, handoff_cells=np.zeros(0, np.int32), handoff_weights=np.zeros(0))
+    enc_memo, dec_memo = {}, {}
+    da, db = decode(encode(a, enc_memo), memo=dec_memo), decode(encode(b, enc_memo), memo=dec_memo)
+    assert db.kept_cells is da.kept_cells  # the same wire bytes, the same field: decoded once
+    assert da.handoff_cells is not da.kept_cells  # same bytes, another field: its own checks ran
+    assert np.array_equal(da.handoff_cells, cells) and np.array_equal(db.kept_cells, cells)
+    with pytest.raises(ProtocolError, match="kept_cells"):  # a bad array is still refused with a memo
+        bad = msgpack.unpackb(encode(b), raw=False)
+        bad["f"]["kept_cells"] = msgpack.ExtType(codec.EXT_NDARRAY, msgpack.packb(["<i4", [2], b"\xff" * 8]))
+        decode(msgpack.packb(bad, use_bin_type=True), memo=dec_memo)
+
+
 def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))

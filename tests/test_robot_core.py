@@ -283,6 +283,28 @@ def test_in_sorted_is_isin():
         np.testing.assert_array_equal(_in_sorted(values, cells), np.isin(values, cells))
 
 
+def test_near_is_the_whole_grid_dilation_and_chebyshev_distance():
+    from scipy import ndimage
+
+    from agents.core import _near
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        ny, nx = rng.integers(1, 30, 2)
+        reach = int(rng.integers(0, 5))
+        cells = np.unique(rng.integers(0, ny * nx, rng.integers(0, 6)))
+        mask = np.zeros(ny * nx, bool)
+        mask[cells] = True
+        whole = ndimage.binary_dilation(mask.reshape(ny, nx), iterations=reach, structure=np.ones((3, 3), bool)) \
+            if reach and cells.size else mask.reshape(ny, nx)
+        probe = rng.integers(0, ny * nx, 40)
+        np.testing.assert_array_equal(_near(cells, (ny, nx), reach)(probe), whole.reshape(-1)[probe])
+        py, px = np.divmod(probe, nx)
+        cy, cx = np.divmod(cells, nx)
+        cheb = [bool(cells.size) and int(np.min(np.maximum(abs(cy - y), abs(cx - x)))) <= reach
+                for y, x in zip(py, px)]
+        np.testing.assert_array_equal(_near(cells, (ny, nx), reach)(probe), cheb)
+
+
 def test_a_field_from_another_map_is_not_used():
     """A link that knows different free space sends a field with another digest: it is computed, not taken."""
     run = _known_map_run(RobotConfig(), unknown_to=1)

@@ -119,6 +119,7 @@ class RobotTask:
 
     def send(self, out) -> None:
         encoded: dict[int, bytes] = {}  # a message sent to several links is encoded once
+        memo: dict = {}  # and an array in several messages (codec.encode)
         cur = self.core.cur
         step, epoch = (cur.step, (cur.step, cur.attempt)) if cur is not None else (-1, (-1, 0))
         if self._outbox[0] != epoch:
@@ -128,7 +129,7 @@ class RobotTask:
             t = time.thread_time()
             data = encoded.get(id(msg))
             if data is None:
-                data = encoded[id(msg)] = codec.seal(codec.encode(msg))
+                data = encoded[id(msg)] = codec.seal(codec.encode(msg, memo))
             t2 = time.thread_time()
             key = keys.nbr_key(self.run_id, to, self.id, type(msg).KIND)
             self._put(key, data)
