@@ -644,21 +644,19 @@ class RobotCore:
                 field_m=field_m,
                 attempt=cur.attempt)
 
-        no_delta: RobotState | None = None  # one message for every peer with nothing new: encoded once
-        deltas: dict[int, np.ndarray] = {}  # the cells learned after each mark (peers often share one)
+        # One message per map-delta mark (peers often share one; every peer with nothing new shares the
+        # empty delta's), so a process encodes it once for all of them.
+        by_mark: dict[int, RobotState] = {}
         for j in sorted(self.links):
             # Everything learned since the last delta this peer got (all of the map for a new peer).
             mark = self.sent_seq.get(j, -1)
-            if mark not in deltas:
-                deltas[mark] = np.flatnonzero(self.learned_seq > mark) if mark < self.seq else _NO_CELLS
-            cells = deltas[mark]
+            if mark >= self.seq:
+                mark = self.seq  # nothing new: the empty delta
+            if mark not in by_mark:
+                by_mark[mark] = state(np.flatnonzero(self.learned_seq > mark) if mark < self.seq else _NO_CELLS)
             cur.sent_seq_before[j] = self.sent_seq.get(j, -1)
             self.sent_seq[j] = self.seq
-            if cells.size == 0:
-                no_delta = no_delta or state(cells)
-                out.append((j, no_delta))
-            else:
-                out.append((j, state(cells)))
+            out.append((j, by_mark[mark]))
         return out
 
     def _own_field(self) -> tuple[int, int, np.ndarray, np.ndarray]:
