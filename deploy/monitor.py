@@ -166,11 +166,10 @@ class Monitor:
         except ProtocolError as e:
             self._bad(key, e)
             return
-        step = codec.peek_step(raw)
+        step, attempt = codec.peek_step_attempt(raw)
         if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
             self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
             return
-        attempt = codec.peek_attempt(raw)
         if k.kind == Checkpoint.KIND:  # sent in the step before its own: to its sender's next links then
             sk = (k.frm, step - 1, attempt)
             links, pending = self.checkpoint_links.get(sk), self.pending_checkpoints

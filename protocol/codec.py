@@ -591,28 +591,26 @@ def _normalise(msg: Any, memo: dict | None = None) -> tuple[_KindCodec, dict[str
     return codec, values, wired
 
 
-def peek_step(data: bytes) -> int | None:
-    """The ``step`` field of an encoded message without validating the rest; None if there is none.
+def peek_step_attempt(data: bytes) -> tuple[int | None, int]:
+    """``(step, attempt)`` of an encoded message without validating the rest, in one unpack.
 
-    For monitors that only need to know which step a message belongs to
-    (the message itself is never used). Never raises.
+    For monitors that only need to know which step and try a message
+    belongs to (the message itself is never used). ``step`` is None if there
+    is none (or it is not an int >= 0), ``attempt`` 0 if there is none (or it
+    is not an int >= 0). Never raises.
     """
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
-        step = obj["f"]["step"]
+        f = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)["f"]
+        step, attempt = f.get("step"), f.get("attempt", 0)
     except Exception:
-        return None
-    return step if type(step) is int and step >= 0 else None
+        return None, 0
+    return (step if type(step) is int and step >= 0 else None,
+            attempt if type(attempt) is int and attempt >= 0 else 0)
 
 
-def peek_attempt(data: bytes) -> int:
-    """The ``attempt`` field (the try of its step) of an encoded message, 0 if there is none; never raises."""
-    try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
-        attempt = obj["f"].get("attempt", 0)
-    except Exception:
-        return 0
-    return attempt if type(attempt) is int and attempt >= 0 else 0
+def peek_step(data: bytes) -> int | None:
+    """The ``step`` of :func:`peek_step_attempt`."""
+    return peek_step_attempt(data)[0]
 
 
 def seal(data: bytes) -> bytes:
@@ -761,8 +759,8 @@ __all__ = [
     "PROTOCOL_VERSION",
     "decode",
     "encode",
-    "peek_attempt",
     "peek_step",
+    "peek_step_attempt",
     "seal",
     "unseal",
 ]

@@ -460,6 +460,25 @@ def test_the_decode_memo_shares_an_array_between_messages_only_for_the_same_fiel
         decode(msgpack.packb(bad, use_bin_type=True), memo=dec_memo)
 
 
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.KIND)
+@FAST
+@given(data=st.data())
+def test_peek_step_attempt_reads_the_step_and_try(cls, data):
+    msg = data.draw(STRATEGIES[cls])
+    step, attempt = codec.peek_step_attempt(encode(msg))
+    assert step == getattr(msg, "step", None)
+    assert attempt == getattr(msg, "attempt", 0)
+    assert codec.peek_step(encode(msg)) == step
+
+
+def test_peek_step_attempt_never_raises():
+    assert codec.peek_step_attempt(b"\xc1garbage") == (None, 0)
+    assert codec.peek_step_attempt(msgpack.packb([1, 2])) == (None, 0)
+    for f, want in (({"step": -1, "attempt": 2}, (None, 2)), ({"step": 3, "attempt": "x"}, (3, 0)),
+                    ({"step": 1.5}, (None, 0)), ({}, (None, 0))):
+        assert codec.peek_step_attempt(msgpack.packb({"v": PROTOCOL_VERSION, "k": "x", "f": f})) == want
+
+
 def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
