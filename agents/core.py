@@ -791,7 +791,11 @@ class RobotCore:
             for a, b in zip(*np.nonzero(close)):
                 if a != b:
                     pairs.add((links[a], links[b]))
-        return {j: sorted(b for a, b in pairs if a == j and b in self.links and b != self.id) for j in links}
+        introduce: dict[int, list[int]] = {j: [] for j in links}  # one pass over the pairs, not one per link
+        for a, b in pairs:
+            if a in introduce and b in self.links and b != self.id:
+                introduce[a].append(b)
+        return {j: sorted(bs) for j, bs in introduce.items()}
 
     def _predict(self) -> tuple[np.ndarray, np.ndarray]:
         """Predict (Eq. 1, without birth) the mass this robot holds, in push form: K applied to its mass.
