@@ -767,9 +767,7 @@ class RobotCore:
             need &= flat_states != OCCUPIED
         rest = np.flatnonzero(need)
         if rest.size:
-            centres = g.cell_to_world(g.unflat(rest))
-            power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
-            owner[rest] = ids[np.argmin(power, axis=0)]  # first minimum: generator order, self first
+            owner[rest] = ids[_euclidean_power_owner(g.cell_to_world(g.unflat(rest)), poses, radii)]
         self.owner = owner.reshape(g.shape)
         pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
         self.neighbours = {b for a, b in pairs if a == self.id} & self.links
@@ -1108,6 +1106,21 @@ class RobotCore:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
         free_held = self.held & (self.states.reshape(-1) == FREE)
         return np.where(free_held, self.weights, 0.0).reshape(self.geometry.shape)
+
+
+def _euclidean_power_owner(centres_m: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+    """For each point ``(M, 2)`` [m], the index of the generator ``(k, 2)`` [m] of least Euclidean power
+    ``|x - q|^2 - r^2``, the first in generator order among equal ones (``np.argmin`` of the ``(k, M)``
+    powers), worked out one generator at a time: at step 0 the points are every unknown cell of the map
+    and the generators every link (all N - 1 robots when the fleet starts together)."""
+    best = np.sum((centres_m - poses_m[0]) ** 2, axis=-1) - radii_m[0] ** 2
+    first = np.zeros(len(centres_m), dtype=np.int64)
+    for k in range(1, len(poses_m)):
+        power = np.sum((centres_m - poses_m[k]) ** 2, axis=-1) - radii_m[k] ** 2
+        better = power < best
+        best[better] = power[better]
+        first[better] = k
+    return first
 
 
 def _near(cells: np.ndarray, shape: tuple[int, int], reach: int):

@@ -305,6 +305,20 @@ def test_near_is_the_whole_grid_dilation_and_chebyshev_distance():
         np.testing.assert_array_equal(_near(cells, (ny, nx), reach)(probe), cheb)
 
 
+def test_euclidean_power_owner_is_the_first_argmin_of_all_powers():
+    from agents.core import _euclidean_power_owner
+    rng = np.random.default_rng(6)
+    for trial in range(300):
+        k, m = int(rng.integers(1, 30)), int(rng.integers(1, 400))
+        centres = rng.uniform(0, 100, (m, 2)).round(int(rng.integers(0, 3)))
+        poses = rng.uniform(0, 100, (k, 2)).round(int(rng.integers(0, 3)))
+        if trial % 3 == 0:
+            poses[rng.integers(0, k)] = poses[0]  # equal powers: the first generator wins
+        radii = rng.uniform(0, 10, k).round(int(rng.integers(0, 2)))
+        power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
+        np.testing.assert_array_equal(_euclidean_power_owner(centres, poses, radii), np.argmin(power, axis=0))
+
+
 def test_a_field_from_another_map_is_not_used():
     """A link that knows different free space sends a field with another digest: it is computed, not taken."""
     run = _known_map_run(RobotConfig(), unknown_to=1)
