@@ -754,7 +754,7 @@ class RobotCore:
                 cur.fields_from.add(j)
                 self.fields_adopted += 1
         diagram = power_diagram(graph, poses, radii, ids)
-        self._dist_self = diagram.dist_m[0]
+        self._dist_self = diagram.own_field_m
         owner = diagram.owner.reshape(-1).copy()
         # Unknown cells (and known free cells no generator reaches): Euclidean power distance. After the
         # initial partition only the cells that can carry this robot's mass need an owner (free cells,

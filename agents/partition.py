@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.geodesic import FreeSpaceGraph, distances_from
+from agents.geodesic import FreeSpaceGraph
 from protocol.errors import ConfigError
 
 DEFAULT_TIE_TOL_M2 = 1e-6
@@ -87,10 +87,21 @@ def _quantise(power_m2: np.ndarray, tie_tol_m2: float) -> np.ndarray:
 
 
 def _power(dist: np.ndarray, radii: np.ndarray, tie_tol_m2: float) -> np.ndarray:
-    """Rounded powers ``d^2 - r^2`` ``(k, ny, nx)``; ``inf`` where ``d`` is."""
+    """Rounded powers ``d^2 - r^2`` ``(k, ...)`` of fields ``(k, ...)``; ``inf`` where ``d`` is."""
     power = np.multiply(dist, dist)
-    power -= (radii * radii)[:, None, None]
+    power -= (radii * radii).reshape(-1, *([1] * (dist.ndim - 1)))
     return _quantise(power, tie_tol_m2)
+
+
+def _owner(power: np.ndarray, id_arr: np.ndarray) -> np.ndarray:
+    """``id_arr[argmin_j power[j]]`` over axis 0 with the module's tie rule; ``-1`` where every power is inf."""
+    best = power.min(axis=0)
+    owner = np.full(best.shape, -1, dtype=np.int64)
+    # Highest id first, so that among exact ties the lowest id is written last.
+    for j in np.argsort(id_arr)[::-1]:
+        owner[power[j] == best] = id_arr[j]
+    owner[~np.isfinite(best)] = -1
+    return owner
 
 
 def power_cells(
@@ -111,13 +122,8 @@ def power_cells(
     if dist.shape[0] == 0:
         return np.full(free.shape, -1, dtype=np.int64)
     _check_tol(tie_tol_m2)
-    power = _power(dist, radii, tie_tol_m2)
-    best = power.min(axis=0)
-    owner = np.full(free.shape, -1, dtype=np.int64)
-    # Highest id first, so that among exact ties the lowest id is written last.
-    for j in np.argsort(id_arr)[::-1]:
-        owner[power[j] == best] = id_arr[j]
-    owner[~(np.isfinite(best) & free)] = -1
+    owner = _owner(_power(dist, radii, tie_tol_m2), id_arr)
+    owner[~free] = -1
     return owner
 
 
@@ -141,12 +147,13 @@ def adjacent_pairs(owner: np.ndarray) -> set[tuple[int, int]]:
 class PowerDiagram:
     """A robot's power diagram (see :func:`power_diagram`).
 
-    ``owner``: ``(ny, nx)`` robot ids or ``-1``. ``dist_m``: the ``(k, ny, nx)``
-    geodesic fields used (row 0 = the robot itself).
+    ``owner``: ``(ny, nx)`` robot ids or ``-1``. ``own_field_m``: ``(ny, nx)``
+    the geodesic field of generator 0 (the robot itself) [m], ``inf`` off
+    its known free space.
     """
 
     owner: np.ndarray
-    dist_m: np.ndarray
+    own_field_m: np.ndarray
 
 
 def power_diagram(
@@ -159,15 +166,21 @@ def power_diagram(
     """Robot ``ids[0]``'s power diagram from generators at ``points_m`` ``(k, 2)`` [m] (Eq. 8).
 
     Row 0 is the robot itself, the others its neighbours, ``radii_m`` their
-    power radii [m]. One pass: :func:`distances_from` (exact fields, no
-    search limit: a limit small enough to save time leaves the robot's own
-    cell bounded only by fields that do not reach its far cells), then
-    :func:`power_cells`.
+    power radii [m]. Exact fields (no search limit: a limit small enough to
+    save time leaves the robot's own cell bounded only by fields that do not
+    reach its far cells), then :func:`power_cells`'s rule, worked out on the
+    graph's nodes (the known free cells) rather than the whole grid: every
+    other cell has an infinite field, so it is ``-1`` either way.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
     if k == 0:
         raise ConfigError("need at least the robot itself", "points_m")
     radii, id_arr = _check_radii_ids(k, radii_m, ids)
-    dist = distances_from(graph, pts)
-    return PowerDiagram(owner=power_cells(dist, radii, graph.free, id_arr, tie_tol_m2), dist_m=dist)
+    _check_tol(tie_tol_m2)
+    owner = np.full(graph.geometry.size, -1, dtype=np.int64)
+    if graph.n_nodes == 0:
+        return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=np.full(graph.geometry.shape, np.inf))
+    node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
+    owner[graph.flat_of_node] = _owner(_power(node_dist, radii, tie_tol_m2), id_arr)
+    return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))

@@ -264,7 +264,7 @@ def test_power_diagram_is_the_composition(states, seed):
     graph, pts, radii, ids = _setup(states, seed)
     pd = power_diagram(graph, pts, radii, ids)
     dist = distances_from(graph, pts)
-    np.testing.assert_array_equal(pd.dist_m, dist)
+    np.testing.assert_array_equal(pd.own_field_m, dist[0])
     np.testing.assert_array_equal(pd.owner, power_cells(dist, radii, graph.free, ids))
 
 
