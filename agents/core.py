@@ -1108,11 +1108,18 @@ class RobotCore:
         return np.where(free_held, self.weights, 0.0).reshape(self.geometry.shape)
 
 
+_EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by _euclidean_power_owner (8 MB)
+
+
 def _euclidean_power_owner(centres_m: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
     """For each point ``(M, 2)`` [m], the index of the generator ``(k, 2)`` [m] of least Euclidean power
     ``|x - q|^2 - r^2``, the first in generator order among equal ones (``np.argmin`` of the ``(k, M)``
-    powers), worked out one generator at a time: at step 0 the points are every unknown cell of the map
-    and the generators every link (all N - 1 robots when the fleet starts together)."""
+    powers). Past ``_EUCLIDEAN_BLOCK`` powers it is worked out one generator at a time, so that no
+    ``(k, M)`` array is made: at step 0 the points are every unknown cell of the map and the generators
+    every link (all N - 1 robots when the fleet starts together)."""
+    if len(poses_m) * len(centres_m) <= _EUCLIDEAN_BLOCK:
+        power = np.sum((centres_m[None] - poses_m[:, None]) ** 2, axis=-1) - (radii_m**2)[:, None]
+        return np.argmin(power, axis=0)
     best = np.sum((centres_m - poses_m[0]) ** 2, axis=-1) - radii_m[0] ** 2
     first = np.zeros(len(centres_m), dtype=np.int64)
     for k in range(1, len(poses_m)):

@@ -305,7 +305,8 @@ def test_near_is_the_whole_grid_dilation_and_chebyshev_distance():
         np.testing.assert_array_equal(_near(cells, (ny, nx), reach)(probe), cheb)
 
 
-def test_euclidean_power_owner_is_the_first_argmin_of_all_powers():
+def test_euclidean_power_owner_is_the_first_argmin_of_all_powers(monkeypatch):
+    from agents import core
     from agents.core import _euclidean_power_owner
     rng = np.random.default_rng(6)
     for trial in range(300):
@@ -317,6 +318,9 @@ def test_euclidean_power_owner_is_the_first_argmin_of_all_powers():
         radii = rng.uniform(0, 10, k).round(int(rng.integers(0, 2)))
         power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
         np.testing.assert_array_equal(_euclidean_power_owner(centres, poses, radii), np.argmin(power, axis=0))
+        monkeypatch.setattr(core, "_EUCLIDEAN_BLOCK", 0)  # one generator at a time
+        np.testing.assert_array_equal(_euclidean_power_owner(centres, poses, radii), np.argmin(power, axis=0))
+        monkeypatch.undo()
 
 
 def test_a_field_from_another_map_is_not_used():
