@@ -70,6 +70,7 @@ class Monitor:
     recovered: dict = field(default_factory=dict)  # robot -> the mass it adopted over the run, latest
     tries: dict = field(default_factory=dict)  # step -> its last try (attempt), for steps tried again
     _alive_before: set | None = None
+    _parsed: dict = field(default_factory=dict)  # neighbour keys seen (a few per link), parsed once
 
     # --- inputs --------------------------------------------------------------
     def dispatch(self, key: str, data: bytes) -> None:
@@ -154,11 +155,16 @@ class Monitor:
         status that overtakes its sender's last messages (separate
         subscriptions arrive on separate threads) cannot misattribute them.
         """
-        try:
-            k = keys.parse_key(key)
-        except ProtocolError as e:
-            self._bad(key, e)
-            return
+        k = self._parsed.get(key)
+        if k is None:
+            try:
+                k = keys.parse_key(key)
+            except ProtocolError as e:
+                self._bad(key, e)
+                return
+            if len(self._parsed) >= 4096:
+                self._parsed.clear()
+            self._parsed[key] = k
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
         try:
