@@ -60,8 +60,8 @@ def _check(
     dist_m: np.ndarray, radii_m: np.ndarray, ids: np.ndarray | None, free_mask: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     dist = np.asarray(dist_m, dtype=float)
-    if dist.ndim != 3:
-        raise ConfigError(f"must be (k, ny, nx), got shape {dist.shape}", "dist_m")
+    if dist.ndim not in (2, 3):
+        raise ConfigError(f"must be (k, ny, nx) or (k, n_cells), got shape {dist.shape}", "dist_m")
     radii, id_arr = _check_radii_ids(dist.shape[0], radii_m, ids)
     free = np.asarray(free_mask, dtype=bool)
     if free.shape != dist.shape[1:]:
@@ -93,17 +93,6 @@ def _power(dist: np.ndarray, radii: np.ndarray, tie_tol_m2: float) -> np.ndarray
     return _quantise(power, tie_tol_m2)
 
 
-def _owner(power: np.ndarray, id_arr: np.ndarray) -> np.ndarray:
-    """``id_arr[argmin_j power[j]]`` over axis 0 with the module's tie rule; ``-1`` where every power is inf."""
-    best = power.min(axis=0)
-    owner = np.full(best.shape, -1, dtype=np.int64)
-    # Highest id first, so that among exact ties the lowest id is written last.
-    for j in np.argsort(id_arr)[::-1]:
-        owner[power[j] == best] = id_arr[j]
-    owner[~np.isfinite(best)] = -1
-    return owner
-
-
 def power_cells(
     dist_m: np.ndarray,
     radii_m: np.ndarray,
@@ -116,14 +105,21 @@ def power_cells(
     ``owner[x] = ids[argmin_j (d_j(x)^2 - r_j^2)]`` over the generators whose
     field is finite at ``x``, with the tie rule of the module docstring;
     ``-1`` where ``free_mask`` is False or every field is ``inf``. ``ids``
-    defaults to ``0..k-1`` (array positions).
+    defaults to ``0..k-1`` (array positions). Fields may also come as
+    ``(k, n_cells)`` over a list of cells (``free_mask`` then ``(n_cells,)``):
+    the owner is then ``(n_cells,)``.
     """
     dist, radii, id_arr, free = _check(dist_m, radii_m, ids, free_mask)
     if dist.shape[0] == 0:
         return np.full(free.shape, -1, dtype=np.int64)
     _check_tol(tie_tol_m2)
-    owner = _owner(_power(dist, radii, tie_tol_m2), id_arr)
-    owner[~free] = -1
+    power = _power(dist, radii, tie_tol_m2)
+    best = power.min(axis=0)
+    owner = np.full(free.shape, -1, dtype=np.int64)
+    # Highest id first, so that among exact ties the lowest id is written last.
+    for j in np.argsort(id_arr)[::-1]:
+        owner[power[j] == best] = id_arr[j]
+    owner[~(np.isfinite(best) & free)] = -1
     return owner
 
 
@@ -177,10 +173,10 @@ def power_diagram(
     if k == 0:
         raise ConfigError("need at least the robot itself", "points_m")
     radii, id_arr = _check_radii_ids(k, radii_m, ids)
-    _check_tol(tie_tol_m2)
     owner = np.full(graph.geometry.size, -1, dtype=np.int64)
     if graph.n_nodes == 0:
+        _check_tol(tie_tol_m2)
         return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=np.full(graph.geometry.shape, np.inf))
     node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
-    owner[graph.flat_of_node] = _owner(_power(node_dist, radii, tie_tol_m2), id_arr)
+    owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
     return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))

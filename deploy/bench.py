@@ -96,7 +96,7 @@ def bench_world(robots: int, steps: int) -> None:
 
 PARTS = {
     "distances (graph + Dijkstra)": ("agents/geodesic.py:", ("__init__", "fields", "to_field")),
-    "partition (power cells)": ("agents/partition.py:", ("_power", "_owner", "adjacent_pairs")),
+    "partition (power cells)": ("agents/partition.py:", ("power_cells", "adjacent_pairs")),
     "PHD (kernel, update, estimates)": ("agents/phd.py:", ("full", "partial_normalisers", "apply_update",
                                                           "extract_estimates", "total_normalisers")),
     "frontiers and goals": ("agents/planner.py:", ("frontier_mask", "frontier_goal", "geodesic_centre",

@@ -649,7 +649,8 @@ def encode(msg: Message, memo: dict | None = None) -> bytes:
         else:
             fields[name] = wire = to_wire(value)
             if memo is not None:
-                memo[(id(getattr(msg, name)), to_wire)] = (getattr(msg, name), value, wire)
+                raw = getattr(msg, name)
+                memo[(id(raw), to_wire)] = (raw, value, wire)
     try:
         data = msgpack.packb({"v": PROTOCOL_VERSION, "k": codec.kind, "f": fields}, use_bin_type=True)
     except Exception as exc:  # pragma: no cover - every value was validated
