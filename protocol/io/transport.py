@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from protocol.errors import ConfigError
+from protocol.io.credentials import read_login
 
 log = logging.getLogger("scout.transport")
 
@@ -52,6 +53,14 @@ class ZenohSettings:
     (connects to a router) or ``peer``. ``listen`` / ``connect``: Zenoh
     endpoints such as ``tcp/127.0.0.1:7447`` or ``unixsock-stream//tmp/x.sock``.
     ``lease_ms``: how long a frozen peer keeps its liveliness tokens.
+
+    Security (:mod:`protocol.access`, :mod:`protocol.io.credentials`):
+    ``credentials_file`` is this process's user and password;
+    ``users_file`` (the usrpwd dictionary) and ``access_file`` (the
+    ``access_control`` rules) make a router check who connects and what each
+    may do. Listening on anything but a unix socket needs ``users_file``:
+    an open TCP port would let anyone in. ``config_file`` is a user's own
+    Zenoh configuration (JSON5), the base the settings above go on top of.
     """
 
     mode: str = "client"
@@ -59,6 +68,10 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     lease_ms: int = 3000
+    config_file: str | None = None
+    credentials_file: str | None = None
+    users_file: str | None = None
+    access_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -70,9 +83,25 @@ class ZenohSettings:
                 raise ConfigError(f"not a Zenoh endpoint: {ep!r}", "zenoh.endpoint")
         if not (isinstance(self.lease_ms, int) and self.lease_ms >= 100):
             raise ConfigError(f"must be an integer >= 100, got {self.lease_ms!r}", "zenoh.lease_ms")
+        open_eps = [ep for ep in self.listen if not ep.startswith("unixsock-stream/")]
+        if open_eps and self.users_file is None:
+            raise ConfigError(f"listening on {', '.join(open_eps)} needs credentials: pass the run's users file "
+                              "(scout credentials), or listen on a unixsock-stream endpoint", "zenoh.listen")
+        if self.access_file is not None and self.users_file is None:
+            raise ConfigError("access rules need a users file (they name users)", "zenoh.access")
+        for name in ("config_file", "credentials_file", "users_file", "access_file"):
+            path = getattr(self, name)
+            if path is not None and not os.path.isfile(path):
+                raise ConfigError(f"no such file: {path!r}", f"zenoh.{name}")
 
     def to_config(self) -> zenoh.Config:
-        c = zenoh.Config()
+        if self.config_file is not None:
+            try:
+                c = zenoh.Config.from_file(self.config_file)
+            except zenoh.ZError as e:
+                raise ConfigError(f"not a Zenoh configuration ({e})", self.config_file) from None
+        else:
+            c = zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
@@ -83,6 +112,19 @@ class ZenohSettings:
         # invalidated by zenoh's SHM watchdog and the message is silently dropped (eclipse-zenoh/zenoh#2628),
         # which stalled loaded runs; it also leaves files in /dev/shm when a process is killed.
         c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
+        if self.credentials_file is not None:
+            user, password = read_login(self.credentials_file)
+            c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+            c.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        if self.users_file is not None:
+            c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(os.path.abspath(self.users_file)))
+        if self.access_file is not None:
+            try:
+                with open(self.access_file) as f:
+                    rules = json.load(f)
+            except (OSError, ValueError) as e:
+                raise ConfigError(f"cannot read access rules ({e})", self.access_file) from None
+            c.insert_json5("access_control", json.dumps(rules))
         return c
 
     def as_args(self) -> list[str]:
@@ -92,6 +134,10 @@ class ZenohSettings:
             args += ["--listen", ep]
         for ep in self.connect:
             args += ["--connect", ep]
+        for flag, path in (("--zenoh-config", self.config_file), ("--credentials", self.credentials_file),
+                           ("--users", self.users_file), ("--access", self.access_file)):
+            if path is not None:
+                args += [flag, path]
         return args
 
 
@@ -107,11 +153,19 @@ def add_zenoh_args(parser, default_mode: str = "client") -> None:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     parser.add_argument("--lease-ms", type=int, default=3000)
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE",
+                        help="your own Zenoh configuration (JSON5); scout's settings go on top")
+    parser.add_argument("--credentials", default=None, metavar="FILE",
+                        help="this process's user and password (a file of scout credentials, mode 0600)")
+    parser.add_argument("--users", default=None, metavar="FILE",
+                        help="a router's user/password dictionary (scout credentials)")
+    parser.add_argument("--access", default=None, metavar="FILE", help="a router's access rules (scout credentials)")
 
 
 def settings_from_args(args) -> ZenohSettings:
     return ZenohSettings(mode=args.zenoh_mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                         lease_ms=args.lease_ms)
+                         lease_ms=args.lease_ms, config_file=args.zenoh_config, credentials_file=args.credentials,
+                         users_file=args.users, access_file=args.access)
 
 
 @contextmanager

@@ -1,0 +1,98 @@
+"""A run's credentials on disk: one user and password per process, the router's dictionary and rules.
+
+``scout run`` makes a fresh set for every run in its private folder;
+``scout credentials`` makes one for a run across hosts, to be copied to
+each host. Every file is created with mode 0600 in a folder of mode 0700
+and handed to a process by its path, never on a command line:
+
+- ``<user>.json``: ``{"user": ..., "password": ...}`` of one process;
+- ``users.txt``: the router's usrpwd dictionary (``user:password`` lines);
+- ``access.json``: the router's ``access_control`` (:func:`protocol.access.access_control`);
+- ``run.json``: the run id and the usernames (no secret).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol import access
+from protocol.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class CredentialSet:
+    """The credential files of one run, in ``folder``."""
+
+    folder: Path
+    run: str
+    users: tuple[str, ...]
+
+    def file_of(self, user: str) -> Path:
+        """The credentials file of ``user`` (ConfigError if the set has no such user)."""
+        if user not in self.users:
+            raise ConfigError(f"no credentials for {user!r} in {self.folder}", "credentials")
+        return self.folder / f"{user}.json"
+
+    @property
+    def users_file(self) -> Path:
+        return self.folder / "users.txt"
+
+    @property
+    def access_file(self) -> Path:
+        return self.folder / "access.json"
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+def write_credentials(folder: Path, run: str, identities: list[access.Identity]) -> CredentialSet:
+    """Make a password for every identity and write the run's credential files into ``folder`` (new or empty)."""
+    folder = Path(folder)
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if any(folder.iterdir()):
+        raise ConfigError(f"{folder} is not empty: credentials go into a new folder", "credentials")
+    os.chmod(folder, 0o700)
+    passwords = {ident.user: secrets.token_urlsafe(24) for ident in identities}  # [A-Za-z0-9_-]: no ':'
+    for user, password in passwords.items():
+        _write_private(folder / f"{user}.json", json.dumps({"user": user, "password": password}))
+    _write_private(folder / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    _write_private(folder / "access.json", json.dumps(access.access_control(run, identities), indent=1))
+    _write_private(folder / "run.json", json.dumps({"run": run, "users": list(passwords)}))
+    return CredentialSet(folder, run, tuple(passwords))
+
+
+def load_credentials(folder: Path) -> CredentialSet:
+    """The credential set written by :func:`write_credentials` in ``folder``."""
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / "run.json").read_text())
+        return CredentialSet(folder, str(meta["run"]), tuple(str(u) for u in meta["users"]))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"not a credentials folder ({e})", f"credentials {folder}") from None
+
+
+def read_login(path: str | Path) -> tuple[str, str]:
+    """``(user, password)`` from a credentials file; ConfigError if it is unreadable or open to others."""
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+        data = json.loads(path.read_text())
+        user, password = data["user"], data["password"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"cannot read credentials ({e})", str(path)) from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError(f"credentials readable by others (mode {stat.S_IMODE(mode):o}): chmod 600", str(path))
+    if not (isinstance(user, str) and isinstance(password, str) and user and password):
+        raise ConfigError("credentials need a non-empty user and password", str(path))
+    return user, password
+
+
+__all__ = ["CredentialSet", "load_credentials", "read_login", "write_credentials"]
