@@ -144,7 +144,9 @@ def cmd_router(args) -> int:
 
     from protocol.io.transport import open_session
 
-    settings = ZenohSettings(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect))
+    settings = ZenohSettings(mode="router", listen=tuple(args.listen or [DEFAULT_ENDPOINT]), connect=tuple(args.connect),
+                             config_file=args.zenoh_config, credentials_file=args.credentials, users_file=args.users,
+                             access_file=args.access)
     stop_event = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
     with open_session(settings):
@@ -154,6 +156,36 @@ def cmd_router(args) -> int:
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def cmd_credentials(args) -> int:
+    from pathlib import Path
+
+    from protocol.access import run_identities
+    from protocol.io.credentials import write_credentials
+
+    creds = write_credentials(Path(args.out), args.run, run_identities(args.robots, args.agents_per_process,
+                                                                        routers=args.routers))
+    print(f"credentials of run {creds.run} in {creds.folder}: {', '.join(creds.users)}\n"
+          f"routers: --users {creds.users_file} --access {creds.access_file} --credentials "
+          f"{creds.folder}/router-N.json; each process: --credentials {creds.folder}/USER.json (copy only "
+          "the files a host needs)")
+    return 0
+
+
+def _robot_ids(text: str | None) -> frozenset[int]:
+    """``2,3`` or ``10-19`` (or both, comma-separated) as a set of robot ids."""
+    out: set[int] = set()
+    for part in (text or "").split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            lo, _, hi = part.partition("-")
+            out.update(range(int(lo), int(hi or lo) + 1))
+        except ValueError:
+            raise ScoutError(f"robot ids are comma-separated integers or ranges (2,3 or 10-19), got {text!r}") from None
+    return frozenset(out)
 
 
 def cmd_run(args) -> int:
@@ -183,9 +215,15 @@ def cmd_run(args) -> int:
     if args.engine == "inmemory":
         from deploy.inmemory import run_inmemory
 
-        summary = run_inmemory(sc, out)
+        summary = run_inmemory(sc, out, force=args.force)
     else:
-        summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect, router_endpoint=args.router)
+        from protocol.io.credentials import load_credentials
+
+        summary = run_mission(sc, out, viewer=args.viewer, connect_url=args.connect, router_endpoint=args.router,
+                              access_rules=not args.no_access_control,
+                              credentials=load_credentials(Path(args.credentials)) if args.credentials else None,
+                              zenoh_config=args.zenoh_config, remote_robots=_robot_ids(args.remote_robots),
+                              viewer_bind=args.viewer_bind, force=args.force)
     keys_shown = ("final_ospa_m", "mean_ospa_last_1000s_m", "final_explored_fraction", "time_to_99pct_explored_s",
                   "explored_fraction_at_s", "wall_time_s", "speed_vs_real_time", "neighbour_violations")
     if summary.get("failed"):
@@ -321,7 +359,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--targets", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="simulated seconds")
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--out", default=None, help="output folder (default runs/<date>-<time>-seed<K>)")
+    p.add_argument("--out", default=None, help="output folder (default runs/<date>-<time>-seed<K>); one that "
+                                               "holds an earlier run is refused unless --force")
+    p.add_argument("--force", action="store_true",
+                   help="replace the earlier run in --out (its outputs are removed before this run starts)")
     p.add_argument("--partition", choices=["power", "voronoi"], default=None)
     p.add_argument("--d-f", type=float, default=None, help="frontier distance threshold d_f [m] (inf allowed)")
     p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None)
@@ -335,9 +376,24 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--stall-timeout", type=float, default=None,
                    help="end the run as stalled when no step completes for this long [s]")
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
+    p.add_argument("--viewer-bind", default="127.0.0.1", metavar="ADDRESS",
+                   help="the IP address the --viewer listens on (default: loopback, this machine only; "
+                        "0.0.0.0 or :: open it to the network)")
     p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer (rerun+http://...)")
     p.add_argument("--router", default=None, metavar="ENDPOINT",
                    help="join this Zenoh router (scout router) instead of making the world the router")
+    p.add_argument("--credentials", default=None, metavar="DIR",
+                   help="the run's credentials (scout credentials), which the --router was started with; the run "
+                        "takes its run id")
+    p.add_argument("--remote-robots", default=None, metavar="IDS",
+                   help="robots started by hand elsewhere (scout robot on another host), e.g. 10-19: not spawned "
+                        "here, waited for like the others")
+    p.add_argument("--no-access-control", action="store_true",
+                   help="for debugging only: no credentials and no access rules (any process that reaches the "
+                        "router may speak for any robot or for the world)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="your own Zenoh configuration (JSON5), the base of every process's; scout's settings go "
+                        "on top")
     p.add_argument("--engine", choices=["processes", "inmemory"], default="processes",
                    help="processes (default): the world and each robot a process over Zenoh; inmemory: every "
                         "robot core in this process under the in-memory router, the same metrics.csv and "
@@ -364,10 +420,24 @@ def make_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the results and figures of the runs already complete")
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("router", help="a plain Zenoh router")
-    p.add_argument("--listen", action="append", default=[])
-    p.add_argument("--connect", action="append", default=[])
+    p = sub.add_parser("router", help="a Zenoh router, for runs across hosts (peer it with others by --connect)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=f"where to listen (default {DEFAULT_ENDPOINT}; anything but a unix socket needs --users)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to peer with")
+    p.add_argument("--users", default=None, metavar="FILE", help="the run's users.txt (scout credentials)")
+    p.add_argument("--access", default=None, metavar="FILE", help="the run's access.json (scout credentials)")
+    p.add_argument("--credentials", default=None, metavar="FILE",
+                   help="this router's own login to the routers it connects to (router-N.json)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="your own Zenoh configuration (JSON5)")
     p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("credentials", help="make a run's credentials and access rules, for a run across hosts")
+    p.add_argument("--run", required=True, help="the run id (keys scout/<run>/...)")
+    p.add_argument("--robots", type=int, required=True)
+    p.add_argument("--agents-per-process", type=int, default=1, help="robots per robot process (as scout run)")
+    p.add_argument("--routers", type=int, default=2, help="peered routers that need a login (router-0, router-1...)")
+    p.add_argument("--out", required=True, help="a new folder (made with mode 0700)")
+    p.set_defaults(func=cmd_credentials)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor",

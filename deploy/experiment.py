@@ -14,7 +14,8 @@ Each run (configuration x seed) is a ``scout run`` in its own process,
 writing the usual outputs under ``OUT/<config>/seed<K>/``. A run whose
 folder holds a complete result (``summary.json`` of a run that evaluated
 every step, without failure or stall) for the same resolved scenario
-(``scenario.toml``, byte for byte) is not run again. Runs go to local
+(``scenario.toml``, byte for byte) is not run again; any other run is run
+again in its folder, replacing what was there (``scout run --force``). Runs go to local
 processes (``jobs`` at once) or to a Dask cluster, with the same folders.
 
 Each complete run's result for the study is its ``series.csv.gz``
@@ -196,8 +197,10 @@ def run_one(spec: RunSpec) -> dict:
     src.write_text(spec.scenario_toml)
     t0 = time.monotonic()
     with open(d / "run.log", "w") as log:
+        # --force: a run folder without a complete result of this scenario (an earlier scenario's, or a
+        # failed or cut-short try) is the study's to replace.
         code = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--scenario", str(src), "--out", str(d),
-                               "--engine", spec.engine], stdout=log, stderr=subprocess.STDOUT).returncode
+                               "--engine", spec.engine, "--force"], stdout=log, stderr=subprocess.STDOUT).returncode
     src.unlink(missing_ok=True)
     wall = time.monotonic() - t0
     if code != 0 or not is_complete(spec):

@@ -125,7 +125,7 @@ class InMemoryKills:
                               delivery=count - self._step_began))
 
 
-def run_inmemory(sc, out: Path) -> dict:
+def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     """``scout run --engine inmemory``: the mission with every robot core in this process.
 
     The world and the robots are built exactly as the world and robot
@@ -140,14 +140,18 @@ def run_inmemory(sc, out: Path) -> dict:
     as the world does. The monitor audits the neighbour traffic as the
     supervisor does (every message, or the sampled steps). There is no
     recording and no process: freezes and message faults (which act on
-    processes and the network) are refused.
+    processes and the network) are refused. As in the process engine, ``out``
+    holds this run alone (an earlier run there is refused unless ``force``
+    replaces it), and a robot lost without an injected fault is named in the
+    summary's ``"failed"``.
     """
     from dataclasses import asdict
 
     from deploy import scenario as scen
     from deploy.maps import fleet_starts, load_map
     from deploy.monitor import CsvSink, Monitor, audit_window
-    from deploy.run import _finite, _json_default, code_version, traffic_by_kind
+    from deploy.run import (_finite, _json_default, claim_output_folder, code_version, explained_losses,
+                            traffic_by_kind, unexplained_losses)
     from protocol import codec, keys
     from protocol.errors import ConfigError
 
@@ -156,6 +160,7 @@ def run_inmemory(sc, out: Path) -> dict:
     if f.freezes or f.messages.active:
         raise ConfigError(f"the in-memory engine carries out kills only (no processes to freeze, no network "
                           f"to fault), got {list(f.specs)}", "faults")
+    claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(sc.to_toml())
     sc = scen.load(out / "scenario.toml")  # what every process of the process engine reads
@@ -163,7 +168,7 @@ def run_inmemory(sc, out: Path) -> dict:
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     graphs = GraphCache()  # the cores share graphs and fields (a memo: results are the same)
-    cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs) for i in world.robots}
+    cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs, team_size=m.robots) for i in world.robots}
     kills = InMemoryKills(f.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)
     router = InMemoryRouter(dict(cores), on_delivery=kills.on_delivery)  # (a kill takes a core out of it)
     csv_sink = CsvSink(out)
@@ -215,7 +220,8 @@ def run_inmemory(sc, out: Path) -> dict:
             "seed": m.seed,
             "interrupted": False,
             "stalled": None,
-            "failed": None,
+            "failed": unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
+                                         explained_losses(kills.done)) or None,
             "map": mission_map.report(),
             "faults": {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
                        "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],

@@ -19,7 +19,8 @@ supervises the run:
   restarted, and the world retires its robots (the supervisor declares an
   ``exited`` token for each, so a process killed before it could declare
   its robots' own tokens is retired too). One that exits
-  with an error is reported, and the run has failed. A world that dies
+  with an error is reported, and the run has failed; so has a run that lost
+  a robot the scenario's faults do not explain. A world that dies
   ends the run as failed; the watchdog ends a run in which no step
   completes for ``mission.stall_timeout_s`` as stalled.
 
@@ -34,6 +35,7 @@ is never lost.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import logging
 import math
@@ -45,7 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +57,9 @@ from deploy.launch import spawn, stop, wait_for_endpoint
 from deploy.monitor import CsvSink, Monitor, StepRecord, audit_window, progress_line
 from deploy.zygote import Forked, Zygote
 from protocol import codec, keys
+from protocol.access import Identity, robot_groups, run_identities
+from protocol.errors import ConfigError
+from protocol.io.credentials import CredentialSet, write_credentials
 from protocol.messages import FaultsDone
 from protocol.io import recording
 from protocol.io.transport import Bus, ZenohSettings, open_session, pump
@@ -73,6 +78,7 @@ class Outcome:
     stalled: str | None = None  # what the watchdog found when the run stopped making progress
     failed: dict = field(default_factory=dict)  # process -> why the run cannot go on without it
     errors: dict = field(default_factory=dict)  # robot process -> its error (the team went on without it)
+    exited: dict = field(default_factory=dict)  # robot process -> (exit code, last step evaluated) seen in the run
     interrupted: bool = False  # Ctrl-C or SIGTERM
 
 
@@ -233,7 +239,7 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                     elif auditing and not want:
                         bus.unsubscribe(keys.nbr_all(run_id))
                     auditing = want
-                _check_robot_processes(fleet, bus, run_id, outcome, dead_reported)
+                _check_robot_processes(fleet, bus, run_id, outcome, dead_reported, mon.done_step)
                 if outcome.failed:
                     print(f"\nscout run: failed: {outcome.failed}", file=sys.stderr, flush=True)
                     break
@@ -269,14 +275,18 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                 p.cancel()
 
 
-def _check_robot_processes(fleet: Fleet, bus: Bus, run_id: str, outcome: Outcome, reported: set[int]) -> None:
+def _check_robot_processes(fleet: Fleet, bus: Bus, run_id: str, outcome: Outcome, reported: set[int],
+                           step: int) -> None:
     """A robot process that exited: an ``exited`` token for each of its robots says so to the world, which
     retires them (a process killed before it could declare its robots' tokens too: the world would wait
-    for them forever); an exit with an error is reported once, and the run has failed."""
+    for them forever); an exit with an error is reported once, and the run has failed. Each exit is noted
+    in ``outcome.exited`` with ``step``, the last step evaluated then (a death no fault explains fails
+    the run: :func:`unexplained_losses`)."""
     for i, p in enumerate(fleet.robots):
         if p.poll() is None or i in reported:
             continue
         reported.add(i)
+        outcome.exited[i] = (p.returncode, step)
         for r in fleet.robot_ids[i]:
             bus.declare_token(keys.alive_key(run_id, "exited", r))
         if p.returncode == 0:
@@ -325,6 +335,57 @@ def _merge_recordings(parts: list[Path], target: Path) -> str | None:
     return None
 
 
+#: What a run writes into its output folder (``parts`` is a folder): one of them there is an earlier run.
+RUN_OUTPUTS = ("summary.json", "scenario.toml", "metrics.csv", "targets.csv", "recording.rrd", "parts",
+               "world.log", "zygote.log", "viewer.log", "robot-*.log", "robots-*.log")
+
+
+def claim_output_folder(out: Path, force: bool = False) -> None:
+    """Make ``out`` the folder of this run alone: an earlier run's outputs there are refused
+    (:class:`ConfigError`), or removed first with ``force``.
+
+    A run mixed into an earlier one's folder would merge the stale
+    ``parts/*.rrd`` into its recording and count the stale
+    ``parts/robot-*.json`` in its summary. Only what a run writes
+    (:data:`RUN_OUTPUTS`) is looked for and removed: other files (a study's
+    ``run.log``) stay. An empty or missing folder is this run's at once.
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out} is a file, not a folder", "--out")
+    found = sorted({p for pattern in RUN_OUTPUTS for p in out.glob(pattern)}) if out.is_dir() else []
+    if not found:
+        return
+    if not force:
+        names = [p.name + ("/" if p.is_dir() else "") for p in found]
+        listed = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
+        raise ConfigError(f"{out} holds an earlier run ({listed}): choose another folder, or add --force to "
+                          "replace that run", "--out")
+    for p in found:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+VIEWER_BIND = "127.0.0.1"
+"""The address the live viewer listens on unless told otherwise: loopback, so that only this machine reaches
+the run's live data."""
+
+
+def viewer_url(bind: str, port: int) -> str:
+    """The URL a run streams to when its viewer listens on ``bind`` (an IP address; on a wildcard address,
+    the viewer is reached through loopback)."""
+    try:
+        address = ipaddress.ip_address(bind)
+    except ValueError:
+        raise ConfigError(f"the viewer binds to an IP address (127.0.0.1, 0.0.0.0, ::), got {bind!r}",
+                          "--viewer-bind") from None
+    if address.is_unspecified:
+        return f"rerun+http://127.0.0.1:{port}/proxy"
+    host = f"[{address}]" if address.version == 6 else str(address)
+    return f"rerun+http://{host}:{port}/proxy"
+
+
 VIEWERS: list[subprocess.Popen] = []
 """Viewers started by ``run_mission(viewer=True)`` in this process: left running for the user after the run
 (held here so they are reaped, not reported as leaked; a test stops them with ``launch.stop(VIEWERS)``)."""
@@ -332,16 +393,24 @@ VIEWERS: list[subprocess.Popen] = []
 
 def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
                 run_id: str | None = None, router_endpoint: str | None = None, viewer_command: list[str] | None = None,
-                viewer_port: int = 9876) -> dict:
+                viewer_port: int = 9876, access_rules: bool = True, credentials: CredentialSet | None = None,
+                zenoh_config: str | None = None, remote_robots: frozenset[int] = frozenset(),
+                viewer_bind: str = VIEWER_BIND, force: bool = False) -> dict:
     """Run the whole mission as separate processes; returns the summary (also written to summary.json).
 
     Every process saves its part of the recording (merged into
     ``recording.rrd`` at the end); with ``connect_url`` (or ``viewer``) it also
     streams it live to the Rerun viewer there. ``viewer`` starts
-    ``viewer_command`` (default: the venv's ``rerun``) with ``--port
-    viewer_port`` and streams to it; the viewer is left running for the user.
-    Tests pass a headless collector (``rerun --serve-grpc --save FILE``) as
-    ``viewer_command``.
+    ``viewer_command`` (default: the venv's ``rerun``) with ``--bind
+    viewer_bind --port viewer_port`` and streams to it; the viewer listens
+    on loopback unless ``viewer_bind`` asks for another address, and is left
+    running for the user. Tests pass a headless collector (``rerun
+    --serve-grpc --save FILE``) as ``viewer_command``.
+
+    ``out`` holds this run alone: a folder with an earlier run's outputs is
+    refused unless ``force`` replaces that run (:func:`claim_output_folder`).
+    A robot lost without an injected fault fails the run: it is named in the
+    summary's ``"failed"`` (:func:`unexplained_losses`).
 
     The scenario's process faults (``[faults]``: kill, kill-random, freeze)
     are carried out by a :class:`FaultInjector`; the watchdog ends a run in
@@ -350,8 +419,34 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     ``router_endpoint``: join a Zenoh router that already runs (``scout router``,
     possibly on another host) instead of making the world process the router;
     the world, the robots and the supervisor then all connect to it as clients.
+
+    ``access_rules`` (the default): every process logs in with a user and
+    password of its own, and the router (the world, or the external one)
+    lets each do only what :mod:`protocol.access` grants it. A local run
+    makes a fresh :class:`CredentialSet` in its private folder; a run on an
+    external router needs the set that router was started with
+    (``credentials``, from ``scout credentials``), whose run id it takes.
+    ``zenoh_config``: a user's Zenoh configuration file, the base of every
+    process's settings. ``remote_robots``: robots whose processes are
+    started elsewhere (``scout robot`` on another host, through a router
+    peered with this run's); the world waits for them as for the others.
+    They must be whole robot processes (``agents_per_process`` robots each).
     """
+    remote_robots = frozenset(remote_robots)
+    groups = robot_groups(sc.mission.robots, sc.mission.agents_per_process)
+    if not remote_robots <= set(range(sc.mission.robots)):
+        raise ConfigError(f"no such robots in the run: {sorted(remote_robots - set(range(sc.mission.robots)))}",
+                          "remote_robots")
+    if any(remote_robots & set(g) and not set(g) <= remote_robots for g in groups):
+        raise ConfigError(f"remote robots must be whole processes of {sc.mission.agents_per_process}: "
+                          f"{[list(g) for g in groups if remote_robots & set(g)]}", "remote_robots")
+    if remote_robots and sc.faults.process_faults(sc.mission.robots, sc.steps, sc.faults_seed):
+        raise ConfigError("process faults act on the processes this supervisor started: none with remote robots",
+                          "faults")
     sc, mission_map = scen.resolve_map(sc)  # the map's resolution and start, explicit for every process
+    if viewer and not connect_url:
+        viewer_url(viewer_bind, viewer_port)  # an address that is no IP fails now, before anything starts
+    claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
     parts.mkdir(exist_ok=True)
@@ -359,19 +454,37 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     scenario_path.write_text(sc.to_toml())
     m = sc.mission
     code = code_version()  # before anything starts: a checkout changed during the run does not count
+    if credentials is not None:
+        if run_id is not None and run_id != credentials.run:
+            raise ConfigError(f"the credentials are for run {credentials.run!r}, not {run_id!r}", "run_id")
+        run_id = credentials.run
+    elif access_rules and router_endpoint:
+        raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
+                          "or the access rules switched off", "credentials")
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
+    if access_rules and credentials is None:  # a fresh set for this run, in its private folder
+        credentials = write_credentials(Path(sock_dir) / "credentials", run_id,
+                                        run_identities(m.robots, m.agents_per_process))
+
+    def login(user: str) -> dict:  # a process's own credentials (by file), and the user's Zenoh base config
+        if credentials is None:
+            return {"config_file": zenoh_config}
+        return {"config_file": zenoh_config, "credentials_file": str(credentials.file_of(user))}
+
     if router_endpoint:
         endpoint = router_endpoint
-        router = ZenohSettings(mode="client", connect=(endpoint,))  # the world joins the external router
+        router = ZenohSettings(mode="client", connect=(endpoint,), **login("world"))  # joins the external router
     else:
         endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
-        router = ZenohSettings(mode="router", listen=(endpoint,))
-    client = ZenohSettings(mode="client", connect=(endpoint,))
+        rules = {} if credentials is None else {"users_file": str(credentials.users_file),
+                                                "access_file": str(credentials.access_file)}
+        router = ZenohSettings(mode="router", listen=(endpoint,), **rules, **login("world"))
+    client = ZenohSettings(mode="client", connect=(endpoint,), **login("supervisor"))
     viewer_proc = None
     if viewer and not connect_url:
-        viewer_proc = _start_viewer(out, viewer_command, viewer_port)
-        connect_url = f"rerun+http://127.0.0.1:{viewer_port}/proxy"
+        viewer_proc = _start_viewer(out, viewer_command, viewer_port, viewer_bind)
+        connect_url = viewer_url(viewer_bind, viewer_port)
 
     def rec_args(name: str) -> list[str]:  # every part is saved; live runs also stream it
         return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
@@ -419,9 +532,12 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         ids = list(range(m.robots)) if world_up else []
         for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
             name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
+            if set(g) <= remote_robots:
+                continue  # started by hand, elsewhere (another host's router)
+            robot_z = replace(client, **login(Identity("robots", tuple(g)).user))
             fleet.robots.append(zygote.spawn(
                 ["robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
-                 "--stats-dir", str(parts), *rec_args(name), *client.as_args()], out / f"{name}.log",
+                 "--stats-dir", str(parts), *rec_args(name), *robot_z.as_args()], out / f"{name}.log",
                 f"scout-{name}", spawn_limit_s))
             fleet.robot_logs.append(out / f"{name}.log")
             fleet.robot_ids.append(g)
@@ -448,6 +564,11 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             for part in parts.glob("*.rrd"):  # merged: the parts would double the disk use
                 part.unlink()
         # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
+        losses = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
+                                    explained_losses(injector.done if injector is not None else [], fleet.robot_ids),
+                                    outcome.exited, fleet.robot_ids)
+        for who, why in losses.items():
+            log.error("%s %s", who, why)
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
             "code": code,
@@ -457,7 +578,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             "world_exit_code": fleet.world.returncode,
             "robot_exit_codes": [p.returncode for p in fleet.robots],
             "stalled": outcome.stalled,
-            "failed": {**outcome.errors, **outcome.failed} or None,
+            "failed": {**outcome.errors, **outcome.failed, **losses} or None,
             "faults": _faults_summary(sc, injector, mon, parts),
             "map": mission_map.report(),
             **mon.summary(),
@@ -479,11 +600,13 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     return summary
 
 
-def _start_viewer(out: Path, viewer_command: list[str] | None, port: int) -> subprocess.Popen:
+def _start_viewer(out: Path, viewer_command: list[str] | None, port: int, bind: str = VIEWER_BIND) -> subprocess.Popen:
+    """The viewer command (default: the venv's ``rerun``) listening on ``bind`` and ``port``, in a process
+    group of its own. Rerun listens on every interface without ``--bind``: it is always given."""
     if viewer_command is None:
         exe = Path(sys.executable).with_name("rerun")
         viewer_command = [str(exe) if exe.exists() else "rerun"]
-    proc = spawn([*viewer_command, "--port", str(port)], str(out / "viewer.log"))
+    proc = spawn([*viewer_command, "--bind", bind, "--port", str(port)], str(out / "viewer.log"))
     VIEWERS.append(proc)
     return proc
 
@@ -528,6 +651,54 @@ def _faults_summary(sc: scen.Scenario, injector: "FaultInjector | None", mon: Mo
             "messages": counts, "recovery": recovery,
             "retired_robots_said": {str(d["robot"]): d["retired"] for d in stats.values()
                                     if d.get("retired")}}
+
+
+def explained_losses(done: list[dict], holders: list[list[int]] | None = None) -> dict[int, int]:
+    """Robot -> the step from which an injected fault explains its loss.
+
+    Each kill or freeze carried out (``done``, as :class:`FaultInjector` or
+    :class:`~deploy.inmemory.InMemoryKills` lists them; one that found its
+    process gone already did nothing) explains the loss of every robot of the
+    process it acted on (``holders[process]``; without processes, of its own
+    robot), from the step it was planned for on. ``kill-random`` picks its
+    robots at random: ``done`` names the ones it picked.
+    """
+    explained: dict[int, int] = {}
+    for d in done:
+        if "result" in d:
+            continue
+        step = d.get("planned_step", d["step"])
+        for r in (holders[d["process"]] if holders is not None and "process" in d else [d["robot"]]):
+            explained[r] = min(explained.get(r, step), step)
+    return explained
+
+
+def unexplained_losses(lost: list[tuple[int, int]], explained: dict[int, int], exited: dict | None = None,
+                       holders: list[list[int]] | None = None) -> dict[str, str]:
+    """Every robot lost that no injected fault explains, by name: ``{"robot 7": "lost at step 15 without an
+    injected fault"}``; empty when every loss is explained.
+
+    ``lost``: (robot, the first step it is missing from), as the monitor saw
+    the world retire it, whatever the reason (killed, frozen, exited, or made
+    to retire itself). ``explained``: :func:`explained_losses`; a loss before
+    the step of its fault is not explained by it. ``exited``: robot process
+    -> (exit code, last step evaluated) of the processes that ended during
+    the run, with their robots (``holders``): one killed by a signal loses
+    its robots even when no later step showed the world retiring them.
+    """
+    out: dict[str, str] = {}
+    for r, k in lost:
+        if k < explained.get(r, k + 1):
+            out[f"robot {r}"] = f"lost at step {k} without an injected fault"
+    gone = {r for r, _k in lost}
+    for i, (code, step) in sorted((exited or {}).items()):
+        if code is None or code >= 0:
+            continue
+        for r in (holders[i] if holders is not None else []):
+            if r not in gone and r not in explained:
+                when = f"after step {step}" if step >= 0 else "before step 0"
+                out[f"robot {r}"] = f"its process was killed by signal {-code} {when} without an injected fault"
+    return out
 
 
 def traffic_by_kind(counters: list[dict], robot_steps: int) -> dict:

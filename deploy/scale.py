@@ -164,7 +164,7 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
     run_out = out / f"processes-{robots}"
     args = scout_command("run", "--map", sc.mission.map, "--robots", str(robots), "--targets", str(robots),
                          "--seed", str(seed), "--duration", str(float(max_steps)), "--agents-per-process",
-                         str(agents_per_process), "--out", str(run_out))
+                         str(agents_per_process), "--out", str(run_out), "--force")  # (an earlier bench's run)
     log = open(out / f"processes-{robots}.log", "wb")
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)

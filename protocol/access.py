@@ -164,17 +164,29 @@ def _grants(run: str, ident: Identity) -> list[tuple[str, tuple[str, ...], list[
     return [("ingress", ALL_MESSAGES, [everything]), ("egress", ALL_MESSAGES, [everything])]  # router
 
 
-def access_control(run: str, identities: list[Identity]) -> dict:
-    """The router's ``access_control`` section for a run: default deny, one policy per identity."""
+def access_control(run: str, identities: list[Identity], router_zids: dict[str, str] | None = None) -> dict:
+    """The router's ``access_control`` section for a run: default deny, one policy per identity.
+
+    A subject is a username, which Zenoh's usrpwd authentication proves on
+    the router that accepts a link. On a link a router dials, the other end
+    (a router it was told to connect to) proves nothing to it, so a peered
+    router is also a subject by its Zenoh id (``router_zids``: username ->
+    id, fixed by its credentials).
+    """
+    router_zids = router_zids or {}
     rules, subjects, policies = [], [], []
     for ident in identities:
         subject = f"s-{ident.user}"
         subjects.append({"id": subject, "usernames": [ident.user]})
+        names = [subject]
+        if ident.user in router_zids:
+            names.append(f"{subject}-zid")
+            subjects.append({"id": names[-1], "zids": [router_zids[ident.user]]})
         ids = []
         for n, (flow, messages, exprs) in enumerate(_grants(run, ident)):
             ids.append(f"{ident.user}-{n}")
             rules.append(_rule(ids[-1], flow, messages, exprs))
-        policies.append({"rules": ids, "subjects": [subject]})
+        policies.append({"rules": ids, "subjects": names})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

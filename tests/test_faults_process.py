@@ -43,7 +43,7 @@ def _robot_steps(out: Path) -> dict[int, int]:
 
 def test_robots_killed_at_random_moments_inside_steps_do_not_stop_the_fleet(tmp_path):
     s = run_mission(_scenario(["kill:3@12", "kill:1@25"], robots=5, duration_s=50.0), tmp_path, run_id="kills")
-    assert s["stalled"] is None and s["world_exit_code"] == 0
+    assert s["stalled"] is None and s["world_exit_code"] == 0 and s["failed"] is None  # the faults' losses
     assert s["steps_evaluated"] == 50
     done = {(f["robot"], f["planned_step"]) for f in s["faults"]["process_faults"]}
     assert done == {(3, 12), (1, 25)}
@@ -179,6 +179,8 @@ def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in
     assert s["stalled"] is None and s["steps_evaluated"] == 16
     [(lost, missing_from)] = [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]]
     assert lost == robot and missing_from in (9, 10), s["faults"]
+    # Killed by hand, not by a fault of the plan: the run names the loss as its failure.
+    assert s["failed"] == {f"robot {robot}": f"lost at step {missing_from} without an injected fault"}
     after_command = s["faults"]["steps_tried_again"] == {}
     assert s["faults"]["steps_tried_again"] in ({}, {str(missing_from): 1}), s["faults"]
     if after_command:
@@ -217,7 +219,7 @@ def test_a_robot_frozen_past_the_lease_is_retired_and_exits_cleanly_when_it_wake
     assert s["stalled"] is None and s["steps_evaluated"] == 500
     assert s["wall_time_s"] > 8.0, "the run ended before the robot woke: the test proves nothing"
     assert [f["kind"] for f in s["faults"]["process_faults"]] == ["freeze"]
-    assert [d["robot"] for d in s["faults"]["robots_lost"]] == [2]
+    assert [d["robot"] for d in s["faults"]["robots_lost"]] == [2] and s["failed"] is None  # the freeze's loss
     assert s["robot_exit_codes"] == [0, 0, 0, 0]  # the frozen one too: it found out and left
     said = s["faults"]["retired_robots_said"]
     assert list(said) == ["2"]
@@ -309,7 +311,8 @@ def test_runs_leave_no_shared_memory_or_temporary_folders(tmp_path):
 def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_without_it(tmp_path):
     """Robot 1's process is SIGKILLed as soon as it exists, long before it can declare its liveliness
     token: the supervisor's spawned token for it vanishes, the world retires it before step 0, and the run
-    is byte for byte the run in which robot 1 is killed inside step 0, by either engine."""
+    is byte for byte the run in which robot 1 is killed inside step 0, by either engine. Killed by hand,
+    not by a fault of the plan, the loss is the run's failure (exit code 1); the fault's is not."""
     from deploy.launch import process_name
     from helpers import run_processes, start_cli_run
 
@@ -324,12 +327,14 @@ def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_
             time.sleep(0.01)
         assert victim is not None, "robot 1's process never appeared"
         os.kill(victim, signal.SIGKILL)
-        assert proc.wait(180) == 0, (tmp_path / "supervisor.log").read_text()[-2000:]
+        assert proc.wait(180) == 1, (tmp_path / "supervisor.log").read_text()[-2000:]
         assert_nothing_left(out)
     finally:
         stop_all(proc, out)
     s = json.loads((out / "summary.json").read_text())
-    assert s["stalled"] is None and s["failed"] is None and s["steps_evaluated"] == 12
+    assert s["stalled"] is None and s["steps_evaluated"] == 12
+    assert s["failed"] == {"robot 1": "lost at step 0 without an injected fault"}
+    assert "FAILED: robot 1 lost at step 0 without an injected fault" in (tmp_path / "supervisor.log").read_text()
     assert [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(1, 0)]
     assert s["robot_exit_codes"][1] == -signal.SIGKILL and s["robot_exit_codes"][0] == 0
     world_log = (out / "world.log").read_text()
@@ -343,7 +348,7 @@ def test_a_robot_process_killed_during_start_up_is_retired_and_the_fleet_starts_
     finally:
         stop_all(proc, ref)
     r = json.loads((ref / "summary.json").read_text())
-    assert [(d["robot"], d["step"]) for d in r["faults"]["robots_lost"]] == [(1, 0)]
+    assert [(d["robot"], d["step"]) for d in r["faults"]["robots_lost"]] == [(1, 0)] and r["failed"] is None
     mem = tmp_path / "inmemory"
     res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--map", "procedural:3", "--robots", "3",
                           "--targets", "4", "--duration", "12", "--seed", "1", "--engine", "inmemory",

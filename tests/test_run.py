@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
@@ -103,8 +105,54 @@ def _free_port() -> int:
 
 
 def _collector_command(save_to: Path) -> list[str]:
-    """A headless Rerun gRPC server that writes everything it receives to ``save_to`` (no display needed)."""
-    return [RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--save", str(save_to)]
+    """A headless Rerun gRPC server that writes everything it receives to ``save_to`` (no display needed).
+
+    Without ``--bind``: a run gives its viewer command the address to listen on (Rerun takes ``--bind``
+    once only)."""
+    return [RERUN, "--serve-grpc", "--save", str(save_to)]
+
+
+def _listening_on(port: int) -> set[str]:
+    """The local addresses of the TCP sockets listening on ``port`` (``/proc/net/tcp`` and ``tcp6``)."""
+    found = set()
+    for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            local, state = row.split()[1], row.split()[3]
+            address, hex_port = local.split(":")
+            if state != "0A" or int(hex_port, 16) != port:  # 0A: LISTEN
+                continue
+            raw = b"".join(bytes.fromhex(address[k:k + 8])[::-1] for k in range(0, len(address), 8))
+            found.add(socket.inet_ntop(family, raw))
+    return found
+
+
+def _other_interface_address() -> str | None:
+    """An IPv4 address of this machine that is not loopback (None when it has none)."""
+    import fcntl
+    import struct
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _index, name in socket.if_nameindex():
+            try:  # SIOCGIFADDR: the interface's IPv4 address
+                packed = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name.encode()[:15]))
+            except OSError:
+                continue
+            address = socket.inet_ntoa(packed[20:24])
+            if not address.startswith("127."):
+                return address
+    return None
+
+
+def _reachable(host: str, port: int) -> bool:
+    try:
+        socket.create_connection((host, port), 2.0).close()
+        return True
+    except OSError:
+        return False
 
 
 def _wait_listening(port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> None:
@@ -154,7 +202,8 @@ def test_connect_streams_every_process_to_a_running_viewer_and_still_saves(tmp_p
     port = _free_port()
     live = tmp_path / "live.rrd"
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    collector = spawn([*_collector_command(live), "--port", str(port)], str(tmp_path / "collector.log"))
+    collector = spawn([*_collector_command(live), "--bind", "127.0.0.1", "--port", str(port)],
+                      str(tmp_path / "collector.log"))
     try:
         _wait_listening(port, 30.0, collector)
         s = run_mission(_scenario(robots=3, duration_s=25.0, log_every_steps=5), tmp_path / "out", run_id="live1",
@@ -177,7 +226,8 @@ def test_connect_streams_every_process_to_a_running_viewer_and_still_saves(tmp_p
 
 
 def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rerun_env):
-    """`--viewer` with a headless collector as the viewer command (the real viewer needs a display)."""
+    """`--viewer` with a headless collector as the viewer command (the real viewer needs a display): the
+    run binds it to loopback, where it is the only listener on its port."""
     from deploy import run
 
     port = _free_port()
@@ -188,6 +238,11 @@ def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rer
                         viewer=True, viewer_command=_collector_command(live), viewer_port=port)
         viewer = run.VIEWERS[before]
         assert s["viewer_pid"] == viewer.pid and viewer.poll() is None  # left running for the user
+        assert viewer.args[-4:] == ["--bind", "127.0.0.1", "--port", str(port)]
+        assert _listening_on(port) == {"127.0.0.1"}
+        other = _other_interface_address()
+        if other is not None:
+            assert not _reachable(other, port), f"the viewer answers on {other}"
         _wait_file_settled(live)
     finally:
         started = run.VIEWERS[before:]
@@ -201,10 +256,43 @@ def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rer
     assert s["recording_error"] is None and (tmp_path / "out" / "recording.rrd").exists()
 
 
+def test_the_viewer_listens_on_loopback_unless_another_address_is_asked_for(tmp_path, rerun_env):
+    """The real `rerun` (its headless gRPC server) as the run starts its viewer: on loopback by default, so
+    another interface of this machine does not reach it; on the address given with ``--viewer-bind``."""
+    from deploy import run
+    from deploy.cli import make_parser
+    from deploy.run import _start_viewer, viewer_url
+
+    other = _other_interface_address()
+    if other is None:
+        pytest.skip("this machine has no network interface besides loopback to try the viewer from")
+    assert make_parser().parse_args(["run"]).viewer_bind == "127.0.0.1"
+    assert make_parser().parse_args(["run", "--viewer-bind", "0.0.0.0"]).viewer_bind == "0.0.0.0"
+    for bind, listening, reached in (("127.0.0.1", {"127.0.0.1"}, False), ("0.0.0.0", {"0.0.0.0"}, True)):
+        port = _free_port()
+        out = tmp_path / bind
+        out.mkdir()
+        viewer = _start_viewer(out, [RERUN, "--serve-grpc"], port, bind)
+        try:
+            _wait_listening(port, 60.0, viewer)
+            assert _listening_on(port) == listening
+            assert _reachable(other, port) is reached, (bind, other)
+            assert viewer_url(bind, port) == f"rerun+http://127.0.0.1:{port}/proxy"
+        finally:
+            stop([viewer])  # its process group: the Python wrapper and the binary
+            run.VIEWERS.remove(viewer)
+        assert not _group_alive(viewer.pid)
+    assert viewer_url("192.0.2.7", 9876) == "rerun+http://192.0.2.7:9876/proxy"
+    assert viewer_url("fd00::2", 9876) == "rerun+http://[fd00::2]:9876/proxy"
+    with pytest.raises(ConfigError, match="--viewer-bind"):
+        viewer_url("localhost:9876", 9876)
+
+
 def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
     sc = scen.with_overrides(_scenario(robots=4, duration_s=80.0), faults=["kill:3@20"])
     s = run_mission(sc, tmp_path, run_id="kill1")
     assert [f["robot"] for f in s["faults"]["process_faults"]] == [3] and s["world_exit_code"] == 0
+    assert s["failed"] is None  # the loss is the fault's
     assert s["steps_evaluated"] == 80
     assert s["robot_exit_codes"][3] != 0 and all(c == 0 for c in s["robot_exit_codes"][:3])
     assert "robot 3 died" in (tmp_path / "world.log").read_text()
@@ -214,6 +302,162 @@ def test_killing_a_robot_process_mid_run_still_finishes(tmp_path):
     assert audit["mode"] == "sampled" and "messages_seen_per_robot" not in audit
     assert 5 <= audit["steps_checked"] <= 11  # steps 0-9, and 10 for the checkpoints sent in step 9
     assert 0 < audit["messages_checked"] < sum(s["messages_per_robot"].values())
+
+
+def test_a_robot_lost_without_an_injected_fault_fails_the_run_and_one_lost_to_its_fault_does_not(
+        tmp_path, monkeypatch, capsys):
+    """Robot 1's process is SIGKILLed by hand in step 8 (no fault of the plan): the team goes on, and
+    `scout run` names the loss and exits 1. The same loss through ``--fault kill:1@8`` is a success."""
+    from deploy import cli
+    from deploy import run as runmod
+
+    on_step = runmod.FaultInjector.on_step
+    killed = []
+
+    def kill_robot_1_in_step_8(self, step, loop, t0):
+        on_step(self, step, loop, t0)
+        if step == 8 and not killed:
+            killed.append(step)
+            self.robots[1].send_signal(signal.SIGKILL)
+
+    args = ["run", "--map", "procedural:3", "--robots", "3", "--targets", "4", "--duration", "30", "--seed", "1",
+            "--agents-per-process", "1"]
+    monkeypatch.setattr(runmod.FaultInjector, "on_step", kill_robot_1_in_step_8)
+    assert cli.main([*args, "--out", str(tmp_path / "by-hand")]) == 1
+    s = json.loads((tmp_path / "by-hand" / "summary.json").read_text())
+    assert killed and s["steps_evaluated"] == 30 and s["stalled"] is None and s["world_exit_code"] == 0
+    [(robot, step)] = [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]]
+    assert robot == 1 and step >= 8 and s["faults"]["process_faults"] == []
+    assert s["failed"] == {"robot 1": f"lost at step {step} without an injected fault"}
+    assert f"scout run: FAILED: robot 1 lost at step {step} without an injected fault" in capsys.readouterr().err
+
+    monkeypatch.undo()
+    assert cli.main([*args, "--fault", "kill:1@8", "--out", str(tmp_path / "fault")]) == 0
+    s = json.loads((tmp_path / "fault" / "summary.json").read_text())
+    assert [d["robot"] for d in s["faults"]["robots_lost"]] == [1] and s["failed"] is None
+    assert "FAILED" not in capsys.readouterr().err
+
+
+def test_a_loss_is_explained_only_by_a_fault_that_acted_on_its_process_by_its_step():
+    from deploy.run import explained_losses, unexplained_losses
+
+    holders = [[0, 1], [2, 3], [4]]  # two robots per process
+    done = [dict(kind="kill", robot=1, step=6, planned_step=5, process=0),  # takes robot 0 with it
+            dict(kind="kill", robot=0, step=9, planned_step=9, process=0, result="already exited"),
+            dict(kind="freeze", robot=4, step=12, planned_step=12, process=2, seconds=5.0)]
+    explained = explained_losses(done, holders)
+    assert explained == {0: 5, 1: 5, 4: 12}
+    assert unexplained_losses([(0, 5), (1, 6), (4, 13)], explained) == {}
+    assert unexplained_losses([(1, 4), (2, 15)], explained) == {  # before its fault's step; no fault at all
+        "robot 1": "lost at step 4 without an injected fault", "robot 2": "lost at step 15 without an injected fault"}
+    # A process killed by a signal after the last step the world showed: its robots are lost too.
+    assert unexplained_losses([], explained, {1: (-9, 29), 2: (0, 29)}, holders) == {
+        "robot 2": "its process was killed by signal 9 after step 29 without an injected fault",
+        "robot 3": "its process was killed by signal 9 after step 29 without an injected fault"}
+    assert unexplained_losses([], explained, {0: (-9, 7)}, holders) == {}
+    # Without processes (the in-memory engine) a kill explains its own robot only.
+    assert explained_losses([dict(kind="kill", robot=3, step=2, planned_step=2, delivery=4),
+                             dict(kind="kill", robot=3, step=8, result="already dead")]) == {3: 2}
+
+
+def test_an_output_folder_is_this_run_s_alone_unless_the_earlier_run_is_replaced(tmp_path):
+    from deploy.run import claim_output_folder
+
+    claim_output_folder(tmp_path / "new")  # missing: fine (the run makes it)
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "empty").mkdir()
+    claim_output_folder(tmp_path / "empty")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("not a run's")
+    claim_output_folder(mine)
+    for marker in ("summary.json", "scenario.toml", "metrics.csv", "parts", "world.log", "robot-3.log"):
+        earlier = tmp_path / f"earlier-{marker}"
+        earlier.mkdir()
+        (earlier / marker).mkdir() if marker == "parts" else (earlier / marker).write_text("earlier")
+        with pytest.raises(ConfigError, match=re.escape(f"--out: {earlier} holds an earlier run ({marker}")):
+            claim_output_folder(earlier)
+        assert [p.name for p in earlier.iterdir()] == [marker]
+    (mine / "summary.json").write_text("{}")
+    (mine / "parts").mkdir()
+    (mine / "parts" / "robot-9.json").write_text("{}")
+    claim_output_folder(mine, force=True)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(ConfigError, match="is a file, not a folder"):
+        claim_output_folder(tmp_path / "a-file", force=True)
+
+
+def _earlier_run(out: Path) -> dict:
+    """An earlier run's folder: its summary, scenario, metrics, a robot's stats and a recording part (with
+    an entity and recording id of its own), and a file of the user's. Returns what every file holds."""
+    import rerun as rr
+
+    from protocol.io import recording
+
+    (out / "parts").mkdir(parents=True)
+    (out / "summary.json").write_text('{"run_id": "stale"}')
+    (out / "scenario.toml").write_text("# stale\n")
+    (out / "metrics.csv").write_text("stale\n")
+    (out / "parts" / "robot-9.json").write_text(json.dumps({"robot": 9, "steps": 99, "sent_by_kind":
+                                                            {"robot_state": [5, 500]}}))
+    rec = recording.open_recording("stale", str(out / "parts" / "stale.rrd"))
+    rec.log("stale/points", rr.Points2D([[0.0, 0.0]]))
+    recording.close_recording(rec)
+    (out / "run.log").write_text("the user's\n")
+    return _files(out)
+
+
+def _files(out: Path) -> dict:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def test_an_earlier_run_s_folder_is_refused_and_with_force_replaced_leaving_no_stale_part(tmp_path, rerun_env):
+    from deploy.inmemory import run_inmemory
+
+    out = tmp_path / "out"
+    before = _earlier_run(out)
+    sc = _scenario(robots=2, duration_s=12.0, log_every_steps=5)
+    for engine in (run_mission, run_inmemory):
+        with pytest.raises(ConfigError, match="holds an earlier run"):
+            engine(sc, out)
+        assert _files(out) == before  # nothing of the earlier run touched
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--map", "procedural:3", "--robots", "2",
+                          "--duration", "12", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and res.stderr.strip().splitlines() == [
+        f"scout run: error: --out: {out} holds an earlier run (metrics.csv, parts/, scenario.toml, summary.json): "
+        "choose another folder, or add --force to replace that run"], res.stderr
+    assert _files(out) == before
+
+    s = run_mission(sc, out, run_id="fresh1", force=True)
+    assert s["steps_evaluated"] == 12 and s["failed"] is None
+    assert sorted(s["robot_stats"]) == ["0", "1"]  # the stale robot-9.json was not counted
+    assert set(s["traffic_by_kind"]) == set(s["robot_stats"]["0"]["sent_by_kind"]) | set(
+        s["robot_stats"]["1"]["sent_by_kind"])
+    entities, ids = _read_rrd(out / "recording.rrd")  # the stale part was not merged
+    assert ids == ["fresh1"] and not any(e.startswith("/stale") for e in entities)
+    _assert_every_process(entities, 2)
+    assert json.loads((out / "summary.json").read_text())["run_id"] == "fresh1"
+    assert (out / "run.log").read_text() == "the user's\n"  # not a run's file: kept
+    assert not list((out / "parts").glob("*.rrd"))
+
+
+def test_the_in_memory_engine_claims_its_folder_and_fails_no_run_for_its_faults_losses(tmp_path):
+    from deploy.inmemory import run_inmemory
+
+    sc = scen.with_overrides(_scenario(robots=4, duration_s=20.0), faults=["kill-random:0.5"])
+    out = tmp_path / "mem"
+    s = run_inmemory(sc, out)
+    lost = {d["robot"] for d in s["faults"]["robots_lost"]}
+    assert lost and lost <= {f["robot"] for f in s["faults"]["process_faults"]} and s["failed"] is None
+    first = _files(out)
+    with pytest.raises(ConfigError, match="holds an earlier run"):
+        run_inmemory(sc, out)
+    assert _files(out) == first
+    again = run_inmemory(sc, out, force=True)
+    assert again["failed"] is None
+    for name in ("metrics.csv", "targets.csv", "scenario.toml"):
+        assert (out / name).read_bytes() == first[name]
 
 
 def test_bad_scenario_fails_before_anything_starts(tmp_path):

@@ -61,10 +61,12 @@ def write_credentials(folder: Path, run: str, identities: list[access.Identity])
         raise ConfigError(f"{folder} is not empty: credentials go into a new folder", "credentials")
     os.chmod(folder, 0o700)
     passwords = {ident.user: secrets.token_urlsafe(24) for ident in identities}  # [A-Za-z0-9_-]: no ':'
+    zids = {ident.user: secrets.token_hex(16) for ident in identities if ident.role == "router"}
     for user, password in passwords.items():
-        _write_private(folder / f"{user}.json", json.dumps({"user": user, "password": password}))
+        login = {"user": user, "password": password, **({"zid": zids[user]} if user in zids else {})}
+        _write_private(folder / f"{user}.json", json.dumps(login))
     _write_private(folder / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
-    _write_private(folder / "access.json", json.dumps(access.access_control(run, identities), indent=1))
+    _write_private(folder / "access.json", json.dumps(access.access_control(run, identities, zids), indent=1))
     _write_private(folder / "run.json", json.dumps({"run": run, "users": list(passwords)}))
     return CredentialSet(folder, run, tuple(passwords))
 
@@ -79,20 +81,23 @@ def load_credentials(folder: Path) -> CredentialSet:
         raise ConfigError(f"not a credentials folder ({e})", f"credentials {folder}") from None
 
 
-def read_login(path: str | Path) -> tuple[str, str]:
-    """``(user, password)`` from a credentials file; ConfigError if it is unreadable or open to others."""
+def read_login(path: str | Path) -> tuple[str, str, str | None]:
+    """``(user, password, zid)`` from a credentials file (``zid``: a router's fixed Zenoh id, else None);
+    ConfigError if it is unreadable or open to others."""
     path = Path(path)
     try:
         mode = path.stat().st_mode
         data = json.loads(path.read_text())
-        user, password = data["user"], data["password"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        user, password, zid = data["user"], data["password"], data.get("zid")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ConfigError(f"cannot read credentials ({e})", str(path)) from None
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise ConfigError(f"credentials readable by others (mode {stat.S_IMODE(mode):o}): chmod 600", str(path))
     if not (isinstance(user, str) and isinstance(password, str) and user and password):
         raise ConfigError("credentials need a non-empty user and password", str(path))
-    return user, password
+    if zid is not None and not (isinstance(zid, str) and len(zid) == 32 and set(zid) <= set("0123456789abcdef")):
+        raise ConfigError(f"a router's zid is 32 hex digits, got {zid!r:.40}", str(path))
+    return user, password, zid
 
 
 __all__ = ["CredentialSet", "load_credentials", "read_login", "write_credentials"]

@@ -113,9 +113,11 @@ class ZenohSettings:
         # which stalled loaded runs; it also leaves files in /dev/shm when a process is killed.
         c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
         if self.credentials_file is not None:
-            user, password = read_login(self.credentials_file)
+            user, password, zid = read_login(self.credentials_file)
             c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
             c.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+            if zid is not None:  # a router's fixed id: the routers that dial it know it by that (protocol.access)
+                c.insert_json5("id", json.dumps(zid))
         if self.users_file is not None:
             c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(os.path.abspath(self.users_file)))
         if self.access_file is not None:
