@@ -127,6 +127,7 @@ import copy
 import enum
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,10 +167,13 @@ _NO_CELLS.flags.writeable = False
 
 Outgoing = tuple[int, object]  # (addressee robot id, message)
 
+#: How many of its latest rejections (ignored messages, with their reason) a robot keeps; it counts all.
+REJECTIONS_KEPT = 100
+
 #: What trying a step again does not undo: fixed settings, caches of pure functions, the step itself
 #: (replaced), the messages that came (sorted by try on the new start), the log of rejections.
-_NOT_RESTORED = frozenset({"geometry", "config", "model", "_kernels", "graphs", "cur", "early", "rejected",
-                           "_at_step_start"})
+_NOT_RESTORED = frozenset({"geometry", "config", "team_size", "model", "_kernels", "graphs", "cur", "early",
+                           "rejected", "rejections", "_at_step_start"})
 #: Restored by reference, not copied: the free-space graph (replaced when the map changes; in place it
 #: only caches distance fields, which are the same whoever computed them).
 _RESTORED_AS_IS = frozenset({"_graph"})
@@ -310,11 +314,20 @@ class _StepState:
 
 
 class RobotCore:
-    """The state machine of robot ``robot_id`` (see the module docstring)."""
+    """The state machine of robot ``robot_id`` (see the module docstring).
+
+    ``team_size``: the robots of the run are ``0 .. team_size - 1``. A robot
+    outside them (an id nobody runs) is never linked, introduced or
+    answered: a link to it would wait for its messages for ever. None: the
+    team is not known, any id may be a robot.
+    """
 
     def __init__(self, robot_id: int, geometry: GridGeometry, config: RobotConfig | None = None,
-                 graphs: GraphCache | None = None) -> None:
+                 graphs: GraphCache | None = None, team_size: int | None = None) -> None:
         self.id = int(robot_id)
+        if team_size is not None and not (isinstance(team_size, int) and self.id < team_size):
+            raise ValueError(f"robot {self.id} is not one of a team of {team_size!r} robots")
+        self.team_size = team_size
         self.geometry = geometry
         self.config = cfg = config or RobotConfig()
         self.model = phdlib.PhdModel(
@@ -343,7 +356,8 @@ class RobotCore:
         self.owner: np.ndarray | None = None
         self.cur: _StepState | None = None
         self.early: list = []  # messages of the next step that arrived before it began
-        self.rejected: list[str] = []  # reasons of ignored messages (also logged)
+        self.rejected: deque[str] = deque(maxlen=REJECTIONS_KEPT)  # the latest ignored messages, why (logged)
+        self.rejections = 0  # every message ignored over the run
         self._kernels = phdlib.KernelCache(max_entries=2)
         self.graphs = graphs or GraphCache()  # shared with the other robots of this process, if it runs several
         self._graph: FreeSpaceGraph | None = None
@@ -357,15 +371,61 @@ class RobotCore:
         self._at_step_start: tuple[int, dict, list] | None = None  # (step, state, early messages)
 
     # ------------------------------------------------------------------ inputs
-    def start_step(self, reading: SensorReading) -> list[Outgoing]:
-        """Begin step ``reading.step`` with this robot's own sensor reading."""
+    def reading_problem(self, reading: SensorReading) -> str:
+        """Why ``reading`` cannot be this robot's (``""`` when it can): the shell drops such a reading.
+
+        It must be this robot's, and everything it names must exist: its
+        cells on this robot's grid, its pose on the grid, its radio
+        neighbours and retired robots in the team. The codec has checked the
+        rest (types, shapes, signs, finite values).
+        """
         if reading.robot != self.id:
-            raise ValueError(f"reading of robot {reading.robot} given to robot {self.id}")
+            return f"it is robot {reading.robot}'s, not robot {self.id}'s"
+        n = self.geometry.size
+        if reading.seen_cells.size and int(reading.seen_cells.max()) >= n:
+            return f"seen_cells has a cell outside the grid of {n} cells"
+        x0, x1, y0, y1 = self.geometry.extent_m
+        x, y = float(reading.pose_m[0]), float(reading.pose_m[1])
+        if not (x0 <= x < x1 and y0 <= y < y1):
+            return f"pose_m ({x:.6g}, {y:.6g}) is off the grid"
+        if self.team_size is not None:
+            for name in ("radio_neighbours", "retired"):
+                ids = getattr(reading, name)
+                if ids.size and int(ids.max()) >= self.team_size:
+                    return f"{name} names robot {int(ids.max())}, not one of the team of {self.team_size}"
+        return ""
+
+    def start_step(self, reading: SensorReading) -> list[Outgoing]:
+        """Begin step ``reading.step`` with this robot's own sensor reading.
+
+        Raises ValueError for a reading :meth:`reading_problem` refuses,
+        before anything changes. Should anything else raise on the way, the
+        robot is back in the state it had before the call, so the same
+        reading (or the world's next) can be given again.
+        """
+        why = self.reading_problem(reading)
+        if why:
+            raise ValueError(f"robot {self.id}: a reading it cannot take: {why}")
         cur = self.cur
-        if cur is not None and reading.step == cur.step:
-            if reading.attempt <= cur.attempt:
-                raise ValueError(f"robot {self.id}: attempt {reading.attempt} of step {reading.step} after "
-                                 f"attempt {cur.attempt}")
+        if cur is not None and reading.step == cur.step and reading.attempt <= cur.attempt:
+            raise ValueError(f"robot {self.id}: attempt {reading.attempt} of step {reading.step} after "
+                             f"attempt {cur.attempt}")
+        before = (cur, list(self.early), self._at_step_start)
+        try:
+            return self._start_step(reading)
+        except Exception:
+            self._undo_start(*before)
+            raise
+
+    def _undo_start(self, cur: _StepState | None, early: list, at_step_start) -> None:
+        """Back to the state this robot had before a :meth:`start_step` that raised."""
+        if self._at_step_start is not None:  # the state it began this step with (before the call, if new)
+            self.__dict__.update(self._state_copy(self._at_step_start[1]))
+        self.cur, self.early, self._at_step_start = cur, early, at_step_start
+
+    def _start_step(self, reading: SensorReading) -> list[Outgoing]:
+        cur = self.cur
+        if cur is not None and reading.step == cur.step:  # a later try of it (start_step checked)
             self._restore_step_start()
         else:
             if cur is not None and cur.result is None:
@@ -419,6 +479,8 @@ class RobotCore:
     def receive(self, msg) -> list[Outgoing]:
         """A message addressed to this robot; bad or unexpected ones are ignored with a logged reason."""
         sender = getattr(msg, "sender", None)
+        if not self.of_team(sender):
+            return self._reject(msg, f"sender {sender} is not a robot of the team")
         cur = self.cur
         epoch = _epoch(msg)
         if cur is None or epoch > (cur.step, cur.attempt):
@@ -484,7 +546,7 @@ class RobotCore:
         m = self.mirrors.pop(dead, None)
         if m is None:
             return
-        live = sorted(j for j in m.links if j != dead and j not in self.dead)
+        live = sorted(j for j in m.links if j != dead and j not in self.dead and self.of_team(j))
         if not live or live[0] != self.id:
             return
         log.info("robot %d: takes over the PHD mass %.3f of robot %d (its mirror of step %d)",
@@ -517,7 +579,8 @@ class RobotCore:
         for its Checkpoint (it asks again, and gets that or the Unlink).
         """
         cur = self.cur
-        if cur is None or step != cur.step or robot in self.links or robot in self.dead or robot == self.id:
+        if (cur is None or step != cur.step or robot in self.links or robot in self.dead or robot == self.id
+                or not self.of_team(robot)):
             return []
         if cur.phase < Phase.ESTIMATES:
             return []
@@ -574,11 +637,21 @@ class RobotCore:
         return self.cur.result if self.cur is not None else None
 
     # --------------------------------------------------------------- checks
+    def of_team(self, robot) -> bool:
+        """Whether ``robot`` is a robot id of the run (any id >= 0 while the team is not known)."""
+        return (isinstance(robot, (int, np.integer)) and 0 <= robot
+                and (self.team_size is None or robot < self.team_size))
+
+    def record_rejection(self, text: str) -> None:
+        """Count an ignored input and keep its reason among the latest :data:`REJECTIONS_KEPT`."""
+        self.rejections += 1
+        self.rejected.append(text)
+
     def _reject(self, msg, reason: str) -> list[Outgoing]:
         text = f"robot {self.id}: ignored {getattr(type(msg), 'KIND', type(msg).__name__)} from " \
                f"{getattr(msg, 'sender', '?')}: {reason}"
-        log.info(text)
-        self.rejected.append(text)
+        log.debug(text)  # the shell logs rejections, rate-limited (a flood of them must not flood the log)
+        self.record_rejection(text)
         return []
 
     def _check_content(self, msg) -> str:
@@ -1077,7 +1150,16 @@ class RobotCore:
                 self.justified[j] = cur.step
             if cur.step - self.justified.get(j, -math.inf) <= self.config.link_hold_steps:
                 keep.add(j)
-            for m, pose, u in zip(lu.introduce_ids.tolist(), lu.introduce_poses_m, lu.introduce_U):
+            introduce_ids = lu.introduce_ids.tolist()
+            strangers = [m for m in introduce_ids if not self.of_team(m)]
+            if strangers:  # no process runs them: linked, this robot would wait for their messages for ever
+                text = (f"robot {self.id}: ignored robot {j}'s introduction of {len(strangers)} robots not of the "
+                        f"team: {strangers[:5]}")
+                log.debug(text)
+                self.record_rejection(text)
+            for m, pose, u in zip(introduce_ids, lu.introduce_poses_m, lu.introduce_U):
+                if strangers and not self.of_team(m):
+                    continue
                 # An introduction also keeps an existing link (no link that is dropped and re-introduced
                 # every other step, during which the two diagrams would disagree).
                 if m != self.id and m not in self.dead:

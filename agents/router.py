@@ -76,7 +76,7 @@ class InMemoryRouter:
         if isinstance(msg, ProtocolError):
             log.info("robot %d: dropped undecodable message: %s", to, msg)
             if to in self.cores:
-                self.cores[to].rejected.append(f"undecodable: {msg}")
+                self.cores[to].record_rejection(f"undecodable: {msg}")
             return []
         return self.cores[to].receive(msg)
 

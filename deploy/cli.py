@@ -113,7 +113,7 @@ def cmd_robot(args) -> int:
     geometry = load_map(sc.mission.map, sc.mission.resolution_m, sc.mission.start_m).geometry
     steps = asyncio.run(run_robots(args.run, ids, geometry, sc.robot_config(), settings_from_args(args),
                                    args.rrd, args.connect_url, args.run, sc.mission.log_every_steps,
-                                   args.stats_dir, sc.faults.messages, sc.faults_seed))
+                                   args.stats_dir, sc.faults.messages, sc.faults_seed, team_size=sc.mission.robots))
     logging.getLogger("scout.robot").info("robots %s done: %s steps", ids, steps)
     return 0
 

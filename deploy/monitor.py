@@ -9,6 +9,12 @@ go to one of its sender's links of that step, from the robots' statuses)
 and summarises the run. Where the evaluated steps go is up to its sinks:
 :class:`CsvSink` (``metrics.csv``, ``targets.csv``), the supervisor's
 Rerun sink (the recording), and :func:`progress_line` for the terminal.
+
+What it keeps is bounded whatever comes: only reports of the robots of the
+run (``0 .. robots - 1``) and, of the steps not evaluated yet, only those
+within :data:`AHEAD_STEPS` of the next one to evaluate. The rest is counted
+as bad (``bad_messages_seen``) and dropped, with one log line per kind of
+problem every few seconds at most.
 """
 
 from __future__ import annotations
@@ -23,10 +29,23 @@ import numpy as np
 from deploy import scenario as scen
 from protocol import codec, keys
 from protocol.errors import ProtocolError
+from protocol.io.ratelog import RateLimitedLog
 from protocol.messages import Checkpoint, GroundTruth, Resend, RobotStatus, TargetEstimates, Unlink, WaitReport
 from world.metrics import ospa
 
 log = logging.getLogger("scout.run")
+
+#: How far ahead of the next step to evaluate a report may be to be kept [steps]. The world is never
+#: more than one step past the reports the supervisor's session has received (it ends a step only once
+#: every robot commanded it, and a robot publishes its estimates and status before its command); what
+#: runs further ahead is one subscription's thread falling behind another's in a busy supervisor (the
+#: truths get ahead of the statuses), by far fewer steps than this. A report further ahead is dropped:
+#: that bounds what is kept to this many steps of the run's robots.
+AHEAD_STEPS = 1000
+
+#: Most neighbour messages of one robot's step (and try) kept for the audit until its status comes. A
+#: step sends each link a handful of messages, and a stalled one a Resend every few seconds.
+PENDING_PER_SENDER_STEP = 10_000
 
 
 @dataclass
@@ -71,6 +90,7 @@ class Monitor:
     tries: dict = field(default_factory=dict)  # step -> its last try (attempt), for steps tried again
     _alive_before: set | None = None
     _parsed: dict = field(default_factory=dict)  # neighbour keys seen (a few per link), parsed once
+    _log: RateLimitedLog = field(default_factory=lambda: RateLimitedLog(log))  # what it drops, rate-limited
 
     # --- inputs --------------------------------------------------------------
     def dispatch(self, key: str, data: bytes) -> None:
@@ -87,12 +107,26 @@ class Monitor:
             self.on_wait(key, data)
 
     def _decode(self, key: str, data: bytes, kind: type):
-        """The message of ``kind`` in ``data``, or None (counted and logged) if it is bad."""
+        """The message of ``kind`` in ``data``, or None (counted and logged) if it is bad, or if it is not one
+        to keep: a robot's that is no robot of the run, or of a step too far ahead (:data:`AHEAD_STEPS`)."""
         try:
-            return codec.decode(data, kind)
+            msg = codec.decode(data, kind)
         except ProtocolError as e:
             self._bad(key, e)
             return None
+        robots = self.sc.mission.robots
+        if kind is WaitReport:  # the world's, or a robot's of the run
+            who_ok = (msg.role, msg.id) == ("world", 0) or (msg.role == "robot" and msg.id < robots)
+        else:  # a robot's report (the ground truth has no sender: the world's)
+            who_ok = getattr(msg, "sender", 0) < robots
+        if not who_ok:
+            self._bad(key, ProtocolError("not from the world or a robot of the run"), "not a robot of the run")
+            return None
+        if msg.step > self.done_step + 1 + AHEAD_STEPS:
+            self._bad(key, ProtocolError(f"step {msg.step} is too far ahead of the evaluation (at step "
+                                         f"{self.done_step + 1})"), "too far ahead")
+            return None
+        return msg
 
     def on_wait(self, key: str, data: bytes) -> None:
         w = self._decode(key, data, WaitReport)
@@ -165,6 +199,10 @@ class Monitor:
             if len(self._parsed) >= 4096:
                 self._parsed.clear()
             self._parsed[key] = k
+        robots = self.sc.mission.robots
+        if not k.frm < robots:
+            self._bad(key, ProtocolError(f"robot {k.frm} is not a robot of the run"), "not a robot of the run")
+            return
         self.messages[k.frm] = self.messages.get(k.frm, 0) + 1
         self.nbytes[k.frm] = self.nbytes.get(k.frm, 0) + len(data)
         try:
@@ -173,8 +211,10 @@ class Monitor:
             self._bad(key, e)
             return
         step, attempt = codec.peek_step_attempt(raw)
-        if step is None or step > self.done_step + 1000:  # far ahead: would never be cleaned up
-            self._bad(key, ProtocolError(f"no plausible step in the message ({step})"))
+        # Far ahead, it would never be cleaned up; a step is tried again once per robot that dies in it.
+        if step is None or step > self.done_step + 1 + AHEAD_STEPS or attempt > robots:
+            self._bad(key, ProtocolError(f"no plausible step and try in the message ({step}, {attempt})"),
+                      "no plausible step")
             return
         if k.kind == Checkpoint.KIND:  # sent in the step before its own: to its sender's next links then
             sk = (k.frm, step - 1, attempt)
@@ -185,7 +225,12 @@ class Monitor:
         if self.sc.mission.neighbour_audit != "full" and not audit_window(sk[1]):
             return  # the sampled audit checks its windows' steps only (a subscription outlives its window a little)
         if links is None:
-            pending.setdefault(sk, []).append((k.to, k.kind))
+            waiting = pending.setdefault(sk, [])
+            if len(waiting) >= PENDING_PER_SENDER_STEP:
+                self._bad(key, ProtocolError(f"robot {k.frm} sent more than {PENDING_PER_SENDER_STEP} messages "
+                                             f"in step {sk[1]} before its status"), "too many messages")
+                return
+            waiting.append((k.to, k.kind))
         else:
             self._audit(k.frm, step, links, [(k.to, k.kind)], self.checkpoint_links.get(sk, set()))
 
@@ -202,9 +247,10 @@ class Monitor:
                 self.violations.append(f"step {step}: robot {sender} sent {kind} to {to}, "
                                        f"not one of its links {sorted(links)}")
 
-    def _bad(self, key: str, e: Exception) -> None:
+    def _bad(self, key: str, e: Exception, why: str = "bad message") -> None:
+        """Count and log (rate-limited, per ``why``: a fixed text) a message that is dropped."""
         self.bad += 1
-        log.warning("monitor: bad message on %s: %s", key, e)
+        self._log(why, "monitor: dropped a message on %s: %s", key, e)
 
     # --- evaluation ------------------------------------------------------------
     @property

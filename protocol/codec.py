@@ -37,6 +37,7 @@ import numpy as np
 from protocol.errors import ProtocolError
 from protocol.messages import (
     ALLOWED_DTYPES,
+    MAX_STEP,
     MESSAGE_TYPES,
     SPEC_KEY,
     Arr,
@@ -596,16 +597,17 @@ def peek_step_attempt(data: bytes) -> tuple[int | None, int]:
 
     For monitors that only need to know which step and try a message
     belongs to (the message itself is never used). ``step`` is None if there
-    is none (or it is not an int >= 0), ``attempt`` 0 if there is none (or it
-    is not an int >= 0). Never raises.
+    is none (or it is not an int in ``[0, MAX_STEP]``, the bounds
+    :func:`decode` enforces), ``attempt`` 0 if there is none (or it is not
+    one either). Never raises.
     """
     try:
         f = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)["f"]
         step, attempt = f.get("step"), f.get("attempt", 0)
     except Exception:
         return None, 0
-    return (step if type(step) is int and step >= 0 else None,
-            attempt if type(attempt) is int and attempt >= 0 else 0)
+    return (step if type(step) is int and 0 <= step <= MAX_STEP else None,
+            attempt if type(attempt) is int and 0 <= attempt <= MAX_STEP else 0)
 
 
 def peek_step(data: bytes) -> int | None:

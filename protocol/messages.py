@@ -20,7 +20,8 @@ Every message kind is a frozen dataclass with:
   ...) that the codec runs after the per-field checks, raising
   :class:`~protocol.errors.ProtocolError` that names the field.
 
-Conventions: robot ids are ints ``>= 0``, steps are ints ``>= 0``, positions
+Conventions: robot ids are ints ``>= 0``, steps are ints in ``[0, MAX_STEP]``
+(and so are the tries of a step), positions
 and poses are float64 ``(2,)`` arrays ``(x, y)`` in metres in the world frame,
 cells are referenced by their flat index ``iy * nx + ix`` (int32, see
 :mod:`protocol.grid`) and cell states are int8 (``0`` free, ``1`` occupied,
@@ -63,6 +64,10 @@ INT64_MAX = 2**63 - 1
 
 #: Largest robot id: robot ids also travel in int32 arrays.
 MAX_ROBOT_ID = 2**31 - 1
+
+#: Largest step (and largest try of a step): a step count fits an int32, far beyond any mission, so a
+#: message of an absurd step is refused by the codec instead of reaching code that keeps steps ahead.
+MAX_STEP = 2**31 - 1
 
 #: Array dtypes that may appear on the wire at all (``numpy.dtype.str`` form).
 ALLOWED_DTYPES: frozenset[str] = frozenset(
@@ -156,10 +161,10 @@ def wire(spec: Spec, *, default: Any = dataclasses.MISSING) -> Any:
 
 
 # Specs shared by many kinds.
-STEP = Int(min=0)
+STEP = Int(min=0, max=MAX_STEP)
 #: Which try of its step a message belongs to: a step is tried again (its attempt + 1) when a robot dies
 #: before it commands it, and every message of an earlier try is stale (``agents.core``, "A robot that dies").
-ATTEMPT = Int(min=0)
+ATTEMPT = Int(min=0, max=MAX_STEP)
 ROBOT_ID = Int(min=0, max=MAX_ROBOT_ID)
 POSITION_M = Arr("<f8", (2,), finite=True)
 RANGE_M = Float(min=0.0, exclusive_min=True)
@@ -715,6 +720,7 @@ __all__ = [
     "Int",
     "MESSAGE_TYPES",
     "MAX_ROBOT_ID",
+    "MAX_STEP",
     "Message",
     "MessageBase",
     "MotionCommand",

@@ -10,7 +10,8 @@ import pytest
 from deploy import scenario as scen
 from deploy.monitor import CsvSink, Monitor, audit_window
 from protocol import codec, keys
-from protocol.messages import GroundTruth, Resend, RobotStatus, TargetEstimates, TotalNormaliser, Unlink
+from protocol.messages import (GroundTruth, Resend, RobotStatus, TargetEstimates, TotalNormaliser, Unlink,
+                               WaitReport)
 from world.metrics import ospa
 
 
@@ -140,3 +141,43 @@ def test_the_run_is_complete_only_once_every_step_is_evaluated_and_the_final_tru
     assert mon.done_step == 0 and not mon.complete  # step 1 is over only with the final truth
     mon.dispatch(keys.truth_key("m"), truth(2, [(1.0, 1.0)]))
     assert mon.done_step == 1 and mon.complete
+
+
+def test_reports_too_far_ahead_or_of_robots_nobody_runs_are_counted_and_not_kept():
+    # What a monitor keeps is bounded: the run's robots, and steps within AHEAD_STEPS of the next to evaluate.
+    from deploy.monitor import AHEAD_STEPS
+
+    mon = Monitor(_scenario())  # robots 0 and 1
+    far = AHEAD_STEPS + 1  # the next step to evaluate is 0
+    mon.dispatch(keys.truth_key("m"), truth(far, [(1.0, 1.0)]))
+    mon.dispatch(keys.truth_key("m"), truth(2**31 - 1, [(1.0, 1.0)]))
+    mon.dispatch(keys.status_key("m", 0), status(far, [1], sender=0))
+    mon.dispatch(keys.est_key("m", 0), estimates(far, 0, [(1.0, 1.0)]))
+    mon.dispatch(keys.status_key("m", 2), status(0, [1], sender=2))  # robot 2 is nobody
+    mon.dispatch(keys.est_key("m", 7), estimates(0, 7, [(1.0, 1.0)]))
+    mon.dispatch(keys.wait_key("m", "robot", 9), codec.encode(WaitReport(step=0, role="robot", id=9, waiting_for="x")))
+    mon.dispatch(keys.wait_key("m", "robot", 0), codec.encode(WaitReport(step=0, role="rogue", id=0, waiting_for="x")))
+    assert mon.bad == 8 and not (mon.truths or mon.statuses or mon.estimates or mon.waits or mon.reported)
+    # Within the window, and the run's own robots: kept.
+    mon.dispatch(keys.truth_key("m"), truth(far - 1, [(1.0, 1.0)]))
+    mon.dispatch(keys.status_key("m", 1), status(far - 1, [0], sender=1))
+    mon.dispatch(keys.wait_key("m", "world", 0), codec.encode(WaitReport(step=0, role="world", id=0, waiting_for="x")))
+    assert set(mon.truths) == {far - 1} and set(mon.statuses) == {far - 1} and set(mon.waits) == {("world", 0)}
+    assert mon.bad == 8 and mon.summary()["bad_messages_seen"] == 8
+
+
+def test_neighbour_messages_kept_for_the_audit_are_bounded(monkeypatch):
+    import deploy.monitor as monitor
+
+    monkeypatch.setattr(monitor, "PENDING_PER_SENDER_STEP", 5)
+    mon = Monitor(_scenario(neighbour_audit="full"))
+    mon.dispatch(keys.nbr_key("m", 0, 6, "total_normaliser"),  # from robot 6, which nobody runs
+                 codec.seal(codec.encode(TotalNormaliser(step=0, sender=6, eta=np.ones(1)))))
+    mon.dispatch(keys.nbr_key("m", 0, 1, "total_normaliser"),  # a try no step has (one per robot that dies)
+                 codec.seal(codec.encode(TotalNormaliser(step=0, sender=1, eta=np.ones(1), attempt=3))))
+    assert mon.bad == 2 and not mon.pending_nbr and 6 not in mon.messages
+    for _ in range(8):  # robot 1's messages of step 0 wait for its status: at most 5 of them
+        mon.dispatch(keys.nbr_key("m", 0, 1, "total_normaliser"), total(0))
+    assert len(mon.pending_nbr[(1, 0, 0)]) == 5 and mon.bad == 5 and mon.messages[1] == 9
+    mon.dispatch(keys.status_key("m", 1), status(0, [0]))
+    assert not mon.pending_nbr and mon.audited_messages == 5 and not mon.violations

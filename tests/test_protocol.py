@@ -24,6 +24,7 @@ from protocol.codec import MAX_ARRAY_ELEMENTS, PROTOCOL_VERSION, decode, encode
 from protocol.errors import ProtocolError
 from protocol.messages import (
     MAX_ROBOT_ID,
+    MAX_STEP,
     MESSAGE_TYPES,
     SPEC_KEY,
     Arr,
@@ -64,7 +65,7 @@ FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 MAX_N = 12  # array lengths drawn in [0, MAX_N]
 
 robot_ids = st.integers(0, MAX_ROBOT_ID)
-steps = st.integers(0, 2**63 - 1)
+steps = st.integers(0, MAX_STEP)
 lengths = st.integers(0, MAX_N)
 metres = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 nonneg = st.floats(0.0, 1e6, allow_nan=False, allow_infinity=False)
@@ -100,7 +101,7 @@ def sensor_readings(draw):
         radio_neighbours=draw(i4(k)),
         sensor_range_m=draw(positive),
         retired=draw(i4(draw(lengths))),
-        attempt=draw(st.integers(0, 2**31)),
+        attempt=draw(st.integers(0, MAX_STEP)),
     )
 
 
@@ -469,6 +470,30 @@ def test_peek_step_attempt_reads_the_step_and_try(cls, data):
     assert step == getattr(msg, "step", None)
     assert attempt == getattr(msg, "attempt", 0)
     assert codec.peek_step(encode(msg)) == step
+
+
+@pytest.mark.parametrize("cls", [c for c in KINDS if "step" in {f.name for f in dataclasses.fields(c)}],
+                         ids=lambda c: c.KIND)
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_a_step_or_try_past_max_step_is_refused_by_name_both_ways(cls, data):
+    # A step of 2**63 - 1 fits msgpack and int64 but no mission: code that keeps steps ahead must never see it.
+    msg = data.draw(STRATEGIES[cls])
+    for name in ("step", "attempt"):
+        if not hasattr(msg, name):
+            continue
+        for huge in (MAX_STEP + 1, 2**63 - 1):
+            with pytest.raises(ProtocolError) as e:
+                encode(dataclasses.replace(msg, **{name: huge}))
+            assert e.value.field == name
+            wire = msgpack.unpackb(encode(msg), raw=False)
+            wire["f"][name] = huge
+            with pytest.raises(ProtocolError) as e:
+                decode(msgpack.packb(wire, use_bin_type=True))
+            assert e.value.field == name
+            assert codec.peek_step_attempt(msgpack.packb(wire, use_bin_type=True))[name == "attempt"] == \
+                (None if name == "step" else 0)
+        assert getattr(decode(encode(dataclasses.replace(msg, **{name: MAX_STEP}))), name) == MAX_STEP
 
 
 def test_peek_step_attempt_never_raises():

@@ -7,12 +7,14 @@ hand through one step of :data:`agents.core.STEP_PROTOCOL`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from agents import phd
 from agents.config import RobotConfig
-from agents.core import Phase, RobotCore
+from agents.core import REJECTIONS_KEPT, Phase, RobotCore
 from protocol.grid import FREE, GridGeometry
 from protocol.messages import (
     Checkpoint,
@@ -21,6 +23,7 @@ from protocol.messages import (
     RobotState,
     SensorReading,
     TotalNormaliser,
+    Unlink,
 )
 
 GEOMETRY = GridGeometry(1.0, (0.0, 0.0), (6, 10))
@@ -238,3 +241,130 @@ def test_a_target_on_a_cell_border_is_reported_once():
     assert len(est) == 1
     _, pos, mass = est[0]
     assert np.linalg.norm(pos - border) < 0.5 and mass > side0 + side1 - 0.05
+
+
+# --------------------------------------------------------------------------
+# Bad input from the network: refused before it changes anything, never a crash (issue 28)
+# --------------------------------------------------------------------------
+
+
+def _team_pair():
+    r0, r1 = _pair()
+    return RobotCore(0, GEOMETRY, r0.config, team_size=2), RobotCore(1, GEOMETRY, r0.config, team_size=2)
+
+
+def _deliver(cores: dict, queue: list) -> None:
+    """Deliver ``(to, message)`` pairs, and whatever they cause, until nothing is left to deliver."""
+    while queue:
+        to, msg = queue.pop(0)
+        if to in cores:
+            queue += cores[to].receive(msg)
+
+
+def test_a_reading_that_cannot_be_the_robots_is_refused_before_anything_changes():
+    r0, _ = _team_pair()
+    good = _reading(0)
+    cells = good.seen_cells.copy()
+    cells[-1] = GEOMETRY.size  # one past the last cell: an IndexError deep in the core before
+    bad = {
+        "another robot's": _reading(1),
+        "a cell off the grid": dataclasses.replace(good, seen_cells=cells),
+        "a pose off the grid": dataclasses.replace(good, pose_m=np.array([-0.5, 3.0])),
+        "a radio neighbour nobody runs": dataclasses.replace(good, radio_neighbours=np.array([1, 2], np.int32)),
+        "a retired robot nobody runs": dataclasses.replace(good, retired=np.array([9], np.int32)),
+    }
+    for name, reading in bad.items():
+        assert r0.reading_problem(reading), name
+        with pytest.raises(ValueError, match="cannot take"):
+            r0.start_step(reading)
+        assert r0.cur is None and r0.phase is None and not r0.links, name
+    assert r0.reading_problem(good) == ""
+    assert _kinds(r0.start_step(good)) == [(1, RobotState)]
+    # Whoever is in the team is known only when it is given: without it, any robot id may be a robot.
+    assert RobotCore(0, GEOMETRY, r0.config).reading_problem(bad["a radio neighbour nobody runs"]) == ""
+
+
+def test_a_step_start_that_raises_half_way_leaves_the_robot_as_it_was(monkeypatch):
+    """The shell gives the reading again: the step is then exactly that of a robot that never failed."""
+    cores, twins = dict(enumerate(_team_pair())), dict(enumerate(_team_pair()))
+    for pair in (cores, twins):
+        _deliver(pair, [(to, m) for i in (0, 1) for to, m in pair[i].start_step(_reading(i, detections=[TARGET_M]))])
+        assert all(c.phase is Phase.DONE for c in pair.values())
+    r0 = cores[0]
+    real, calls = r0._send_phase1, []
+
+    def fails_once():
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("a bug deep in the core")
+        return real()
+
+    monkeypatch.setattr(r0, "_send_phase1", fails_once)
+    moved = dataclasses.replace(_reading(0, step=1, detections=[TARGET_M]), pose_m=np.array([3.5, 2.5]))
+    weights, links, early = r0.weights.copy(), set(r0.links), list(r0.early)
+    with pytest.raises(RuntimeError):
+        r0.start_step(moved)  # (it had taken the pose and the map, and saved the step's start)
+    assert r0.cur.step == 0 and r0.phase is Phase.DONE and r0.result.step == 0
+    assert r0.pose_m.tolist() == list(POSES_M[0]) and r0.links == links and r0.early == early
+    np.testing.assert_array_equal(r0.weights, weights)
+    for pair in (cores, twins):
+        out = [(to, m) for to, m in pair[0].start_step(moved)]
+        out += pair[1].start_step(_reading(1, step=1))
+        _deliver(pair, out)
+    for i in (0, 1):
+        assert cores[i].phase is Phase.DONE and cores[i].result.step == 1
+        np.testing.assert_array_equal(cores[i].weights, twins[i].weights)
+        np.testing.assert_array_equal(cores[i].result.command.waypoint_m, twins[i].result.command.waypoint_m)
+
+
+def _introducing(lu: LinkUpdate, robot: int) -> LinkUpdate:
+    """``lu`` with one more introduction: robot ``robot``, next to the receiver."""
+    return dataclasses.replace(lu, introduce_ids=np.append(lu.introduce_ids, robot).astype(np.int32),
+                               introduce_poses_m=np.vstack([lu.introduce_poses_m, [[5.0, 3.0]]]),
+                               introduce_U=np.append(lu.introduce_U, 0.0))
+
+
+@pytest.mark.parametrize("team", [None, 2])
+def test_an_introduction_of_a_robot_nobody_runs_is_ignored_in_a_known_team(team):
+    """Linked to a robot id that does not exist, a robot would wait for its Checkpoint for ever (the run hung
+    until the watchdog); in a team of 2, robot 5 is nobody and its introduction is ignored."""
+    r0, r1 = (RobotCore(i, GEOMETRY, _pair()[0].config, team_size=team) for i in (0, 1))
+    s0 = _msg(r0.start_step(_reading(0)), RobotState)
+    s1 = _msg(r1.start_step(_reading(1)), RobotState)
+    lu0, lu1 = r0.receive(s1), r1.receive(s0)
+    before = r0.rejections
+    out0 = r0.receive(_introducing(_msg(lu1, LinkUpdate), 5))
+    out1 = r1.receive(_msg(lu0, LinkUpdate))
+    r0.receive(_msg(out1, Checkpoint))
+    if team is None:  # the hazard: the stranger is a link of the next step, whose Checkpoint never comes
+        assert 5 in r0.links and (5, Checkpoint) in _kinds(out0)
+        assert r0.phase is Phase.ESTIMATES and r0.waiting_for() == [(5, "checkpoint")]
+        return
+    assert _kinds(out0) == [(1, Checkpoint)] and r0.links == {1}
+    assert r0.phase is Phase.DONE and r0.result.next_links == (1,)
+    assert r0.rejections == before + 1 and "introduction of 1 robots not of the team: [5]" in r0.rejected[-1]
+
+
+def test_a_message_from_a_robot_nobody_runs_is_refused_and_not_answered():
+    r0, _ = _team_pair()
+    s = _msg(r0.start_step(_reading(0)), RobotState)
+    stranger = dataclasses.replace(s, sender=7, step=0)
+    assert r0.receive(stranger) == [] and "not a robot of the team" in r0.rejected[-1]
+    assert r0.not_linked(7, 0) == []
+    # Unknown team: a robot that counts this one as a link is answered, so it stops waiting (Unlink).
+    alone = RobotCore(0, GEOMETRY, r0.config)
+    alone.start_step(_reading(0))
+    assert [type(m) for _, m in alone.receive(stranger)] == [Unlink]
+
+
+def test_the_rejections_kept_are_bounded_and_every_one_is_counted():
+    r0, r1 = _team_pair()
+    s1 = _msg(r1.start_step(_reading(1)), RobotState)
+    r0.start_step(_reading(0))
+    r0.receive(s1)
+    n = 3 * REJECTIONS_KEPT
+    for k in range(n):
+        r0.receive(dataclasses.replace(s1, step=0, attempt=0, nusc_U=float(k)))  # a duplicate each time
+    assert r0.rejections == n and len(r0.rejected) == REJECTIONS_KEPT
+    assert all("duplicate robot_state" in r for r in r0.rejected)
+    assert r0.phase is Phase.HANDOFFS  # and the step goes on

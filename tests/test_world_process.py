@@ -16,7 +16,8 @@ import pytest
 from deploy.cli import DEFAULT_ENDPOINT, build_world, make_parser, world_zenoh_settings
 from helpers import messages_equal
 from protocol import codec, keys
-from protocol.messages import ClockTick, ErrorReply, GroundTruth, SensorQuery, WaitReport
+from protocol.errors import ConfigError
+from protocol.messages import ClockTick, ErrorReply, GroundTruth, MotionCommand, SensorQuery, WaitReport
 from protocol.io.transport import Bus, open_session
 from world.io.scripted_fleet import read_record
 
@@ -55,8 +56,12 @@ def test_world_and_fleet_readings_match_the_pure_world(procs):
     assert len(records[0][3][0].seen_cells) > 0
 
 
-def test_the_world_alone_is_a_loopback_router_and_keeps_given_endpoints():
-    alone = world_zenoh_settings(make_parser().parse_args(["world"]))
+def test_the_world_alone_is_a_loopback_router_that_needs_credentials_and_keeps_given_endpoints(tmp_path):
+    with pytest.raises(ConfigError, match="needs credentials"):
+        world_zenoh_settings(make_parser().parse_args(["world"]))
+    users = tmp_path / "users.txt"
+    users.write_text("world:secret\n")
+    alone = world_zenoh_settings(make_parser().parse_args(["world", "--users", str(users)]))
     assert (alone.mode, alone.listen, alone.connect, alone.multicast_scouting) == ("router", (DEFAULT_ENDPOINT,), (), False)
     assert DEFAULT_ENDPOINT.startswith("tcp/127.0.0.1:")
     given = world_zenoh_settings(make_parser().parse_args(["world", "--listen", "unixsock-stream//tmp/w.sock"]))
@@ -202,3 +207,36 @@ def _alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
     except OSError:
         return False
+
+
+def _server(robots: int = 2):
+    from world.io.process import WorldRunSettings, WorldServer
+
+    world = build_world(make_parser().parse_args(world_args(robots, 5)))
+    return WorldServer(world, WorldRunSettings(run_id=RUN, steps=5, expected_robots=robots), bus=None)
+
+
+def test_the_world_ignores_the_token_command_and_query_of_a_robot_nobody_runs(caplog):
+    # An authenticated outsider may speak as robot 2 in a run of robots 0 and 1: the world neither waits
+    # for it nor dies of it, and a query for it gets an error.
+    server = _server(2)
+    gate = server.gate
+    for key, kind in ((keys.alive_key(RUN, "robot", 2), "put"), (keys.alive_key(RUN, "robot", 0), "put"),
+                      (keys.alive_key(RUN, "robot", 2), "delete"), (keys.alive_key(RUN, "exited", 2), "put"),
+                      (keys.alive_key(RUN, "robot", keys.MAX_ID), "put")):
+        server.on_liveliness(key, kind)
+    assert gate.state == "starting" and gate.waiting_for() == [1] and not gate.retired
+    server.on_liveliness(keys.alive_key(RUN, "robot", 1), "put")
+    assert gate.state == "running" and gate.live == {0, 1}
+    server._prepare_replies()
+    ok, data = server.answer_sensor_query(keys.sensor_key(RUN, 2), codec.encode(SensorQuery(robot=2, step=0)))
+    assert not ok and "robot 2 is not a robot of this run" in codec.decode(data, ErrorReply).reason
+    ok, _ = server.answer_sensor_query(keys.sensor_key(RUN, 0), codec.encode(SensorQuery(robot=0, step=0)))
+    assert ok
+    for _ in range(50):  # a flood: one log line
+        server.on_command(keys.cmd_key(RUN, 2), codec.encode(MotionCommand(step=0, robot=2, waypoint_m=np.zeros(2))))
+    assert 2 not in server.commands and not gate.commanded and gate.attempt == 0
+    assert server.world.robots == [0, 1] and server.stats.retired == []
+    assert server.stats.strangers == 55 and server.stats.bad_messages == 51
+    assert caplog.text.count("dropped bad command") == 1 and "(and 49 more" not in caplog.text
+    assert caplog.text.count("is not a robot of this run") == 3  # a token, the query, the first command

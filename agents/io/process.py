@@ -8,12 +8,19 @@ A thin shell. Each robot task
   publishes what the core sends on ``scout/<run>/nbr/<to>/<id>/<kind>``;
 - feeds every inbox message to the core (a message that does not decode, or
   whose key does not match its content, is dropped with a logged reason);
+- takes only a reading that is its own, of the step, with every cell on its
+  grid (``lockstep.query_reading``, ``RobotCore.reading_problem``), whoever
+  else answers on its sensor key;
 - when the core finishes the step, publishes its target estimates, its
   status and then its motion command;
 - on a tick that begins the same step again (a robot died before it
   commanded it), feeds the core that step's new reading: the core goes
   back to the state it began the step with, so what the dead robot had
   sent, and when each robot heard of the death, change nothing.
+
+Bad input never kills a robot: what it drops (a bad message or reading, or
+one the core raised on) costs one log line, rate-limited per reason
+(``protocol.io.ratelog``), and the robot goes on.
 
 Nothing here is decided by a clock. A step lasts until the core has
 everything it needs; a linked robot is given up only when the world
@@ -50,6 +57,7 @@ from agents.geodesic import GraphCache
 from protocol import codec, keys
 from protocol.io import lockstep
 from protocol.io import recording as rec_mod
+from protocol.io.ratelog import RateLimitedLog
 from protocol.errors import ProtocolError
 from protocol.grid import GridGeometry
 from protocol.faults import MessageFaults
@@ -92,6 +100,8 @@ class RobotTask:
         self._parsed: dict[str, keys.ParsedKey] = {}  # inbox keys seen (a few per link), parsed once
         # (step, attempt) -> {to: [(key, frame)]}: what it sent in its current step's try
         self._outbox: tuple[tuple[int, int], dict[int, list[tuple[str, bytes]]]] = ((-1, 0), {})
+        self._dropped = RateLimitedLog(log)  # bad input it drops: one line per reason every few seconds
+        self._ignored = RateLimitedLog(log, level=logging.INFO)  # messages the core ignores (RobotCore.rejected)
 
     @property
     def id(self) -> int:
@@ -158,14 +168,23 @@ class RobotTask:
                 raise ProtocolError(f"key {key} does not match the message it carries", "key")
         except ProtocolError as e:
             self.bad_messages += 1
-            log.warning("robot %d: dropped bad message on %s: %s", self.id, key, e)
+            self._dropped("bad message", "robot %d: dropped bad message on %s: %s", self.id, key, e)
             return
         t = time.thread_time()
         self.cpu_s["decode"] += t - t0
-        if isinstance(msg, Resend):
-            self._resend(msg)
+        try:
+            if isinstance(msg, Resend):
+                self._resend(msg)
+                return
+            rejections = self.core.rejections
+            out = self.core.receive(msg)
+            if self.core.rejections != rejections:  # ignored, with its reason: one line per kind of message
+                self._ignored(type(msg).KIND, "%s", self.core.rejected[-1])
+        except Exception as e:  # a peer's message must never kill the robot
+            self.bad_messages += 1
+            self._dropped("message the core refused", "robot %d: dropped %s from %d: the core raised %s: %s",
+                          self.id, type(msg).KIND, k.frm, type(e).__name__, e, exc_info=True)
             return
-        out = self.core.receive(msg)
         self.cpu_s["core"] += time.thread_time() - t
         self.taken_in_at = time.monotonic()
         self.send(out)
@@ -210,8 +229,10 @@ class RobotTask:
                 return finished
 
     async def _try(self, tick: ClockTick, clock: lockstep.Clock) -> bool | None:
-        """One try of step ``tick.step`` (the world's current one); None if the world began the step again."""
-        reading, _, refused = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, clock)
+        """One try of step ``tick.step`` (the world's current one); None if the world began the step again, or
+        if the core could not take the reading (the step is then asked for again)."""
+        reading, _, refused = await lockstep.query_reading(self.bus, self.run_id, self.id, tick.step, clock,
+                                                           check=self.core.reading_problem)
         if reading is None:
             if not clock.world_alive:
                 return False
@@ -223,7 +244,14 @@ class RobotTask:
             raise Retired(f"robot {self.id}: the world has retired it (step {tick.step})")
         self.done.clear()
         t = time.thread_time()
-        out = self.core.start_step(reading)
+        try:
+            out = self.core.start_step(reading)
+        except Exception as e:  # the core is back where it was (start_step): ask again, after a pause
+            self.bad_messages += 1
+            self._dropped("reading the core refused", "robot %d: dropped its reading of step %d: the core raised "
+                          "%s: %s", self.id, tick.step, type(e).__name__, e, exc_info=True)
+            await asyncio.sleep(lockstep.QUERY_SLICE_S)
+            return None
         self.cpu_s["core"] += time.thread_time() - t
         self.send(out)
         waited_s = 0.0
@@ -293,8 +321,12 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                      zenoh_settings: ZenohSettings, rrd_path: str | None = None,
                      connect_url: str | None = None, recording_id: str | None = None, log_every: int = 10,
                      stats_dir: str | None = None, faults: MessageFaults | None = None,
-                     fault_seed: int = 0) -> dict[int, int]:
-    """Run robot tasks ``ids`` until the world's final tick, the world's death or retirement; steps per robot."""
+                     fault_seed: int = 0, team_size: int | None = None) -> dict[int, int]:
+    """Run robot tasks ``ids`` until the world's final tick, the world's death or retirement; steps per robot.
+
+    ``team_size``: the run's robots are ``0 .. team_size - 1`` (the scenario's robot count); the robots
+    link only to those (``RobotCore``). None: any id.
+    """
     startup_cpu_s = time.process_time()  # interpreter and imports, before any robot work
     rec = None
     if rrd_path or connect_url:
@@ -309,7 +341,8 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
             graphs = GraphCache()  # the robots of this process share graphs and fields (a memo)
             for i in ids:
                 mf = faults.seeded(fault_seed, i) if faults is not None else None
-                task = RobotTask(RobotCore(i, geometry, config, graphs), bus, run_id, rec, log_every, faults=mf)
+                task = RobotTask(RobotCore(i, geometry, config, graphs, team_size), bus, run_id, rec, log_every,
+                                 faults=mf)
                 tasks[i] = task
                 bus.subscribe_handler(keys.nbr_inbox(run_id, i), task.on_message)
             for i in ids:
@@ -344,7 +377,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                              process_cpu_s=round(time.process_time(), 3),
                              main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
                              robots_in_process=len(tasks),
-                             bad_messages=t.bad_messages, rejected=len(t.core.rejected),
+                             bad_messages=t.bad_messages, rejected=t.core.rejections,
                              resend_requests=t.resend_requests, resent=t.resent,
                              fields_adopted=t.core.fields_adopted,
                              faults=dict(t.faults.counts) if t.faults is not None else {},

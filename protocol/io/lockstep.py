@@ -7,7 +7,9 @@ the process's robots have already commanded: see :meth:`Clock.finish`) and can a
 runs, whether the world has begun the step again (a robot died before it
 commanded) or moved past it (then the world has retired them: it only
 advances once every live robot has commanded). ``query_reading`` asks the world for a robot's sensor reading
-of a step, as long as the world lives. Used by the real robot process
+of a step, as long as the world lives, and takes only a reading that is the
+robot's own, of that step and passing the robot's checks (whoever else
+answers on its sensor key). Used by the real robot process
 (``agents.io.process``) and the scripted fleet (``world.io.scripted_fleet``).
 No timeout here decides anything: a query that gets no answer is asked
 again, a world that is gone ends the iteration.
@@ -17,14 +19,18 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable, Iterator
+
+import zenoh
 
 from protocol import codec, keys
 from protocol.errors import ProtocolError
 from protocol.messages import ClockTick, ErrorReply, SensorQuery, SensorReading
-from protocol.io.transport import Bus
+from protocol.io.ratelog import RateLimitedLog
+from protocol.io.transport import REPLY_ENCODING, Bus
 
 log = logging.getLogger("scout.lockstep")
+_dropped = RateLimitedLog(log)  # the replies robots drop (bad bytes, another robot's reading, ...), by robot
 
 #: Longest one sensor query blocks the event loop [s] before it is asked again (see ``query_reading``).
 QUERY_SLICE_S = 1.0
@@ -105,31 +111,79 @@ class Clock:
             self.close()
 
 
-async def query_reading(bus: Bus, run_id: str, robot: int, step: int,
-                        clock: Clock) -> tuple[SensorReading | None, bytes, str]:
+def _replies(bus: Bus, key: str, payload: bytes, timeout_s: float) -> Iterator[tuple[bool, bytes]]:
+    """Every reply to a query of ``key``, from every queryable on it, as ``(ok, payload)`` as each comes.
+
+    What :meth:`Bus.get` returns, with two differences that keep a process
+    answering on a robot's sensor key from hiding the world's reply: the
+    query goes to every queryable on the key (``QueryTarget.ALL``: under
+    Zenoh's default target, one that declares itself complete may be the
+    only one asked), and no reply is consolidated away (Zenoh's default
+    keeps one reply per key: the last to come when none is timestamped, so
+    a rogue that answers after the world replaced its reply). The replies come one by one,
+    so the caller stops at the first good one, however long another
+    queryable takes. Zenoh's own error replies (its ``Timeout``) are
+    skipped, as :meth:`Bus.get` does.
+    """
+    for reply in bus.session.get(key, payload=payload, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            yield True, reply.ok.payload.to_bytes()
+        elif str(reply.err.encoding) == str(REPLY_ENCODING):
+            yield False, reply.err.payload.to_bytes()
+
+
+def reading_problem(reading: SensorReading, robot: int, step: int) -> str:
+    """Why ``reading`` is not robot ``robot``'s reading of ``step`` (``""`` when it is).
+
+    The world answers a query for the step it is at only, so a reading of
+    another step, like one of another robot, did not come from it.
+    """
+    if reading.robot != robot:
+        return f"it is robot {reading.robot}'s"
+    if reading.step != step:
+        return f"it is of step {reading.step}, not of step {step}"
+    return ""
+
+
+async def query_reading(bus: Bus, run_id: str, robot: int, step: int, clock: Clock,
+                        check: Callable[[SensorReading], str] | None = None,
+                        ) -> tuple[SensorReading | None, bytes, str]:
     """Robot ``robot``'s reading of ``step``, its encoded bytes and ``""``; or ``(None, b"", why)``.
 
-    :meth:`Bus.get` blocks the event loop while it waits, so a world that is
-    alive but slow to answer is asked again every :data:`QUERY_SLICE_S` at
-    most (the loop runs in between: inboxes, liveliness), for as long as the
-    world lives. ``why`` is the world's reason for refusing (for example: this
+    The query blocks the event loop while it waits (as :meth:`Bus.get`
+    does), so a world that is alive but slow to answer is asked again every
+    :data:`QUERY_SLICE_S` at most (the loop runs in between: inboxes,
+    liveliness), for as long as the world lives. ``why`` is the world's reason for refusing (for example: this
     robot has been retired), or says that the world is gone.
+
+    Every reply is heard (:func:`_replies`) and the first reading that is
+    this robot's, of ``step`` (:func:`reading_problem`) and passes ``check``
+    (the robot's own: its cells inside its grid, ...) is the answer. A reply
+    that fails is dropped with a log line (rate-limited) and the robot goes
+    on: the world's reply may still come, or come to the next query.
     """
     key, query = keys.sensor_key(run_id, robot), codec.encode(SensorQuery(robot=robot, step=step))
     while True:
         if not clock.world_alive:
             return None, b"", "the world is gone"
-        replies = await bus.get(key, query, QUERY_SLICE_S)
         reasons = []
-        for ok, data in replies:
+        for ok, data in _replies(bus, key, query, QUERY_SLICE_S):
             try:
                 msg = codec.decode(data, SensorReading if ok else ErrorReply)
             except ProtocolError as e:
-                log.warning("robot %d: bad sensor reply: %s", robot, e)
+                _dropped(f"bad sensor reply {robot}", "robot %d: dropped a sensor reply that does not decode: %s",
+                         robot, e)
                 continue
-            if ok:
-                return msg, data, ""
-            reasons.append(msg.reason)
+            if not ok:
+                reasons.append(msg.reason)
+                continue
+            why = reading_problem(msg, robot, step) or (check(msg) if check is not None else "")
+            if why:
+                _dropped(f"foreign sensor reading {robot}", "robot %d: dropped a sensor reading of step %d: %s",
+                         robot, step, why)
+                continue
+            return msg, data, ""
         if reasons:
             return None, b"", "; ".join(reasons)
-        await asyncio.sleep(0.01 if not replies else 0)  # no answer yet: the loop runs, then ask again
+        await asyncio.sleep(0.01)  # no good answer yet: the loop runs, then ask again

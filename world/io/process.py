@@ -40,7 +40,12 @@ robots (or the supervisor) it waits for every ``report_every_s`` (for the superv
 watchdog; the report never changes what the step contains).
 
 A malformed query or command never stops the world: it is logged and
-answered with an :class:`ErrorReply` (queries) or dropped (commands).
+answered with an :class:`ErrorReply` (queries) or dropped (commands). The
+robots of the run are ``0 .. expected_robots - 1``: a liveliness token, a
+command or a sensor query of any other robot id (a process that speaks for a
+robot nobody runs) is ignored, never waited for (a query gets an
+:class:`ErrorReply`). Each kind of bad input costs one log line every few
+seconds at most (``protocol.io.ratelog``), however much of it comes.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ import numpy as np
 
 from protocol import codec, keys
 from protocol.io import recording
+from protocol.io.ratelog import RateLimitedLog
 from protocol.errors import ProtocolError, ScoutError
 from protocol.messages import ClockTick, ErrorReply, FaultsDone, MotionCommand, SensorQuery, WaitReport
 from protocol.io.transport import Bus, ZenohSettings, open_session, pump
@@ -98,6 +104,7 @@ class StepStats:
     bad_messages: int = 0
     retired: list = field(default_factory=list)  # (robot, step) in the order they died
     redone_steps: int = 0  # steps tried again because a robot died before it commanded them
+    strangers: int = 0  # tokens, commands and queries of robot ids that are not robots of the run
 
 
 class WorldServer:
@@ -115,6 +122,11 @@ class WorldServer:
         self._changed = asyncio.Event()
         self.supervisor = "absent"  # its liveliness token: "absent" (never seen), "live" (present) or "gone"
         self.faults_done: set[int] = set()  # steps whose process faults the supervisor has carried out
+        self._dropped = RateLimitedLog(log)  # bad input: one line per kind every few seconds
+
+    def of_run(self, robot: int) -> bool:
+        """Whether ``robot`` is a robot of the run (``0 .. expected_robots - 1``)."""
+        return 0 <= robot < self.run.expected_robots
 
     # Runs on a zenoh thread: must only read prepared data.
     def answer_sensor_query(self, key: str, payload: bytes) -> tuple[bool, bytes]:
@@ -123,6 +135,9 @@ class WorldServer:
             k = keys.parse_key(key)
             if k.robot != q.robot:
                 raise ProtocolError(f"query for robot {q.robot} on the key of robot {k.robot}", "robot")
+            if not self.of_run(q.robot):
+                self.stats.strangers += 1
+                raise ProtocolError(f"robot {q.robot} is not a robot of this run", "robot")
             step, replies = self._served
             data = replies.get(q.robot)
             if data is None:
@@ -131,9 +146,9 @@ class WorldServer:
                 raise ProtocolError(f"step {q.step} is not the current step {step}", "step")
             return True, data
         except ScoutError as e:
-            log.warning("bad sensor query on %s: %s", key, e)
+            self._dropped("bad sensor query", "bad sensor query on %s: %s", key, e)
             self.stats.bad_messages += 1
-            return False, codec.encode(ErrorReply(reason=str(e)))
+            return False, codec.encode(ErrorReply(reason=str(e)[:4096]))
 
     def on_command(self, key: str, payload: bytes) -> None:
         try:
@@ -141,6 +156,9 @@ class WorldServer:
             k = keys.parse_key(key)
             if k.robot != cmd.robot:
                 raise ProtocolError(f"command of robot {cmd.robot} on the key of robot {k.robot}", "robot")
+            if not self.of_run(cmd.robot):
+                self.stats.strangers += 1
+                raise ProtocolError(f"robot {cmd.robot} is not a robot of this run", "robot")
             if cmd.step == self.gate.step and cmd.attempt < self.gate.attempt:
                 log.info("ignored robot %d's command of attempt %d of step %d: the step is being tried again",
                          cmd.robot, cmd.attempt, cmd.step)
@@ -151,7 +169,7 @@ class WorldServer:
             self.commands[cmd.robot] = np.asarray(cmd.waypoint_m, dtype=float)
             self._changed.set()
         except ScoutError as e:
-            log.warning("dropped bad command on %s: %s", key, e)
+            self._dropped("bad command", "dropped bad command on %s: %s", key, e)
             self.stats.bad_messages += 1
             return
         try:  # only saves time (advance works it out anyway): never let it drop the command
@@ -163,7 +181,12 @@ class WorldServer:
         try:
             k = keys.parse_key(key)
         except ProtocolError as e:
-            log.warning("ignored liveliness key %s: %s", key, e)
+            self._dropped("bad liveliness key", "ignored liveliness key %s: %s", key, e)
+            return
+        if not self.of_run(k.id):  # nobody runs it: never waited for, never retired
+            self.stats.strangers += 1
+            self._dropped("stranger's token", "ignored the liveliness token %s (%s): robot %d is not a robot of "
+                          "this run", key, kind, k.id)
             return
         # A robot's own token vanished, or the supervisor's ``exited`` token for it appeared (its process
         # has exited: the only word of a robot killed before it declared its token).
@@ -189,7 +212,7 @@ class WorldServer:
         try:
             done = codec.decode(payload, FaultsDone)
         except ScoutError as e:
-            log.warning("dropped bad message on %s: %s", key, e)
+            self._dropped("bad message", "dropped bad message on %s: %s", key, e)
             self.stats.bad_messages += 1
             return
         self.faults_done.add(done.step)
