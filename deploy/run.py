@@ -446,6 +446,17 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     sc, mission_map = scen.resolve_map(sc)  # the map's resolution and start, explicit for every process
     if viewer and not connect_url:
         viewer_url(viewer_bind, viewer_port)  # an address that is no IP fails now, before anything starts
+    if credentials is not None:
+        if run_id is not None and run_id != credentials.run:
+            raise ConfigError(f"the credentials are for run {credentials.run!r}, not {run_id!r}", "run_id")
+        run_id = credentials.run
+        missing = sorted({"world", "supervisor", *(Identity("robots", g).user for g in groups)} - set(credentials.users))
+        if missing:
+            raise ConfigError(f"no credentials for {', '.join(missing)} (made for another number of robots or "
+                              "robots per process?)", "credentials")
+    elif access_rules and router_endpoint:
+        raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
+                          "or the access rules switched off", "credentials")
     claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
@@ -454,13 +465,6 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     scenario_path.write_text(sc.to_toml())
     m = sc.mission
     code = code_version()  # before anything starts: a checkout changed during the run does not count
-    if credentials is not None:
-        if run_id is not None and run_id != credentials.run:
-            raise ConfigError(f"the credentials are for run {credentials.run!r}, not {run_id!r}", "run_id")
-        run_id = credentials.run
-    elif access_rules and router_endpoint:
-        raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
-                          "or the access rules switched off", "credentials")
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
     if access_rules and credentials is None:  # a fresh set for this run, in its private folder

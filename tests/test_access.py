@@ -75,7 +75,8 @@ def test_credential_files_are_private_and_name_every_process(tmp_path):
     assert [ln.split(":")[0] for ln in lines] == list(creds.users)
     assert len({ln.split(":")[1] for ln in lines}) == len(lines)  # a password each
     assert read_login(creds.file_of("robots-2"))[::2] == ("robots-2", None)
-    assert len(read_login(creds.file_of("router-1"))[2]) == 32  # a router's fixed Zenoh id
+    zid = read_login(creds.file_of("router-1"))[2]  # a router's fixed Zenoh id
+    assert len(zid) == 32 and zid[0] != "0" and int(zid, 16)
     assert load_credentials(creds.folder) == creds
     with pytest.raises(ConfigError, match="not empty"):
         write_credentials(creds.folder, RUN, access.run_identities(5, 2))

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from deploy import scenario as scen
-from deploy.launch import scout_command, spawn, stop, wait_all
+from deploy.launch import scout_command, spawn, stop, wait_all, wait_for_endpoint
 from deploy.run import run_mission
 from protocol import keys
 from protocol.access import run_identities
@@ -52,9 +54,11 @@ def test_two_peered_routers_give_the_same_results_as_one_host(tmp_path):
     procs = [spawn(scout_command("router", "--listen", a, *rules, "--credentials", str(creds.file_of("router-0"))),
                    str(tmp_path / "router-a.log"))]
     try:
+        wait_for_endpoint(procs[0], a, 120.0)
         procs.append(spawn(scout_command("router", "--listen", b, "--connect", a, *rules,
                                          "--credentials", str(creds.file_of("router-1"))),
                            str(tmp_path / "router-b.log")))
+        wait_for_endpoint(procs[1], b, 120.0)
         scenario_file = tmp_path / "scenario.toml"
         scenario_file.write_text(sc.to_toml())
         procs.append(spawn(scout_command("robot", "--run", "mesh", "--ids", "2,3", "--scenario", str(scenario_file),
@@ -123,3 +127,51 @@ def test_tls_endpoints_with_mutual_tls_pass_through_to_zenoh(tmp_path):
         with pytest.raises(ConfigError, match="cannot open"):  # a certificate of another CA is refused
             with client("stranger", ca="other-ca"):
                 pass
+
+
+NETNS_SCRIPT = r"""
+set -u
+# Inside a new user and network namespace (host A); host B is a second network namespace, joined to A by a
+# veth pair with addresses of these two test hosts only. Exit 77: the machine does not allow the set-up.
+trap 'kill $(jobs -p) 2>/dev/null; wait' EXIT
+ip link set lo up || exit 77
+unshare -n sleep 600 & B=$!
+sleep 0.3
+ip link add va type veth peer name vb netns $B || exit 77
+ip addr add 10.77.0.1/24 dev va && ip link set va up || exit 77
+nsenter -t $B -n sh -c 'ip link set lo up && ip addr add 10.77.0.2/24 dev vb && ip link set vb up' || exit 77
+nsenter -t $B -n ping -c 1 -W 2 10.77.0.1 >/dev/null 2>&1 || true
+S="$PY -m deploy.cli"
+$S credentials --run netns --robots 4 --agents-per-process 2 --routers 2 --out "$D/creds" || exit 1
+R="--users $D/creds/users.txt --access $D/creds/access.json"
+$S router --listen tcp/10.77.0.1:7447 $R --credentials "$D/creds/router-0.json" > "$D/router-a.log" 2>&1 &
+nsenter -t $B -n $S router --listen tcp/10.77.0.2:7447 --connect tcp/10.77.0.1:7447 $R \
+    --credentials "$D/creds/router-1.json" > "$D/router-b.log" 2>&1 &
+nsenter -t $B -n $S robot --run netns --ids 2,3 --scenario "$D/scenario.toml" --connect tcp/10.77.0.2:7447 \
+    --credentials "$D/creds/robots-2.json" > "$D/robots-2.log" 2>&1 &
+$S run --router tcp/10.77.0.1:7447 --credentials "$D/creds" --remote-robots 2,3 --scenario "$D/scenario.toml" \
+    --out "$D/two-hosts" > "$D/run.log" 2>&1
+"""
+
+
+def test_two_hosts_in_network_namespaces_give_the_same_results_as_one(tmp_path):
+    """The same, across two network namespaces made by the test (a veth pair between them, TCP, credentials)."""
+    if shutil.which("unshare") is None or shutil.which("nsenter") is None or shutil.which("ip") is None:
+        pytest.skip("needs unshare, nsenter and ip (util-linux, iproute2) to make the test's network namespaces")
+    probe = subprocess.run(["unshare", "-rn", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"this machine does not allow unprivileged network namespaces: {probe.stderr.decode()[:200]}")
+    sc = _scenario()
+    (tmp_path / "scenario.toml").write_text(sc.to_toml())
+    local = run_mission(sc, tmp_path / "one-host", run_id="netns")
+    env = {**os.environ, "PY": sys.executable, "D": str(tmp_path), "PYTHONPATH": str(Path(__file__).parents[1])}
+    done = subprocess.run(["unshare", "-rn", "bash", "-c", NETNS_SCRIPT], env=env, capture_output=True, timeout=300,
+                          cwd=Path(__file__).parents[1])
+    if done.returncode == 77:
+        pytest.skip(f"this machine does not allow a veth pair between network namespaces: {done.stderr.decode()[:300]}")
+    logs = {f: (tmp_path / f).read_text()[-1500:] for f in ("run.log", "robots-2.log", "router-b.log")
+            if (tmp_path / f).exists()}
+    assert done.returncode == 0, (done.stderr.decode()[-2000:], logs)
+    two = json.loads((tmp_path / "two-hosts" / "summary.json").read_text())
+    assert two["failed"] is None and two["stalled"] is None and two["steps_evaluated"] == local["steps_evaluated"]
+    assert _digest(tmp_path / "two-hosts") == _digest(tmp_path / "one-host")

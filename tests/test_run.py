@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from deploy import scenario as scen
-from deploy.launch import spawn, stop, wait_for_endpoint
+from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
 from deploy.run import run_mission
 from helpers import assert_nothing_left, pids_of_role, processes_mentioning, start_cli_run, stop_all, wait_for_steps
 from protocol.errors import ConfigError
@@ -500,25 +500,16 @@ def test_the_robots_know_nothing_of_the_true_target_count():
     assert few.robot_config().prior_per_m2 * 100 * 100 == pytest.approx(20.0)
 
 
-def test_mission_through_a_separate_router_process(tmp_path):
-    """The multi-host set-up on loopback: a `scout router` process, everything else its clients."""
-    import socket
-
-    from deploy.launch import scout_command, spawn, stop
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router = spawn(scout_command("router", "--listen", endpoint), str(tmp_path / "router.log"))
-    try:
-        s = run_mission(_scenario(robots=3, duration_s=30.0), tmp_path / "out", run_id="viarouter",
-                        router_endpoint=endpoint)
-    finally:
-        stop([router])
-    assert s["world_exit_code"] == 0 and s["steps_evaluated"] == 30
-    assert s["neighbour_violations"] == 0
-    assert "router listening" in (tmp_path / "router.log").read_text()
+def test_a_router_open_on_tcp_needs_credentials_and_a_run_on_it_needs_the_runs(tmp_path):
+    """An open TCP port with no credentials would let anyone in: `scout router` refuses it in one line, and a
+    run on an external router without the run's credentials is refused before anything starts (the
+    multi-host set-up itself: tests/test_hosts.py)."""
+    done = subprocess.run(scout_command("router", "--listen", "tcp/127.0.0.1:1"), capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "needs credentials" in done.stderr and len(done.stderr.splitlines()) == 1
+    with pytest.raises(ConfigError, match="credentials"):
+        run_mission(_scenario(robots=3, duration_s=30.0), tmp_path / "out", router_endpoint="tcp/127.0.0.1:1")
+    assert not (tmp_path / "out" / "summary.json").exists()
 
 
 def test_ctrl_c_stops_every_process_even_a_hung_one_and_keeps_what_was_recorded(tmp_path):

@@ -61,7 +61,9 @@ def write_credentials(folder: Path, run: str, identities: list[access.Identity])
         raise ConfigError(f"{folder} is not empty: credentials go into a new folder", "credentials")
     os.chmod(folder, 0o700)
     passwords = {ident.user: secrets.token_urlsafe(24) for ident in identities}  # [A-Za-z0-9_-]: no ':'
-    zids = {ident.user: secrets.token_hex(16) for ident in identities if ident.role == "router"}
+    # A router's Zenoh id: 32 hex digits, never a leading 0 (Zenoh refuses one).
+    zids = {ident.user: secrets.choice("123456789abcdef") + secrets.token_hex(16)[1:]
+            for ident in identities if ident.role == "router"}
     for user, password in passwords.items():
         login = {"user": user, "password": password, **({"zid": zids[user]} if user in zids else {})}
         _write_private(folder / f"{user}.json", json.dumps(login))
@@ -95,8 +97,9 @@ def read_login(path: str | Path) -> tuple[str, str, str | None]:
         raise ConfigError(f"credentials readable by others (mode {stat.S_IMODE(mode):o}): chmod 600", str(path))
     if not (isinstance(user, str) and isinstance(password, str) and user and password):
         raise ConfigError("credentials need a non-empty user and password", str(path))
-    if zid is not None and not (isinstance(zid, str) and len(zid) == 32 and set(zid) <= set("0123456789abcdef")):
-        raise ConfigError(f"a router's zid is 32 hex digits, got {zid!r:.40}", str(path))
+    if zid is not None and not (isinstance(zid, str) and len(zid) == 32 and set(zid) <= set("0123456789abcdef")
+                                and zid[0] != "0"):
+        raise ConfigError(f"a router's zid is 32 hex digits, the first not 0, got {zid!r:.40}", str(path))
     return user, password, zid
 
 
