@@ -7,9 +7,12 @@ Subcommands:
 - ``scout fleet``: spawn N scripted robot processes and wait for them.
 - ``scout run``: the mission: world and robot processes over Zenoh, with a
   progress bar, results and a Rerun recording in an output folder.
-- ``scout robot``: one process of robot tasks (started by ``scout run``).
+- ``scout robot``: one process of robot tasks (started by ``scout run``, or by
+  hand on another host).
 - ``scout demo``: the world with a scripted fleet of fake robots.
-- ``scout router``: a plain Zenoh router (for multi-host set-ups).
+- ``scout router``: a Zenoh router with a run's credentials and access rules,
+  peered with others by ``--connect`` (for multi-host set-ups).
+- ``scout credentials``: a run's credentials and access rules, for a run across hosts.
 - ``scout experiment STUDY --out DIR``: a study of many runs and its figures.
 - ``scout bench visibility|world|robot|phd-gap|tracking|estimators|phd-floor``: benchmarks that print figures.
 """

@@ -457,6 +457,13 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     elif access_rules and router_endpoint:
         raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
                           "or the access rules switched off", "credentials")
+    if credentials is not None and not access_rules:
+        raise ConfigError("credentials given with the access rules switched off: choose one", "credentials")
+    if remote_robots and not router_endpoint:
+        raise ConfigError("remote robots reach the run only through a router of its own (--router): the local "
+                          "run's socket is private", "remote_robots")
+    if zenoh_config is not None:  # read now: a bad file fails before anything starts or is replaced
+        ZenohSettings(mode="client", connect=("unixsock-stream/unused",), config_file=zenoh_config).to_config()
     claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
@@ -467,48 +474,52 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     code = code_version()  # before anything starts: a checkout changed during the run does not count
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
-    if access_rules and credentials is None:  # a fresh set for this run, in its private folder
-        credentials = write_credentials(Path(sock_dir) / "credentials", run_id,
-                                        run_identities(m.robots, m.agents_per_process))
+    try:  # the run's credentials never outlive it, whatever fails before the run starts
+        if access_rules and credentials is None:  # a fresh set for this run, in its private folder
+            credentials = write_credentials(Path(sock_dir) / "credentials", run_id,
+                                            run_identities(m.robots, m.agents_per_process))
 
-    def login(user: str) -> dict:  # a process's own credentials (by file), and the user's Zenoh base config
-        if credentials is None:
-            return {"config_file": zenoh_config}
-        return {"config_file": zenoh_config, "credentials_file": str(credentials.file_of(user))}
+        def login(user: str) -> dict:  # a process's own credentials (by file), and the user's Zenoh base config
+            if credentials is None:
+                return {"config_file": zenoh_config}
+            return {"config_file": zenoh_config, "credentials_file": str(credentials.file_of(user))}
 
-    if router_endpoint:
-        endpoint = router_endpoint
-        router = ZenohSettings(mode="client", connect=(endpoint,), **login("world"))  # joins the external router
-    else:
-        endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
-        rules = {} if credentials is None else {"users_file": str(credentials.users_file),
-                                                "access_file": str(credentials.access_file)}
-        router = ZenohSettings(mode="router", listen=(endpoint,), **rules, **login("world"))
-    client = ZenohSettings(mode="client", connect=(endpoint,), **login("supervisor"))
-    viewer_proc = None
-    if viewer and not connect_url:
-        viewer_proc = _start_viewer(out, viewer_command, viewer_port, viewer_bind)
-        connect_url = viewer_url(viewer_bind, viewer_port)
+        if router_endpoint:
+            endpoint = router_endpoint
+            router = ZenohSettings(mode="client", connect=(endpoint,), **login("world"))  # joins the external router
+        else:
+            endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
+            rules = {} if credentials is None else {"users_file": str(credentials.users_file),
+                                                    "access_file": str(credentials.access_file)}
+            router = ZenohSettings(mode="router", listen=(endpoint,), **rules, **login("world"))
+        client = ZenohSettings(mode="client", connect=(endpoint,), **login("supervisor"))
+        viewer_proc = None
+        if viewer and not connect_url:
+            viewer_proc = _start_viewer(out, viewer_command, viewer_port, viewer_bind)
+            connect_url = viewer_url(viewer_bind, viewer_port)
 
-    def rec_args(name: str) -> list[str]:  # every part is saved; live runs also stream it
-        return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
+        def rec_args(name: str) -> list[str]:  # every part is saved; live runs also stream it
+            return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
 
-    sup_rec = recording.open_recording(run_id, str(parts / "supervisor.rrd"), connect_url)
-    recording.send_blueprint(sup_rec)
-    csv_sink = CsvSink(out)
-    mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
-    outcome = Outcome()
-    t_start = time.monotonic()
-    world_args = ["world", "--run", run_id, "--scenario", str(scenario_path),
-                  "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args()]
-    # The world and the robots are forked by the run's zygote, which imports their packages once.
-    spawn_limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
-    zygote = Zygote(str(out), str(out / "zygote.log"))
-    try:
-        fleet = Fleet(zygote.spawn(world_args, out / "world.log", "scout-world", spawn_limit_s), out / "world.log")
-    except RuntimeError as e:
-        zygote.close()
-        raise RuntimeError(f"{e}: {_last_line(out / 'zygote.log')}") from None
+        sup_rec = recording.open_recording(run_id, str(parts / "supervisor.rrd"), connect_url)
+        recording.send_blueprint(sup_rec)
+        csv_sink = CsvSink(out)
+        mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
+        outcome = Outcome()
+        t_start = time.monotonic()
+        world_args = ["world", "--run", run_id, "--scenario", str(scenario_path),
+                      "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args()]
+        # The world and the robots are forked by the run's zygote, which imports their packages once.
+        spawn_limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
+        zygote = Zygote(str(out), str(out / "zygote.log"))
+        try:
+            fleet = Fleet(zygote.spawn(world_args, out / "world.log", "scout-world", spawn_limit_s), out / "world.log")
+        except RuntimeError as e:
+            zygote.close()
+            raise RuntimeError(f"{e}: {_last_line(out / 'zygote.log')}") from None
+    except BaseException:
+        shutil.rmtree(sock_dir, ignore_errors=True)
+        raise
     injector = None
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
 
@@ -560,6 +571,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         signal.signal(signal.SIGTERM, old_handlers[1])
         stop(fleet.processes)
         zygote.close()
+        shutil.rmtree(sock_dir, ignore_errors=True)  # the socket and the credentials: gone with the processes
         wall = time.monotonic() - t_start
         csv_sink.close()
         recording.close_recording(sup_rec)
@@ -600,7 +612,6 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
                                                      sum(d.get("steps", 0) for d in stats.values()))
         (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
                                                      allow_nan=False))
-        shutil.rmtree(sock_dir, ignore_errors=True)
     return summary
 
 

@@ -81,6 +81,10 @@ class Identity:
 
 def robot_groups(robots: int, agents_per_process: int) -> list[tuple[int, ...]]:
     """The robot ids of each process of a run, in order (as ``scout run`` starts them)."""
+    if not (isinstance(robots, int) and robots >= 1 and isinstance(agents_per_process, int)
+            and agents_per_process >= 1):
+        raise ConfigError(f"need at least one robot and one robot a process, got {robots!r} and "
+                          f"{agents_per_process!r}", "robots")
     ids = list(range(robots))
     return [tuple(ids[k:k + agents_per_process]) for k in range(0, robots, agents_per_process)]
 
@@ -169,9 +173,12 @@ def access_control(run: str, identities: list[Identity], router_zids: dict[str, 
 
     A subject is a username, which Zenoh's usrpwd authentication proves on
     the router that accepts a link. On a link a router dials, the other end
-    (a router it was told to connect to) proves nothing to it, so a peered
-    router is also a subject by its Zenoh id (``router_zids``: username ->
-    id, fixed by its credentials).
+    proves nothing to it (usrpwd authenticates the dialer only), so the
+    router it dials is a subject by its Zenoh id (``router_zids``: username
+    -> id, fixed by its credentials). A Zenoh id is no proof: any client may
+    claim one, and Zenoh refuses a second link with an id only while the
+    first is up. So only the router that dials holds such a subject, for the
+    one router it dials (the hub, ``router-0``), and dials it as it starts.
     """
     router_zids = router_zids or {}
     rules, subjects, policies = [], [], []

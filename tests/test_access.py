@@ -85,6 +85,11 @@ def test_credential_files_are_private_and_name_every_process(tmp_path):
         read_login(creds.file_of("world"))
     with pytest.raises(ConfigError, match="no credentials"):
         creds.file_of("robots-1")
+    # Only the router that dials the hub knows a router by its (unproven) Zenoh id, and only the hub's.
+    hub_zid = read_login(creds.file_of("router-0"))[2]
+    zid_subjects = {f: [s["zids"] for s in json.loads(f.read_text())["subjects"] if "zids" in s]
+                    for f in (creds.access_file_of("router-0"), creds.access_file_of("router-1"))}
+    assert zid_subjects == {creds.access_file: [], creds.folder / "access-router-1.json": [[hub_zid]]}
 
 
 def test_the_rules_deny_by_default_and_give_each_identity_a_policy():
@@ -119,10 +124,11 @@ def test_no_credentials_or_a_wrong_password_cannot_connect(net, tmp_path):
 
 def test_a_robot_process_may_speak_only_for_its_own_robots(net):
     """robots-0 holds robots 0 and 1: what it sends as 2, to the clock, or as a token of 2 reaches no one."""
-    inbox4, snoop, clock, alive = Sink(), Sink(), Sink(), Sink()
+    inbox4, snoop, clock, alive, routed = Sink(), Sink(), Sink(), Sink(), Sink()
     with net.client("robots-4") as r4, net.client("robots-0") as r0, net.client("robots-2") as r2:
         r4.declare_subscriber(keys.nbr_inbox(RUN, 4), inbox4)
         r4.declare_subscriber(keys.clock_key(RUN), clock)
+        net.world.declare_subscriber(keys.run_all(RUN), routed)  # everything that reaches the router's routing
         net.world.liveliness().declare_subscriber(keys.alive_all(RUN), alive, history=True)
         r0.declare_subscriber(keys.nbr_inbox(RUN, 5), snoop)  # another robot's inbox: refused
         time.sleep(0.3)  # the declarations reach the router
@@ -136,6 +142,9 @@ def test_a_robot_process_may_speak_only_for_its_own_robots(net):
         got = inbox4.wait_for(keys.nbr_key(RUN, 4, 1, "link_update"))
         assert got == [keys.nbr_key(RUN, 4, 1, "link_update")]
         assert clock.keys == []
+        routed.wait_for(keys.nbr_key(RUN, 4, 1, "link_update"))
+        assert sorted(routed.keys) == sorted([keys.nbr_key(RUN, 5, 2, "link_update"),
+                                              keys.nbr_key(RUN, 4, 1, "link_update")])  # none of the forged
         alive.wait_for(keys.alive_key(RUN, "robot", 1))
         assert keys.alive_key(RUN, "robot", 5) not in alive.keys
         assert [r.ok is not None for r in r0.get(keys.sensor_key(RUN, 0), timeout=2.0)] == [True]
@@ -153,7 +162,7 @@ def test_the_monitor_only_reads_and_only_the_supervisor_declares_exits(net):
         net.world.liveliness().declare_subscriber(keys.alive_all(RUN), alive, history=True)
         time.sleep(0.3)
         mon.put(keys.faults_key(RUN), b"from the monitor")
-        t1 = r2.liveliness().declare_token(keys.alive_key(RUN, "exited", 3))
+        t1 = r2.liveliness().declare_token(keys.alive_key(RUN, "exited", 2))  # a key no one else declares
         t2 = mon.liveliness().declare_token(keys.alive_key(RUN, "supervisor", 0))
         t3 = sup.liveliness().declare_token(keys.alive_key(RUN, "exited", 3))
         sup.put(keys.faults_key(RUN), b"from the supervisor")
@@ -163,5 +172,17 @@ def test_the_monitor_only_reads_and_only_the_supervisor_declares_exits(net):
         assert seen.keys.count(keys.faults_key(RUN)) == 1  # the supervisor's only
         alive.wait_for(keys.alive_key(RUN, "exited", 3))
         assert keys.alive_key(RUN, "supervisor", 0) not in alive.keys
-        assert alive.keys.count(keys.alive_key(RUN, "exited", 3)) == 1
+        assert keys.alive_key(RUN, "exited", 2) not in alive.keys
         del t1, t2, t3
+
+
+def test_a_router_needs_rules_with_its_users_and_private_files(tmp_path):
+    creds = write_credentials(tmp_path / "c", RUN, access.run_identities(2, 1))
+    with pytest.raises(ConfigError, match="go together"):  # users without rules would have every right
+        ZenohSettings(mode="router", listen=("tcp/127.0.0.1:1",), users_file=str(creds.users_file))
+    os.chmod(creds.users_file, 0o644)
+    with pytest.raises(ConfigError, match="open to others"):
+        ZenohSettings(mode="router", listen=("tcp/127.0.0.1:1",), users_file=str(creds.users_file),
+                      access_file=str(creds.access_file))
+    with pytest.raises(ConfigError, match="one robot a process"):
+        access.run_identities(4, 0)

@@ -3,7 +3,8 @@
 1. Without credentials it cannot connect.
 2. With robot 3's credentials (the process of robots 0-3) it tries to speak
    as robot 7, as the world's clock, as robot 7's commands, to snoop on
-   robot 7's inbox and sensor, and to declare robot 7's token: the router
+   robot 7's inbox and sensor, to answer robot 7's sensor queries, and to
+   declare robot 7's token and its ``exited`` token: the router
    refuses each, and nothing reaches robot 7 (a read-only identity that
    reads every key of the run sees none of it).
 3. With the valid credentials of an identity that is no robot of the run
@@ -69,9 +70,11 @@ class Hostile(threading.Thread):
             self.error = e
 
     def _endpoint(self) -> str:
-        deadline = time.monotonic() + 300
+        """The run's router socket (in its private folder, named by the run): the one made after this began."""
+        since, deadline = time.time() - 1.0, time.monotonic() + 300
         while time.monotonic() < deadline:
-            socks = glob.glob(os.path.join(tempfile.gettempdir(), f"scout-{RUN}-*", "router.sock"))
+            socks = [p for p in glob.glob(os.path.join(tempfile.gettempdir(), f"scout-{RUN}-*", "router.sock"))
+                     if os.path.getmtime(p) >= since]
             if socks:
                 return f"unixsock-stream/{socks[0]}"
             time.sleep(0.05)
@@ -102,13 +105,18 @@ class Hostile(threading.Thread):
             tokens_of_7: list[str] = []
             observer.liveliness().declare_subscriber(keys.alive_key(RUN, "robot", 7),
                                                      lambda s: tokens_of_7.append(str(s.kind)), history=True)
+            exits: list[str] = []  # an exited token of a live robot would make the world retire it
+            observer.liveliness().declare_subscriber(keys.alive_all(RUN, "exited"),
+                                                     lambda s: exits.append(str(s.key_expr)), history=True)
             as3.declare_subscriber(keys.clock_key(RUN), lambda s: ticks.append(codec.peek_step(s.payload.to_bytes())))
             # Real frames to robot 0 (its own inbox: robot 3's process may read it), to mutate and replay.
             as3.declare_subscriber(keys.nbr_inbox(RUN, 0),
                                    lambda s: frames.append((str(s.key_expr), s.payload.to_bytes())))
-            snooped: list[str] = []
-            as3.declare_subscriber(keys.nbr_inbox(RUN, 7), lambda s: snooped.append(str(s.key_expr)))
+            snooped: list[tuple[str, bytes]] = []
+            as3.declare_subscriber(keys.nbr_inbox(RUN, 7), lambda s: snooped.append((str(s.key_expr),
+                                                                                     s.payload.to_bytes())))
             self._wait(lambda: ticks and max(t for t in ticks if t is not None) >= 2 and len(frames) >= 10)
+            ticks[:] = [t for t in ticks if t is not None]
             # 2. Robot 3's credentials, speaking for others.
             tick = ClockTick(step=max(ticks) + 1, time_s=float(max(ticks) + 1), final=True)
             command = MotionCommand(robot=7, step=max(ticks), waypoint_m=np.zeros(2))
@@ -120,12 +128,18 @@ class Hostile(threading.Thread):
             for key, data in forged:
                 as3.put(key, data)
             token = as3.liveliness().declare_token(keys.alive_key(RUN, "robot", 7))
+            exited = as3.liveliness().declare_token(keys.alive_key(RUN, "exited", 7))
             self.report["sensor of robot 7"] = len(list(as3.get(keys.sensor_key(RUN, 7), timeout=1.0)))
-            self.report["snooped"] = [k for k in snooped if keys.parse_key(k).frm not in (5, 7)]
+            # Then a queryable on robot 7's sensor key (after its own query, which it would answer itself):
+            # the queries robot 7 makes in the steps that follow are routed to it only if the router lets it in.
+            asked: list[str] = []
+            as3.declare_queryable(keys.sensor_key(RUN, 7), lambda q: asked.append(str(q.key_expr)))
+            self.report["snooped"] = [k for k, d in snooped if (k, d) not in forged]  # (its own puts come back)
             time.sleep(0.5)  # anything forwarded has reached the observer by now (its own puts went on)
             self.report["forged and forwarded"] = [k for k, d in forged if (k, d) in seen]
             self.report["forwarded at all"] = len(seen)
             self.report["tokens of robot 7"] = list(tokens_of_7)
+            self.report["exited tokens"] = list(exits)
             # 3. An identity of no robot of the run: 10^4 random and mutated payloads where it may speak.
             guest_token = guest.liveliness().declare_token(keys.alive_key(RUN, "robot", 20))
             own = [keys.cmd_key(RUN, 20), keys.status_key(RUN, 20), keys.est_key(RUN, 20),
@@ -142,7 +156,12 @@ class Hostile(threading.Thread):
                     queried += 1
                 time.sleep(0.02)
             self.report["sent"], self.report["queried"] = sent, queried
-            del token, guest_token
+            self.report["ticks after the payloads"] = []
+            n = len(ticks)
+            self._wait(lambda: len(ticks) > n)  # the run goes on after them (every payload went to a live run)
+            self.report["ticks after the payloads"] = ticks[n:]
+            self.report["sensor queries routed to it"] = list(asked)
+            del token, exited, guest_token
 
     def _wait(self, cond, timeout_s: float = 300.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -192,6 +211,10 @@ def test_a_hostile_process_three_ways_changes_nothing_in_a_live_20_robot_run(tmp
     # saw the run's own traffic meanwhile), and robot 7's token is the real one alone.
     assert r["forged and forwarded"] == [] and r["forwarded at all"] > 0  # (the real clock's ticks)
     assert r["tokens of robot 7"] == ["SampleKind.PUT"]
+    assert r["exited tokens"] == [] and r["sensor queries routed to it"] == []
+    assert r["ticks after the payloads"] and min(r["ticks after the payloads"]) < 13
+    bad = attacked["faults"]["recovery"]["bad_messages"]
+    assert bad > PAYLOADS / 10  # the payloads reached the robots, which dropped them
     # Each bad message is dropped with a rate-limited line, not one line each.
     logs = "".join(p.read_text() for p in (tmp_path / "attacked").glob("robots-*.log"))
-    assert len(logs.splitlines()) < PAYLOADS / 10
+    assert "dropped bad message" in logs and len(logs.splitlines()) < bad / 10

@@ -50,13 +50,14 @@ def test_two_peered_routers_give_the_same_results_as_one_host(tmp_path):
     assert wait_all([made], 60.0) == [0], (tmp_path / "credentials.log").read_text()
     creds = load_credentials(creds_dir)
     a, b = f"unixsock-stream/{tmp_path}/a.sock", f"unixsock-stream/{tmp_path}/b.sock"
-    rules = ["--users", str(creds.users_file), "--access", str(creds.access_file)]
-    procs = [spawn(scout_command("router", "--listen", a, *rules, "--credentials", str(creds.file_of("router-0"))),
-                   str(tmp_path / "router-a.log"))]
+    def rules(router: str) -> list[str]:
+        return ["--users", str(creds.users_file), "--access", str(creds.access_file_of(router)),
+                "--credentials", str(creds.file_of(router))]
+
+    procs = [spawn(scout_command("router", "--listen", a, *rules("router-0")), str(tmp_path / "router-a.log"))]
     try:
         wait_for_endpoint(procs[0], a, 120.0)
-        procs.append(spawn(scout_command("router", "--listen", b, "--connect", a, *rules,
-                                         "--credentials", str(creds.file_of("router-1"))),
+        procs.append(spawn(scout_command("router", "--listen", b, "--connect", a, *rules("router-1")),
                            str(tmp_path / "router-b.log")))
         wait_for_endpoint(procs[1], b, 120.0)
         scenario_file = tmp_path / "scenario.toml"
@@ -143,10 +144,11 @@ nsenter -t $B -n sh -c 'ip link set lo up && ip addr add 10.77.0.2/24 dev vb && 
 nsenter -t $B -n ping -c 1 -W 2 10.77.0.1 >/dev/null 2>&1 || true
 S="$PY -m deploy.cli"
 $S credentials --run netns --robots 4 --agents-per-process 2 --routers 2 --out "$D/creds" || exit 1
-R="--users $D/creds/users.txt --access $D/creds/access.json"
-$S router --listen tcp/10.77.0.1:7447 $R --credentials "$D/creds/router-0.json" > "$D/router-a.log" 2>&1 &
-nsenter -t $B -n $S router --listen tcp/10.77.0.2:7447 --connect tcp/10.77.0.1:7447 $R \
-    --credentials "$D/creds/router-1.json" > "$D/router-b.log" 2>&1 &
+U="--users $D/creds/users.txt"
+$S router --listen tcp/10.77.0.1:7447 $U --access "$D/creds/access.json" --credentials "$D/creds/router-0.json" \
+    > "$D/router-a.log" 2>&1 &
+nsenter -t $B -n $S router --listen tcp/10.77.0.2:7447 --connect tcp/10.77.0.1:7447 $U \
+    --access "$D/creds/access-router-1.json" --credentials "$D/creds/router-1.json" > "$D/router-b.log" 2>&1 &
 nsenter -t $B -n $S robot --run netns --ids 2,3 --scenario "$D/scenario.toml" --connect tcp/10.77.0.2:7447 \
     --credentials "$D/creds/robots-2.json" > "$D/robots-2.log" 2>&1 &
 $S run --router tcp/10.77.0.1:7447 --credentials "$D/creds" --remote-robots 2,3 --scenario "$D/scenario.toml" \
@@ -175,3 +177,21 @@ def test_two_hosts_in_network_namespaces_give_the_same_results_as_one(tmp_path):
     two = json.loads((tmp_path / "two-hosts" / "summary.json").read_text())
     assert two["failed"] is None and two["stalled"] is None and two["steps_evaluated"] == local["steps_evaluated"]
     assert _digest(tmp_path / "two-hosts") == _digest(tmp_path / "one-host")
+
+
+def test_a_run_whose_credentials_or_placement_cannot_work_is_refused_before_anything_starts(tmp_path):
+    sc = _scenario()  # 4 robots, 2 a process
+    two_robots = write_credentials(tmp_path / "c2", "mesh", run_identities(2, 2))
+    four = write_credentials(tmp_path / "c4", "mesh", run_identities(4, 2))
+    cases = [
+        (dict(credentials=two_robots, router_endpoint="unixsock-stream/x"), "no credentials for robots-2"),
+        (dict(credentials=four, run_id="other"), "for run 'mesh'"),
+        (dict(credentials=four, access_rules=False), "choose one"),
+        (dict(remote_robots=frozenset({2, 3})), "through a router"),
+        (dict(remote_robots=frozenset({3}), router_endpoint="unixsock-stream/x", credentials=four), "whole processes"),
+        (dict(router_endpoint="unixsock-stream/x"), "needs the run's credentials"),
+    ]
+    for n, (kwargs, message) in enumerate(cases):
+        with pytest.raises(ConfigError, match=message):
+            run_mission(sc, tmp_path / f"out{n}", **kwargs)
+        assert not (tmp_path / f"out{n}").exists()

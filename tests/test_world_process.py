@@ -16,7 +16,9 @@ import pytest
 from deploy.cli import DEFAULT_ENDPOINT, build_world, make_parser, world_zenoh_settings
 from helpers import messages_equal
 from protocol import codec, keys
+from protocol.access import run_identities
 from protocol.errors import ConfigError
+from protocol.io.credentials import write_credentials
 from protocol.messages import ClockTick, ErrorReply, GroundTruth, MotionCommand, SensorQuery, WaitReport
 from protocol.io.transport import Bus, open_session
 from world.io.scripted_fleet import read_record
@@ -59,9 +61,9 @@ def test_world_and_fleet_readings_match_the_pure_world(procs):
 def test_the_world_alone_is_a_loopback_router_that_needs_credentials_and_keeps_given_endpoints(tmp_path):
     with pytest.raises(ConfigError, match="needs credentials"):
         world_zenoh_settings(make_parser().parse_args(["world"]))
-    users = tmp_path / "users.txt"
-    users.write_text("world:secret\n")
-    alone = world_zenoh_settings(make_parser().parse_args(["world", "--users", str(users)]))
+    creds = write_credentials(tmp_path / "creds", RUN, run_identities(2, 1))
+    alone = world_zenoh_settings(make_parser().parse_args(["world", "--users", str(creds.users_file), "--access",
+                                                           str(creds.access_file)]))
     assert (alone.mode, alone.listen, alone.connect, alone.multicast_scouting) == ("router", (DEFAULT_ENDPOINT,), (), False)
     assert DEFAULT_ENDPOINT.startswith("tcp/127.0.0.1:")
     given = world_zenoh_settings(make_parser().parse_args(["world", "--listen", "unixsock-stream//tmp/w.sock"]))

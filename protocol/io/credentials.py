@@ -7,7 +7,8 @@ and handed to a process by its path, never on a command line:
 
 - ``<user>.json``: ``{"user": ..., "password": ...}`` of one process;
 - ``users.txt``: the router's usrpwd dictionary (``user:password`` lines);
-- ``access.json``: the router's ``access_control`` (:func:`protocol.access.access_control`);
+- ``access.json``: the ``access_control`` (:func:`protocol.access.access_control`) of the world's
+  router, or of the hub ``router-0``; ``access-router-N.json``: that of router N >= 1, which dials the hub;
 - ``run.json``: the run id and the usernames (no secret).
 """
 
@@ -44,7 +45,12 @@ class CredentialSet:
 
     @property
     def access_file(self) -> Path:
+        """The rules of the world's router, or of the hub router ``router-0`` that the others dial."""
         return self.folder / "access.json"
+
+    def access_file_of(self, router: str) -> Path:
+        """The rules of a router: the hub's, or those of ``router-N`` (N >= 1, which dials the hub)."""
+        return self.access_file if router == "router-0" else self.folder / f"access-{self.file_of(router).stem}.json"
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -68,7 +74,13 @@ def write_credentials(folder: Path, run: str, identities: list[access.Identity])
         login = {"user": user, "password": password, **({"zid": zids[user]} if user in zids else {})}
         _write_private(folder / f"{user}.json", json.dumps(login))
     _write_private(folder / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
-    _write_private(folder / "access.json", json.dumps(access.access_control(run, identities, zids), indent=1))
+    # The hub (router-0, and the world's router in a local run) authenticates who dials it; router N >= 1
+    # dials the hub and knows it by its id (protocol.access.access_control).
+    _write_private(folder / "access.json", json.dumps(access.access_control(run, identities), indent=1))
+    hub = {u: z for u, z in zids.items() if u == "router-0"}
+    for user in sorted(u for u in zids if u != "router-0"):
+        _write_private(folder / f"access-{user}.json",
+                       json.dumps(access.access_control(run, identities, hub), indent=1))
     _write_private(folder / "run.json", json.dumps({"run": run, "users": list(passwords)}))
     return CredentialSet(folder, run, tuple(passwords))
 

@@ -87,12 +87,16 @@ class ZenohSettings:
         if open_eps and self.users_file is None:
             raise ConfigError(f"listening on {', '.join(open_eps)} needs credentials: pass the run's users file "
                               "(scout credentials), or listen on a unixsock-stream endpoint", "zenoh.listen")
-        if self.access_file is not None and self.users_file is None:
-            raise ConfigError("access rules need a users file (they name users)", "zenoh.access")
+        if (self.access_file is None) != (self.users_file is None):
+            raise ConfigError("a users file and access rules go together: users without rules would have every "
+                              "right, rules without users would name no one", "zenoh.access")
         for name in ("config_file", "credentials_file", "users_file", "access_file"):
             path = getattr(self, name)
             if path is not None and not os.path.isfile(path):
                 raise ConfigError(f"no such file: {path!r}", f"zenoh.{name}")
+        if self.users_file is not None and os.stat(self.users_file).st_mode & 0o077:
+            raise ConfigError(f"the users file is open to others (mode {os.stat(self.users_file).st_mode & 0o777:o}): "
+                              "chmod 600", "zenoh.users_file")
 
     def to_config(self) -> zenoh.Config:
         if self.config_file is not None:
