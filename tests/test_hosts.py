@@ -37,12 +37,15 @@ def _digest(out: Path) -> tuple[str, str]:
     return tuple(hashlib.sha256((out / f).read_bytes()).hexdigest() for f in ("metrics.csv", "targets.csv"))
 
 
-def test_two_peered_routers_give_the_same_results_as_one_host(tmp_path):
+def test_two_peered_routers_give_the_same_results_as_one_host_with_or_without_the_rules(tmp_path):
     """Host A: router A, the world, the supervisor and robots 0-1; host B: router B (peered with A) and
     robots 2-3, started by hand as the README says. The same seed gives the same files as one host."""
     sc = _scenario()
     local = run_mission(sc, tmp_path / "one-host", run_id="mesh")
     assert local["failed"] is None and local["steps_evaluated"] == 30
+    # Every key the processes use fits the rules: with them switched off, the same files.
+    open_run = run_mission(sc, tmp_path / "no-rules", run_id="mesh", access_rules=False)
+    assert open_run["failed"] is None and _digest(tmp_path / "no-rules") == _digest(tmp_path / "one-host")
 
     creds_dir = tmp_path / "creds"
     made = spawn(scout_command("credentials", "--run", "mesh", "--robots", "4", "--agents-per-process", "2",
