@@ -37,10 +37,10 @@ def _world_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default=None, help="scenario TOML (its values win over the options below)")
     p.add_argument("--map", default="paper", help="paper | procedural:SEED | FILE.yaml (ROS map)")
     p.add_argument("--resolution", type=float, default=None, help="mission cell size [m] (default: 1 for built-in maps; for a ROS map, the coarsest multiple of its resolution that keeps its building connected)")
-    p.add_argument("--robots", type=int, default=20)
-    p.add_argument("--targets", type=int, default=20)
-    p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--robots", type=int, default=20, help="robots in the fleet")
+    p.add_argument("--targets", type=int, default=20, help="targets at the start")
+    p.add_argument("--steps", type=int, default=200, help="steps to run")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (one generator per run)")
     p.add_argument("--clutter-rate", type=float, default=None, help="expected false alarms per scan")
 
 
@@ -308,9 +308,45 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def version_text() -> str:
+    """``scout VERSION (commit ...), Python X.Y.Z`` and the pinned packages' versions installed here."""
+    from deploy.run import code_version, package_versions
+
+    code = code_version()
+    commit = (f"commit {code['commit'][:12]}{' with local changes' if code['modified'] else ''}"
+              if code["commit"] else "not a git checkout")
+    versions = package_versions()
+    pkgs = ", ".join(f"{k} {v}" for k, v in versions["packages"].items())
+    return f"scout {versions['scout']} ({commit}), Python {versions['python']}; {pkgs}"
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless it says it already or has none worth saying."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text or not action.option_strings or action.required
+                or action.default in (None, False, [], argparse.SUPPRESS)):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Version(argparse.Action):
+    """``--version``: worked out only when asked (it runs git), printed, then exit."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
 def make_parser() -> argparse.ArgumentParser:
+    from agents.config import RobotConfig
+    from deploy import scenario as scen
+
     parser = argparse.ArgumentParser(prog="scout", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("-v", "--verbose", action="store_true")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
+    parser.add_argument("--version", action=_Version, nargs=0,
+                        help="scout's version, commit, Python and pinned packages, then exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("world", help="run the world process")
@@ -323,7 +359,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("robot", help="run robot tasks (one or several) in this process")
-    p.add_argument("--run", default="run0")
+    p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
     p.add_argument("--ids", required=True, help="comma-separated robot ids, e.g. 0,1,2")
     p.add_argument("--scenario", required=True, help="scenario TOML (written by scout run)")
     p.add_argument("--stats-dir", default=None, help="write robot-<id>.json message counts here")
@@ -332,16 +368,16 @@ def make_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_robot)
 
     p = sub.add_parser("fake-robot", help="run one scripted robot")
-    p.add_argument("--run", default="run0")
-    p.add_argument("--id", type=int, required=True)
+    p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
+    p.add_argument("--id", type=int, required=True, help="the robot id")
     p.add_argument("--record", default=None, help="write readings and commands to this file")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_fake_robot)
 
     p = sub.add_parser("fleet", help="spawn N scripted robot processes")
-    p.add_argument("--run", default="run0")
-    p.add_argument("--robots", type=int, default=20)
-    p.add_argument("--timeout", type=float, default=3600.0)
+    p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
+    p.add_argument("--robots", type=int, default=20, help="scripted robot processes")
+    p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting for them after this long [s]")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_fleet)
 
@@ -351,25 +387,32 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="folder for process logs (default: a temp folder)")
     p.set_defaults(func=cmd_demo)
 
+    mission = scen.MissionSettings()
     p = sub.add_parser("run", help="run the mission: world + one process per robot over Zenoh")
     p.add_argument("--scenario", default=None, help="scenario TOML file (options below override it)")
-    p.add_argument("--map", default=None, help="paper | procedural:SEED | FILE.yaml (ROS map)")
+    p.add_argument("--map", default=None, help=f"paper | procedural:SEED | FILE.yaml (ROS map) (default {mission.map})")
     p.add_argument("--resolution", type=float, default=None, help="mission cell size [m] (default: 1 for built-in maps; for a ROS map, the coarsest multiple of its resolution that keeps its building connected)")
     p.add_argument("--start", default=None, metavar="X,Y",
                    help="where the team enters [m] (default: the map's start, or the most open free cell of "
                         "its largest free region)")
-    p.add_argument("--robots", type=int, default=None)
-    p.add_argument("--targets", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--robots", type=int, default=None, help=f"robots in the fleet (default {mission.robots})")
+    p.add_argument("--targets", type=int, default=None, help=f"targets at the start (default {mission.targets})")
+    p.add_argument("--duration", type=float, default=None,
+                   help=f"simulated seconds (default {mission.duration_s:.0f})")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"the run's seed: the same seed gives the same results (default {mission.seed})")
     p.add_argument("--out", default=None, help="output folder (default runs/<date>-<time>-seed<K>); one that "
                                                "holds an earlier run is refused unless --force")
     p.add_argument("--force", action="store_true",
                    help="replace the earlier run in --out (its outputs are removed before this run starts)")
-    p.add_argument("--partition", choices=["power", "voronoi"], default=None)
-    p.add_argument("--d-f", type=float, default=None, help="frontier distance threshold d_f [m] (inf allowed)")
-    p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None)
-    p.add_argument("--agents-per-process", type=int, default=None)
+    p.add_argument("--partition", choices=["power", "voronoi"], default=None,
+                   help="the cells' rule: power diagram weighted by NUSC (the paper's, default) or Voronoi")
+    p.add_argument("--d-f", type=float, default=None,
+                   help=f"frontier distance threshold d_f [m] (inf allowed; default {RobotConfig().d_f_m:g})")
+    p.add_argument("--strategy", choices=["full", "coverage", "tracking"], default=None,
+                   help="full: Algorithm 1 (default); coverage or tracking: that goal rule alone")
+    p.add_argument("--agents-per-process", type=int, default=None,
+                   help=f"robots per robot process (default {mission.agents_per_process})")
     p.add_argument("--audit", choices=["full", "sampled"], default=None,
                    help="neighbour-traffic audit: every message, or 10 steps in every 100 (default; "
                         "the full audit sends all traffic to the supervisor too)")
@@ -377,7 +420,8 @@ def make_parser() -> argparse.ArgumentParser:
                    help="inject a fault (repeatable): kill:ROBOT@STEP, kill-random:FRACTION, "
                         "freeze:ROBOT@STEP:SECONDS, drop:P, delay:MAX_MS, duplicate:P, corrupt:P")
     p.add_argument("--stall-timeout", type=float, default=None,
-                   help="end the run as stalled when no step completes for this long [s]")
+                   help=f"end the run as stalled when no step completes for this long [s] (default "
+                        f"{mission.stall_timeout_s:g})")
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
     p.add_argument("--viewer-bind", default="127.0.0.1", metavar="ADDRESS",
                    help="the IP address the --viewer listens on (default: loopback, this machine only; "
@@ -412,8 +456,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default: the study's)")
     p.add_argument("--configs", default=None, help="comma-separated configurations (default: all)")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds of every run")
-    p.add_argument("--robots", type=int, default=None)
-    p.add_argument("--targets", type=int, default=None)
+    p.add_argument("--robots", type=int, default=None, help="robots of every run (default: the study's)")
+    p.add_argument("--targets", type=int, default=None, help="targets of every run (default: the study's)")
     p.add_argument("--scenario", default=None, help="scenario TOML of the base settings (replaces the study's [base])")
     p.add_argument("--engine", choices=["processes", "inmemory"], default="processes",
                    help="each run's engine (see scout run --engine)")
@@ -436,7 +480,7 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("credentials", help="make a run's credentials and access rules, for a run across hosts")
     p.add_argument("--run", required=True, help="the run id (keys scout/<run>/...)")
-    p.add_argument("--robots", type=int, required=True)
+    p.add_argument("--robots", type=int, required=True, help="robots of the run")
     p.add_argument("--agents-per-process", type=int, default=1, help="robots per robot process (as scout run)")
     p.add_argument("--routers", type=int, default=2, help="peered routers that need a login (router-0, router-1...)")
     p.add_argument("--out", required=True, help="a new folder (made with mode 0700)")
@@ -444,10 +488,10 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor",
-                                     "scale"])
-    p.add_argument("--robots", type=int, default=20)
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--repeats", type=int, default=200)
+                                     "scale"], help="which benchmark (see the README's list)")
+    p.add_argument("--robots", type=int, default=20, help="world, robot: robots of the mission")
+    p.add_argument("--steps", type=int, default=100, help="steps measured")
+    p.add_argument("--repeats", type=int, default=200, help="visibility: repeats of each field of view")
     p.add_argument("--warmup", type=int, default=20, help="robot: mission steps before measuring")
     p.add_argument("--plot", help="phd-gap: write the gap against the step to this PNG")
     p.add_argument("--seed", type=int, default=0, help="tracking, estimators, phd-floor: the mission's seed")
@@ -462,6 +506,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")
     p.set_defaults(func=cmd_bench)
+    for p in sub.choices.values():
+        p.formatter_class = _HelpFormatter
     return parser
 
 

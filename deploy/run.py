@@ -588,6 +588,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
             "code": code,
+            "versions": package_versions(),
             "seed": m.seed,
             "run_id": run_id,
             "interrupted": outcome.interrupted,
@@ -764,6 +765,25 @@ def code_version() -> dict:
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "modified": None}
     return {"commit": head.stdout.strip(), "modified": changes.returncode != 0 or bool(changes.stdout.strip())}
+
+
+#: The distributions whose versions a summary names (scout's pinned dependencies).
+PINNED = ("eclipse-zenoh", "numpy", "scipy", "msgpack", "rerun-sdk", "pyyaml", "pillow", "matplotlib")
+
+
+def package_versions() -> dict:
+    """The Python and package versions a run ran on: the same seed gives the same bytes only on the same ones."""
+    import platform
+    from importlib import metadata
+
+    def version(name: str) -> str | None:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {"scout": version("scout"), "python": platform.python_version(),
+            "packages": {name: version(name) for name in PINNED}}
 
 
 def _finite(o):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import re
 import signal
 import socket
@@ -13,6 +14,7 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from deploy import scenario as scen
@@ -48,6 +50,9 @@ def test_run_is_the_same_whatever_the_placement_and_only_neighbours_talk(tmp_pat
         assert audit["messages_checked"] == sum(s["messages_per_robot"].values())
         assert sorted(s["robot_stats"]) == ["0", "1", "2", "3"]
         assert sum(r["fields_adopted"] for r in s["robot_stats"].values()) > 0  # shared distance fields were used
+        # What the same bytes need: the code and the Python and package versions it ran on.
+        assert s["versions"]["python"] == platform.python_version()
+        assert s["versions"]["packages"]["numpy"] == np.__version__ and None not in s["versions"]["packages"].values()
     assert len(two["robot_exit_codes"]) == 2
     assert {k: one[k] for k in DETERMINISTIC} == {k: two[k] for k in DETERMINISTIC}
     # Output files: metrics per step, targets per step, scenario copy, merged recording.

@@ -155,10 +155,14 @@ def unix_endpoint(name: str = "scout", directory: str | None = None) -> str:
 
 def add_zenoh_args(parser, default_mode: str = "client") -> None:
     """Add ``--zenoh-mode``, ``--listen``, ``--connect``, ``--lease-ms`` to an argparse parser."""
-    parser.add_argument("--zenoh-mode", default=default_mode, choices=MODES)
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument("--lease-ms", type=int, default=3000)
+    parser.add_argument("--zenoh-mode", default=default_mode, choices=MODES,
+                        help="router (others connect to it), client (connects to a router) or peer")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="a Zenoh endpoint to listen on (repeatable; anything but unixsock-stream/ needs --users)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="a Zenoh endpoint to connect to, e.g. the run's router (repeatable)")
+    parser.add_argument("--lease-ms", type=int, default=3000,
+                        help="how long a frozen process keeps its liveliness tokens [ms]")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="your own Zenoh configuration (JSON5); scout's settings go on top")
     parser.add_argument("--credentials", default=None, metavar="FILE",
