@@ -1,11 +1,14 @@
 """The layout is the architecture: outside the ``io/`` folders (and ``deploy/``) every module is pure.
 
 Each pure module must import in a fresh interpreter in which Zenoh,
-asyncio and Rerun cannot be imported at all.
+asyncio and Rerun cannot be imported at all. Rerun is imported only where
+something is recorded: not by importing the CLI or the process shells, and
+never by an in-memory run.
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -50,3 +53,57 @@ def test_the_io_folders_hold_the_process_shells():
     res = subprocess.run([sys.executable, "-c", _CHECK.format(blocked=BLOCKED, mods=["protocol.io.transport"])],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode != 0 and "may not be imported" in res.stderr  # the check does block a shell
+
+
+# Rerun is loaded only where something is recorded. The driver watches every attempt to import it (a finder
+# that looks, and lets the import go on), runs ``scout`` in this interpreter, then opens a recording: the
+# watcher must have seen nothing before that, and rerun then.
+_RECORDS_NOTHING = """
+import importlib, importlib.abc, json, runpy, sys
+seen = []
+class Watch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name.split(".")[0] == "rerun":
+            seen.append(name)
+sys.meta_path.insert(0, Watch())
+for m in {mods!r}:
+    importlib.import_module(m)
+after_import = list(seen)
+code = None
+if {argv!r}:
+    sys.argv = ["scout", *{argv!r}]
+    try:
+        runpy.run_module("deploy.cli", run_name="__main__")
+    except SystemExit as e:
+        code = e.code
+after_run = list(seen)
+from protocol.io import recording
+recording.close_recording(recording.open_recording("probe", {probe!r}))
+print(json.dumps(dict(after_import=after_import, after_run=after_run, code=code, after_probe=seen[:1],
+                      loaded="rerun" in sys.modules)))
+"""
+
+
+def _watch_rerun(tmp_path, mods, argv=()) -> dict:
+    src = _RECORDS_NOTHING.format(mods=list(mods), argv=list(argv), probe=str(tmp_path / "probe.rrd"))
+    res = subprocess.run([sys.executable, "-c", src], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_importing_the_cli_and_the_process_shells_does_not_import_rerun(tmp_path):
+    got = _watch_rerun(tmp_path, ["deploy.cli", "deploy.inmemory", "deploy.run", "deploy.experiment",
+                                  "agents.io.process", "world.io.process", "protocol.io.recording"])
+    assert got["after_import"] == [], got
+    # The watcher does see an import: opening a recording loads rerun (and writes the file).
+    assert got["after_probe"] == ["rerun"] and got["loaded"] and (tmp_path / "probe.rrd").stat().st_size > 0
+
+
+def test_an_inmemory_run_never_imports_rerun(tmp_path):
+    out = tmp_path / "out"
+    got = _watch_rerun(tmp_path, ["deploy.cli"], ["run", "--engine", "inmemory", "--map", "procedural:3",
+                                                  "--robots", "3", "--targets", "3", "--duration", "5",
+                                                  "--out", str(out)])
+    assert got["code"] in (0, None) and (out / "summary.json").exists() and (out / "metrics.csv").exists(), got
+    assert got["after_run"] == [], got
+    assert got["after_probe"] == ["rerun"] and got["loaded"]  # the watcher does see an import

@@ -17,18 +17,27 @@ live, also streams to a viewer. Entity paths, like keys, are a shared contract:
 2-D entities are in map pixels: ``u = (x - x0) / res``, ``v = ny - (y - y0) / res``,
 so the map image and the points line up with y pointing up. Time is the
 simulation clock (``sim_time``) and the step number (``step``).
+
+Rerun (about half a second and 55 MB to import) is loaded by the first call
+that opens or logs a recording, not by importing this module: a run that
+records nothing (``scout run --engine inmemory``, a world or robot process
+given no ``.rrd`` file and no viewer) never loads it. The module is cached
+(:func:`_rr`), so a per-step call pays one cached lookup.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 from datetime import timedelta
+from typing import TYPE_CHECKING
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
 
 from protocol.grid import FREE, OCCUPIED, GridGeometry
+
+if TYPE_CHECKING:
+    import rerun as rr
 
 APP_ID = "scout"
 log = logging.getLogger(__name__)
@@ -37,6 +46,15 @@ _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200]
                      [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
                      [0, 128, 128], [220, 190, 255], [170, 110, 40], [255, 250, 200], [128, 0, 0],
                      [170, 255, 195], [128, 128, 0], [255, 215, 180], [0, 0, 128], [128, 128, 128]], np.uint8)
+
+
+@functools.cache
+def _rr():
+    """The ``rerun`` module (with ``rerun.blueprint`` loaded), imported on the first call."""
+    import rerun
+    import rerun.blueprint  # noqa: F401 - used as rerun.blueprint by send_blueprint
+
+    return rerun
 
 
 def robot_colour(robot: int) -> np.ndarray:
@@ -50,6 +68,7 @@ def open_recording(recording_id: str, path: str | None = None, connect_url: str 
     live run still leaves its file; the file is complete even when no viewer
     is listening at ``connect_url``.
     """
+    rr = _rr()
     # Rows are batched into chunks for this long (Rerun's default is 0.2 s: at a few steps per second
     # that is a chunk per logged row, whose overhead dominated both CPU and file size); a live viewer
     # gets them sooner.
@@ -98,6 +117,7 @@ def set_time(rec: rr.RecordingStream, step: int, time_s: float) -> None:
 
 def log_map(rec: rr.RecordingStream, geometry: GridGeometry, cells: np.ndarray) -> None:
     """The ground-truth map as a static image (walls dark, free light, unknown grey)."""
+    rr = _rr()
     img = np.full(cells.shape, 128, np.uint8)
     img[cells == FREE] = 245
     img[cells == OCCUPIED] = 40
@@ -105,6 +125,7 @@ def log_map(rec: rr.RecordingStream, geometry: GridGeometry, cells: np.ndarray) 
 
 
 def log_truth(rec: rr.RecordingStream, geometry: GridGeometry, truth) -> None:
+    rr = _rr()
     set_time(rec, truth.step, truth.time_s)
     rec.log("world/targets", rr.Points2D(to_px(geometry, truth.target_positions_m), radii=0.8,
                                          colors=[255, 255, 255], labels=[str(i) for i in truth.target_ids]))
@@ -124,6 +145,7 @@ class RobotLog:
     """
 
     def __init__(self, rec: rr.RecordingStream, geometry: GridGeometry, robot: int) -> None:
+        rr = _rr()
         self.rec, self.geometry, self.robot = rec, geometry, int(robot)
         self.base = base = f"robots/{robot}"
         colour = robot_colour(robot)
@@ -147,6 +169,7 @@ class RobotLog:
         rows, self._rows = self._rows, []
         if not rows:
             return
+        rr = _rr()
         steps, times, poses, goals, labels, estimates, strategies = zip(*rows)
         idx = [rr.TimeColumn("step", sequence=list(steps)), rr.TimeColumn("sim_time", duration=list(times))]
         base, send = self.base, self.rec.send_columns
@@ -163,6 +186,7 @@ def log_layers(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, laye
     ``layers`` (see ``RobotCore.layers``): ``own`` (bool grid of P_i),
     ``frontier`` and ``fov`` (flat cells), ``phd`` (grid of held PHD mass).
     """
+    rr = _rr()
     g = geometry
     base = f"robots/{robot}"
     colour = robot_colour(robot)
@@ -187,12 +211,14 @@ def _eroded(mask: np.ndarray) -> np.ndarray:
 
 
 def log_trajectory(rec: rr.RecordingStream, geometry: GridGeometry, robot: int, poses_m: np.ndarray) -> None:
+    rr = _rr()
     rec.log(f"robots/{robot}/trajectory", rr.LineStrips2D([to_px(geometry, poses_m)], colors=robot_colour(robot),
                                                           radii=0.15))
 
 
 def log_metrics(rec: rr.RecordingStream, step: int, time_s: float, ospa_m: float, explored: float,
                 strategies: dict[int, int], true_count: int, est_count: int) -> None:
+    rr = _rr()
     set_time(rec, step, time_s)
     rec.log("metrics/ospa", rr.Scalars(float(ospa_m)))
     rec.log("metrics/explored", rr.Scalars(float(explored)))
@@ -204,6 +230,7 @@ def log_metrics(rec: rr.RecordingStream, step: int, time_s: float, ospa_m: float
 
 def send_blueprint(rec: rr.RecordingStream) -> None:
     """The layout: the map with everything on it, and the time series beside it."""
+    rrb = _rr().blueprint
     bp = rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(name="building", origin="/", contents=["/world/**", "/robots/**"]),
