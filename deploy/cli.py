@@ -291,6 +291,7 @@ def cmd_experiment(args) -> int:
               "running nothing", flush=True)
     else:
         results = ex.run_study(specs, jobs=jobs, dask_address=args.dask,
+                               on_interrupt=lambda: ex.summarise(study, specs, out),
                                report=lambda line: print(line, flush=True))
     failed = [r for r in results if not r["ok"]]
     ex.summarise(study, specs, out)

@@ -17,6 +17,9 @@ every step, without failure or stall) for the same resolved scenario
 (``scenario.toml``, byte for byte) is not run again; any other run is run
 again in its folder, replacing what was there (``scout run --force``). Runs go to local
 processes (``jobs`` at once) or to a Dask cluster, with the same folders.
+Ctrl-C (or SIGTERM) stops a study cleanly (:func:`run_study`): no further
+run starts, the running ones stop and write what they did, and what is
+complete is summarised; run again, the study goes on from there.
 
 Each complete run's result for the study is its ``series.csv.gz``
 (:func:`load_series`): per step, the run's own OSPA, the explored fraction,
@@ -43,8 +46,10 @@ import io
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -188,8 +193,21 @@ def is_complete(spec: RunSpec) -> bool:
             and s.get("steps_evaluated") == spec.steps)
 
 
-def run_one(spec: RunSpec) -> dict:
-    """Run one study run as ``scout run`` in its own process; returns its summary (or the failure)."""
+#: How often a study's run checks whether the study was told to stop [s].
+STOP_POLL_S = 0.5
+
+
+def run_one(spec: RunSpec, stop: Callable[[], int] | None = None) -> dict:
+    """Run one study run as ``scout run`` in its own process; returns its summary (or the failure).
+
+    ``stop``, if given, is polled while the run goes: once it says 1, the
+    run's process gets SIGINT (it stops after its step, writing what it did);
+    2, SIGKILL. A run told to stop before it started does not start. Its
+    process then has a session of its own, so that a Ctrl-C at the terminal
+    reaches it only through ``stop`` (once)."""
+    if stop is not None and stop():
+        return {"config": spec.config, "seed": spec.seed, "ok": False, "interrupted": True, "started": False,
+                "wall_s": 0.0, "error": "not started: the study was interrupted"}
     d = Path(spec.out)
     d.mkdir(parents=True, exist_ok=True)
     (d / SERIES).unlink(missing_ok=True)  # the series of an earlier run in this folder is not this run's
@@ -199,11 +217,16 @@ def run_one(spec: RunSpec) -> dict:
     with open(d / "run.log", "w") as log:
         # --force: a run folder without a complete result of this scenario (an earlier scenario's, or a
         # failed or cut-short try) is the study's to replace.
-        code = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--scenario", str(src), "--out", str(d),
-                               "--engine", spec.engine, "--force"], stdout=log, stderr=subprocess.STDOUT).returncode
+        proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--scenario", str(src), "--out", str(d),
+                                 "--engine", spec.engine, "--force"], stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=stop is not None)
+        code, stopped = _wait_run(proc, stop)
     src.unlink(missing_ok=True)
     wall = time.monotonic() - t0
     if code != 0 or not is_complete(spec):
+        if stopped:
+            return {"config": spec.config, "seed": spec.seed, "ok": False, "interrupted": True, "started": True,
+                    "wall_s": wall, "error": f"stopped (scout run exited with code {code}); see {d / 'run.log'}"}
         return {"config": spec.config, "seed": spec.seed, "ok": False, "wall_s": wall,
                 "error": f"scout run exited with code {code}; see {d / 'run.log'}"}
     try:
@@ -214,9 +237,115 @@ def run_one(spec: RunSpec) -> dict:
     return {"config": spec.config, "seed": spec.seed, "ok": True, "wall_s": wall}
 
 
+def _wait_run(proc: subprocess.Popen, stop: Callable[[], int] | None) -> tuple[int, bool]:
+    """The run's exit code once it exits, and whether it was told to stop (SIGINT at level 1, SIGKILL at 2)."""
+    if stop is None:
+        return proc.wait(), False
+    sent = 0
+    while True:
+        try:
+            return proc.wait(timeout=STOP_POLL_S), sent > 0
+        except subprocess.TimeoutExpired:
+            pass
+        level = min(stop(), 2)
+        if level > sent:
+            proc.send_signal(signal.SIGINT if level == 1 else signal.SIGKILL)
+            sent = level
+
+
+class StudyInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) stopped a study; ``results`` are those of the runs that ended (complete, failed or
+    stopped). A ``KeyboardInterrupt``: ``scout experiment`` exits with 130."""
+
+    def __init__(self, results: list[dict]) -> None:
+        super().__init__(f"{sum(r['ok'] for r in results)} run(s) complete")
+        self.results = results
+
+
+class _LocalStop:
+    """A study's stop level for runs on local threads: 0 go on, 1 stop (SIGINT), 2 kill (SIGKILL)."""
+
+    def __init__(self) -> None:
+        self.level = 0
+
+    def __call__(self) -> int:
+        return self.level
+
+
+@dataclasses.dataclass(frozen=True)
+class _DaskStop:
+    """A study's stop level for runs on a Dask cluster, from two named ``distributed.Event``; polled on the
+    workers (no client given: the worker's), raised by the study's own client."""
+
+    name: str
+
+    def __call__(self) -> int:
+        from distributed import Event
+
+        if not Event(self.name).is_set():
+            return 0
+        return 2 if Event(self.name + "-kill").is_set() else 1
+
+    def raise_to(self, level: int, client) -> None:
+        from distributed import Event
+
+        Event(self.name if level == 1 else self.name + "-kill", client=client).set()
+
+
+def _gather(futures: list, completed: Callable, take: Callable[[dict], None],
+            escalate: Callable[[int], None]) -> bool:
+    """Take each run's result as it ends. A Ctrl-C (or SIGTERM) meanwhile escalates: the first stops the
+    study (1: no run starts, the running ones stop and write their outputs), the second kills the running
+    runs (2); both go on taking the results of the runs still going; a third leaves at once. Returns
+    whether the study was interrupted."""
+    pending = list(futures)
+    level = 0
+    while pending:
+        try:
+            for f in completed(pending):
+                r = None if f.cancelled() else f.result()
+                pending.remove(f)
+                if r is not None:
+                    take(r)
+        except KeyboardInterrupt:
+            level += 1
+            if level > 2:
+                raise
+            escalate(level)
+            pending = [f for f in pending if not f.cancelled()]
+    return level > 0
+
+
+class _Interrupts:
+    """Ctrl-C and SIGTERM raise KeyboardInterrupt (main thread only; the earlier handlers are put back). Set
+    here, not inherited: a study started in the background of a script ignores SIGINT otherwise."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __enter__(self) -> None:
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._raise) for s in self.SIGNALS}
+
+    @staticmethod
+    def _raise(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+
+
 def run_study(specs: list[RunSpec], jobs: int = 1, dask_address: str | None = None,
-              report: Callable[[str], None] = print) -> list[dict]:
-    """Run every spec that has no complete result yet; ``report`` gets one progress line per finished run."""
+              report: Callable[[str], None] = print, on_interrupt: Callable[[], Any] | None = None) -> list[dict]:
+    """Run every spec that has no complete result yet; ``report`` gets one progress line per finished run.
+
+    Ctrl-C or SIGTERM stops the study: runs not started yet never start
+    (cancelled, or told to stop as they start), the running runs' processes
+    get SIGINT and write what they did (a second Ctrl-C kills them), then
+    ``on_interrupt`` (``scout experiment``: summarise the complete runs) and
+    :class:`StudyInterrupted` with the results of the runs that ended. The
+    complete runs are kept: run again, the study resumes after them."""
     # Seed by seed (every configuration of seed 0, then of seed 1, ...): a study cut short still
     # compares every configuration on the same seeds.
     order = {c: k for k, c in enumerate(dict.fromkeys(s.config for s in specs))}
@@ -226,13 +355,20 @@ def run_study(specs: list[RunSpec], jobs: int = 1, dask_address: str | None = No
     t0 = time.monotonic()
 
     def progress(r: dict) -> None:
+        if r.get("interrupted") and not r.get("started"):
+            return  # a run that never started: not one that ended
         done.append(r)
         n, total = skipped + len(done), len(specs)
         elapsed = time.monotonic() - t0
         eta = elapsed / len(done) * (len(todo) - len(done))
         width = 24
         bar = "#" * round(width * n / max(total, 1))
-        status = "" if r["ok"] else f"  FAILED {r['config']}/seed{r['seed']}: {r['error']}"
+        if r["ok"]:
+            status = ""
+        elif r.get("interrupted"):
+            status = f"  STOPPED {r['config']}/seed{r['seed']}: {r['error']}"
+        else:
+            status = f"  FAILED {r['config']}/seed{r['seed']}: {r['error']}"
         report(f"[{bar:.<{width}}] {n}/{total} runs ({skipped} already complete)  elapsed {_hms(elapsed)}  "
                f"ETA {_hms(eta)}  last {r['config']}/seed{r['seed']} {r['wall_s']:.0f} s{status}")
 
@@ -240,19 +376,55 @@ def run_study(specs: list[RunSpec], jobs: int = 1, dask_address: str | None = No
         report(f"{skipped} of {len(specs)} runs already complete: not run again")
     if not todo:
         return done
-    if dask_address:
-        from dask.distributed import Client, as_completed as dask_completed
-
-        with Client(dask_address) as client:
-            futures = [client.submit(run_one, s, pure=False, key=f"{s.config}-seed{s.seed}-{os.getpid()}")
-                       for s in todo]
-            for f in dask_completed(futures):
-                progress(f.result())
-    else:
-        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:  # each run is its own process
-            for f in as_completed([pool.submit(run_one, s) for s in todo]):
-                progress(f.result())
+    with _Interrupts():
+        if (_run_on_dask(todo, dask_address, progress) if dask_address else _run_locally(todo, jobs, progress)):
+            _interrupted(specs, skipped, done, report, on_interrupt)
     return done
+
+
+def _run_locally(todo: list[RunSpec], jobs: int, take: Callable[[dict], None]) -> bool:
+    """The runs on ``jobs`` threads (each run is its own process); whether a Ctrl-C interrupted them."""
+    stop = _LocalStop()
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+
+    def escalate(level: int) -> None:
+        stop.level = level
+        pool.shutdown(wait=False, cancel_futures=True)  # the runs not started: never
+
+    try:
+        return _gather([pool.submit(run_one, s, stop) for s in todo], as_completed, take, escalate)
+    except KeyboardInterrupt:  # while submitting, or a third Ctrl-C: still no run starts
+        escalate(max(stop.level, 1))
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _run_on_dask(todo: list[RunSpec], address: str, take: Callable[[dict], None]) -> bool:
+    """The runs on the Dask cluster at ``address``; whether a Ctrl-C interrupted them."""
+    from dask.distributed import Client, as_completed as dask_completed
+
+    with Client(address) as client:
+        stop = _DaskStop(f"scout-study-stop-{os.getpid()}-{time.time_ns()}")
+        futures = [client.submit(run_one, s, stop, pure=False, key=f"{s.config}-seed{s.seed}-{os.getpid()}")
+                   for s in todo]
+        return _gather(futures, dask_completed, take, lambda level: stop.raise_to(level, client))
+
+
+def _interrupted(specs: list[RunSpec], skipped: int, done: list[dict], report: Callable[[str], None],
+                 on_interrupt: Callable[[], Any] | None) -> None:
+    """Report a study stopped by Ctrl-C, summarise what is complete (``on_interrupt``), and raise
+    :class:`StudyInterrupted`."""
+    complete = skipped + sum(r["ok"] for r in done)
+    stopped = sum(bool(r.get("interrupted")) for r in done)
+    report(f"scout experiment: interrupted: {complete} of {len(specs)} runs complete, {stopped} stopped, "
+           f"{len(specs) - skipped - len(done)} not started; run the study again to go on")
+    if on_interrupt is not None:
+        try:
+            on_interrupt()
+        except ScoutError as e:
+            report(f"scout experiment: the complete runs could not be summarised: {e}")
+    raise StudyInterrupted(done)
 
 
 def _hms(s: float) -> str:
@@ -552,7 +724,8 @@ def _results_markdown(study: Study, rows: list[dict], duration: float, c_run: fl
     windows = [(lo, min(hi, duration)) for lo, hi in WINDOWS_S if lo < duration]
     lines = [f"# Study {study.name}", "", study.description, "",
              f"Code of the runs: {', '.join(commits) or 'none complete'}.", "",
-             f"Mean ± standard deviation over seeds. OSPA with p = 1; the windows at c = {c_run:g} m (the runs' "
+             f"Mean ± standard deviation over seeds. OSPA with p = 1; the windows at c = "
+             f"{'-' if c_run is None else format(c_run, 'g')} m (the runs' "
              f"own), then the last 1000 s at each c, recomputed from targets.csv, and its localisation and "
              f"cardinality parts at c = {SPLIT_C_M:g} m (they add up). The oracle sees every target "
              "in every step with the same noise and filters each with a Kalman filter on its true "

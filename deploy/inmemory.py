@@ -8,6 +8,10 @@ No processes, no network. :class:`InMemoryRun` steps a mission by hand (tests,
 from __future__ import annotations
 
 import json
+import math
+import signal
+import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -125,6 +129,69 @@ class InMemoryKills:
                               delivery=count - self._step_began))
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) stopped an in-memory run; its outputs so far are written, and ``summary`` is what
+    ``summary.json`` holds (``"interrupted": true``). A ``KeyboardInterrupt``: a loop of runs stops too."""
+
+    def __init__(self, summary: dict) -> None:
+        super().__init__(f"interrupted after {summary.get('steps_evaluated', 0)} step(s)")
+        self.summary = summary
+
+
+class _StopRequest:
+    """Ctrl-C and SIGTERM during a run (main thread only): the first asks the step loop to stop after the
+    step in progress (``requested``), and puts the earlier handlers back, so that a second one acts at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: dict | None = None
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.getsignal(s) for s in self.SIGNALS}
+            for s in self.SIGNALS:
+                signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum, frame) -> None:
+        self.requested = True
+        self._restore()
+
+    def _restore(self) -> None:
+        old, self._old = self._old, None
+        for s, handler in (old or {}).items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
+
+class _Progress:
+    """The process engine's progress line (``deploy.run._supervise``): every 0.5 s on a terminal, rewritten
+    in place, every 10 s otherwise, from the first evaluated step. By the wall clock: for the eyes only."""
+
+    def __init__(self, steps: int, dt_s: float) -> None:
+        self.steps, self.dt_s = steps, dt_s
+        self.tty = sys.stdout.isatty()
+        self.t0 = time.perf_counter()
+        self.last = -math.inf
+
+    def show(self, records: list) -> None:
+        from deploy.monitor import progress_line
+
+        now = time.perf_counter()
+        if records and now - self.last > (0.5 if self.tty else 10.0):
+            self.last = now
+            line = progress_line(records[-1], self.steps, self.dt_s, now - self.t0, 0.0)
+            print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
+
+    def close(self) -> None:
+        if self.tty and self.last > -math.inf:
+            print(flush=True)  # the line rewritten in place ends
+
+
 def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     """``scout run --engine inmemory``: the mission with every robot core in this process.
 
@@ -144,6 +211,14 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     holds this run alone (an earlier run there is refused unless ``force``
     replaces it), and a robot lost without an injected fault is named in the
     summary's ``"failed"``.
+
+    As the process engine's supervisor does, it prints a progress line
+    (:func:`~deploy.monitor.progress_line`) every 0.5 s on a terminal, every
+    10 s otherwise (by the wall clock: printing changes no result). Ctrl-C or
+    SIGTERM stops the run after the step in progress (a second one, at once):
+    the steps done are written (``metrics.csv``, ``targets.csv``,
+    ``summary.json`` with ``"interrupted": true``), then :class:`RunInterrupted`
+    (a ``KeyboardInterrupt``: ``scout run`` exits with 130) carries the summary.
     """
     from dataclasses import asdict
 
@@ -151,7 +226,7 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     from deploy.maps import fleet_starts, load_map
     from deploy.monitor import CsvSink, Monitor, audit_window
     from deploy.run import (_finite, _json_default, claim_output_folder, code_version, explained_losses,
-                            traffic_by_kind, unexplained_losses)
+                            package_versions, traffic_by_kind, unexplained_losses)
     from protocol import codec, keys
     from protocol.errors import ConfigError
 
@@ -194,31 +269,43 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
         publish_truth()
         return readings
 
+    progress = _Progress(sc.steps, sc.world.dt_s)
     t0, cpu0 = time.perf_counter(), time.process_time()
     robot_steps = 0
+    interrupted = False
     try:
-        for step in range(sc.steps):
-            readings = run.readings()  # (a robot killed after it finished the previous step is retired)
-            kills.begin_step(step, router)
+        with _StopRequest() as stop:
+            for step in range(sc.steps):
+                if stop.requested:  # Ctrl-C or SIGTERM: the steps done so far are the run
+                    interrupted = True
+                    break
+                readings = run.readings()  # (a robot killed after it finished the previous step is retired)
+                kills.begin_step(step, router)
+                publish_truth()  # (step - 1 is evaluated now)
+                progress.show(mon.records)
+                results = router.run_step(readings, redo=redo)
+                for i, r in results.items():
+                    mon.on_estimates(keys.est_key(run_id, i), codec.encode(r.estimates))
+                    status = cores[i].status(*router.sent.get(i, (0, 0)))
+                    mon.on_status(keys.status_key(run_id, i), codec.encode(status))
+                kills.end_step(router)
+                robot_steps += len(results)
+                world.advance({i: r.command.waypoint_m for i, r in results.items()})
             publish_truth()
-            results = router.run_step(readings, redo=redo)
-            for i, r in results.items():
-                mon.on_estimates(keys.est_key(run_id, i), codec.encode(r.estimates))
-                status = cores[i].status(*router.sent.get(i, (0, 0)))
-                mon.on_status(keys.status_key(run_id, i), codec.encode(status))
-            kills.end_step(router)
-            robot_steps += len(results)
-            world.advance({i: r.command.waypoint_m for i, r in results.items()})
-        publish_truth()
+    except KeyboardInterrupt:  # a second Ctrl-C, in the middle of a step: what was evaluated is written
+        interrupted = True
+        raise
     finally:
+        progress.close()
         csv_sink.close()
         wall = time.perf_counter() - t0
         summary = {
             "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
             "code": code,
+            "versions": package_versions(),
             "engine": "inmemory",
             "seed": m.seed,
-            "interrupted": False,
+            "interrupted": interrupted,
             "stalled": None,
             "failed": unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
                                          explained_losses(kills.done)) or None,
@@ -237,4 +324,8 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
         }
         (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
                                                      allow_nan=False))
+    if interrupted:
+        print(f"scout run: interrupted after {len(mon.records)} step(s); what was done so far: {out}/summary.json, "
+              "metrics.csv, targets.csv", file=sys.stderr, flush=True)
+        raise RunInterrupted(summary)
     return summary

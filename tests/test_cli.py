@@ -60,3 +60,12 @@ def test_the_license_and_the_citation_say_what_pyproject_and_the_paper_say():
     paper = cff["preferred-citation"]
     assert "Simultaneous Search and Tracking" in paper["title"]
     assert [a["family-names"] for a in paper["authors"]] == ["Chen", "Ma", "Dames"]
+
+
+def test_an_in_memory_summary_names_the_versions_too(tmp_path):
+    import json
+
+    assert main(["run", "--engine", "inmemory", "--map", "procedural:3", "--robots", "2", "--targets", "2",
+                 "--duration", "3", "--out", str(tmp_path / "run")]) == 0
+    versions = json.loads((tmp_path / "run" / "summary.json").read_text())["versions"]
+    assert versions["python"] == platform.python_version() and versions["packages"]["numpy"] == np.__version__
