@@ -129,6 +129,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
@@ -166,6 +167,15 @@ _NO_CELLS = np.zeros(0, dtype=np.int64)
 _NO_CELLS.flags.writeable = False
 
 Outgoing = tuple[int, object]  # (addressee robot id, message)
+
+
+class Peer(NamedTuple):
+    """What a robot last heard of another: its RobotState, or the pose and NUSC of an introduction."""
+
+    pose_m: np.ndarray  # its position [m]
+    nusc_U: float  # its normalised unused sensing capacity U (Eqs. 5-7)
+    beta_m: float  # its frontier distance beta [m] (inf: not known, an introduced robot)
+    strategy: int  # its strategy (1, 2, 3; 0: not known)
 
 #: How many of its latest rejections (ignored messages, with their reason) a robot keeps; it counts all.
 REJECTIONS_KEPT = 100
@@ -346,7 +356,7 @@ class RobotCore:
         self.links: set[int] = set()
         self.justified: dict[int, int] = {}  # link -> the last step its link was justified (_update_links)
         self.dead: set[int] = set()  # robots the world retired: never linked again
-        self.peers: dict[int, tuple[np.ndarray, float, float, int]] = {}  # id -> pose, U, beta, strategy
+        self.peers: dict[int, Peer] = {}  # what each link and introduced robot last said of itself
         self.nusc_U = planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2]
         self.beta_m = math.inf
         self.strategy = 0
@@ -444,7 +454,7 @@ class RobotCore:
         self.cur.links_at_start = tuple(sorted(self.links))
         for j in [j for j in self.mirrors if j not in self.links]:
             self.mirrors.pop(j)  # not linked this step: its own links hold its Checkpoint
-        out = self._send_phase1()
+        out = self._send_states()
         early, self.early = self.early, []
         now = (self.cur.step, self.cur.attempt)
         for msg in early:
@@ -691,13 +701,13 @@ class RobotCore:
             self._graph = None
 
     # -------------------------------------------------------------- phases
-    def _send_phase1(self) -> list[Outgoing]:
+    def _send_states(self) -> list[Outgoing]:
         cur = self.cur
         out: list[Outgoing] = []
         nb = sorted(j for j in self.neighbours if j in self.peers)
         ids = np.array(nb, dtype=np.int32)
-        poses = np.array([self.peers[j][0] for j in nb], dtype=float).reshape(-1, 2)
-        us = np.array([self.peers[j][1] for j in nb], dtype=float)
+        poses = np.array([self.peers[j].pose_m for j in nb], dtype=float).reshape(-1, 2)
+        us = np.array([self.peers[j].nusc_U for j in nb], dtype=float)
         flat = self.states.reshape(-1)
         r, g = cur.reading, self.geometry
         seen = np.asarray(r.seen_cells, dtype=np.int64)
@@ -784,8 +794,8 @@ class RobotCore:
         links = sorted(self.links)
         self._take_states(links)
         ids = np.array([self.id] + links, dtype=np.int64)
-        poses = np.array([self.pose_m] + [self.peers[j][0] for j in links]).reshape(-1, 2)
-        us = np.array([self.nusc_U] + [self.peers[j][1] for j in links])
+        poses = np.array([self.pose_m] + [self.peers[j].pose_m for j in links]).reshape(-1, 2)
+        us = np.array([self.nusc_U] + [self.peers[j].nusc_U for j in links])
         radii = np.array([planner.power_radius_m(u, self.config.nusc_radius_scale_m, self.config.partition)
                           for u in us])
         pairs = self._partition(links, ids, poses, radii)
@@ -798,7 +808,7 @@ class RobotCore:
         cur, g = self.cur, self.geometry
         for j in links:
             st: RobotState = cur.got[(RobotState, j)]
-            self.peers[j] = (np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
+            self.peers[j] = Peer(np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
             fov = _sorted_unique(np.asarray(st.fov_cells, dtype=np.int64))
             cur.sensors[j] = _Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
@@ -899,8 +909,8 @@ class RobotCore:
             out.append((j, LinkUpdate(
                 step=cur.step, sender=self.id, neighbour_ids=np.array(sorted(self.neighbours), dtype=np.int32),
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
-                introduce_poses_m=np.array([self.peers[m][0] for m in introduce[j]], dtype=float).reshape(-1, 2),
-                introduce_U=np.array([self.peers[m][1] for m in introduce[j]], dtype=float),
+                introduce_poses_m=np.array([self.peers[m].pose_m for m in introduce[j]], dtype=float).reshape(-1, 2),
+                introduce_U=np.array([self.peers[m].nusc_U for m in introduce[j]], dtype=float),
                 handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
                 kept_cells=kept_cells, kept_weights_in_view=new_w[kept[_in_sorted(kept, cur.sensors[j].fov)]],
                 attempt=cur.attempt)))
@@ -1122,8 +1132,8 @@ class RobotCore:
             self.beta_m = planner.frontier_distance(dist_self, planner.frontier_mask(self.states))
         else:
             nbr = sorted(self.neighbours)
-            betas = np.array([self.peers[j][2] for j in nbr])
-            dists = np.array([_field_at(dist_self, g, self.peers[j][0]) for j in nbr])
+            betas = np.array([self.peers[j].beta_m for j in nbr])
+            dists = np.array([_field_at(dist_self, g, self.peers[j].pose_m) for j in nbr])
             self.beta_m = planner.relayed_frontier_distance(betas, dists)
         self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
         if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
@@ -1145,7 +1155,7 @@ class RobotCore:
         introduced = set()
         for j in sorted(self.links):
             lu: LinkUpdate = cur.got[(LinkUpdate, j)]
-            close = np.linalg.norm(self.peers[j][0] - self.pose_m) <= self.config.link_range_m
+            close = np.linalg.norm(self.peers[j].pose_m - self.pose_m) <= self.config.link_range_m
             if close or j in self.neighbours or self.id in set(lu.neighbour_ids.tolist()):
                 self.justified[j] = cur.step
             if cur.step - self.justified.get(j, -math.inf) <= self.config.link_hold_steps:
@@ -1166,7 +1176,7 @@ class RobotCore:
                     introduced.add(m)
                     self.justified[m] = cur.step
                     if m not in self.links:
-                        self.peers[m] = (np.array(pose), float(u), math.inf, 0)
+                        self.peers[m] = Peer(np.array(pose), float(u), math.inf, 0)
         self.links = (keep | introduced) - self.dead
         for j in [j for j in self.justified if j not in self.links]:
             del self.justified[j]

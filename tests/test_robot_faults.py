@@ -11,6 +11,7 @@ import copy
 import numpy as np
 import pytest
 
+from agents.core import Peer
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
 from helpers import record_deliveries
@@ -187,7 +188,7 @@ def test_unlink_resolves_a_one_sided_link():
     cores = run.router.cores
     a, b = next((i, j) for i in sorted(cores) for j in sorted(cores) if i != j and j not in cores[i].links)
     cores[a].links.add(b)  # what a's _update_links does with an introduction
-    cores[a].peers[b] = (cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
+    cores[a].peers[b] = Peer(cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
     mark = cores[a].sent_seq.get(b, -1)
     sent = record_deliveries(run.router)
     run.step()  # Deadlock if a waited for b

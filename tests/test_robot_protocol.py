@@ -291,7 +291,7 @@ def test_a_step_start_that_raises_half_way_leaves_the_robot_as_it_was(monkeypatc
         _deliver(pair, [(to, m) for i in (0, 1) for to, m in pair[i].start_step(_reading(i, detections=[TARGET_M]))])
         assert all(c.phase is Phase.DONE for c in pair.values())
     r0 = cores[0]
-    real, calls = r0._send_phase1, []
+    real, calls = r0._send_states, []
 
     def fails_once():
         calls.append(1)
@@ -299,7 +299,7 @@ def test_a_step_start_that_raises_half_way_leaves_the_robot_as_it_was(monkeypatc
             raise RuntimeError("a bug deep in the core")
         return real()
 
-    monkeypatch.setattr(r0, "_send_phase1", fails_once)
+    monkeypatch.setattr(r0, "_send_states", fails_once)
     moved = dataclasses.replace(_reading(0, step=1, detections=[TARGET_M]), pose_m=np.array([3.5, 2.5]))
     weights, links, early = r0.weights.copy(), set(r0.links), list(r0.early)
     with pytest.raises(RuntimeError):
