@@ -391,6 +391,85 @@ VIEWERS: list[subprocess.Popen] = []
 (held here so they are reaped, not reported as leaked; a test stops them with ``launch.stop(VIEWERS)``)."""
 
 
+def _check_network(sc: scen.Scenario, run_id: str | None, router_endpoint: str | None, access_rules: bool,
+                   credentials: CredentialSet | None, zenoh_config: str | None,
+                   remote_robots: frozenset[int]) -> str | None:
+    """Refuse a run whose network cannot work, before anything starts; the run id (the credentials' if given)."""
+    groups = robot_groups(sc.mission.robots, sc.mission.agents_per_process)
+    if not remote_robots <= set(range(sc.mission.robots)):
+        raise ConfigError(f"no such robots in the run: {sorted(remote_robots - set(range(sc.mission.robots)))}",
+                          "remote_robots")
+    if any(remote_robots & set(g) and not set(g) <= remote_robots for g in groups):
+        raise ConfigError(f"remote robots must be whole processes of {sc.mission.agents_per_process}: "
+                          f"{[list(g) for g in groups if remote_robots & set(g)]}", "remote_robots")
+    if remote_robots and sc.faults.process_faults(sc.mission.robots, sc.steps, sc.faults_seed):
+        raise ConfigError("process faults act on the processes this supervisor started: none with remote robots",
+                          "faults")
+    if credentials is not None:
+        if run_id is not None and run_id != credentials.run:
+            raise ConfigError(f"the credentials are for run {credentials.run!r}, not {run_id!r}", "run_id")
+        run_id = credentials.run
+        missing = sorted({"world", "supervisor", *(Identity("robots", g).user for g in groups)} - set(credentials.users))
+        if missing:
+            raise ConfigError(f"no credentials for {', '.join(missing)} (made for another number of robots or "
+                              "robots per process?)", "credentials")
+    elif access_rules and router_endpoint:
+        raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
+                          "or the access rules switched off", "credentials")
+    if credentials is not None and not access_rules:
+        raise ConfigError("credentials given with the access rules switched off: choose one", "credentials")
+    if remote_robots and not router_endpoint:
+        raise ConfigError("remote robots reach the run only through a router of its own (--router): the local "
+                          "run's socket is private", "remote_robots")
+    if zenoh_config is not None:  # read now: a bad file fails before anything starts or is replaced
+        ZenohSettings(mode="client", connect=("unixsock-stream/unused",), config_file=zenoh_config).to_config()
+    return run_id
+
+
+@dataclass(frozen=True)
+class RunNetwork:
+    """How the processes of a run join its Zenoh network: the router's settings, the supervisor's
+    (``client``), and each robot process's, each with its own credentials file (when the rules are on)."""
+
+    router: ZenohSettings  # the world's: the router itself, or a client of the external router
+    client: ZenohSettings  # the supervisor's
+    credentials: CredentialSet | None
+
+    @classmethod
+    def make(cls, run_id: str, sock_dir: str, m, router_endpoint: str | None, access_rules: bool,
+             credentials: CredentialSet | None, zenoh_config: str | None) -> "RunNetwork":
+        """A local run's router is the world, on a unix socket in ``sock_dir``, where a fresh
+        :class:`CredentialSet` is written when the rules are on and none is given."""
+        if access_rules and credentials is None:
+            credentials = write_credentials(Path(sock_dir) / "credentials", run_id,
+                                            run_identities(m.robots, m.agents_per_process))
+        login = _login(credentials, zenoh_config)
+        if router_endpoint:
+            endpoint = router_endpoint
+            router = ZenohSettings(mode="client", connect=(endpoint,), **login("world"))  # joins the external router
+        else:
+            endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
+            rules = {} if credentials is None else {"users_file": str(credentials.users_file),
+                                                    "access_file": str(credentials.access_file)}
+            router = ZenohSettings(mode="router", listen=(endpoint,), **rules, **login("world"))
+        return cls(router, ZenohSettings(mode="client", connect=(endpoint,), **login("supervisor")), credentials)
+
+    def robot_settings(self, group) -> ZenohSettings:
+        """The settings of the robot process that holds the robots ``group``."""
+        user = Identity("robots", tuple(group)).user
+        return replace(self.client, credentials_file=None if self.credentials is None
+                       else str(self.credentials.file_of(user)))
+
+
+def _login(credentials: CredentialSet | None, zenoh_config: str | None):
+    """A process's own credentials (by file) and the user's Zenoh base configuration, as settings."""
+    def login(user: str) -> dict:
+        if credentials is None:
+            return {"config_file": zenoh_config}
+        return {"config_file": zenoh_config, "credentials_file": str(credentials.file_of(user))}
+    return login
+
+
 def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url: str | None = None,
                 run_id: str | None = None, router_endpoint: str | None = None, viewer_command: list[str] | None = None,
                 viewer_port: int = 9876, access_rules: bool = True, credentials: CredentialSet | None = None,
@@ -433,37 +512,10 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     They must be whole robot processes (``agents_per_process`` robots each).
     """
     remote_robots = frozenset(remote_robots)
-    groups = robot_groups(sc.mission.robots, sc.mission.agents_per_process)
-    if not remote_robots <= set(range(sc.mission.robots)):
-        raise ConfigError(f"no such robots in the run: {sorted(remote_robots - set(range(sc.mission.robots)))}",
-                          "remote_robots")
-    if any(remote_robots & set(g) and not set(g) <= remote_robots for g in groups):
-        raise ConfigError(f"remote robots must be whole processes of {sc.mission.agents_per_process}: "
-                          f"{[list(g) for g in groups if remote_robots & set(g)]}", "remote_robots")
-    if remote_robots and sc.faults.process_faults(sc.mission.robots, sc.steps, sc.faults_seed):
-        raise ConfigError("process faults act on the processes this supervisor started: none with remote robots",
-                          "faults")
+    run_id = _check_network(sc, run_id, router_endpoint, access_rules, credentials, zenoh_config, remote_robots)
     sc, mission_map = scen.resolve_map(sc)  # the map's resolution and start, explicit for every process
     if viewer and not connect_url:
         viewer_url(viewer_bind, viewer_port)  # an address that is no IP fails now, before anything starts
-    if credentials is not None:
-        if run_id is not None and run_id != credentials.run:
-            raise ConfigError(f"the credentials are for run {credentials.run!r}, not {run_id!r}", "run_id")
-        run_id = credentials.run
-        missing = sorted({"world", "supervisor", *(Identity("robots", g).user for g in groups)} - set(credentials.users))
-        if missing:
-            raise ConfigError(f"no credentials for {', '.join(missing)} (made for another number of robots or "
-                              "robots per process?)", "credentials")
-    elif access_rules and router_endpoint:
-        raise ConfigError("a run on a router of its own needs the run's credentials (scout credentials), "
-                          "or the access rules switched off", "credentials")
-    if credentials is not None and not access_rules:
-        raise ConfigError("credentials given with the access rules switched off: choose one", "credentials")
-    if remote_robots and not router_endpoint:
-        raise ConfigError("remote robots reach the run only through a router of its own (--router): the local "
-                          "run's socket is private", "remote_robots")
-    if zenoh_config is not None:  # read now: a bad file fails before anything starts or is replaced
-        ZenohSettings(mode="client", connect=("unixsock-stream/unused",), config_file=zenoh_config).to_config()
     claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     parts = out / "parts"
@@ -475,24 +527,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
     try:  # the run's credentials never outlive it, whatever fails before the run starts
-        if access_rules and credentials is None:  # a fresh set for this run, in its private folder
-            credentials = write_credentials(Path(sock_dir) / "credentials", run_id,
-                                            run_identities(m.robots, m.agents_per_process))
-
-        def login(user: str) -> dict:  # a process's own credentials (by file), and the user's Zenoh base config
-            if credentials is None:
-                return {"config_file": zenoh_config}
-            return {"config_file": zenoh_config, "credentials_file": str(credentials.file_of(user))}
-
-        if router_endpoint:
-            endpoint = router_endpoint
-            router = ZenohSettings(mode="client", connect=(endpoint,), **login("world"))  # joins the external router
-        else:
-            endpoint = f"unixsock-stream/{os.path.join(sock_dir, 'router.sock')}"
-            rules = {} if credentials is None else {"users_file": str(credentials.users_file),
-                                                    "access_file": str(credentials.access_file)}
-            router = ZenohSettings(mode="router", listen=(endpoint,), **rules, **login("world"))
-        client = ZenohSettings(mode="client", connect=(endpoint,), **login("supervisor"))
+        net = RunNetwork.make(run_id, sock_dir, m, router_endpoint, access_rules, credentials, zenoh_config)
         viewer_proc = None
         if viewer and not connect_url:
             viewer_proc = _start_viewer(out, viewer_command, viewer_port, viewer_bind)
@@ -508,7 +543,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         outcome = Outcome()
         t_start = time.monotonic()
         world_args = ["world", "--run", run_id, "--scenario", str(scenario_path),
-                      "--await-supervisor", str(os.getpid()), *rec_args("world"), *router.as_args()]
+                      "--await-supervisor", str(os.getpid()), *rec_args("world"), *net.router.as_args()]
         # The world and the robots are forked by the run's zygote, which imports their packages once.
         spawn_limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
         zygote = Zygote(str(out), str(out / "zygote.log"))
@@ -534,7 +569,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             # watchdog allows before the first step, reported meanwhile.
             limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
             try:
-                wait_for_endpoint(fleet.world, endpoint, limit_s, report=lambda s: print(
+                wait_for_endpoint(fleet.world, net.client.connect[0], limit_s, report=lambda s: print(
                     f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
             except RuntimeError:
                 if fleet.world.poll() is None:
@@ -549,7 +584,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
             if set(g) <= remote_robots:
                 continue  # started by hand, elsewhere (another host's router)
-            robot_z = replace(client, **login(Identity("robots", tuple(g)).user))
+            robot_z = net.robot_settings(g)
             fleet.robots.append(zygote.spawn(
                 ["robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
                  "--stats-dir", str(parts), *rec_args(name), *robot_z.as_args()], out / f"{name}.log",
@@ -559,7 +594,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
                                  m.agents_per_process, sc.faults_seed)
         if world_up:
-            _run_supervision(run_id, client, mon, fleet, sc, injector, outcome)
+            _run_supervision(run_id, net.client, mon, fleet, sc, injector, outcome)
         if not outcome.interrupted and outcome.stalled is None and not outcome.failed:
             for p in fleet.processes:
                 try:
