@@ -601,6 +601,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
                     p.wait(15.0)
                 except subprocess.TimeoutExpired:
                     log.warning("process %s did not exit: stopping it", p.args[3] if len(p.args) > 3 else p.args)
+    except KeyboardInterrupt:  # Ctrl-C before the supervision has its own handlers (the processes still starting)
+        outcome.interrupted = True
+        raise
     finally:
         signal.signal(signal.SIGINT, old_handlers[0])
         signal.signal(signal.SIGTERM, old_handlers[1])

@@ -591,3 +591,26 @@ def test_the_wait_for_a_slow_world_to_listen_is_reported_and_ends_when_it_dies(t
     dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(4)"])
     with pytest.raises(RuntimeError, match="exited with code 4 before listening"):
         wait_for_endpoint(dead, f"unixsock-stream/{tmp_path / 'never.sock'}", 600.0)
+
+
+def test_ctrl_c_while_the_processes_start_writes_an_interrupted_summary(tmp_path):
+    """SIGINT as soon as `scout run` has started (its processes still importing, before the supervision's own
+    handlers): the summary says the run was interrupted."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(scout_command("run", "--map", "procedural:3", "--robots", "3", "--targets", "3",
+                                          "--duration", "60", "--out", str(out)),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout.readline().startswith("scout run:")
+        deadline = time.monotonic() + 60
+        while not (out / "world.log").exists() and time.monotonic() < deadline:  # the world is being forked
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary.get("steps_evaluated", 0) < 60
