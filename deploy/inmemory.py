@@ -7,7 +7,6 @@ No processes, no network. :class:`InMemoryRun` steps a mission by hand (tests,
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import sys
@@ -220,13 +219,12 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     ``summary.json`` with ``"interrupted": true``), then :class:`RunInterrupted`
     (a ``KeyboardInterrupt``: ``scout run`` exits with 130) carries the summary.
     """
-    from dataclasses import asdict
 
     from deploy import scenario as scen
     from deploy.maps import fleet_starts, load_map
     from deploy.monitor import CsvSink, Monitor, audit_window
-    from deploy.run import (_finite, _json_default, claim_output_folder, code_version, explained_losses,
-                            package_versions, traffic_by_kind, unexplained_losses)
+    from deploy.run import (claim_output_folder, code_version, explained_losses, mission_summary, traffic_by_kind,
+                            unexplained_losses, write_summary)
     from protocol import codec, keys
     from protocol.errors import ConfigError
 
@@ -299,31 +297,20 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
         progress.close()
         csv_sink.close()
         wall = time.perf_counter() - t0
+        faults = {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
+                  "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],
+                  "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
+                  "redone_steps": router.redone_steps}
+        failed = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost], explained_losses(kills.done))
         summary = {
-            "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
-            "code": code,
-            "versions": package_versions(),
+            **mission_summary(sc, code, mon, mission_map, wall, interrupted=interrupted, stalled=None, failed=failed,
+                              faults=faults),
             "engine": "inmemory",
-            "seed": m.seed,
-            "interrupted": interrupted,
-            "stalled": None,
-            "failed": unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
-                                         explained_losses(kills.done)) or None,
-            "map": mission_map.report(),
-            "faults": {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
-                       "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],
-                       "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
-                       "redone_steps": router.redone_steps},
-            **mon.summary(),
-            "wall_time_s": wall,
-            "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
-            "speed_vs_real_time": (mon.records[-1].time_s / wall) if mon.records and wall > 0 else 0.0,
             "cpu_s": time.process_time() - cpu0,
             "robot_steps": robot_steps,
             "traffic_by_kind": traffic_by_kind([router.sent_by_kind], robot_steps),
         }
-        (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
-                                                     allow_nan=False))
+        write_summary(out, summary)
     if interrupted:
         print(f"scout run: interrupted after {len(mon.records)} step(s); what was done so far: {out}/summary.json, "
               "metrics.csv, targets.csv", file=sys.stderr, flush=True)

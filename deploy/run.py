@@ -624,22 +624,13 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         for who, why in losses.items():
             log.error("%s %s", who, why)
         summary = {
-            "scenario": {"mission": asdict(m), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
-            "code": code,
-            "versions": package_versions(),
-            "seed": m.seed,
+            **mission_summary(sc, code, mon, mission_map, wall, interrupted=outcome.interrupted,
+                              stalled=outcome.stalled, failed={**outcome.errors, **outcome.failed, **losses},
+                              faults=_faults_summary(sc, injector, mon, parts)),
+            "engine": "processes",
             "run_id": run_id,
-            "interrupted": outcome.interrupted,
             "world_exit_code": fleet.world.returncode,
             "robot_exit_codes": [p.returncode for p in fleet.robots],
-            "stalled": outcome.stalled,
-            "failed": {**outcome.errors, **outcome.failed, **losses} or None,
-            "faults": _faults_summary(sc, injector, mon, parts),
-            "map": mission_map.report(),
-            **mon.summary(),
-            "wall_time_s": wall,
-            "sim_time_s": mon.records[-1].time_s if mon.records else 0.0,
-            "speed_vs_real_time": (mon.records[-1].time_s / wall) if mon.records and wall > 0 else 0.0,
             "recording": None if merge_error else str(out / "recording.rrd"),
             "recording_error": merge_error,
             "recording_streamed_to": connect_url,
@@ -649,9 +640,35 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         stats = summary["robot_stats"]
         summary["traffic_by_kind"] = traffic_by_kind([d.get("sent_by_kind", {}) for d in stats.values()],
                                                      sum(d.get("steps", 0) for d in stats.values()))
-        (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default,
-                                                     allow_nan=False))
+        write_summary(out, summary)
     return summary
+
+
+def mission_summary(sc: scen.Scenario, code: dict, mon: Monitor, mission_map, wall_s: float, *, interrupted: bool,
+                    stalled: str | None, failed: dict, faults: dict) -> dict:
+    """What ``summary.json`` says of a run in either engine: its settings, code and versions, how it ended, its
+    faults and map, the monitor's evaluation, and its times; each engine adds its own keys."""
+    sim_s = mon.records[-1].time_s if mon.records else 0.0
+    return {
+        "scenario": {"mission": asdict(sc.mission), "world": asdict(sc.world), "robot": asdict(sc.robot_config())},
+        "code": code,
+        "versions": package_versions(),
+        "seed": sc.mission.seed,
+        "interrupted": interrupted,
+        "stalled": stalled,
+        "failed": failed or None,
+        "faults": faults,
+        "map": mission_map.report(),
+        **mon.summary(),
+        "wall_time_s": wall_s,
+        "sim_time_s": sim_s,
+        "speed_vs_real_time": sim_s / wall_s if mon.records and wall_s > 0 else 0.0,
+    }
+
+
+def write_summary(out: Path, summary: dict) -> None:
+    """``out/summary.json``: strict JSON (non-finite numbers as strings, numpy values as Python's)."""
+    (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, default=_json_default, allow_nan=False))
 
 
 def _start_viewer(out: Path, viewer_command: list[str] | None, port: int, bind: str = VIEWER_BIND) -> subprocess.Popen:
