@@ -142,7 +142,8 @@ def test_a_robot_process_may_speak_only_for_its_own_robots(net):
         got = inbox4.wait_for(keys.nbr_key(RUN, 4, 1, "link_update"))
         assert got == [keys.nbr_key(RUN, 4, 1, "link_update")]
         assert clock.keys == []
-        routed.wait_for(keys.nbr_key(RUN, 4, 1, "link_update"))
+        routed.wait_for(keys.nbr_key(RUN, 4, 1, "link_update"))  # after robots-0's forged puts, on its link
+        routed.wait_for(keys.nbr_key(RUN, 5, 2, "link_update"))  # robots-2's, on a link of its own
         assert sorted(routed.keys) == sorted([keys.nbr_key(RUN, 5, 2, "link_update"),
                                               keys.nbr_key(RUN, 4, 1, "link_update")])  # none of the forged
         alive.wait_for(keys.alive_key(RUN, "robot", 1))
@@ -169,8 +170,11 @@ def test_the_monitor_only_reads_and_only_the_supervisor_declares_exits(net):
         r2.put(keys.est_key(RUN, 2), b"estimates")
         seen.wait_for(keys.est_key(RUN, 2))
         watched.wait_for(keys.est_key(RUN, 2))  # the monitor reads
+        seen.wait_for(keys.faults_key(RUN))  # the supervisor's (its own link, so in no order with the others)
+        time.sleep(0.3)  # the monitor's, put before it, would have come by now
         assert seen.keys.count(keys.faults_key(RUN)) == 1  # the supervisor's only
         alive.wait_for(keys.alive_key(RUN, "exited", 3))
+        time.sleep(0.3)  # the tokens declared before it on other links would have come by now
         assert keys.alive_key(RUN, "supervisor", 0) not in alive.keys
         assert keys.alive_key(RUN, "exited", 2) not in alive.keys
         del t1, t2, t3
