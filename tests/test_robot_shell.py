@@ -78,7 +78,7 @@ async def _ask_with_a_rogue(endpoint: str, rogue: bytes | None, rogue_after_s: f
         rogue_q = rogue_s.declare_queryable(key, answer_rogue, complete=True)
         bus = Bus(robot_s, loop)
         deadline = time.monotonic() + 10.0
-        while len(list(lockstep._replies(bus, key, b"", 0.5))) < 2:
+        while len(list(bus.replies(key, b"", 0.5))) < 2:
             assert time.monotonic() < deadline, "the queryables never became known here"
         warm_up[0] = False
         clock = SimpleNamespace(world_alive=True)

@@ -106,10 +106,10 @@ def test_a_query_that_times_out_returns_no_reply_and_a_rejection_returns_the_err
             Bus(server, asyncio.get_running_loop()).serve("t/*", answer)
             bus = Bus(client, asyncio.get_running_loop())
             deadline = time.monotonic() + 10.0
-            rejected = await bus.get("t/reject", b"", 5.0)
+            rejected = list(bus.replies("t/reject", b"", 5.0))
             while not rejected and time.monotonic() < deadline:  # until the queryable is known here
-                rejected = await bus.get("t/reject", b"", 5.0)
-            return await bus.get("t/slow", b"", 0.2), rejected
+                rejected = list(bus.replies("t/reject", b"", 5.0))
+            return list(bus.replies("t/slow", b"", 0.2)), rejected
 
     slow, rejected = asyncio.run(main())
     assert slow == []

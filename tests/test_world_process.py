@@ -84,8 +84,8 @@ async def _follow_truth_and_poke(procs, until_step: int, kill=None, timeout_s=60
             last = codec.decode(data, GroundTruth)
             if not poked and last.step >= 2:
                 # Malformed query, query for another robot's key, garbage command: all must be survived.
-                poked.append(await bus.get(keys.sensor_key(RUN, 0), b"\x93garbage", 5.0))
-                poked.append(await bus.get(keys.sensor_key(RUN, 0), codec.encode(SensorQuery(robot=1, step=last.step)), 5.0))
+                poked.append(list(bus.replies(keys.sensor_key(RUN, 0), b"\x93garbage", 5.0)))
+                poked.append(list(bus.replies(keys.sensor_key(RUN, 0), codec.encode(SensorQuery(robot=1, step=last.step)), 5.0)))
                 bus.put(keys.cmd_key(RUN, 0), b"\xc1\xff not a command")
             if kill is not None and killed_at is None and last.step >= kill[1]:
                 kill[0].send_signal(signal.SIGKILL)

@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import AsyncIterator, Callable, Iterator
-
-import zenoh
+from collections.abc import AsyncIterator, Callable
 
 from protocol import codec, keys
 from protocol.errors import ProtocolError
 from protocol.messages import ClockTick, ErrorReply, SensorQuery, SensorReading
 from protocol.io.ratelog import RateLimitedLog
-from protocol.io.transport import REPLY_ENCODING, Bus
+from protocol.io.transport import Bus
 
 log = logging.getLogger("scout.lockstep")
 _dropped = RateLimitedLog(log)  # the replies robots drop (bad bytes, another robot's reading, ...), by robot
@@ -111,28 +109,6 @@ class Clock:
             self.close()
 
 
-def _replies(bus: Bus, key: str, payload: bytes, timeout_s: float) -> Iterator[tuple[bool, bytes]]:
-    """Every reply to a query of ``key``, from every queryable on it, as ``(ok, payload)`` as each comes.
-
-    What :meth:`Bus.get` returns, with two differences that keep a process
-    answering on a robot's sensor key from hiding the world's reply: the
-    query goes to every queryable on the key (``QueryTarget.ALL``: under
-    Zenoh's default target, one that declares itself complete may be the
-    only one asked), and no reply is consolidated away (Zenoh's default
-    keeps one reply per key: the last to come when none is timestamped, so
-    a rogue that answers after the world replaced its reply). The replies come one by one,
-    so the caller stops at the first good one, however long another
-    queryable takes. Zenoh's own error replies (its ``Timeout``) are
-    skipped, as :meth:`Bus.get` does.
-    """
-    for reply in bus.session.get(key, payload=payload, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
-                                 consolidation=zenoh.ConsolidationMode.NONE):
-        if reply.ok is not None:
-            yield True, reply.ok.payload.to_bytes()
-        elif str(reply.err.encoding) == str(REPLY_ENCODING):
-            yield False, reply.err.payload.to_bytes()
-
-
 def reading_problem(reading: SensorReading, robot: int, step: int) -> str:
     """Why ``reading`` is not robot ``robot``'s reading of ``step`` (``""`` when it is).
 
@@ -151,13 +127,14 @@ async def query_reading(bus: Bus, run_id: str, robot: int, step: int, clock: Clo
                         ) -> tuple[SensorReading | None, bytes, str]:
     """Robot ``robot``'s reading of ``step``, its encoded bytes and ``""``; or ``(None, b"", why)``.
 
-    The query blocks the event loop while it waits (as :meth:`Bus.get`
-    does), so a world that is alive but slow to answer is asked again every
+    The query blocks the event loop while it waits (:meth:`Bus.replies`),
+    so a world that is alive but slow to answer is asked again every
     :data:`QUERY_SLICE_S` at most (the loop runs in between: inboxes,
     liveliness), for as long as the world lives. ``why`` is the world's reason for refusing (for example: this
     robot has been retired), or says that the world is gone.
 
-    Every reply is heard (:func:`_replies`) and the first reading that is
+    Every reply is heard (:meth:`Bus.replies`: every queryable, none
+    consolidated away) and the first reading that is
     this robot's, of ``step`` (:func:`reading_problem`) and passes ``check``
     (the robot's own: its cells inside its grid, ...) is the answer. A reply
     that fails is dropped with a log line (rate-limited) and the robot goes
@@ -168,7 +145,7 @@ async def query_reading(bus: Bus, run_id: str, robot: int, step: int, clock: Clo
         if not clock.world_alive:
             return None, b"", "the world is gone"
         reasons = []
-        for ok, data in _replies(bus, key, query, QUERY_SLICE_S):
+        for ok, data in bus.replies(key, query, QUERY_SLICE_S):
             try:
                 msg = codec.decode(data, SensorReading if ok else ErrorReply)
             except ProtocolError as e:

@@ -2,7 +2,7 @@
 
 Zenoh 1.10's Python API has no asyncio interface: subscriber callbacks run
 on zenoh's Python callback threads (one per subscriber; one per query too,
-which is why :meth:`Bus.get` reads its replies from a channel instead).
+which is why :meth:`Bus.replies` reads its replies from a channel instead).
 :class:`Bus` copies each payload to ``bytes`` in the callback and hands it
 to the event loop with ``call_soon_threadsafe``, one loop wake-up per
 burst of samples, never blocking a zenoh thread.
@@ -358,27 +358,31 @@ class Bus:
             self._publishers[key] = pub
         pub.put(payload)
 
-    async def get(self, key: str, payload: bytes, timeout_s: float = 5.0) -> list[tuple[bool, bytes]]:
-        """Query ``key``; the replies as ``(ok, payload)`` once the query completes.
+    def replies(self, key: str, payload: bytes, timeout_s: float = 5.0) -> Iterator[tuple[bool, bytes]]:
+        """Query ``key``; every reply, as ``(ok, payload)``, as each comes.
 
-        The replies are awaited in the loop's own thread, from zenoh's FIFO
-        channel, so the loop is blocked for the round trip (about 0.3 ms to a
+        The replies are read in the loop's own thread, from zenoh's FIFO
+        channel, so the loop is blocked while it waits (about 0.3 ms to a
         live world): a callback handler would start one Python thread per
         query (zenoh-python runs each callback handler on its own thread),
         which cost three times the CPU and five times the latency here. Samples
         that arrive meanwhile wait in their inboxes. The wait ends at the
-        timeout, or at once when the queried process (or the router) is gone.
+        timeout, or at once when the queried process (or the router) is gone;
+        a caller that stops at the first reply it can use waits no longer.
 
-        Only replies a :meth:`serve` answer sent are returned. Zenoh's own
-        error replies (the string ``Timeout`` when the query times out, from
-        this session or from a router on the way) carry another encoding and
-        are dropped: a query that timed out returns no reply, not a malformed
-        one.
+        The query goes to every queryable on ``key`` (``QueryTarget.ALL``:
+        under Zenoh's default target, one that declares itself complete may
+        be the only one asked) and no reply is consolidated away (Zenoh's
+        default keeps one reply per key, the last to come: a rogue that
+        answers after the real queryable would replace its reply). Only
+        replies a :meth:`serve` answer sent come out: Zenoh's own error
+        replies (the string ``Timeout``, from this session or a router on the
+        way) carry another encoding and are dropped, so a query that timed out
+        gives no reply, not a malformed one.
         """
-        replies: list[tuple[bool, bytes]] = []
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
-                replies.append((True, reply.ok.payload.to_bytes()))
+                yield True, reply.ok.payload.to_bytes()
             elif str(reply.err.encoding) == str(REPLY_ENCODING):
-                replies.append((False, reply.err.payload.to_bytes()))
-        return replies
+                yield False, reply.err.payload.to_bytes()
