@@ -3,7 +3,9 @@
 Defaults follow the paper (Chen, Ma, Dames, Sec. IV) where it gives a
 value; the others are documented choices. The paper's Fig. 4 ablations are
 settings too: ``partition`` ("power" or "voronoi"), ``d_f_m`` (50, inf, 20)
-and ``strategy`` ("full", "coverage", "tracking").
+and ``strategy`` ("full", "coverage", "tracking"). ``planner`` and
+``partition`` also name a researcher's own class (``module:Class``,
+:mod:`agents.plugins`).
 """
 
 from __future__ import annotations
@@ -11,11 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from agents import phd, planner
+from agents import phd, planner, plugins
 from protocol import paper
 from protocol.errors import ConfigError
 
-PARTITIONS = ("power", "voronoi")
 EXPLORE_GOALS = ("cell", "frontier")
 STRATEGY_MODES = ("full", "coverage", "tracking")
 FIELD_FORMATS = ("tree", "full")  # how a shared distance field travels (RobotConfig.field_format)
@@ -46,7 +47,9 @@ class RobotConfig:
     # per m^2 anyway (docs/benchmarks.md).
     estimate_min_mass: float = 0.05
     # NUSC (Eqs. 5-7) and the power diagram (Eq. 8).
-    partition: str = "power"  # "power": radii from NUSC; "voronoi": all radii zero (ablation)
+    # The partition (agents.plugins.Partition): "power", radii from NUSC; "voronoi", all radii zero
+    # (ablation); or "module:Class".
+    partition: str = "power"
     nusc_mu: float = 2.0  # mu: 1 / (the highest PHD per cell expected, ~0.5 for a localised target)
     nusc_radius_scale_m: float = 12.0  # power radius r_i = |U_i| * scale [m]
     # Links: robots this close exchange messages even if their cells do not touch, because their
@@ -58,7 +61,8 @@ class RobotConfig:
     # can lose and regain its border with a neighbour from one step to the next as U changes; two
     # robots whose cells touch again must still be linked, or both claim the cells between them.
     link_hold_steps: int = 3
-    # Planner (Algorithm 1).
+    # Planner (agents.plugins.Planner): "paper" (Algorithm 1, with the settings below) or "module:Class".
+    planner: str = "paper"
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
     strategy: str = "full"  # "full" (Algorithm 1), "coverage" (always S2), "tracking" (always S3)
     # Strategy 3 when the PHD-weighted centroid lies outside P_i: "coverage" (the paper: the coverage
@@ -100,8 +104,8 @@ class RobotConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"robot.{name}")
-        if self.partition not in PARTITIONS:
-            raise ConfigError(f"must be one of {PARTITIONS}, got {self.partition!r}", "robot.partition")
+        for role in ("planner", "partition"):
+            plugins.resolve(role, getattr(self, role))
         if self.explore_goal not in EXPLORE_GOALS:
             raise ConfigError(f"must be one of {EXPLORE_GOALS}, got {self.explore_goal!r}", "robot.explore_goal")
         if self.track_outside not in planner.TRACK_OUTSIDE:

@@ -135,10 +135,12 @@ import numpy as np
 from scipy import ndimage
 
 from agents import phd as phdlib
-from agents import planner
+from agents import planner, plugins
 from agents.config import RobotConfig
 from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint
-from agents.partition import adjacent_pairs, power_diagram
+from agents.partition import adjacent_pairs
+from protocol.codec import pack_payloads, unpack_payload
+from protocol.errors import ProtocolError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 from protocol.messages import (
     Checkpoint,
@@ -176,6 +178,7 @@ class Peer(NamedTuple):
     nusc_U: float  # its normalised unused sensing capacity U (Eqs. 5-7)
     beta_m: float  # its frontier distance beta [m] (inf: not known, an introduced robot)
     strategy: int  # its strategy (1, 2, 3; 0: not known)
+    planner_payload: object = None  # its planner's payload of the last step (agents.plugins; None: none)
 
 #: How many of its latest rejections (ignored messages, with their reason) a robot keeps; it counts all.
 REJECTIONS_KEPT = 100
@@ -183,7 +186,7 @@ REJECTIONS_KEPT = 100
 #: What trying a step again does not undo: fixed settings, caches of pure functions, the step itself
 #: (replaced), the messages that came (sorted by try on the new start), the log of rejections.
 _NOT_RESTORED = frozenset({"geometry", "config", "team_size", "model", "_kernels", "graphs", "cur", "early",
-                           "rejected", "rejections", "_at_step_start"})
+                           "rejected", "rejections", "_at_step_start", "planner", "partition"})
 #: Restored by reference, not copied: the free-space graph (replaced when the map changes; in place it
 #: only caches distance fields, which are the same whoever computed them).
 _RESTORED_AS_IS = frozenset({"_graph"})
@@ -340,6 +343,8 @@ class RobotCore:
         self.team_size = team_size
         self.geometry = geometry
         self.config = cfg = config or RobotConfig()
+        self.planner: plugins.Planner = plugins.resolve("planner", cfg.planner)(cfg)
+        self.partition: plugins.Partition = plugins.resolve("partition", cfg.partition)(cfg)
         self.model = phdlib.PhdModel(
             geometry=geometry, survival_prob=cfg.p_s, max_speed_mps=cfg.target_max_speed_mps, dt_s=cfg.dt_s,
             birth_per_step=cfg.birth_per_m2 * geometry.resolution_m**2,
@@ -363,6 +368,7 @@ class RobotCore:
         self.neighbours: set[int] = set()
         self.pose_m = np.zeros(2)
         self.goal_m = np.zeros(2)
+        self.planner_payload = None  # what the planner tells the links in the next RobotState
         self.owner: np.ndarray | None = None
         self.cur: _StepState | None = None
         self.early: list = []  # messages of the next step that arrived before it began
@@ -716,6 +722,7 @@ class RobotCore:
         cur.sensors[self.id] = _Sensor(fov, Z, fov.size * g.resolution_m**2)
         fov_wire = fov.astype(np.int32)
         digest, node, tree, field_m = self._own_field()
+        payload = pack_payloads({"planner": self.planner_payload} if self.planner_payload is not None else {})
 
         def state(cells: np.ndarray) -> RobotState:
             return RobotState(
@@ -724,8 +731,7 @@ class RobotCore:
                 sensor_range_m=float(cur.reading.sensor_range_m), neighbour_ids=ids, neighbour_poses_m=poses,
                 neighbour_U=us, map_cells=cells.astype(np.int32), map_states=flat[cells].astype(np.int8),
                 fov_cells=fov_wire, measurements_m=Z, map_digest=digest, field_node=node, field_tree=tree,
-                field_m=field_m,
-                attempt=cur.attempt)
+                field_m=field_m, attempt=cur.attempt, payload=payload)
 
         # One message per map-delta mark (peers often share one; every peer with nothing new shares the
         # empty delta's), so a process encodes it once for all of them.
@@ -793,13 +799,17 @@ class RobotCore:
         """Every link's state is in: merge maps, power diagram, predict the PHD and route it (LinkUpdate)."""
         links = sorted(self.links)
         self._take_states(links)
-        ids = np.array([self.id] + links, dtype=np.int64)
-        poses = np.array([self.pose_m] + [self.peers[j].pose_m for j in links]).reshape(-1, 2)
-        us = np.array([self.nusc_U] + [self.peers[j].nusc_U for j in links])
-        radii = np.array([planner.power_radius_m(u, self.config.nusc_radius_scale_m, self.config.partition)
-                          for u in us])
-        pairs = self._partition(links, ids, poses, radii)
-        introduce = self._introductions(links, poses, pairs)
+        sites = plugins.Sites(
+            ids=np.array([self.id] + links, dtype=np.int64),
+            poses_m=np.array([self.pose_m] + [self.peers[j].pose_m for j in links]).reshape(-1, 2),
+            nusc_U=np.array([self.nusc_U] + [self.peers[j].nusc_U for j in links]),
+            strategies=np.array([self.strategy] + [self.peers[j].strategy for j in links], dtype=np.int64))
+        radii = np.asarray(self.partition.radii_m(sites), dtype=float)
+        if radii.shape != sites.ids.shape or not np.isfinite(radii).all():
+            raise ValueError(f"partition {type(self.partition).__name__}: radii_m must be {len(sites.ids)} finite "
+                             f"numbers [m], got {radii!r}")
+        pairs = self._partition(links, sites, radii)
+        introduce = self._introductions(links, sites.poses_m, pairs)
         new_w, new_held = self._predict()
         return self._route(links, new_w, new_held, introduce)
 
@@ -808,20 +818,37 @@ class RobotCore:
         cur, g = self.cur, self.geometry
         for j in links:
             st: RobotState = cur.got[(RobotState, j)]
-            self.peers[j] = Peer(np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy))
+            self.peers[j] = Peer(np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy),
+                                 self._planner_payload_of(j, st))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
             fov = _sorted_unique(np.asarray(st.fov_cells, dtype=np.int64))
             cur.sensors[j] = _Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
                                      fov.size * g.resolution_m**2)
         cur.corrector.order = sorted(cur.sensors)
 
-    def _partition(self, links: list[int], ids: np.ndarray, poses: np.ndarray, radii: np.ndarray) -> set:
+    def _planner_payload_of(self, j: int, st: RobotState):
+        """Link ``j``'s planner payload in its RobotState, validated by this robot's planner's payload type.
+
+        None when it sends none, or sends one this robot cannot take (the
+        reason is recorded): a bad payload never stops a step.
+        """
+        kind = self.planner.payload_type
+        if not st.payload.size or kind is None:
+            return None
+        try:
+            return unpack_payload(st.payload, "planner", kind)
+        except ProtocolError as exc:
+            self.record_rejection(f"robot {self.id}: refused robot {j}'s planner payload: {exc}")
+            return None
+
+    def _partition(self, links: list[int], sites: plugins.Sites, radii: np.ndarray) -> set:
         """The geodesic power diagram (Eq. 8) over self and links: ``owner``, cell neighbours ``N_i``.
 
         Returns the pairs ``(a, b)`` of robots whose cells share an edge.
         At step 0 the robot's initial holdings are its cell (module docstring).
         """
         cur, cfg, g = self.cur, self.config, self.geometry
+        ids, poses = sites.ids, sites.poses_m
         graph = self._graph or self.graphs.graph(self.states, g)
         self._graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
@@ -836,7 +863,7 @@ class RobotCore:
                     graph.adopt(st.field_node, st.field_m):
                 cur.fields_from.add(j)
                 self.fields_adopted += 1
-        diagram = power_diagram(graph, poses, radii, ids)
+        diagram = self.partition.diagram(graph, sites, radii)
         self._dist_self = diagram.own_field_m
         owner = diagram.owner.reshape(-1).copy()
         # Unknown cells (and known free cells no generator reaches): Euclidean power distance. After the
@@ -1120,32 +1147,18 @@ class RobotCore:
         return planner.nusc(w, self.config.p_d, self.config.nusc_mu)[2]
 
     def _plan(self) -> np.ndarray:
-        """Algorithm 1: beta (Eq. 12), the strategy, its goal (Eqs. 9-11) and the next waypoint toward it [m]."""
-        cfg, g = self.config, self.geometry
-        own = (self.owner == self.id) & (self.states == FREE)
-        frontier_in_cell = planner.frontier_mask(self.states) & own
-        has_frontier = bool(frontier_in_cell.any())
-        graph, dist_self = self._graph, self._dist_self
-        if has_frontier:
-            self.beta_m = planner.frontier_distance(dist_self, frontier_in_cell)
-        elif self.cur.step == 0:  # no beta relayed yet: the nearest frontier of its own known map
-            self.beta_m = planner.frontier_distance(dist_self, planner.frontier_mask(self.states))
-        else:
-            nbr = sorted(self.neighbours)
-            betas = np.array([self.peers[j].beta_m for j in nbr])
-            dists = np.array([_field_at(dist_self, g, self.peers[j].pose_m) for j in nbr])
-            self.beta_m = planner.relayed_frontier_distance(betas, dists)
-        self.strategy = planner.choose_strategy(has_frontier, self.beta_m, cfg.d_f_m, cfg.strategy)
-        if self.strategy == planner.STRATEGY_EXPLORE and has_frontier:
-            goal = planner.frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
-                                         on_frontier=cfg.explore_goal == "frontier")
-        elif self.strategy == planner.STRATEGY_TRACK:
-            goal = planner.weighted_centroid(own, self.phd_grid(), g, cfg.track_outside)
-            if goal is None:
-                goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
-        else:
-            goal = planner.geodesic_centre(graph, own, self.pose_m, cfg.centre_sources)
-        self.goal_m = np.asarray(goal, dtype=float)
+        """The planner's goal (Algorithm 1 for the built-in, :mod:`agents.plugins`) and the next waypoint toward
+        it along the geodesic path [m]; beta, the strategy and the payload it tells the links next step."""
+        cfg, graph, dist_self = self.config, self._graph, self._dist_self
+        view = plugins.PlanInput(
+            step=self.cur.step, robot=self.id, pose_m=self.pose_m, geometry=self.geometry, states=self.states,
+            cell=(self.owner == self.id) & (self.states == FREE), graph=graph, distance_m=dist_self,
+            neighbours=tuple(plugins.NeighbourPlan(j, p.pose_m, p.beta_m, p.strategy, p.planner_payload)
+                             for j in sorted(self.neighbours) for p in (self.peers[j],)),
+            config=cfg, phd_source=self.phd_grid)
+        plan = plugins.check_plan(self.planner.plan(view), self.planner, self.cur.step)
+        self.beta_m, self.strategy, self.planner_payload = plan.beta_m, int(plan.strategy), plan.payload
+        self.goal_m = np.asarray(plan.goal_m, dtype=float)
         return next_waypoint(graph, self.pose_m, self.goal_m, cfg.max_speed_mps * cfg.dt_s, dist_self)
 
     def _update_links(self) -> None:
@@ -1261,10 +1274,3 @@ def _in_sorted(values: np.ndarray, sorted_cells: np.ndarray) -> np.ndarray:
         return np.zeros(np.shape(values), dtype=bool)
     at = np.minimum(np.searchsorted(sorted_cells, values), sorted_cells.size - 1)
     return sorted_cells[at] == values
-
-
-def _field_at(field_grid: np.ndarray, g: GridGeometry, p_m: np.ndarray) -> float:
-    ix, iy = g.world_to_cell(np.asarray(p_m))
-    if 0 <= ix < g.nx and 0 <= iy < g.ny:
-        return float(field_grid[iy, ix])
-    return math.inf

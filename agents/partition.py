@@ -180,3 +180,39 @@ def power_diagram(
     node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
     owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
     return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
+
+
+class PowerPartition:
+    """A geodesic power diagram (Eq. 8) whose radii a subclass sets: the base of the built-in partitions.
+
+    ``diagram`` is :func:`power_diagram` over the sites; unknown cells are
+    given by the core to the least Euclidean power with the same radii.
+    """
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def radii_m(self, sites) -> np.ndarray:  # pragma: no cover - every partition sets its radii
+        raise NotImplementedError
+
+    def diagram(self, graph: FreeSpaceGraph, sites, radii_m: np.ndarray) -> PowerDiagram:
+        return power_diagram(graph, sites.poses_m, radii_m, sites.ids)
+
+
+class NuscPowerPartition(PowerPartition):
+    """The paper's partition (``robot.partition = "power"``): power radius r_i = |U_i| * scale [m].
+
+    U_i (Eqs. 5-7) is dimensionless and enters Eq. (8) squared; it is scaled
+    by a length (``nusc_radius_scale_m``, default the sensor range) so that
+    the power distance is in m^2.
+    """
+
+    def radii_m(self, sites) -> np.ndarray:
+        return np.abs(np.asarray(sites.nusc_U, dtype=float)) * self.config.nusc_radius_scale_m
+
+
+class VoronoiPartition(PowerPartition):
+    """The Fig. 4 ablation (``robot.partition = "voronoi"``): every radius zero, the geodesic Voronoi diagram."""
+
+    def radii_m(self, sites) -> np.ndarray:
+        return np.zeros(len(sites.ids))

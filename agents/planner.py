@@ -46,6 +46,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import dijkstra
 
 from agents.geodesic import FreeSpaceGraph
+from agents.plugins import Plan, PlanInput
 from protocol.grid import FREE, UNKNOWN, GridGeometry
 from protocol.messages import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK  # the codes on the wire
 
@@ -190,10 +191,48 @@ def nusc(weights_fov: np.ndarray, p_d: float, mu: float) -> tuple[float, float, 
     return c_max, c_exp, c_max - c_exp
 
 
-def power_radius_m(u: float, scale_m: float, partition: str = "power") -> float:
-    """The power radius r_i [m] from U_i: |U_i| * scale (0 for the Voronoi ablation).
+def field_at(field_m: np.ndarray, geometry: GridGeometry, p_m: np.ndarray) -> float:
+    """The value of a distance field ``(ny, nx)`` [m] at the cell of point ``p_m`` (inf off the grid)."""
+    ix, iy = geometry.world_to_cell(np.asarray(p_m))
+    if 0 <= ix < geometry.nx and 0 <= iy < geometry.ny:
+        return float(field_m[iy, ix])
+    return math.inf
 
-    U_i is dimensionless and enters Eq. (8) squared; we scale it by a length
-    (default: the sensor range) so that the power distance is in m^2.
+
+class PaperPlanner:
+    """Algorithm 1 of the paper: beta (Eq. 12's line 13), the strategy, and its goal (Eqs. 9-11).
+
+    The built-in planner (``robot.planner = "paper"``); the settings it reads
+    are ``d_f_m``, ``strategy``, ``explore_goal``, ``kde_bandwidth_m``,
+    ``track_outside`` and ``centre_sources``. It sends no payload: beta and
+    the strategy travel in every RobotState.
     """
-    return 0.0 if partition == "voronoi" else abs(u) * scale_m
+
+    payload_type = None
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def plan(self, view: PlanInput) -> Plan:
+        cfg, g, own = self.config, view.geometry, view.cell
+        frontier_in_cell = frontier_mask(view.states) & own
+        has_frontier = bool(frontier_in_cell.any())
+        if has_frontier:
+            beta_m = frontier_distance(view.distance_m, frontier_in_cell)
+        elif view.step == 0:  # no beta relayed yet: the nearest frontier of its own known map
+            beta_m = frontier_distance(view.distance_m, frontier_mask(view.states))
+        else:
+            betas = np.array([n.beta_m for n in view.neighbours])
+            dists = np.array([field_at(view.distance_m, g, n.pose_m) for n in view.neighbours])
+            beta_m = relayed_frontier_distance(betas, dists)
+        strategy = choose_strategy(has_frontier, beta_m, cfg.d_f_m, cfg.strategy)
+        if strategy == STRATEGY_EXPLORE and has_frontier:
+            goal = frontier_goal(own, frontier_in_cell, g, cfg.kde_bandwidth_m,
+                                 on_frontier=cfg.explore_goal == "frontier")
+        elif strategy == STRATEGY_TRACK:
+            goal = weighted_centroid(own, view.phd(), g, cfg.track_outside)
+            if goal is None:
+                goal = geodesic_centre(view.graph, own, view.pose_m, cfg.centre_sources)
+        else:
+            goal = geodesic_centre(view.graph, own, view.pose_m, cfg.centre_sources)
+        return Plan(goal_m=np.asarray(goal, dtype=float), strategy=strategy, beta_m=beta_m)

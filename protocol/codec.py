@@ -46,13 +46,13 @@ from protocol.messages import (
     Int,
     Message,
     MessageBase,
+    Payload,
     Str,
 )
 
-#: Version carried in every message as ``"v"``; bump on incompatible changes. Version 7: integer
-#: arrays may travel packed (:data:`EXT_PACKED`), and RobotState carries its distance field as a
-#: compact shortest-path tree (``field_tree``).
-PROTOCOL_VERSION = 7
+#: Version carried in every message as ``"v"``; bump on incompatible changes. Version 8: RobotState,
+#: LinkUpdate and Checkpoint carry the plug-ins' typed payloads (``payload``, :func:`pack_payloads`).
+PROTOCOL_VERSION = 8
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1
@@ -573,6 +573,10 @@ def _normalise(msg: Any, memo: dict | None = None) -> tuple[_KindCodec, dict[str
     codec = _codec_for_type(type(msg))
     if codec is None:
         raise ProtocolError(f"not a registered message kind: {type(msg).__name__}")
+    return _normalise_with(codec, msg, memo)
+
+
+def _normalise_with(codec: _KindCodec, msg: Any, memo: dict | None) -> tuple[_KindCodec, dict, dict]:
     values: dict[str, Any] = {}
     wired: dict[str, Any] = {}
     changed = False
@@ -724,13 +728,18 @@ def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None, memo: dict |
     fields = obj.get("f", _MISSING)
     if type(fields) is not dict:
         raise ProtocolError("missing field map" if fields is _MISSING else f"field map must be a map, got {_describe(fields)}", "f")
+    return _decode_fields(codec, fields, memo)
+
+
+def _decode_fields(codec: _KindCodec, fields: dict, memo: dict | None) -> Any:
+    """The object of ``codec``'s class from its field map, every field and the cross-field hook checked."""
     for name in codec.names:
         if name not in fields:
             raise ProtocolError("missing field", name)
     if len(fields) != len(codec.names):
         for key in fields:
             if key not in codec.name_set:
-                raise ProtocolError(f"unexpected field for {kind}", _field_name(key))
+                raise ProtocolError(f"unexpected field for {codec.kind}", _field_name(key))
     if memo is None:
         values = {name: dec(fields[name]) for name, dec in codec.decoders}
     else:
@@ -752,6 +761,89 @@ def _decode_obj(obj: Any, expected: type | tuple[type, ...] | None, memo: dict |
     return msg
 
 
+# --------------------------------------------------------------------------
+# Plug-in payloads
+# --------------------------------------------------------------------------
+
+#: Most payloads one message carries, and the longest role name.
+MAX_PAYLOADS = 8
+_ROLE_MAX_LEN = 32
+
+_PAYLOAD_CODECS: dict[type, _KindCodec] = {}
+
+
+def _payload_codec(cls: type) -> _KindCodec:
+    codec = _PAYLOAD_CODECS.get(cls)
+    if codec is None:
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and issubclass(cls, Payload)):
+            raise TypeError(f"{cls!r} is not a dataclass deriving from protocol.messages.Payload")
+        for f in dataclasses.fields(cls):
+            if not isinstance(f.metadata.get(SPEC_KEY), (Int, Float, Str, Bool, Arr)):
+                raise TypeError(f"{cls.__name__}.{f.name} has no wire spec (use wire(...))")
+        codec = _PAYLOAD_CODECS[cls] = _compile(cls)
+    return codec
+
+
+def pack_payloads(payloads: dict[str, Payload]) -> np.ndarray:
+    """The ``payload`` field of a message carrying ``payloads`` (role name -> typed payload), validated.
+
+    Each payload is checked as :func:`encode` checks a message; the field
+    is the msgpack map ``{role: [kind, {field: value}]}`` as bytes (empty
+    for no payload, so the built-ins add nothing to the wire).
+    """
+    if not payloads:
+        return np.zeros(0, dtype=np.uint8)
+    if len(payloads) > MAX_PAYLOADS:
+        raise ProtocolError(f"{len(payloads)} payloads exceed {MAX_PAYLOADS}", "payload")
+    packed = {}
+    for role in sorted(payloads):
+        obj = payloads[role]
+        codec = _payload_codec(type(obj))
+        where = f"payload.{role}"
+        try:
+            _, values, _ = _normalise_with(codec, obj, None)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"{where}.{exc.field}" if exc.field else where) from None
+        packed[role] = [codec.kind, {name: to_wire(values[name]) if to_wire else values[name]
+                                     for name, _, to_wire in codec.encoders}]
+    return np.frombuffer(msgpack.packb(packed, use_bin_type=True), dtype=np.uint8)
+
+
+def unpack_payload(field: np.ndarray, role: str, cls: type) -> Payload | None:
+    """The payload of ``role`` in a message's ``payload`` field, as a ``cls``, fully validated.
+
+    None when the message carries none for ``role``. Raises
+    :class:`ProtocolError` (field ``payload.<role>[.<field>]``) for bytes
+    that are no payload map, a payload of another kind, or a field that its
+    wire spec refuses; nothing else, whatever the bytes hold.
+    """
+    codec = _payload_codec(cls)
+    data = np.asarray(field, dtype=np.uint8).tobytes()
+    if not data:
+        return None
+    where = f"payload.{role}"
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, ext_hook=_Ext, **_OUTER_LIMITS)
+    except Exception as exc:
+        raise ProtocolError(f"not a valid msgpack payload map ({type(exc).__name__})", "payload") from None
+    if type(obj) is not dict or len(obj) > MAX_PAYLOADS or any(
+            type(k) is not str or not 0 < len(k) <= _ROLE_MAX_LEN for k in obj):
+        raise ProtocolError(f"must be a map of at most {MAX_PAYLOADS} role names to payloads", "payload")
+    item = obj.get(role)
+    if item is None:
+        return None
+    if type(item) is not list or len(item) != 2 or type(item[1]) is not dict:
+        raise ProtocolError("must be [kind, {field: value}]", where)
+    if item[0] != codec.kind:
+        raise ProtocolError(f"expected payload kind {codec.kind}, got {_describe(item[0])}", where)
+    try:
+        return _decode_fields(codec, item[1], None)
+    except ProtocolError as exc:
+        raise ProtocolError(exc.reason, f"{where}.{exc.field}" if exc.field else where) from None
+    except Exception as exc:  # a validator bug must not leak other exception types
+        raise ProtocolError(f"internal error while validating ({type(exc).__name__}: {exc})", where) from exc
+
+
 __all__ = [
     "EXT_NDARRAY",
     "EXT_PACKED",
@@ -762,6 +854,8 @@ __all__ = [
     "PROTOCOL_VERSION",
     "decode",
     "encode",
+    "pack_payloads",
+    "unpack_payload",
     "peek_step",
     "peek_step_attempt",
     "seal",

@@ -24,6 +24,7 @@ class ProtocolError(ScoutError):
 
     def __init__(self, message: str, field: str = "") -> None:
         self.field = field
+        self.reason = message  # without the field's name
         super().__init__(f"{field}: {message}" if field else message)
 
 

@@ -151,13 +151,13 @@ class Arr:
 Spec = Union[Int, Float, Str, Bool, Arr]
 
 
-def wire(spec: Spec, *, default: Any = dataclasses.MISSING) -> Any:
+def wire(spec: Spec, *, default: Any = dataclasses.MISSING, default_factory: Any = dataclasses.MISSING) -> Any:
     """A dataclass field whose wire spec is ``spec``.
 
-    ``default`` (immutable scalars only) only eases construction: on the
-    wire every field is always present.
+    ``default`` (immutable scalars only) or ``default_factory`` only ease
+    construction: on the wire every field is always present.
     """
-    return field(default=default, metadata={SPEC_KEY: spec})
+    return field(default=default, default_factory=default_factory, metadata={SPEC_KEY: spec})
 
 
 # Specs shared by many kinds.
@@ -175,6 +175,13 @@ POINTS_M = Arr("<f8", (None, 2), finite=True)
 ROBOT_IDS = Arr("<i4", (None,), min=0)
 DISTANCES_M = Arr("<f8", (None,), min=0.0)  # >= 0, inf allowed, NaN never
 FIELD_TREE = Arr("|u1", (None,))  # a deflated shortest-path tree (agents.geodesic.FreeSpaceGraph.tree_code)
+#: The plug-ins' typed payloads of a message (:class:`Payload`, packed by ``protocol.codec.pack_payloads``).
+PAYLOADS = Arr("|u1", (None,))
+
+
+def no_payloads() -> np.ndarray:
+    """The ``payload`` of a message that carries none (an empty byte array)."""
+    return np.zeros(0, dtype=np.uint8)
 
 # Strategy codes carried by RobotState.strategy.
 STRATEGY_NONE = 0
@@ -205,6 +212,19 @@ class MessageBase:
 
     def validate(self) -> None:
         """Cross-field checks; raise ProtocolError naming the field. Default: none."""
+
+
+class Payload(MessageBase):
+    """Base of a plug-in's typed payload: what a planner, partition or filter sends its links.
+
+    A payload is a frozen dataclass like a message kind (a ``KIND``, every
+    field declared with :func:`wire`, an optional ``validate``), but it is
+    not a message: it travels inside the ``payload`` field of a RobotState,
+    a LinkUpdate or a Checkpoint, under the name of the plug-in's role
+    (``"planner"``, ``"partition"``, ``"filter"``), so a plug-in needs no wire
+    kind of its own. The receiver decodes it with its own plug-in's payload
+    class, and the codec checks every field as it checks a message's.
+    """
 
 
 #: Every message kind by its wire name.
@@ -370,6 +390,9 @@ class RobotState(MessageBase):
       instead of running that Dijkstra. No field: ``field_node = -1``, both
       empty, ``map_digest`` 0.
 
+    - ``payload``: the plug-ins' typed payloads (:class:`Payload`), e.g. a
+      planner's claim on a goal; empty for the paper's built-ins.
+
     One message per link per step carries all of this.
     """
 
@@ -393,6 +416,7 @@ class RobotState(MessageBase):
     field_tree: np.ndarray = wire(FIELD_TREE)
     field_m: np.ndarray = wire(DISTANCES_M)
     attempt: int = wire(ATTEMPT, default=0)
+    payload: np.ndarray = wire(PAYLOADS, default_factory=no_payloads)  # the plug-ins' (Payload)
 
     def validate(self) -> None:
         _same_length(self, "neighbour_ids", "neighbour_poses_m", "neighbour_U")
@@ -448,6 +472,7 @@ class LinkUpdate(MessageBase):
     kept_cells: np.ndarray = wire(CELLS)
     kept_weights_in_view: np.ndarray = wire(WEIGHTS)
     attempt: int = wire(ATTEMPT, default=0)
+    payload: np.ndarray = wire(PAYLOADS, default_factory=no_payloads)  # the plug-ins' (Payload)
 
     def validate(self) -> None:
         _same_length(self, "introduce_ids", "introduce_poses_m", "introduce_U")
@@ -478,6 +503,7 @@ class Checkpoint(MessageBase):
     cells: np.ndarray = wire(CELLS)
     weights: np.ndarray = wire(WEIGHTS)
     attempt: int = wire(ATTEMPT, default=0)  # of step ``step - 1``, the step that produced it
+    payload: np.ndarray = wire(PAYLOADS, default_factory=no_payloads)  # the plug-ins' (Payload)
 
     def validate(self) -> None:
         _same_length(self, "cells", "weights")

@@ -28,7 +28,6 @@ from agents.planner import (
     frontier_mask,
     geodesic_centre,
     nusc,
-    power_radius_m,
     relayed_frontier_distance,
     weighted_centroid,
 )
@@ -590,9 +589,13 @@ def test_nusc_u_in_minus_pd_to_zero_when_mu_max_nu_at_most_one():
     assert u == pytest.approx(0.0, abs=1e-12)
 
 
-def test_power_radius():
-    assert power_radius_m(-0.4, 10.0, "voronoi") == 0.0
-    assert power_radius_m(0.3, 10.0, "voronoi") == 0.0
-    assert power_radius_m(-0.4, 10.0, "power") == pytest.approx(4.0)
-    assert power_radius_m(0.3, 10.0) == pytest.approx(3.0)
-    assert power_radius_m(0.0, 10.0) == 0.0
+def test_power_radius_of_the_built_in_partitions():
+    from agents.config import RobotConfig
+    from agents.partition import NuscPowerPartition, VoronoiPartition
+    from agents.plugins import Sites
+
+    sites = Sites(ids=np.arange(3), poses_m=np.zeros((3, 2)), nusc_U=np.array([-0.4, 0.3, 0.0]),
+                  strategies=np.zeros(3, dtype=np.int64))
+    cfg = RobotConfig(nusc_radius_scale_m=10.0)
+    assert NuscPowerPartition(cfg).radii_m(sites) == pytest.approx([4.0, 3.0, 0.0])  # r_i = |U_i| * scale
+    assert VoronoiPartition(cfg).radii_m(sites).tolist() == [0.0, 0.0, 0.0]

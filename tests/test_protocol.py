@@ -508,7 +508,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 7
+    assert obj["v"] == PROTOCOL_VERSION == 8
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -600,7 +600,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 2, 3, 4, 5, 6, 8, -1, "7", 7.0, True, None):
+    for bad in (0, 1, 2, 3, 4, 5, 6, 7, 9, -1, "8", 8.0, True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -964,7 +964,7 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 5, 6, 8, 255, -1, "7", 7.5, True, None]))
+        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 5, 6, 7, 9, 255, -1, "8", 8.5, True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))

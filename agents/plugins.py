@@ -1,0 +1,193 @@
+"""The plug-in points of a robot: the goal rule (planner) and the partition, with the paper's as built-ins.
+
+A researcher who tries a new planner or partition writes one class and
+names it in the scenario, by a built-in name or as ``module:Class``::
+
+    [robot]
+    planner = "mypkg.plans:Greedy"      # built-in: "paper" (Algorithm 1)
+    partition = "voronoi"               # built-ins: "power" (NUSC, Eq. 8), "voronoi"
+
+The class is built once per robot with the robot's :class:`RobotConfig`
+(``cls(config)``) and must keep no state between calls: a step that is tried
+again (a robot died before the world moved) calls it again with the same
+inputs, and must get the same answer. What it wants its links to know goes
+in its :class:`Plan`'s ``payload``: a typed :class:`~protocol.messages.Payload`
+the core sends in its next RobotState and its links receive, validated, in
+their :class:`NeighbourPlan`. So a plug-in needs no new wire kind, and a bad
+payload from a peer reaches it as ``None`` (the core records why).
+
+Every robot of a team runs the same plug-ins (the scenario's). The
+interfaces are :class:`Planner` and :class:`Partition`; the same core runs
+them in a robot process and in memory, so a plug-in that works in one works
+in the other (``tests/test_plugins.py`` runs an example through both, with a
+robot killed). The target filter is the paper's grid PHD (:mod:`agents.phd`)
+and is not yet a plug-in point.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+from protocol.errors import ConfigError
+from protocol.grid import GridGeometry
+from protocol.messages import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK, Payload
+
+if TYPE_CHECKING:
+    from agents.config import RobotConfig
+    from agents.geodesic import FreeSpaceGraph
+    from agents.partition import PowerDiagram
+
+#: The strategies a plan may say it follows (the recording and the metrics count them).
+STRATEGIES = (STRATEGY_EXPLORE, STRATEGY_COVER, STRATEGY_TRACK)
+
+
+# ------------------------------------------------------------------ planner
+class NeighbourPlan(NamedTuple):
+    """What a cell neighbour ``j in N_i`` said of itself in its RobotState of this step."""
+
+    robot: int
+    pose_m: np.ndarray  # its position [m]
+    beta_m: float  # its frontier distance beta_j [m] (inf: none known)
+    strategy: int  # its strategy of the last step (0: none yet)
+    payload: Payload | None  # its planner's payload of the last step (None: none, or refused)
+
+
+@dataclass(frozen=True)
+class PlanInput:
+    """Everything a planner may use in step ``step``, after the corrector (Algorithm 1's inputs).
+
+    Grids are ``(ny, nx)`` over the robot's own map (``geometry``), row
+    ``iy``, column ``ix``. ``phd()`` is the PHD mass the robot holds after
+    this step's corrector, per cell (computed when asked).
+    """
+
+    step: int
+    robot: int
+    pose_m: np.ndarray  # q_i [m]
+    geometry: GridGeometry
+    states: np.ndarray  # the explored map: protocol.grid UNKNOWN / FREE / OCCUPIED (int8)
+    cell: np.ndarray  # P_i: the known free cells of its power cell (bool)
+    graph: FreeSpaceGraph  # the known free space (8-connected, geodesic distances)
+    distance_m: np.ndarray  # geodesic distance from q_i to every cell [m] (inf: not reachable)
+    neighbours: tuple[NeighbourPlan, ...]  # N_i, in id order
+    config: RobotConfig
+    phd_source: Callable[[], np.ndarray]
+
+    def phd(self) -> np.ndarray:
+        """The PHD mass this robot holds per cell after this step's corrector [targets per cell]."""
+        return self.phd_source()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planner's answer: its goal, the strategy it counts as, the beta it relays, and its payload."""
+
+    goal_m: np.ndarray  # where the robot heads [m]; the core moves it one step along the geodesic path
+    strategy: int  # one of STRATEGIES
+    beta_m: float  # the frontier distance it tells its links [m] (inf: none); >= 0
+    payload: Payload | None = None  # what it tells its links next step (its class: the planner's payload_type)
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """The goal rule: from the robot's knowledge after the corrector, its goal (Algorithm 1, Eqs. 9-12)."""
+
+    #: The class of this planner's payload (None: it sends none).
+    payload_type: ClassVar[type[Payload] | None]
+
+    def plan(self, view: PlanInput) -> Plan: ...
+
+
+# ---------------------------------------------------------------- partition
+@dataclass(frozen=True)
+class Sites:
+    """The generators of a robot's diagram: itself (row 0) and its links, in id order after it."""
+
+    ids: np.ndarray  # (k,) robot ids
+    poses_m: np.ndarray  # (k, 2) [m]
+    nusc_U: np.ndarray  # (k,) the NUSC U of each (Eqs. 5-7), as each last said
+    strategies: np.ndarray  # (k,) each one's strategy of the last step (0: none yet)
+
+
+@runtime_checkable
+class Partition(Protocol):
+    """How the explored space is split among the robots: each robot's cell, and its neighbours.
+
+    ``radii_m`` gives the power radius of every site; ``diagram`` the owner
+    of every known free cell by geodesic distance (unknown cells go to the
+    least Euclidean power with the same radii, so that the PHD mass on them
+    has an owner). :class:`agents.partition.PowerPartition` implements
+    ``diagram`` as Eq. (8); a subclass need only set the radii.
+    """
+
+    def radii_m(self, sites: Sites) -> np.ndarray: ...
+
+    def diagram(self, graph: FreeSpaceGraph, sites: Sites, radii_m: np.ndarray) -> PowerDiagram: ...
+
+
+# ------------------------------------------------------------------ loading
+#: The built-ins of each role, by the names a scenario uses.
+BUILT_IN: dict[str, dict[str, str]] = {
+    "planner": {"paper": "agents.planner:PaperPlanner"},
+    "partition": {"power": "agents.partition:NuscPowerPartition", "voronoi": "agents.partition:VoronoiPartition"},
+}
+_INTERFACES: dict[str, type] = {"planner": Planner, "partition": Partition}
+
+
+def resolve(role: str, spec: str) -> type:
+    """The class that ``spec`` (a built-in name of ``role``, or ``module:Class``) names.
+
+    Raises ConfigError naming ``robot.<role>`` when it names nothing
+    importable, or a class that lacks the interface's methods.
+    """
+    setting = f"robot.{role}"
+    if not isinstance(spec, str) or not spec:
+        raise ConfigError(f"must be a built-in name {sorted(BUILT_IN[role])} or 'module:Class', got {spec!r}",
+                          setting)
+    target = BUILT_IN[role].get(spec, spec)
+    module_name, colon, class_name = target.partition(":")
+    if not colon or not module_name or not class_name:
+        raise ConfigError(f"must be a built-in name {sorted(BUILT_IN[role])} or 'module:Class', got {spec!r}",
+                          setting)
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # the user's module may raise anything on import
+        raise ConfigError(f"cannot import module {module_name!r} ({type(exc).__name__}: {exc})", setting) from None
+    cls = getattr(module, class_name, None)
+    if not isinstance(cls, type):
+        raise ConfigError(f"module {module_name!r} has no class {class_name!r}", setting)
+    interface = _INTERFACES[role]
+    missing = [name for name in _members(interface) if not hasattr(cls, name)]
+    if missing:
+        raise ConfigError(f"{target} is no {interface.__name__}: it has no {', '.join(missing)}", setting)
+    return cls
+
+
+def _members(interface: type) -> list[str]:
+    """The public methods and attributes an implementation of ``interface`` must have."""
+    return sorted(n for n in (*vars(interface), *getattr(interface, "__annotations__", {})) if not n.startswith("_"))
+
+
+def check_plan(plan: object, planner: object, step: int) -> Plan:
+    """``plan`` if it is a valid :class:`Plan` of ``planner``; else a ValueError naming what is wrong."""
+    name = type(planner).__name__
+    if not isinstance(plan, Plan):
+        raise ValueError(f"planner {name} returned {type(plan).__name__}, not a Plan (step {step})")
+    goal = np.asarray(plan.goal_m, dtype=float)
+    if goal.shape != (2,) or not np.isfinite(goal).all():
+        raise ValueError(f"planner {name}: goal_m must be 2 finite numbers [m], got {plan.goal_m!r}")
+    if plan.strategy not in STRATEGIES:
+        raise ValueError(f"planner {name}: strategy must be one of {STRATEGIES}, got {plan.strategy!r}")
+    beta = float(plan.beta_m)
+    if math.isnan(beta) or beta < 0:
+        raise ValueError(f"planner {name}: beta_m must be >= 0 (inf allowed), got {plan.beta_m!r}")
+    kind = getattr(planner, "payload_type", None)
+    if plan.payload is not None and (kind is None or type(plan.payload) is not kind):
+        raise ValueError(f"planner {name}: payload must be a {getattr(kind, '__name__', 'None')}, "
+                         f"got {type(plan.payload).__name__}")
+    return plan
