@@ -121,3 +121,11 @@ class RobotConfig:
             raise ConfigError(f"must be an integer >= 0, got {self.link_hold_steps!r}", "robot.link_hold_steps")
         if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):
             raise ConfigError(f"must be an integer >= 2, got {self.centre_sources!r}", "robot.centre_sources")
+
+    def phd_model(self, geometry) -> phd.PhdModel:
+        """The grid PHD's model (Eqs. 1-2) of these settings on ``geometry``'s cells."""
+        res2 = geometry.resolution_m**2
+        return phd.PhdModel(
+            geometry=geometry, survival_prob=self.p_s, max_speed_mps=self.target_max_speed_mps, dt_s=self.dt_s,
+            birth_per_step=self.birth_per_m2 * res2, prior_per_cell=self.prior_per_m2 * res2, p_d=self.p_d,
+            noise_var_m2=self.noise_var_m2, clutter_rate=self.clutter_rate)

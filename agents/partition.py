@@ -37,6 +37,7 @@ import numpy as np
 
 from agents.geodesic import FreeSpaceGraph
 from protocol.errors import ConfigError
+from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 
 DEFAULT_TIE_TOL_M2 = 1e-6
 
@@ -180,6 +181,53 @@ def power_diagram(
     node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
     owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
     return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
+
+
+_EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by euclidean_power_owner (8 MB)
+
+
+def euclidean_power_owner(centres_m: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+    """For each point ``(M, 2)`` [m], the index of the generator ``(k, 2)`` [m] of least Euclidean power
+    ``|x - q|^2 - r^2``, the first in generator order among equal ones (``np.argmin`` of the ``(k, M)``
+    powers). Past ``_EUCLIDEAN_BLOCK`` powers it is worked out one generator at a time, so that no
+    ``(k, M)`` array is made: at step 0 the points are every unknown cell of the map and the generators
+    every link (all N - 1 robots when the fleet starts together)."""
+    if len(poses_m) * len(centres_m) <= _EUCLIDEAN_BLOCK:
+        power = np.sum((centres_m[None] - poses_m[:, None]) ** 2, axis=-1) - (radii_m**2)[:, None]
+        return np.argmin(power, axis=0)
+    best = np.sum((centres_m - poses_m[0]) ** 2, axis=-1) - radii_m[0] ** 2
+    first = np.zeros(len(centres_m), dtype=np.int64)
+    for k in range(1, len(poses_m)):
+        power = np.sum((centres_m - poses_m[k]) ** 2, axis=-1) - radii_m[k] ** 2
+        better = power < best
+        best[better] = power[better]
+        first[better] = k
+    return first
+
+
+def cell_owners(diagram: PowerDiagram, states: np.ndarray, held: np.ndarray, geometry: GridGeometry,
+                ids: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+    """The owner of every cell that can carry PHD mass, flat: the diagram's, else the least Euclidean power.
+
+    Unknown cells (and known free cells no generator reaches) have no owner
+    in the geodesic diagram; they go to the least Euclidean power with the
+    same radii (:func:`euclidean_power_owner`). After the initial partition
+    only the cells that can carry this robot's mass need an owner (free
+    cells, and the unknown cells it holds, ``held``), so the cost follows
+    its holdings, not the building. ``-1``: no owner needed.
+    """
+    g = geometry
+    owner = diagram.owner.reshape(-1).copy()
+    flat_states = states.reshape(-1)
+    need = owner < 0
+    if held.any():
+        need &= (flat_states == FREE) | (held & (flat_states == UNKNOWN))
+    else:
+        need &= flat_states != OCCUPIED
+    rest = np.flatnonzero(need)
+    if rest.size:
+        owner[rest] = ids[euclidean_power_owner(g.cell_to_world(g.unflat(rest)), poses_m, radii_m)]
+    return owner
 
 
 class PowerPartition:

@@ -220,12 +220,33 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     (a ``KeyboardInterrupt``: ``scout run`` exits with 130) carries the summary.
     """
 
+    from deploy.run import write_summary
+
+    sc, mission_map = _claim(sc, out, force)
+    mission = _Mission.build(sc, out)
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    interrupted = False
+    try:
+        interrupted = mission.run_steps()
+    except KeyboardInterrupt:  # a second Ctrl-C, in the middle of a step: what was evaluated is written
+        interrupted = True
+        raise
+    finally:
+        mission.progress.close()
+        mission.csv_sink.close()
+        summary = mission.summary(mission_map, time.perf_counter() - t0, time.process_time() - cpu0, interrupted)
+        write_summary(out, summary)
+    if interrupted:
+        print(f"scout run: interrupted after {len(mission.mon.records)} step(s); what was done so far: "
+              f"{out}/summary.json, metrics.csv, targets.csv", file=sys.stderr, flush=True)
+        raise RunInterrupted(summary)
+    return summary
+
+
+def _claim(sc, out: Path, force: bool):
+    """The scenario as every process of the process engine reads it (written to ``out``), and its map."""
     from deploy import scenario as scen
-    from deploy.maps import fleet_starts, load_map
-    from deploy.monitor import CsvSink, Monitor, audit_window
-    from deploy.run import (claim_output_folder, code_version, explained_losses, mission_summary, traffic_by_kind,
-                            unexplained_losses, write_summary)
-    from protocol import codec, keys
+    from deploy.run import claim_output_folder
     from protocol.errors import ConfigError
 
     sc, mission_map = scen.resolve_map(sc)
@@ -236,83 +257,101 @@ def run_inmemory(sc, out: Path, force: bool = False) -> dict:
     claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(sc.to_toml())
-    sc = scen.load(out / "scenario.toml")  # what every process of the process engine reads
-    m = sc.mission
-    grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
-    graphs = GraphCache()  # the cores share graphs and fields (a memo: results are the same)
-    cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs, team_size=m.robots) for i in world.robots}
-    kills = InMemoryKills(f.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)
-    router = InMemoryRouter(dict(cores), on_delivery=kills.on_delivery)  # (a kill takes a core out of it)
-    csv_sink = CsvSink(out)
-    mon = Monitor(sc, sinks=[csv_sink])
-    run_id = f"inmemory{m.seed}"
-    code = code_version()
+    return scen.load(out / "scenario.toml"), mission_map
 
-    full_audit = m.neighbour_audit == "full"
 
-    def audit(frm: int, to: int, msg) -> None:  # the supervisor's neighbour audit, on the same steps
-        if full_audit or audit_window(msg.step):
-            mon.on_nbr(keys.nbr_key(run_id, to, frm, msg.KIND), codec.seal(codec.encode(msg)))
+@dataclass
+class _Mission:
+    """One in-memory mission: the world, the cores behind the router, the kills and the monitor."""
 
-    router.watch = audit
+    sc: object
+    world: World
+    cores: dict
+    router: InMemoryRouter
+    kills: InMemoryKills
+    mon: object
+    csv_sink: object
+    run: InMemoryRun
+    progress: _Progress
+    run_id: str
+    robot_steps: int = 0
 
-    def publish_truth() -> None:  # what the world publishes after each tick (a step's every try)
-        mon.on_truth(keys.truth_key(run_id), codec.encode(world.truth()))
+    @classmethod
+    def build(cls, sc, out: Path) -> _Mission:
+        from deploy.maps import fleet_starts, load_map
+        from deploy.monitor import CsvSink, Monitor
 
-    run = InMemoryRun(world, router)
+        m = sc.mission
+        grid = load_map(m.map, m.resolution_m, m.start_m)
+        world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+        graphs = GraphCache()  # the cores share graphs and fields (a memo: results are the same)
+        cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs, team_size=m.robots) for i in world.robots}
+        kills = InMemoryKills(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)
+        router = InMemoryRouter(dict(cores), on_delivery=kills.on_delivery)  # (a kill takes a core out of it)
+        csv_sink = CsvSink(out)
+        mission = cls(sc, world, cores, router, kills, Monitor(sc, sinks=[csv_sink]), csv_sink,
+                      InMemoryRun(world, router), _Progress(sc.steps, sc.world.dt_s), f"inmemory{m.seed}")
+        router.watch = mission.audit
+        return mission
 
-    def redo(dead: list[int]) -> dict:  # the world's next try of the step, without the dead
-        readings = run.redo(dead)
-        publish_truth()
+    def audit(self, frm: int, to: int, msg) -> None:
+        """The supervisor's neighbour audit, on the same steps (every message, or the sampled ones)."""
+        from deploy.monitor import audit_window
+        from protocol import codec, keys
+
+        if self.sc.mission.neighbour_audit == "full" or audit_window(msg.step):
+            self.mon.on_nbr(keys.nbr_key(self.run_id, to, frm, msg.KIND), codec.seal(codec.encode(msg)))
+
+    def publish_truth(self) -> None:
+        """What the world publishes after each tick (a step's every try)."""
+        from protocol import codec, keys
+
+        self.mon.on_truth(keys.truth_key(self.run_id), codec.encode(self.world.truth()))
+
+    def redo(self, dead: list[int]) -> dict:
+        """The world's next try of the step, without the dead."""
+        readings = self.run.redo(dead)
+        self.publish_truth()
         return readings
 
-    progress = _Progress(sc.steps, sc.world.dt_s)
-    t0, cpu0 = time.perf_counter(), time.process_time()
-    robot_steps = 0
-    interrupted = False
-    try:
+    def run_steps(self) -> bool:
+        """Every step of the mission, or those before a Ctrl-C or SIGTERM: whether it was interrupted."""
+        from protocol import codec, keys
+
         with _StopRequest() as stop:
-            for step in range(sc.steps):
+            for step in range(self.sc.steps):
                 if stop.requested:  # Ctrl-C or SIGTERM: the steps done so far are the run
-                    interrupted = True
-                    break
-                readings = run.readings()  # (a robot killed after it finished the previous step is retired)
-                kills.begin_step(step, router)
-                publish_truth()  # (step - 1 is evaluated now)
-                progress.show(mon.records)
-                results = router.run_step(readings, redo=redo)
+                    return True
+                readings = self.run.readings()  # (a robot killed after it finished the previous step is retired)
+                self.kills.begin_step(step, self.router)
+                self.publish_truth()  # (step - 1 is evaluated now)
+                self.progress.show(self.mon.records)
+                results = self.router.run_step(readings, redo=self.redo)
                 for i, r in results.items():
-                    mon.on_estimates(keys.est_key(run_id, i), codec.encode(r.estimates))
-                    status = cores[i].status(*router.sent.get(i, (0, 0)))
-                    mon.on_status(keys.status_key(run_id, i), codec.encode(status))
-                kills.end_step(router)
-                robot_steps += len(results)
-                world.advance({i: r.command.waypoint_m for i, r in results.items()})
-            publish_truth()
-    except KeyboardInterrupt:  # a second Ctrl-C, in the middle of a step: what was evaluated is written
-        interrupted = True
-        raise
-    finally:
-        progress.close()
-        csv_sink.close()
-        wall = time.perf_counter() - t0
+                    self.mon.on_estimates(keys.est_key(self.run_id, i), codec.encode(r.estimates))
+                    status = self.cores[i].status(*self.router.sent.get(i, (0, 0)))
+                    self.mon.on_status(keys.status_key(self.run_id, i), codec.encode(status))
+                self.kills.end_step(self.router)
+                self.robot_steps += len(results)
+                self.world.advance({i: r.command.waypoint_m for i, r in results.items()})
+            self.publish_truth()
+        return False
+
+    def summary(self, mission_map, wall_s: float, cpu_s: float, interrupted: bool) -> dict:
+        """``summary.json``: the shared mission summary with this engine's faults, CPU and traffic."""
+        from deploy.run import code_version, explained_losses, mission_summary, traffic_by_kind, unexplained_losses
+
+        sc, mon, kills, f = self.sc, self.mon, self.kills, self.sc.faults
         faults = {"specs": list(f.specs), "seed": sc.faults_seed, "process_faults": kills.done,
                   "robots_lost": [{"robot": r, "step": k, "phd_mass_held": mass} for r, k, mass in mon.robots_lost],
                   "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
-                  "redone_steps": router.redone_steps}
+                  "redone_steps": self.router.redone_steps}
         failed = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost], explained_losses(kills.done))
-        summary = {
-            **mission_summary(sc, code, mon, mission_map, wall, interrupted=interrupted, stalled=None, failed=failed,
-                              faults=faults),
+        return {
+            **mission_summary(sc, code_version(), mon, mission_map, wall_s, interrupted=interrupted, stalled=None,
+                              failed=failed, faults=faults),
             "engine": "inmemory",
-            "cpu_s": time.process_time() - cpu0,
-            "robot_steps": robot_steps,
-            "traffic_by_kind": traffic_by_kind([router.sent_by_kind], robot_steps),
+            "cpu_s": cpu_s,
+            "robot_steps": self.robot_steps,
+            "traffic_by_kind": traffic_by_kind([self.router.sent_by_kind], self.robot_steps),
         }
-        write_summary(out, summary)
-    if interrupted:
-        print(f"scout run: interrupted after {len(mon.records)} step(s); what was done so far: {out}/summary.json, "
-              "metrics.csv, targets.csv", file=sys.stderr, flush=True)
-        raise RunInterrupted(summary)
-    return summary

@@ -7,6 +7,7 @@ import pytest
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
+from agents.holdings import PhdHoldings
 from agents.planner import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
@@ -269,13 +270,13 @@ def test_robots_of_one_process_share_the_fields_of_their_graph():
         for i, c in shared.router.cores.items():
             np.testing.assert_array_equal(c.weights, alone.router.cores[i].weights)
             assert c.result.fields_used == alone.router.cores[i].result.fields_used
-    assert len({id(c._graph) for c in shared.router.cores.values()}) == 1
+    assert len({id(c.k.graph) for c in shared.router.cores.values()}) == 1
     assert sum(c.fields_adopted for c in shared.router.cores.values()) == 0
     assert sum(c.fields_adopted for c in alone.router.cores.values()) > 0
 
 
 def test_in_sorted_is_isin():
-    from agents.core import _in_sorted
+    from agents.holdings import in_sorted as _in_sorted
     rng = np.random.default_rng(4)
     for _ in range(100):
         cells = np.unique(rng.integers(0, 40, rng.integers(0, 15)))
@@ -286,7 +287,7 @@ def test_in_sorted_is_isin():
 def test_near_is_the_whole_grid_dilation_and_chebyshev_distance():
     from scipy import ndimage
 
-    from agents.core import _near
+    from agents.holdings import near_cells as _near
     rng = np.random.default_rng(5)
     for _ in range(200):
         ny, nx = rng.integers(1, 30, 2)
@@ -306,8 +307,8 @@ def test_near_is_the_whole_grid_dilation_and_chebyshev_distance():
 
 
 def test_euclidean_power_owner_is_the_first_argmin_of_all_powers(monkeypatch):
-    from agents import core
-    from agents.core import _euclidean_power_owner
+    from agents import partition
+    from agents.partition import euclidean_power_owner as _euclidean_power_owner
     rng = np.random.default_rng(6)
     for trial in range(300):
         k, m = int(rng.integers(1, 30)), int(rng.integers(1, 400))
@@ -318,7 +319,7 @@ def test_euclidean_power_owner_is_the_first_argmin_of_all_powers(monkeypatch):
         radii = rng.uniform(0, 10, k).round(int(rng.integers(0, 2)))
         power = np.sum((centres[None] - poses[:, None]) ** 2, axis=-1) - (radii**2)[:, None]
         np.testing.assert_array_equal(_euclidean_power_owner(centres, poses, radii), np.argmin(power, axis=0))
-        monkeypatch.setattr(core, "_EUCLIDEAN_BLOCK", 0)  # one generator at a time
+        monkeypatch.setattr(partition, "_EUCLIDEAN_BLOCK", 0)  # one generator at a time
         np.testing.assert_array_equal(_euclidean_power_owner(centres, poses, radii), np.argmin(power, axis=0))
         monkeypatch.undo()
 
@@ -356,7 +357,7 @@ def test_a_robot_with_share_fields_off_takes_no_field_and_sends_none():
 
 
 def test_adjacent_pairs_and_sorted_unique_match_plain_python():
-    from agents.core import _sorted_unique
+    from agents.holdings import sorted_unique as _sorted_unique
     from agents.partition import adjacent_pairs as _adjacent_pairs
     rng = np.random.default_rng(3)
     for _ in range(50):
@@ -386,13 +387,13 @@ def test_birth_is_added_once_per_cell_while_diagrams_disagree():
     # its 60 steps happen to have none)
     run = InMemoryRun.create(World(grid, fleet_starts(grid, 12), seed=0), RobotConfig(birth_per_m2=1e-6))
     born = {}
-    rule = RobotCore._birth_cells
+    rule = PhdHoldings.birth_cells
 
-    def spy(core):
-        born[core.id] = b = rule(core)
+    def spy(holdings, *args):
+        born[id(holdings)] = b = rule(holdings, *args)
         return b
 
-    run.router.cores[0].__class__._birth_cells = spy
+    PhdHoldings.birth_cells = spy
     twice = split = 0
     try:
         for _ in range(60):
@@ -403,8 +404,25 @@ def test_birth_is_added_once_per_cell_while_diagrams_disagree():
             twice += int((n > 1).sum())
             split += int((held > 1).sum())
     finally:
-        RobotCore._birth_cells = rule
+        PhdHoldings.birth_cells = rule
     # Cells held by two robots happen (split > 0: the test can fail; birth on every held cell would give
     # twice == split). Birth twice is left only between two robots whose cells touch unlinked, which the
     # link hold makes rare: measured 0 of 33 here.
     assert split > 20 and twice <= 0.1 * split, (twice, split)
+
+
+def test_everything_a_step_changes_lives_in_the_knowledge_that_a_step_tried_again_restores():
+    # A try of a step starts from the robot's Knowledge as it began the step (agents.step.StepStart). The
+    # rest of a core is fixed for the run, is the step itself, or is the run's record: a new attribute
+    # that a step changes belongs in Knowledge, or a step tried again would keep what the abandoned try did.
+    run = _run()
+    for _ in range(3):
+        run.step()
+    fixed = {"id", "team_size", "geometry", "config", "planner", "partition", "model", "_kernels", "graphs"}
+    step = {"cur", "early", "_at_step_start"}
+    record = {"rejected", "rejections"}
+    for core in run.router.cores.values():
+        assert set(vars(core)) == fixed | step | record | {"k"}
+        start = core._at_step_start
+        assert start.step == core.cur.step and start.knowledge is not core.k
+        assert start.knowledge.map.states is not core.k.map.states and start.knowledge.phd.held is not core.held

@@ -160,8 +160,8 @@ def test_a_dead_robots_phd_mass_is_taken_over_exactly(six_steps):
     cores = ref.router.cores
     v = cores[victim]
     heir = cores[min(v.links)]
-    heir.weights += v.weights
-    heir.held |= v.held
+    heir.weights[:] += v.weights
+    heir.held[:] |= v.held
     for c in cores.values():
         c.mirrors.pop(victim, None)
     ref.router.kill(victim)
@@ -228,7 +228,7 @@ def test_a_resend_from_a_link_of_the_next_step_is_never_answered_with_unlink():
             cur = ca.cur
             if seen or cur is None or ca.result is not None or cur.phase != 4:
                 continue
-            for b in ca._checkpoints_missing():
+            for b, _ in ca.checkpoints_missing():
                 cb = router.cores.get(b)
                 if b not in cur.links_at_start and cb is not None and cb.cur.step == cur.step and cb.phase < 4:
                     seen.append((a, b, cb.not_linked(a, cur.step)))

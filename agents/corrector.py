@@ -1,0 +1,137 @@
+"""The distributed iterated corrector of the PHD (Eq. 2), sensor by sensor in increasing id.
+
+For each sensor ``s`` of the step (the robot's own and its links'), a
+robot needs ``eta_s``, the total normalisers of ``s``'s measurements, then
+updates the cells it holds:
+
+==============  ===========================================================  =====================
+sensor ``s``    this robot                                                   ``eta_s`` comes from
+==============  ===========================================================  =====================
+no measurement  applies the factor ``1 - p_d`` on ``F_s``                      (none needed)
+a link's        sends its PartialNormaliser once; skips ``s`` if it holds       ``s``'s TotalNormaliser
+                no cell of ``F_s``, else waits for ``s``'s total
+its own         waits for every link's partial, sums them with its own,        itself
+                sends the total to the links that hold cells of ``F_s``
+==============  ===========================================================  =====================
+
+A robot computes its share of ``s`` only after applying every sensor
+before ``s`` that touches its cells, so the result equals the centralised
+iterated corrector (``tests/test_distributed_phd.py``). A sensor with no
+detection needs no normaliser, so none is exchanged for it, and the sensing
+robot sends its total only to the links that hold cells of its field of
+view (each partial says whether its sender does). The corrector is done
+when every sensor is applied (or skipped) and every normaliser of the step
+is sent and received, so none arrives after the step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents import phd as phdlib
+from agents.holdings import PhdHoldings
+from agents.step import Outgoing, Sensor
+from protocol.grid import FREE
+from protocol.messages import PartialNormaliser, TotalNormaliser
+
+
+@dataclass
+class IteratedCorrector:
+    """Where one robot is in its step's iterated corrector (module docstring)."""
+
+    me: int
+    step: int
+    attempt: int
+    order: list[int] = field(default_factory=list)  # sensor ids, increasing
+    cursor: int = 0  # order[cursor] is the next sensor to apply
+    partials_sent: set = field(default_factory=set)  # links' sensors this robot sent its share of
+    partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # links' shares of its own
+    own_partial: np.ndarray | None = None  # its own share of its own sensor
+    own_eta: np.ndarray | None = None  # its own sensor's total, once computed (and sent)
+    totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)  # links' totals
+    held_cells: np.ndarray | None = None  # the known free cells it holds (fixed through the corrector)
+
+    def take_partial(self, msg: PartialNormaliser) -> str:
+        """Keep a link's share of this robot's sensor; why not (``""``: kept)."""
+        if msg.sensor != self.me or msg.sender in self.partials_in:
+            return "duplicate or misaddressed partial normaliser"
+        self.partials_in[msg.sender] = msg
+        return ""
+
+    def take_total(self, msg: TotalNormaliser) -> str:
+        """Keep a link's total of its own sensor; why not (``""``: kept)."""
+        if msg.sender in self.totals_in:
+            return "duplicate total normaliser"
+        self.totals_in[msg.sender] = msg
+        return ""
+
+    def run(self, model: phdlib.PhdModel, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings,
+            states: np.ndarray) -> list[Outgoing]:
+        """Apply the sensors as far as the normalisers that have come allow (the module's table)."""
+        out: list[Outgoing] = []
+        if self.held_cells is None:
+            self.held_cells = np.flatnonzero(phd.held & (states.reshape(-1) == FREE))
+        cells = self.held_cells
+        while self.cursor < len(self.order):
+            sid = self.order[self.cursor]
+            s = sensors[sid]
+            if len(s.Z) == 0:
+                eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
+            elif sid != self.me:  # a link's
+                touches = _touches(s, phd)
+                if sid not in self.partials_sent:
+                    part = phdlib.partial_normalisers(model, cells, phd.weights[cells], s.fov, s.Z)
+                    out.append((sid, PartialNormaliser(step=self.step, sender=self.me, sensor=sid,
+                                                       eta_partial=part, holds_fov_cells=touches,
+                                                       attempt=self.attempt)))
+                    self.partials_sent.add(sid)
+                if not touches:
+                    self.cursor += 1
+                    continue
+                if sid not in self.totals_in:
+                    return out  # wait for the sensing robot's total
+                eta = np.asarray(self.totals_in[sid].eta)
+            else:  # its own
+                if self.own_partial is None:
+                    self.own_partial = phdlib.partial_normalisers(model, cells, phd.weights[cells], s.fov, s.Z)
+                if self.own_eta is None:
+                    if not all(j in self.partials_in for j in links):
+                        return out  # wait for every link's share
+                    out += self._send_total(model, s, links)
+                eta = self.own_eta
+            if cells.size:
+                phd.weights[cells] = phdlib.apply_update(model, cells, phd.weights[cells], s.fov, s.Z, eta)
+            self.cursor += 1
+        return out
+
+    def _send_total(self, model: phdlib.PhdModel, s: Sensor, links: set[int]) -> list[Outgoing]:
+        """This robot's own sensor: sum every share (in id order), Eq. (2)'s total, to the links holding F_s."""
+        summed = self.own_partial.copy()
+        for j in sorted(links):
+            summed = summed + np.asarray(self.partials_in[j].eta_partial)
+        self.own_eta = phdlib.total_normalisers(model, s.area_m2, s.Z, summed)
+        total = TotalNormaliser(step=self.step, sender=self.me, eta=self.own_eta, attempt=self.attempt)
+        return [(j, total) for j in sorted(links) if self.partials_in[j].holds_fov_cells]
+
+    def done(self, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings) -> bool:
+        """Every sensor applied, and every normaliser of the step sent and received (none arrives late)."""
+        return self.cursor >= len(self.order) and not self.missing(sensors, links, phd)
+
+    def missing(self, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings) -> set[tuple[int, str]]:
+        """The normalisers this robot still waits for: ``(robot, kind)``."""
+        out = set()
+        own = sensors.get(self.me)
+        if own is not None and len(own.Z) and self.own_eta is None:
+            out |= {(j, PartialNormaliser.KIND) for j in links if j not in self.partials_in}
+        for j in links:
+            s = sensors.get(j)
+            if s is not None and len(s.Z) and _touches(s, phd) and j not in self.totals_in:
+                out.add((j, TotalNormaliser.KIND))
+        return out
+
+
+def _touches(s: Sensor, phd: PhdHoldings) -> bool:
+    """Whether this robot holds a cell of sensor ``s``'s field of view."""
+    return bool(s.fov.size) and bool(phd.held[s.fov].any())
