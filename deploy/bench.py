@@ -234,6 +234,21 @@ def _paper_mission(seed: int):
     return sc, world, InMemoryRun.create(world, sc.robot_config())
 
 
+#: The OSPA of one step and its two parts, as :func:`world.metrics.ospa_components` gives them (p = 1: they
+#: add up).
+OSPA_PARTS = np.dtype([("ospa_m", float), ("localisation_m", float), ("cardinality_m", float)])
+#: The targets and the team's estimates of one step.
+TARGET_COUNTS = np.dtype([("targets", int), ("estimates", int)])
+#: One target in one step of ``scout bench tracking``: in some robot's view (1) or not (0); matched to an
+#: estimate within 3 m (1) or not (0); the matched estimate's error [m] (inf: none); the target's speed
+#: [m/s]; the error's component along the target's motion of the last step [m] (negative: the estimate
+#: lags); the targets in its holder's cell (0: no robot holds its cell); the distance to its holder [m]; the
+#: holder's strategy (1 explore, 2 cover, 3 track; -1: no holder).
+TRACKED_TARGET = np.dtype([("in_view", float), ("tracked", float), ("error_m", float), ("speed_m_s", float),
+                           ("along_track_m", float), ("targets_in_holder_cell", float),
+                           ("holder_distance_m", float), ("holder_strategy", float)])
+
+
 def bench_tracking(seed: int, steps: int, skip: int) -> None:
     """The tracking error budget of the paper mission over steps ``skip..steps-1`` (c = 10 m, p = 1).
 
@@ -251,117 +266,187 @@ def bench_tracking(seed: int, steps: int, skip: int) -> None:
     """
     from collections import Counter
 
-    from scipy.optimize import linear_sum_assignment
-
-    from deploy.experiment import oracle_estimates
-    from world.metrics import ospa, ospa_components
+    from world.metrics import ospa_components
 
     c_m, near_m = 10.0, 3.0
     sc, world, run = _paper_mission(seed)
     g = world.geometry
     parts, counts, in_view, tracks_by_id = [], [], [], {}
-    rows = []  # per in-view or out-of-view target: (in view, matched within near_m, error, speed, along-track,
-    #             targets in its holder's cell (0: no holder), distance to its holder [m], holder's strategy)
+    rows = []  # per target and step of the window: a TRACKED_TARGET
     prev = world.targets.positions_m.copy()
     detected_before: dict[int, bool] = {}
     centres = g.cell_to_world(g.unflat(np.arange(g.size)))
     untracked = Counter()  # in view, no estimate within near_m: (detected now, detected the step before), mass
     for k in range(steps):
-        truth = world.targets.positions_m.copy()
-        for tid, p in zip(world.targets.ids.tolist(), truth):
-            tracks_by_id.setdefault(tid, []).append((world.time_s, p))
+        truth = _record_truth(world, tracks_by_id)
         readings = {i: world.reading(i) for i in run.router.cores}
         results = run.router.run_step(readings)
-        dets = np.concatenate([r.detections_m.reshape(-1, 2) for r in readings.values()])
         ids = world.targets.ids.tolist()
-        detected = {t: bool(len(dets)) and float(np.min(np.linalg.norm(dets - p, axis=1))) < 1.5
-                    for t, p in zip(ids, truth)}
+        detected = _detected(readings, ids, truth)
         if k >= skip:
             est = np.concatenate([r.estimates.positions_m.reshape(-1, 2) for r in results.values()])
             parts.append(ospa_components(truth, est, c_m, 1.0))
             counts.append((len(truth), len(est)))
-            seen = np.zeros(g.size, bool)
-            for r in readings.values():
-                seen[np.asarray(r.seen_cells, dtype=np.int64)] = True
-            view = seen[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, bool)
-            in_view.append(view.mean() if len(truth) else 1.0)
-            err = np.full(len(truth), np.inf)
-            signed = np.zeros((len(truth), 2))
-            if len(truth) and len(est):
-                d = np.linalg.norm(truth[:, None] - est[None], axis=-1)
-                ti, ei = linear_sum_assignment(np.minimum(d, c_m))
-                err[ti] = d[ti, ei]
-                signed[ti] = est[ei] - truth[ti]
-            moved = truth - prev if len(prev) == len(truth) else np.zeros_like(truth)
-            speed = np.linalg.norm(moved, axis=1) / sc.world.dt_s
-            along = np.einsum("ij,ij->i", signed, moved) / np.maximum(np.linalg.norm(moved, axis=1), 1e-12)
-            holder, team = np.full(g.size, -1), np.zeros(g.size)  # who holds each cell; the team's PHD
-            for i in sorted(run.router.cores):
-                c = run.router.cores[i]
-                holder[c.held] = i
-                team[c.held] += c.weights[c.held]
-            h = holder[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, int)
-            per_holder = Counter(h.tolist())
-            sharing = [per_holder[x] if x >= 0 else 0 for x in h]
-            d_holder = [np.linalg.norm(readings[x].pose_m - p) if x >= 0 else np.nan for x, p in zip(h, truth)]
-            strategy = [results[x].strategy if x >= 0 else -1 for x in h]
-            rows += list(zip(view, err < near_m, err, speed, along, sharing, d_holder, strategy))
-            nearest = (np.min(np.linalg.norm(truth[:, None] - est[None], axis=-1), axis=1) if len(est)
-                       else np.full(len(truth), np.inf))
-            for t, p, v, d in zip(ids, truth, view, nearest):
+            targets, team = _tracked_targets(g, run.router.cores, readings, results, truth, est, prev,
+                                             sc.world.dt_s, c_m, near_m)
+            in_view.append(targets["in_view"].mean() if len(truth) else 1.0)
+            rows += zip(*(targets[name] for name in TRACKED_TARGET.names))
+            nearest = _min_distance(truth, est) if len(est) else np.full(len(truth), np.inf)
+            for t, p, v, d in zip(ids, truth, targets["in_view"], nearest):
                 if v and d >= near_m:
                     untracked[(detected[t], detected_before.get(t, False))] += 1
                     untracked["mass"] += float(team[np.sum((centres - p) ** 2, axis=1) < near_m**2].sum())
         prev, detected_before = truth, detected
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
-    P, C, R = np.array(parts), np.array(counts), np.array(rows, dtype=float)
+    P, C = np.array(parts, dtype=OSPA_PARTS), np.array(counts, dtype=TARGET_COUNTS)
+    R = np.array(rows, dtype=TRACKED_TARGET)
+    floor = _oracle_floor(*_true_tracks(tracks_by_id), sc.world.noise_var_m2, sc.world.dt_s, seed, skip, c_m)
+    print(f"tracking error budget, paper mission, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, p = 1):")
+    print(f"  OSPA {P['ospa_m'].mean():.3f} m = localisation {P['localisation_m'].mean():.3f} + cardinality "
+          f"{P['cardinality_m'].mean():.3f}; oracle floor {floor:.3f} m")
+    print(f"  targets {C['targets'].mean():.2f}, estimates {C['estimates'].mean():.2f} per step; "
+          f"in some robot's view: {np.mean(in_view):.3f} of the targets")
+    _print_by_view(R, near_m)
+    _print_untracked(untracked, len(P), near_m)
+    _print_lost(R, len(P))
+    _print_by_speed(R)
+
+
+def _record_truth(world, tracks_by_id: dict[int, list]) -> np.ndarray:
+    """The targets' true positions now, each also appended to its track: id -> [(time_s, position)]."""
+    truth = world.targets.positions_m.copy()
+    for tid, p in zip(world.targets.ids.tolist(), truth):
+        tracks_by_id.setdefault(tid, []).append((world.time_s, p))
+    return truth
+
+
+def _detected(readings: dict, ids: list[int], truth: np.ndarray) -> dict[int, bool]:
+    """Target id -> whether some robot's detection of this step lies within 1.5 m (3 sigma) of it."""
+    dets = np.concatenate([r.detections_m.reshape(-1, 2) for r in readings.values()])
+    return {t: bool(len(dets)) and float(np.min(np.linalg.norm(dets - p, axis=1))) < 1.5 for t, p in zip(ids, truth)}
+
+
+def _tracked_targets(g, cores: dict, readings: dict, results: dict, truth: np.ndarray, est: np.ndarray,
+                     prev: np.ndarray, dt_s: float, c_m: float, near_m: float) -> tuple[dict, np.ndarray]:
+    """One step's targets, column by column as :data:`TRACKED_TARGET` names them, and the team's PHD per cell."""
+    from collections import Counter
+
+    seen = np.zeros(g.size, bool)
+    for r in readings.values():
+        seen[np.asarray(r.seen_cells, dtype=np.int64)] = True
+    view = seen[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, bool)
+    err, signed = _matched_errors(truth, est, c_m)
+    moved = truth - prev if len(prev) == len(truth) else np.zeros_like(truth)
+    holder, team = _holders(g, cores)
+    h = holder[g.flat(g.world_to_cell(truth))] if len(truth) else np.zeros(0, int)
+    per_holder = Counter(h.tolist())
+    return {"in_view": view, "tracked": err < near_m, "error_m": err,
+            "speed_m_s": np.linalg.norm(moved, axis=1) / dt_s,
+            "along_track_m": np.einsum("ij,ij->i", signed, moved) / np.maximum(np.linalg.norm(moved, axis=1), 1e-12),
+            "targets_in_holder_cell": [per_holder[x] if x >= 0 else 0 for x in h],
+            "holder_distance_m": [np.linalg.norm(readings[x].pose_m - p) if x >= 0 else np.nan
+                                  for x, p in zip(h, truth)],
+            "holder_strategy": [results[x].strategy if x >= 0 else -1 for x in h]}, team
+
+
+def _matched_errors(truth: np.ndarray, est: np.ndarray, c_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each target's distance to the estimate OSPA matches it with (the optimal assignment, distances cut at
+    ``c_m``; inf: none) and that estimate minus the target (0: none)."""
+    from scipy.optimize import linear_sum_assignment
+
+    err = np.full(len(truth), np.inf)
+    signed = np.zeros((len(truth), 2))
+    if len(truth) and len(est):
+        d = np.linalg.norm(truth[:, None] - est[None], axis=-1)
+        ti, ei = linear_sum_assignment(np.minimum(d, c_m))
+        err[ti] = d[ti, ei]
+        signed[ti] = est[ei] - truth[ti]
+    return err, signed
+
+
+def _holders(g, cores: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, the robot that holds it in its PHD (-1: none) and the team's PHD."""
+    holder, team = np.full(g.size, -1), np.zeros(g.size)
+    for i in sorted(cores):
+        c = cores[i]
+        holder[c.held] = i
+        team[c.held] += c.weights[c.held]
+    return holder, team
+
+
+def _true_tracks(tracks_by_id: dict[int, list]) -> tuple[dict, dict[float, list]]:
+    """The true tracks as the oracle takes them, id -> (times (T,), positions (T, 2)), and the true positions
+    by time: time_s -> [position]."""
     tracks = {t: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for t, v in tracks_by_id.items()}
-    oracle = oracle_estimates(tracks, sc.world.noise_var_m2, sc.world.dt_s, np.random.default_rng([seed, 4]))
-    times = sorted(oracle)[skip:]
-    truth_at = {}
+    truth_at: dict[float, list] = {}
     for tid, (ts, ps) in tracks.items():
         for t, p in zip(ts, ps):
             truth_at.setdefault(float(t), []).append(p)
-    floor = np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in times])
-    print(f"tracking error budget, paper mission, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, p = 1):")
-    print(f"  OSPA {P[:, 0].mean():.3f} m = localisation {P[:, 1].mean():.3f} + cardinality {P[:, 2].mean():.3f}; "
-          f"oracle floor {floor:.3f} m")
-    print(f"  targets {C[:, 0].mean():.2f}, estimates {C[:, 1].mean():.2f} per step; "
-          f"in some robot's view: {np.mean(in_view):.3f} of the targets")
-    for name, sel in (("in view", R[:, 0] > 0), ("out of view", R[:, 0] == 0)):
+    return tracks, truth_at
+
+
+def _oracle_floor(tracks: dict, truth_at: dict[float, list], noise_var_m2: float, dt_s: float, seed: int,
+                  skip: int, c_m: float, p_d: float = 1.0) -> float:
+    """Mean OSPA (p = 1) of the oracle (:func:`world.oracle.oracle_estimates`, seeded by ``seed``) on the
+    true tracks, from step ``skip`` on."""
+    from world.metrics import ospa
+    from world.oracle import oracle_estimates
+
+    oracle = oracle_estimates(tracks, noise_var_m2, dt_s, np.random.default_rng([seed, 4]), p_d=p_d)
+    return np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in sorted(oracle)[skip:]])
+
+
+def _print_by_view(R: np.ndarray, near_m: float) -> None:
+    """The targets in view and out of view (rows of :data:`TRACKED_TARGET`): how many have an estimate near."""
+    for name, sel in (("in view", R["in_view"] > 0), ("out of view", R["in_view"] == 0)):
         if not sel.any():
             continue
         r = R[sel]
-        tracked = r[r[:, 1] > 0]
+        tracked = r[r["tracked"] > 0]
         line = f"  {name}: {sel.sum()} target-steps, {len(tracked) / len(r):.3f} with an estimate within {near_m:g} m"
         if len(tracked):
-            line += f" (error mean {tracked[:, 2].mean():.3f} m, median {np.median(tracked[:, 2]):.3f} m)"
+            line += (f" (error mean {tracked['error_m'].mean():.3f} m, median "
+                     f"{np.median(tracked['error_m']):.3f} m)")
         print(line)
+
+
+def _print_untracked(untracked, steps: int, near_m: float) -> None:
+    """The targets in view without an estimate near, per step: were they detected, and the PHD mass near them."""
     n_un = sum(v for key, v in untracked.items() if key != "mass")
     if n_un:
-        print(f"  in view without an estimate within {near_m:g} m: {n_un / len(P):.2f} targets per step; detected "
+        print(f"  in view without an estimate within {near_m:g} m: {n_un / steps:.2f} targets per step; detected "
               f"(this step, the one before): " + ", ".join(
                   f"{'yes' if a else 'no'}/{'yes' if b else 'no'} {untracked[(a, b)] / n_un:.3f}"
                   for a in (True, False) for b in (True, False))
               + f"; the team's PHD mass within {near_m:g} m: mean {untracked['mass'] / n_un:.3f}")
-    lost = R[(R[:, 0] == 0) & (R[:, 1] == 0)]
+
+
+def _print_lost(R: np.ndarray, steps: int) -> None:
+    """The targets out of view and untracked, per step: whom their holder's cell holds, and how far it is."""
+    from collections import Counter
+
+    lost = R[(R["in_view"] == 0) & (R["tracked"] == 0)]
     if len(lost):
-        share = Counter(min(int(k), 3) for k in lost[:, 5])
+        share = Counter(min(int(k), 3) for k in lost["targets_in_holder_cell"])
         names = {0: "no holder", 1: "alone in its holder's cell", 2: "with 1 other target", 3: "with 2 or more others"}
-        print(f"  out of view and untracked: {len(lost) / len(P):.2f} targets per step; "
+        print(f"  out of view and untracked: {len(lost) / steps:.2f} targets per step; "
               + ", ".join(f"{names[k]} {share[k] / len(lost):.3f}" for k in sorted(share)))
-        held = lost[lost[:, 5] > 0]
+        held = lost[lost["targets_in_holder_cell"] > 0]
         if len(held):
-            strat = Counter(int(x) for x in held[:, 7])
-            print(f"    distance to its holder: mean {np.nanmean(held[:, 6]):.1f} m, median "
-                  f"{np.nanmedian(held[:, 6]):.1f} m; holder's strategy (1 explore, 2 cover, 3 track): "
+            strat = Counter(int(x) for x in held["holder_strategy"])
+            print(f"    distance to its holder: mean {np.nanmean(held['holder_distance_m']):.1f} m, median "
+                  f"{np.nanmedian(held['holder_distance_m']):.1f} m; holder's strategy (1 explore, 2 cover, 3 track): "
                   + ", ".join(f"{k}: {strat[k] / len(held):.3f}" for k in sorted(strat)))
-    r = R[(R[:, 0] > 0) & (R[:, 1] > 0)]
+
+
+def _print_by_speed(R: np.ndarray) -> None:
+    """The targets in view and tracked, by speed: their error and its along-track part."""
+    r = R[(R["in_view"] > 0) & (R["tracked"] > 0)]
     for lo, hi in ((0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.2), (1.2, np.inf)):
-        b = r[(r[:, 3] >= lo) & (r[:, 3] < hi)]
+        b = r[(r["speed_m_s"] >= lo) & (r["speed_m_s"] < hi)]
         if len(b):
-            print(f"  in view, speed {lo:.1f}-{hi:.1f} m/s: {len(b):6d} target-steps, error mean {b[:, 2].mean():.3f} m, "
-                  f"along-track mean {b[:, 4].mean():+.3f} m")
+            print(f"  in view, speed {lo:.1f}-{hi:.1f} m/s: {len(b):6d} target-steps, error mean "
+                  f"{b['error_m'].mean():.3f} m, along-track mean {b['along_track_m'].mean():+.3f} m")
 
 
 #: The estimate extraction settings ``scout bench estimators`` scores: (peak density [1/m^2], region radius [m],
@@ -381,7 +466,7 @@ def bench_estimators(seed: int, steps: int, skip: int) -> None:
     """Mean OSPA (c = 10 m, p = 1) of each extraction setting over steps ``skip``..``steps-1`` and its second half.
 
     Each robot's estimates are re-extracted from its own PHD and its
-    neighbours' near its cells, as :meth:`agents.core.RobotCore._finish`
+    neighbours' near its cells, as :meth:`agents.core.RobotCore.finish`
     does, with a halo of the region radius plus the 1 m merge radius.
 
     One more variant, "hold" (not a robot option): the robots' setting,
@@ -456,25 +541,20 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     import dataclasses
 
     from agents import phd as phdlib
-    from agents.core import RobotCore
-    from deploy.experiment import oracle_estimates
     from protocol.grid import FREE
-    from world.metrics import ospa, ospa_components
-    from world.sensing import detect, field_of_view
+    from world.metrics import ospa_components
+    from world.sensing import detect
 
     c_m = 10.0
     sc, world, run = _paper_mission(seed)
     g, cells = world.geometry, world.grid.cells
     cfg = sc.robot_config()
-    model = RobotCore(0, g, cfg).model
+    model = cfg.phd_model(g)
     free = cells == FREE
     free_flat = np.flatnonzero(free.ravel())
     sensor = sc.world_config().sensor
     rng = np.random.default_rng([seed, 7])
-    poses = g.cell_to_world(g.unflat(rng.choice(free_flat, size=200, replace=False)))
-    fov_area_m2 = np.mean([np.count_nonzero(cells.ravel()[field_of_view(world.occupied, g, q, sensor.range_m)] == FREE)
-                           for q in poses]) * g.resolution_m**2
-    lam = sensor.clutter_rate * free_flat.size * g.resolution_m**2 / fov_area_m2
+    lam, fov_area_m2 = _clutter_per_scan(world, sensor, free_flat, rng)
     kernel = phdlib.motion_kernel(model, free)
     variants = {"clutter as the robots' density": lam, "no clutter": 0.0}
     filters = {name: (dataclasses.replace(model, clutter_rate=rate), phdlib.prior_grid(model, free))
@@ -485,44 +565,59 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     held = {name: np.zeros((0, 2)) for name in variants}
     tracks_by_id: dict[int, list] = {}
     for k in range(steps):
-        truth = world.targets.positions_m.copy()
-        for tid, q in zip(world.targets.ids.tolist(), truth):
-            tracks_by_id.setdefault(tid, []).append((world.time_s, q))
+        truth = _record_truth(world, tracks_by_id)
         for name, (m, w) in filters.items():
             z = detect(rng, sensors[name], g, cells, free_flat, truth)
             w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
             filters[name] = (m, w)
             if k < skip:
                 continue
-            weights = w.ravel()[free_flat]
-            est = phdlib.extract_estimates(g, free_flat, weights, min_mass=cfg.estimate_min_mass)[0].reshape(-1, 2)
-            pk_h, mn_h = HOLD_SETTING
-            low = phdlib.extract_estimates(g, free_flat, weights, min_mass=mn_h, peak_density_m2=pk_h)[0].reshape(-1, 2)
-            held[name] = _hold(est, low, held[name])
+            est, held[name] = _floor_estimates(g, free_flat, w.ravel()[free_flat], cfg.estimate_min_mass, held[name])
             for label, e in (("robots' extraction", est), ("hold", held[name])):
                 scores[name][label].append(ospa_components(truth, e, c_m, 1.0))
                 counts[name][label].append(len(e))
         world.advance({})
-    tracks = {t: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for t, v in tracks_by_id.items()}
-    truth_at: dict[float, list] = {}
-    for tid, (ts, ps) in tracks.items():
-        for t, q in zip(ts, ps):
-            truth_at.setdefault(float(t), []).append(q)
+    tracks, truth_at = _true_tracks(tracks_by_id)
     print(f"the PHD's own floor, paper mission's targets, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, "
           f"p = 1), every free cell in view, p_d {sensor.p_d:g}, noise {sensor.noise_var_m2:g} m^2:")
     print(f"  clutter at the robots' density: {lam:.2f} false alarms per scan of the whole map "
           f"({sensor.clutter_rate:g} per {fov_area_m2:.0f} m^2 of mean free field of view)")
+    targets = np.mean([len(truth_at[t]) for t in sorted(truth_at)[skip:]])
     for name in variants:
         for label in ("robots' extraction", "hold"):
-            P = np.array(scores[name][label])
-            print(f"  PHD, {name:31s} {label:19s} OSPA {P[:, 0].mean():.3f} m = localisation {P[:, 1].mean():.3f}"
-                  f" + cardinality {P[:, 2].mean():.3f}; estimates {np.mean(counts[name][label]):.2f}"
-                  f" for {np.mean([len(truth_at[t]) for t in sorted(truth_at)[skip:]]):.2f} targets")
+            P = np.array(scores[name][label], dtype=OSPA_PARTS)
+            print(f"  PHD, {name:31s} {label:19s} OSPA {P['ospa_m'].mean():.3f} m = localisation "
+                  f"{P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; estimates "
+                  f"{np.mean(counts[name][label]):.2f} for {targets:.2f} targets")
     for p_d in (1.0, sensor.p_d):
-        oracle = oracle_estimates(tracks, sensor.noise_var_m2, sc.world.dt_s, np.random.default_rng([seed, 4]), p_d=p_d)
-        floor = np.mean([ospa(np.array(truth_at[t]), oracle[t], c_m, 1.0) for t in sorted(oracle)[skip:]])
+        floor = _oracle_floor(tracks, truth_at, sensor.noise_var_m2, sc.world.dt_s, seed, skip, c_m, p_d)
         print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"
               f": OSPA {floor:.3f} m")
+
+
+def _clutter_per_scan(world, sensor, free_flat: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+    """The false alarms per scan of all the free space at the robots' density, and the mean free area of a
+    field of view [m^2] that density is taken over (200 poses drawn from ``rng``)."""
+    from protocol.grid import FREE
+    from world.sensing import field_of_view
+
+    g, cells = world.geometry, world.grid.cells
+    poses = g.cell_to_world(g.unflat(rng.choice(free_flat, size=200, replace=False)))
+    fov_area_m2 = np.mean([np.count_nonzero(cells.ravel()[field_of_view(world.occupied, g, q, sensor.range_m)] == FREE)
+                           for q in poses]) * g.resolution_m**2
+    return sensor.clutter_rate * free_flat.size * g.resolution_m**2 / fov_area_m2, fov_area_m2
+
+
+def _floor_estimates(g, cells: np.ndarray, weights: np.ndarray, min_mass: float,
+                     held_before: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A centralised PHD's estimates by the robots' extraction (``min_mass``), and its "hold" estimates
+    (:func:`_hold`, after ``held_before``)."""
+    from agents import phd as phdlib
+
+    est = phdlib.extract_estimates(g, cells, weights, min_mass=min_mass)[0].reshape(-1, 2)
+    pk_h, mn_h = HOLD_SETTING
+    low = phdlib.extract_estimates(g, cells, weights, min_mass=mn_h, peak_density_m2=pk_h)[0].reshape(-1, 2)
+    return est, _hold(est, low, held_before)
 
 
 def _hold(est: np.ndarray, low: np.ndarray, held_before: np.ndarray) -> np.ndarray:

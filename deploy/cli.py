@@ -259,15 +259,17 @@ def cmd_experiment(args) -> int:
     import tomllib
     from pathlib import Path
 
-    from deploy import experiment as ex
+    from deploy.study import is_complete, list_studies, load_study, plan, study_path
+    from deploy.study_report import summarise
+    from deploy.study_runner import run_study
 
     if args.list:
-        for name, text in ex.list_studies().items():
+        for name, text in list_studies().items():
             print(f"{name}: {text}")
         return 0
     if not args.study or not args.out:
         raise ScoutError("scout experiment STUDY --out DIR (or --list for the built-in studies)")
-    study = ex.load_study(ex.study_path(args.study))
+    study = load_study(study_path(args.study))
     base = None
     if args.scenario:
         try:
@@ -278,8 +280,8 @@ def cmd_experiment(args) -> int:
     configs = [c.strip() for c in args.configs.split(",")] if args.configs else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = ex.plan(study, out, seeds=seeds, configs=configs, base=base, engine=args.engine,
-                    mission=dict(duration_s=args.duration, robots=args.robots, targets=args.targets))
+    specs = plan(study, out, seeds=seeds, configs=configs, base=base, engine=args.engine,
+                 mission=dict(duration_s=args.duration, robots=args.robots, targets=args.targets))
     jobs = args.jobs or os.cpu_count() or 1
     where = f"the Dask cluster at {args.dask}" if args.dask else f"{jobs} local job(s)"
     print(f"scout experiment: study {study.name}, {len(specs)} runs ({len({s.config for s in specs})} "
@@ -287,14 +289,14 @@ def cmd_experiment(args) -> int:
           f"output in {out}", flush=True)
     if args.summarise_only:
         results = []
-        print(f"{sum(ex.is_complete(s) for s in specs)} of {len(specs)} runs complete: summarising those, "
+        print(f"{sum(is_complete(s) for s in specs)} of {len(specs)} runs complete: summarising those, "
               "running nothing", flush=True)
     else:
-        results = ex.run_study(specs, jobs=jobs, dask_address=args.dask,
-                               on_interrupt=lambda: ex.summarise(study, specs, out),
-                               report=lambda line: print(line, flush=True))
+        results = run_study(specs, jobs=jobs, dask_address=args.dask,
+                            on_interrupt=lambda: summarise(study, specs, out),
+                            report=lambda line: print(line, flush=True))
     failed = [r for r in results if not r["ok"]]
-    ex.summarise(study, specs, out)
+    summarise(study, specs, out)
     print(f"results: {out}/results.md, results.csv, fig4.png, explored.png")
     if failed:
         for r in failed:
@@ -341,15 +343,22 @@ class _Version(argparse.Action):
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from agents.config import RobotConfig
-    from deploy import scenario as scen
-
+    """The ``scout`` parser: one subcommand each, as the ``_add_*`` functions below make them."""
     parser = argparse.ArgumentParser(prog="scout", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
     parser.add_argument("--version", action=_Version, nargs=0,
                         help="scout's version, commit, Python and pinned packages, then exit")
     sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_world, _add_robot, _add_fake_robot, _add_fleet, _add_demo, _add_run, _add_experiment,
+                _add_router, _add_credentials, _add_bench):
+        add(sub)
+    for p in sub.choices.values():
+        p.formatter_class = _HelpFormatter
+    return parser
 
+
+def _add_world(sub) -> None:
+    """``scout world``: the world process."""
     p = sub.add_parser("world", help="run the world process")
     _world_parser(p)
     p.add_argument("--await-supervisor", type=int, default=None, metavar="PID",
@@ -359,6 +368,9 @@ def make_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=cmd_world)
 
+
+def _add_robot(sub) -> None:
+    """``scout robot``: a process of robot tasks."""
     p = sub.add_parser("robot", help="run robot tasks (one or several) in this process")
     p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
     p.add_argument("--ids", required=True, help="comma-separated robot ids, e.g. 0,1,2")
@@ -368,6 +380,9 @@ def make_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_robot)
 
+
+def _add_fake_robot(sub) -> None:
+    """``scout fake-robot``: one scripted robot."""
     p = sub.add_parser("fake-robot", help="run one scripted robot")
     p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
     p.add_argument("--id", type=int, required=True, help="the robot id")
@@ -375,6 +390,9 @@ def make_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_fake_robot)
 
+
+def _add_fleet(sub) -> None:
+    """``scout fleet``: N scripted robot processes."""
     p = sub.add_parser("fleet", help="spawn N scripted robot processes")
     p.add_argument("--run", default="run0", help="run id (keys are scout/<run>/...)")
     p.add_argument("--robots", type=int, default=20, help="scripted robot processes")
@@ -382,14 +400,34 @@ def make_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_fleet)
 
+
+def _add_demo(sub) -> None:
+    """``scout demo``: the world with a scripted fleet."""
     p = sub.add_parser("demo", help="the world with a scripted fleet on fixed paths, as separate processes "
                                     "(no PHD, no planner: a check of the world and the wire)")
     _world_parser(p)
     p.add_argument("--out", default=None, help="folder for process logs (default: a temp folder)")
     p.set_defaults(func=cmd_demo)
 
-    mission = scen.MissionSettings()
+
+def _add_run(sub) -> None:
+    """``scout run``: the mission's settings, its network and viewer, and its engine."""
     p = sub.add_parser("run", help="run the mission: world + one process per robot over Zenoh")
+    _run_mission_args(p)
+    _run_network_args(p)
+    p.add_argument("--engine", choices=["processes", "inmemory"], default="processes",
+                   help="processes (default): the world and each robot a process over Zenoh; inmemory: every "
+                        "robot core in this process under the in-memory router, the same metrics.csv and "
+                        "targets.csv, no recording, kills only (no freezes or message faults)")
+    p.set_defaults(func=cmd_run)
+
+
+def _run_mission_args(p: argparse.ArgumentParser) -> None:
+    """``scout run``'s scenario, output folder, the paper's ablations, placement, audit, faults and watchdog."""
+    from agents.config import RobotConfig
+    from deploy import scenario as scen
+
+    mission = scen.MissionSettings()
     p.add_argument("--scenario", default=None, help="scenario TOML file (options below override it)")
     p.add_argument("--map", default=None, help=f"paper | procedural:SEED | FILE.yaml (ROS map) (default {mission.map})")
     p.add_argument("--resolution", type=float, default=None, help="mission cell size [m] (default: 1 for built-in maps; for a ROS map, the coarsest multiple of its resolution that keeps its building connected)")
@@ -423,6 +461,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--stall-timeout", type=float, default=None,
                    help=f"end the run as stalled when no step completes for this long [s] (default "
                         f"{mission.stall_timeout_s:g})")
+
+
+def _run_network_args(p: argparse.ArgumentParser) -> None:
+    """``scout run``'s viewer, Zenoh router, credentials and access rules, and robots started elsewhere."""
     p.add_argument("--viewer", action="store_true", help="start a live Rerun viewer (needs a display)")
     p.add_argument("--viewer-bind", default="127.0.0.1", metavar="ADDRESS",
                    help="the IP address the --viewer listens on (default: loopback, this machine only; "
@@ -442,12 +484,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="your own Zenoh configuration (JSON5), the base of every process's; scout's settings go "
                         "on top")
-    p.add_argument("--engine", choices=["processes", "inmemory"], default="processes",
-                   help="processes (default): the world and each robot a process over Zenoh; inmemory: every "
-                        "robot core in this process under the in-memory router, the same metrics.csv and "
-                        "targets.csv, no recording, kills only (no freezes or message faults)")
-    p.set_defaults(func=cmd_run)
 
+
+def _add_experiment(sub) -> None:
+    """``scout experiment``: a study of many runs."""
     p = sub.add_parser("experiment", help="a study: many seeded runs from a TOML study file, resumable, "
                                           "with its figures (built-in: fig4, the paper's Fig. 4)")
     p.add_argument("study", nargs="?", help="a built-in study (see --list) or a study TOML file")
@@ -468,6 +508,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the results and figures of the runs already complete")
     p.set_defaults(func=cmd_experiment)
 
+
+def _add_router(sub) -> None:
+    """``scout router``: a Zenoh router for runs across hosts."""
     p = sub.add_parser("router", help="a Zenoh router, for runs across hosts (peer it with others by --connect)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help=f"where to listen (default {DEFAULT_ENDPOINT}; anything but a unix socket needs --users)")
@@ -479,6 +522,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="your own Zenoh configuration (JSON5)")
     p.set_defaults(func=cmd_router)
 
+
+def _add_credentials(sub) -> None:
+    """``scout credentials``: a run's credentials and access rules."""
     p = sub.add_parser("credentials", help="make a run's credentials and access rules, for a run across hosts")
     p.add_argument("--run", required=True, help="the run id (keys scout/<run>/...)")
     p.add_argument("--robots", type=int, required=True, help="robots of the run")
@@ -487,6 +533,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="a new folder (made with mode 0700)")
     p.set_defaults(func=cmd_credentials)
 
+
+def _add_bench(sub) -> None:
+    """``scout bench``: the benchmarks."""
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor",
                                      "scale"], help="which benchmark (see the README's list)")
@@ -507,9 +556,6 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")
     p.set_defaults(func=cmd_bench)
-    for p in sub.choices.values():
-        p.formatter_class = _HelpFormatter
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -188,22 +188,12 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                      stop_event: asyncio.Event, injector: FaultInjector, outcome: Outcome) -> None:
     """Feed the monitor, carry out the faults, watch the processes and the progress, until every step is
     evaluated (or a stall, a failure, Ctrl-C, or the world's death)."""
-    steps, dt_s = sc.steps, sc.world.dt_s
     with open_session(settings) as session:
         loop = asyncio.get_running_loop()
         bus = Bus(session, loop)
         t0 = time.monotonic()
-        # One queue for everything: a sender's messages then reach the monitor in the order it sent them.
-        # The sampled audit subscribes to neighbour traffic only in its windows (every message the
-        # supervisor receives is also one more the router forwards).
         full = sc.mission.neighbour_audit == "full"
-        if full:
-            inbox = bus.subscribe(keys.run_all(run_id))
-        else:
-            inbox = bus.subscribe(keys.status_all(run_id))
-            bus.subscribe(keys.est_all(run_id), into=inbox)
-            bus.subscribe(keys.truth_key(run_id), into=inbox)
-            bus.subscribe(keys.wait_all(run_id), into=inbox)
+        inbox = _subscribe(bus, run_id, full)
 
         # The world ends a step with process faults only once told they are carried out.
         injector.on_step_done = lambda step: bus.put(keys.faults_key(run_id), codec.encode(FaultsDone(step=step)))
@@ -215,64 +205,104 @@ async def _supervise(run_id: str, settings: ZenohSettings, mon: Monitor, fleet: 
                     injector.on_step(step, loop, t0)
             mon.dispatch(key, data)
 
-        auditing = full or audit_window(0)
-        if auditing and not full:  # step 0 is in a window: subscribed before the world can tick it
-            bus.subscribe(keys.nbr_all(run_id), into=inbox)
+        audit = None if full else _SampledAudit(bus, keys.nbr_all(run_id), inbox)
+        if audit is not None:  # if step 0 is in a window: subscribed before the world can tick it
+            audit.follow(0)
         pumps = [asyncio.ensure_future(pump(inbox, dispatch))]
         # After the subscriptions, on the same session: the router knows them before it forwards the
         # token, so the world (which ticks step 0 only once it sees the token) loses none to a late start.
         bus.declare_token(keys.alive_key(run_id, "supervisor", 0))
         tty = sys.stdout.isatty()
-        last_print = 0.0
-        dead_reported: set[int] = set()
-        progress_step, progress_t = mon.done_step, time.monotonic()
         try:
             # The world waits for this supervisor's token before step 0 and for its leaving after the
             # final tick: the supervisor stays until every step is evaluated (or the watchdog reports a
             # stall), so no estimate still on its way through the world's router is lost.
-            while not mon.complete and fleet.world.poll() is None and not stop_event.is_set():
-                await asyncio.sleep(0.2)
-                if not full:
-                    want = audit_window(mon.done_step + 1)
-                    if want and not auditing:
-                        bus.subscribe(keys.nbr_all(run_id), into=inbox)
-                    elif auditing and not want:
-                        bus.unsubscribe(keys.nbr_all(run_id))
-                    auditing = want
-                _check_robot_processes(fleet, bus, run_id, outcome, dead_reported, mon.done_step)
-                if outcome.failed:
-                    print(f"\nscout run: failed: {outcome.failed}", file=sys.stderr, flush=True)
-                    break
-                now = time.monotonic()
-                if mon.done_step != progress_step:
-                    progress_step, progress_t = mon.done_step, now
-                idle_s = now - progress_t
-                # Before the first step, the processes are still starting (imports take tens of seconds
-                # on a busy machine): the watchdog allows that on top of the stall timeout.
-                limit_s = sc.mission.stall_timeout_s + (STARTUP_ALLOWANCE_S if mon.done_step < 0 else 0.0)
-                if idle_s > limit_s:
-                    outcome.stalled = (f"no step completed for {idle_s:.0f} s after step {mon.done_step}; "
-                                       f"waiting: {mon.describe_waits()}")
-                    log.error("watchdog: %s", outcome.stalled)
-                    print(f"\nscout run: stalled: {outcome.stalled}", file=sys.stderr, flush=True)
-                    break
-                if mon.records and (now - last_print > (0.5 if tty else 10.0)):
-                    last_print = now
-                    line = progress_line(mon.records[-1], steps, dt_s, now - t0, idle_s)
-                    print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
-            world = fleet.world
-            if world.poll() is not None and world.returncode != 0 and not stop_event.is_set():
-                outcome.failed["world"] = f"exited with code {world.returncode}: {_last_line(fleet.world_log)}"
-                print(f"\nscout run: the world process died: {outcome.failed['world']}", file=sys.stderr, flush=True)
-            elif not mon.complete and outcome.stalled is None and not stop_event.is_set() and not outcome.failed:
-                # The world goes only after this supervisor has left: it went early (it lost the token).
-                log.warning("monitor: the world ended early, and steps after %d were never complete "
-                            "(estimates or statuses missing)", mon.done_step)
+            await _watch(run_id, bus, mon, fleet, sc, stop_event, outcome, audit, t0, tty)
+            _report_world_end(fleet, mon, stop_event, outcome)
         finally:
             if tty:
                 print()
             for p in pumps:
                 p.cancel()
+
+
+def _subscribe(bus: Bus, run_id: str, full: bool):
+    """The supervisor's inbox: every message of the run under the full audit; else the statuses, estimates,
+    ground truth and waits (the sampled audit adds the neighbour traffic in its windows: every message the
+    supervisor receives is also one more the router forwards). One queue for everything: a sender's
+    messages then reach the monitor in the order it sent them."""
+    if full:
+        return bus.subscribe(keys.run_all(run_id))
+    inbox = bus.subscribe(keys.status_all(run_id))
+    bus.subscribe(keys.est_all(run_id), into=inbox)
+    bus.subscribe(keys.truth_key(run_id), into=inbox)
+    bus.subscribe(keys.wait_all(run_id), into=inbox)
+    return inbox
+
+
+class _SampledAudit:
+    """The supervisor's subscription to the neighbour traffic under the sampled audit: on in the steps of
+    the audit's windows (:func:`~deploy.monitor.audit_window`) only."""
+
+    def __init__(self, bus: Bus, key: str, inbox) -> None:
+        self.bus, self.key, self.inbox = bus, key, inbox
+        self.on = False
+
+    def follow(self, step: int) -> None:
+        """Subscribed while ``step`` (the next to be evaluated) is in a window, unsubscribed otherwise."""
+        want = audit_window(step)
+        if want and not self.on:
+            self.bus.subscribe(self.key, into=self.inbox)
+        elif self.on and not want:
+            self.bus.unsubscribe(self.key)
+        self.on = want
+
+
+async def _watch(run_id: str, bus: Bus, mon: Monitor, fleet: Fleet, sc: scen.Scenario, stop_event: asyncio.Event,
+                 outcome: Outcome, audit: _SampledAudit | None, t0: float, tty: bool) -> None:
+    """Until every step is evaluated, the world is gone or the run is stopped, every 0.2 s: follow the
+    sampled audit's windows, check the robot processes (a failure ends the watch), the watchdog (a stall
+    ends it) and print the progress line."""
+    last_print = 0.0
+    dead_reported: set[int] = set()
+    progress_step, progress_t = mon.done_step, time.monotonic()
+    while not mon.complete and fleet.world.poll() is None and not stop_event.is_set():
+        await asyncio.sleep(0.2)
+        if audit is not None:
+            audit.follow(mon.done_step + 1)
+        _check_robot_processes(fleet, bus, run_id, outcome, dead_reported, mon.done_step)
+        if outcome.failed:
+            print(f"\nscout run: failed: {outcome.failed}", file=sys.stderr, flush=True)
+            break
+        now = time.monotonic()
+        if mon.done_step != progress_step:
+            progress_step, progress_t = mon.done_step, now
+        idle_s = now - progress_t
+        # Before the first step, the processes are still starting (imports take tens of seconds
+        # on a busy machine): the watchdog allows that on top of the stall timeout.
+        limit_s = sc.mission.stall_timeout_s + (STARTUP_ALLOWANCE_S if mon.done_step < 0 else 0.0)
+        if idle_s > limit_s:
+            outcome.stalled = (f"no step completed for {idle_s:.0f} s after step {mon.done_step}; "
+                               f"waiting: {mon.describe_waits()}")
+            log.error("watchdog: %s", outcome.stalled)
+            print(f"\nscout run: stalled: {outcome.stalled}", file=sys.stderr, flush=True)
+            break
+        if mon.records and (now - last_print > (0.5 if tty else 10.0)):
+            last_print = now
+            line = progress_line(mon.records[-1], sc.steps, sc.world.dt_s, now - t0, idle_s)
+            print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
+
+
+def _report_world_end(fleet: Fleet, mon: Monitor, stop_event: asyncio.Event, outcome: Outcome) -> None:
+    """A world that died fails the run; one that ended before every step was evaluated is logged."""
+    world = fleet.world
+    if world.poll() is not None and world.returncode != 0 and not stop_event.is_set():
+        outcome.failed["world"] = f"exited with code {world.returncode}: {_last_line(fleet.world_log)}"
+        print(f"\nscout run: the world process died: {outcome.failed['world']}", file=sys.stderr, flush=True)
+    elif not mon.complete and outcome.stalled is None and not stop_event.is_set() and not outcome.failed:
+        # The world goes only after this supervisor has left: it went early (it lost the token).
+        log.warning("monitor: the world ended early, and steps after %d were never complete "
+                    "(estimates or statuses missing)", mon.done_step)
 
 
 def _check_robot_processes(fleet: Fleet, bus: Bus, run_id: str, outcome: Outcome, reported: set[int],
@@ -518,129 +548,196 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         viewer_url(viewer_bind, viewer_port)  # an address that is no IP fails now, before anything starts
     claim_output_folder(out, force)
     out.mkdir(parents=True, exist_ok=True)
-    parts = out / "parts"
-    parts.mkdir(exist_ok=True)
-    scenario_path = out / "scenario.toml"
-    scenario_path.write_text(sc.to_toml())
-    m = sc.mission
+    (out / "parts").mkdir(exist_ok=True)
+    (out / "scenario.toml").write_text(sc.to_toml())
     code = code_version()  # before anything starts: a checkout changed during the run does not count
-    run_id = run_id or f"run{m.seed}x{int(time.time()) % 100000}"
+    run_id = run_id or f"run{sc.mission.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
     try:  # the run's credentials never outlive it, whatever fails before the run starts
-        net = RunNetwork.make(run_id, sock_dir, m, router_endpoint, access_rules, credentials, zenoh_config)
+        net = RunNetwork.make(run_id, sock_dir, sc.mission, router_endpoint, access_rules, credentials, zenoh_config)
         viewer_proc = None
         if viewer and not connect_url:
             viewer_proc = _start_viewer(out, viewer_command, viewer_port, viewer_bind)
             connect_url = viewer_url(viewer_bind, viewer_port)
-
-        def rec_args(name: str) -> list[str]:  # every part is saved; live runs also stream it
-            return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
-
-        sup_rec = recording.open_recording(run_id, str(parts / "supervisor.rrd"), connect_url)
-        recording.send_blueprint(sup_rec)
-        csv_sink = CsvSink(out)
-        mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
-        outcome = Outcome()
-        t_start = time.monotonic()
-        world_args = ["world", "--run", run_id, "--scenario", str(scenario_path),
-                      "--await-supervisor", str(os.getpid()), *rec_args("world"), *net.router.as_args()]
-        # The world and the robots are forked by the run's zygote, which imports their packages once.
-        spawn_limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
-        zygote = Zygote(str(out), str(out / "zygote.log"))
-        try:
-            fleet = Fleet(zygote.spawn(world_args, out / "world.log", "scout-world", spawn_limit_s), out / "world.log")
-        except RuntimeError as e:
-            zygote.close()
-            raise RuntimeError(f"{e}: {_last_line(out / 'zygote.log')}") from None
+        mission = _start_world(sc, out, run_id, net, connect_url)
     except BaseException:
         shutil.rmtree(sock_dir, ignore_errors=True)
         raise
-    injector = None
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
 
     def interrupt(*_):  # until the supervision has its own handlers: stop what was started, keep what was recorded
-        outcome.interrupted = True
+        mission.outcome.interrupted = True
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, interrupt)
     try:
-        if router_endpoint is None:
-            # A busy machine can take minutes to import the world's packages: it is allowed what the
-            # watchdog allows before the first step, reported meanwhile.
-            limit_s = m.stall_timeout_s + STARTUP_ALLOWANCE_S
-            try:
-                wait_for_endpoint(fleet.world, net.client.connect[0], limit_s, report=lambda s: print(
-                    f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
-            except RuntimeError:
-                if fleet.world.poll() is None:
-                    outcome.stalled = f"the world process was not listening after {limit_s:.0f} s"
-                else:
-                    outcome.failed["world"] = (f"exited with code {fleet.world.returncode} before listening: "
-                                               f"{_last_line(fleet.world_log)}")
-                print(f"\nscout run: {outcome.stalled or outcome.failed['world']}", file=sys.stderr, flush=True)
-        world_up = not (outcome.stalled or outcome.failed)
-        ids = list(range(m.robots)) if world_up else []
-        for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
-            name = f"robots-{g[0]}" if len(g) > 1 else f"robot-{g[0]}"
-            if set(g) <= remote_robots:
-                continue  # started by hand, elsewhere (another host's router)
-            robot_z = net.robot_settings(g)
-            fleet.robots.append(zygote.spawn(
-                ["robot", "--run", run_id, "--ids", ",".join(map(str, g)), "--scenario", str(scenario_path),
-                 "--stats-dir", str(parts), *rec_args(name), *robot_z.as_args()], out / f"{name}.log",
-                f"scout-{name}", spawn_limit_s))
-            fleet.robot_logs.append(out / f"{name}.log")
-            fleet.robot_ids.append(g)
-        injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
-                                 m.agents_per_process, sc.faults_seed)
-        if world_up:
-            _run_supervision(run_id, net.client, mon, fleet, sc, injector, outcome)
-        if not outcome.interrupted and outcome.stalled is None and not outcome.failed:
-            for p in fleet.processes:
-                try:
-                    p.wait(15.0)
-                except subprocess.TimeoutExpired:
-                    log.warning("process %s did not exit: stopping it", p.args[3] if len(p.args) > 3 else p.args)
+        _run_fleet(mission, router_endpoint, remote_robots)
     except KeyboardInterrupt:  # Ctrl-C before the supervision has its own handlers (the processes still starting)
-        outcome.interrupted = True
+        mission.outcome.interrupted = True
         raise
     finally:
         signal.signal(signal.SIGINT, old_handlers[0])
         signal.signal(signal.SIGTERM, old_handlers[1])
-        stop(fleet.processes)
+        summary = _wind_up(mission, sock_dir, code, mission_map, viewer_proc)
+    return summary
+
+
+@dataclass
+class _Mission:
+    """A mission that has started: its settings, network and folder, the supervisor's recording and monitor,
+    the run's zygote and processes, and how the supervision went."""
+
+    sc: scen.Scenario
+    out: Path
+    run_id: str
+    net: RunNetwork
+    connect_url: str | None  # where every process streams its part of the recording live, if anywhere
+    sup_rec: object  # the supervisor's recording
+    csv_sink: CsvSink
+    mon: Monitor
+    t_start: float  # [s], time.monotonic()
+    zygote: Zygote
+    fleet: Fleet
+    outcome: Outcome = field(default_factory=Outcome)
+    injector: FaultInjector | None = None  # once the robot processes are started
+
+    @property
+    def parts(self) -> Path:
+        return self.out / "parts"
+
+    @property
+    def scenario_path(self) -> Path:
+        return self.out / "scenario.toml"
+
+
+def _rec_args(parts: Path, name: str, connect_url: str | None) -> list[str]:
+    """A process's recording options: every part is saved; live runs also stream it."""
+    return ["--rrd", str(parts / f"{name}.rrd"), *(["--connect-url", connect_url] if connect_url else [])]
+
+
+def _spawn_limit_s(sc: scen.Scenario) -> float:
+    """How long a process may take to start [s]: what the watchdog allows before the first step."""
+    return sc.mission.stall_timeout_s + STARTUP_ALLOWANCE_S
+
+
+def _start_world(sc: scen.Scenario, out: Path, run_id: str, net: RunNetwork, connect_url: str | None) -> _Mission:
+    """Open the supervisor's recording and its monitor, then start the run's zygote and the world through it."""
+    parts = out / "parts"
+    sup_rec = recording.open_recording(run_id, str(parts / "supervisor.rrd"), connect_url)
+    recording.send_blueprint(sup_rec)
+    csv_sink = CsvSink(out)
+    mon = Monitor(sc, sinks=[csv_sink, RerunSink(sup_rec)])
+    t_start = time.monotonic()
+    world_args = ["world", "--run", run_id, "--scenario", str(out / "scenario.toml"),
+                  "--await-supervisor", str(os.getpid()), *_rec_args(parts, "world", connect_url),
+                  *net.router.as_args()]
+    # The world and the robots are forked by the run's zygote, which imports their packages once.
+    zygote = Zygote(str(out), str(out / "zygote.log"))
+    try:
+        fleet = Fleet(zygote.spawn(world_args, out / "world.log", "scout-world", _spawn_limit_s(sc)), out / "world.log")
+    except RuntimeError as e:
         zygote.close()
-        shutil.rmtree(sock_dir, ignore_errors=True)  # the socket and the credentials: gone with the processes
-        wall = time.monotonic() - t_start
-        csv_sink.close()
-        recording.close_recording(sup_rec)
-        merge_error = _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
-        if merge_error is None:
-            for part in parts.glob("*.rrd"):  # merged: the parts would double the disk use
-                part.unlink()
-        # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
-        losses = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
-                                    explained_losses(injector.done if injector is not None else [], fleet.robot_ids),
-                                    outcome.exited, fleet.robot_ids)
-        for who, why in losses.items():
-            log.error("%s %s", who, why)
-        summary = {
-            **mission_summary(sc, code, mon, mission_map, wall, interrupted=outcome.interrupted,
-                              stalled=outcome.stalled, failed={**outcome.errors, **outcome.failed, **losses},
-                              faults=_faults_summary(sc, injector, mon, parts)),
-            "engine": "processes",
-            "run_id": run_id,
-            "world_exit_code": fleet.world.returncode,
-            "robot_exit_codes": [p.returncode for p in fleet.robots],
-            "recording": None if merge_error else str(out / "recording.rrd"),
-            "recording_error": merge_error,
-            "recording_streamed_to": connect_url,
-            "viewer_pid": viewer_proc.pid if viewer_proc is not None else None,
-            "robot_stats": _robot_stats(parts),
-        }
-        stats = summary["robot_stats"]
-        summary["traffic_by_kind"] = traffic_by_kind([d.get("sent_by_kind", {}) for d in stats.values()],
-                                                     sum(d.get("steps", 0) for d in stats.values()))
-        write_summary(out, summary)
+        raise RuntimeError(f"{e}: {_last_line(out / 'zygote.log')}") from None
+    return _Mission(sc, out, run_id, net, connect_url, sup_rec, csv_sink, mon, t_start, zygote, fleet)
+
+
+def _run_fleet(mission: _Mission, router_endpoint: str | None, remote_robots: frozenset[int]) -> None:
+    """Once the world listens: start the robot processes and supervise the run, then let every process exit
+    (when the run ended as it should)."""
+    sc, fleet, outcome = mission.sc, mission.fleet, mission.outcome
+    m = sc.mission
+    if router_endpoint is None:
+        _wait_for_world(mission)
+    world_up = not (outcome.stalled or outcome.failed)
+    ids = list(range(m.robots)) if world_up else []
+    for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
+        if not set(g) <= remote_robots:  # else started by hand, elsewhere (another host's router)
+            _spawn_robots(mission, g)
+    mission.injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
+                                     m.agents_per_process, sc.faults_seed)
+    if world_up:
+        _run_supervision(mission.run_id, mission.net.client, mission.mon, fleet, sc, mission.injector, outcome)
+    if not outcome.interrupted and outcome.stalled is None and not outcome.failed:
+        for p in fleet.processes:
+            try:
+                p.wait(15.0)
+            except subprocess.TimeoutExpired:
+                log.warning("process %s did not exit: stopping it", p.args[3] if len(p.args) > 3 else p.args)
+
+
+def _wait_for_world(mission: _Mission) -> None:
+    """Wait until the world (the run's router) listens; one that does not, or dies first, ends the run as
+    stalled or failed."""
+    fleet, outcome = mission.fleet, mission.outcome
+    # A busy machine can take minutes to import the world's packages: it is allowed what the
+    # watchdog allows before the first step, reported meanwhile.
+    limit_s = _spawn_limit_s(mission.sc)
+    try:
+        wait_for_endpoint(fleet.world, mission.net.client.connect[0], limit_s, report=lambda s: print(
+            f"scout run: the world process is starting ({s:.0f} s)", file=sys.stderr, flush=True))
+    except RuntimeError:
+        if fleet.world.poll() is None:
+            outcome.stalled = f"the world process was not listening after {limit_s:.0f} s"
+        else:
+            outcome.failed["world"] = (f"exited with code {fleet.world.returncode} before listening: "
+                                       f"{_last_line(fleet.world_log)}")
+        print(f"\nscout run: {outcome.stalled or outcome.failed['world']}", file=sys.stderr, flush=True)
+
+
+def _spawn_robots(mission: _Mission, group: list[int]) -> None:
+    """Start the robot process that holds the robots ``group``, through the run's zygote."""
+    out, fleet = mission.out, mission.fleet
+    name = f"robots-{group[0]}" if len(group) > 1 else f"robot-{group[0]}"
+    robot_z = mission.net.robot_settings(group)
+    fleet.robots.append(mission.zygote.spawn(
+        ["robot", "--run", mission.run_id, "--ids", ",".join(map(str, group)), "--scenario",
+         str(mission.scenario_path), "--stats-dir", str(mission.parts),
+         *_rec_args(mission.parts, name, mission.connect_url), *robot_z.as_args()], out / f"{name}.log",
+        f"scout-{name}", _spawn_limit_s(mission.sc)))
+    fleet.robot_logs.append(out / f"{name}.log")
+    fleet.robot_ids.append(group)
+
+
+def _wind_up(mission: _Mission, sock_dir: str, code: dict, mission_map,
+             viewer_proc: subprocess.Popen | None) -> dict:
+    """Stop every process, remove the run's socket and credentials, merge the recording, and write the
+    summary (what was recorded so far, however the run ended); returns it."""
+    sc, out, fleet, outcome, injector = mission.sc, mission.out, mission.fleet, mission.outcome, mission.injector
+    parts, mon = mission.parts, mission.mon
+    stop(fleet.processes)
+    mission.zygote.close()
+    shutil.rmtree(sock_dir, ignore_errors=True)  # the socket and the credentials: gone with the processes
+    wall = time.monotonic() - mission.t_start
+    mission.csv_sink.close()
+    recording.close_recording(mission.sup_rec)
+    merge_error = _merge_recordings(sorted(parts.glob("*.rrd")), out / "recording.rrd")
+    if merge_error is None:
+        for part in parts.glob("*.rrd"):  # merged: the parts would double the disk use
+            part.unlink()
+    # viewer_proc, if any, stays open for the user (its own process group: stopping the run leaves it)
+    losses = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost],
+                                explained_losses(injector.done if injector is not None else [], fleet.robot_ids),
+                                outcome.exited, fleet.robot_ids)
+    for who, why in losses.items():
+        log.error("%s %s", who, why)
+    summary = {
+        **mission_summary(sc, code, mon, mission_map, wall, interrupted=outcome.interrupted,
+                          stalled=outcome.stalled, failed={**outcome.errors, **outcome.failed, **losses},
+                          faults=_faults_summary(sc, injector, mon, parts)),
+        "engine": "processes",
+        "run_id": mission.run_id,
+        "world_exit_code": fleet.world.returncode,
+        "robot_exit_codes": [p.returncode for p in fleet.robots],
+        "recording": None if merge_error else str(out / "recording.rrd"),
+        "recording_error": merge_error,
+        "recording_streamed_to": mission.connect_url,
+        "viewer_pid": viewer_proc.pid if viewer_proc is not None else None,
+        "robot_stats": _robot_stats(parts),
+    }
+    stats = summary["robot_stats"]
+    summary["traffic_by_kind"] = traffic_by_kind([d.get("sent_by_kind", {}) for d in stats.values()],
+                                                 sum(d.get("steps", 0) for d in stats.values()))
+    write_summary(out, summary)
     return summary
 
 

@@ -39,11 +39,8 @@ import os
 import signal
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from deploy.launch import process_name
 
@@ -169,41 +166,10 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)
     log.close()
-    metrics = run_out / "metrics.csv"
-
-    def rows() -> list[list[str]]:
-        try:
-            return list(csv.reader(metrics.read_text().splitlines()))[1:]
-        except OSError:
-            return []
-
-    marks = []  # (step, wall, cpu) at the window's start and end
-    pss: list[float] = []
-    start = explored_at_start = None
     try:
-        while proc.poll() is None:
-            time.sleep(0.05)
-            r = rows()
-            if not r:
-                continue
-            step, frac = int(r[-1][1]), float(r[-1][3])
-            if start is None and exploration_over([float(x[3]) for x in r], explored):
-                start, explored_at_start = step, frac
-                marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
-            elif start is not None and step >= start + window // 2 and not pss:
-                pss = [v for pid, line in _processes_of(run_out).items() if process_name(pid).startswith("scout-robot")
-                       if (v := pss_mb(pid)) is not None]
-            if start is not None and step >= start + window:
-                marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
-                break
+        start, explored_at_start, marks, pss = _follow_window(proc, run_out, explored, window)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(120)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(10)
+        _stop_run(proc)
     if len(marks) < 2:
         raise RuntimeError(f"processes, {robots} robots: the run ended before its window (see {run_out})")
     (s0, w0, c0), (s1, w1, c1) = marks
@@ -220,6 +186,52 @@ def run_processes(robots: int, seed: int, explored: float, window: int, max_step
                processes_total_bytes_per_robot_step=sum(v["bytes"] for v in summary.get("traffic_by_kind", {})
                                                         .values()) / max(1, summary.get("steps_evaluated", 1) * robots))
     return fig
+
+
+def _follow_window(proc: subprocess.Popen, run_out: Path, explored: float,
+                   window: int) -> tuple[int | None, float | None, list, list[float]]:
+    """Follow a run's ``metrics.csv`` while its process runs, until the window is over: the window's first
+    step and the explored fraction then, (step, wall, CPU of every process) at its start and its end, and the
+    PSS [MB] of each robot process mid-window."""
+    metrics = run_out / "metrics.csv"
+
+    def rows() -> list[dict[str, str]]:
+        try:
+            return list(csv.DictReader(metrics.read_text().splitlines()))
+        except OSError:
+            return []
+
+    marks = []  # (step, wall, cpu) at the window's start and end
+    pss: list[float] = []
+    start = explored_at_start = None
+    while proc.poll() is None:
+        time.sleep(0.05)
+        r = rows()
+        if not r:
+            continue
+        step, frac = int(r[-1]["step"]), float(r[-1]["explored_fraction"])
+        if start is None and exploration_over([float(x["explored_fraction"]) for x in r], explored):
+            start, explored_at_start = step, frac
+            marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
+        elif start is not None and step >= start + window // 2 and not pss:
+            pss = [v for pid, line in _processes_of(run_out).items() if process_name(pid).startswith("scout-robot")
+                   if (v := pss_mb(pid)) is not None]
+        if start is not None and step >= start + window:
+            marks.append((step, time.perf_counter(), _fleet_cpu(run_out)))
+            break
+    return start, explored_at_start, marks, pss
+
+
+def _stop_run(proc: subprocess.Popen) -> None:
+    """Stop a run still going as Ctrl-C does (SIGINT to its process group); kill it if it has not ended
+    after 120 s."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(120)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
 
 
 def _processes_of(out: Path) -> dict[int, str]:
@@ -307,7 +319,7 @@ def main(sizes: list[int], engines: list[str], seed: int, explored: float, windo
                   f"PSS {r['pss_mb']:6.1f} MB per process of {r['robots_per_process']} ({r['bench_wall_s']:.0f} s)", flush=True)
             _write(rows, out)
     base = {e: next((r["cpu_ms"] for r in rows if r["engine"] == e), None) for e in engines}
-    print(f"\n| engine | robots | map | CPU ms/robot-step | x smallest | wall ms/step | KB/robot-step | links | PSS MB/process (robots in it) |")
+    print("\n| engine | robots | map | CPU ms/robot-step | x smallest | wall ms/step | KB/robot-step | links | PSS MB/process (robots in it) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = r["cpu_ms"] / base[r["engine"]] if base[r["engine"]] else float("nan")

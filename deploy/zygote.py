@@ -85,40 +85,20 @@ def _child(argv: list[str], log_path: str, name: str, keep_out: Sequence[int]) -
 
 def serve(tag: str) -> int:
     """The zygote's own loop (``python -m deploy.zygote TAG``: TAG only names the run in the command line)."""
-    import gc
-    import importlib
-
-    for name in PRELOAD:
-        importlib.import_module(name)
-    gc.collect()
-    gc.freeze()
+    _preload()
     r_wake, w_wake = os.pipe()
     os.set_blocking(w_wake, False)
     signal.set_wakeup_fd(w_wake)
     signal.signal(signal.SIGCHLD, lambda *_: None)  # only to wake the select below
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-    out = 1
     children: set[int] = set()
     pending = b""
     stdin_open = True
-
-    def say(obj: dict) -> None:
-        os.write(out, (json.dumps(obj) + "\n").encode())
-
     while stdin_open or children:
         readable, _, _ = select.select([0, r_wake] if stdin_open else [r_wake], [], [], 1.0)
         if r_wake in readable:
             os.read(r_wake, 4096)
-        while children:
-            try:
-                pid, status = os.waitpid(-1, os.WNOHANG)
-            except ChildProcessError:
-                children.clear()
-                break
-            if pid == 0:
-                break
-            children.discard(pid)
-            say({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+        _reap(children)
         if 0 not in readable:
             continue
         chunk = os.read(0, 65536)
@@ -129,22 +109,58 @@ def serve(tag: str) -> int:
         while b"\n" in pending:
             line, pending = pending.split(b"\n", 1)
             req = json.loads(line)
-            sys.stdout.flush()
-            sys.stderr.flush()
-            pid = os.fork()
-            if pid == 0:
-                code = 1
-                try:
-                    code = _child(req["argv"], req["log"], req["name"], (r_wake, w_wake))
-                finally:
-                    try:
-                        sys.stdout.flush()
-                        sys.stderr.flush()
-                    finally:
-                        os._exit(code)
+            pid = _fork(req, (r_wake, w_wake))
             children.add(pid)
-            say({"id": req["id"], "pid": pid})
+            _say({"id": req["id"], "pid": pid})
     return 0
+
+
+def _preload() -> None:
+    """Import everything of :data:`PRELOAD`, then freeze it out of the garbage collector's reach."""
+    import gc
+    import importlib
+
+    for name in PRELOAD:
+        importlib.import_module(name)
+    gc.collect()
+    gc.freeze()
+
+
+def _say(obj: dict) -> None:
+    """One line of the zygote's wire out (its stdout)."""
+    os.write(1, (json.dumps(obj) + "\n").encode())
+
+
+def _reap(children: set[int]) -> None:
+    """Collect every child of ``children`` that has ended, saying its exit code."""
+    while children:
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            children.clear()
+            break
+        if pid == 0:
+            break
+        children.discard(pid)
+        _say({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+
+
+def _fork(req: dict, keep_out: Sequence[int]) -> int:
+    """Fork the child that ``req`` asks for; returns its pid (in the child: runs it, then exits)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            code = _child(req["argv"], req["log"], req["name"], keep_out)
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+    return pid
 
 
 def _running(pid: int) -> bool:

@@ -126,16 +126,17 @@ _DASK_STUDY = """
 import sys
 from pathlib import Path
 from dask.distributed import LocalCluster
-from deploy import experiment as ex
+from deploy.study import load_study, plan, study_path
+from deploy.study_runner import StudyInterrupted, run_study
 
-study = ex.load_study(ex.study_path("fig4"))
-specs = ex.plan(study, Path(sys.argv[1]), seeds=[0, 1, 2], configs=["full"], engine="inmemory",
-                mission=dict(duration_s=600.0, robots=4))
+study = load_study(study_path("fig4"))
+specs = plan(study, Path(sys.argv[1]), seeds=[0, 1, 2], configs=["full"], engine="inmemory",
+             mission=dict(duration_s=600.0, robots=4))
 with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
     try:
-        ex.run_study(specs, dask_address=cluster.scheduler_address, report=print,
-                     on_interrupt=lambda: print("on_interrupt", flush=True))
-    except ex.StudyInterrupted as e:
+        run_study(specs, dask_address=cluster.scheduler_address, report=print,
+                  on_interrupt=lambda: print("on_interrupt", flush=True))
+    except StudyInterrupted as e:
         print("results", [(r["seed"], r["ok"], r.get("interrupted")) for r in e.results], flush=True)
         sys.exit(130)
 """

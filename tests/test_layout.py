@@ -92,7 +92,8 @@ def _watch_rerun(tmp_path, mods, argv=()) -> dict:
 
 
 def test_importing_the_cli_and_the_process_shells_does_not_import_rerun(tmp_path):
-    got = _watch_rerun(tmp_path, ["deploy.cli", "deploy.inmemory", "deploy.run", "deploy.experiment",
+    got = _watch_rerun(tmp_path, ["deploy.cli", "deploy.inmemory", "deploy.run", "deploy.study",
+                                  "deploy.study_runner", "deploy.study_series", "deploy.study_report",
                                   "agents.io.process", "world.io.process", "protocol.io.recording"])
     assert got["after_import"] == [], got
     # The watcher does see an import: opening a recording loads rerun (and writes the file).
