@@ -61,6 +61,9 @@ class RobotConfig:
     # can lose and regain its border with a neighbour from one step to the next as U changes; two
     # robots whose cells touch again must still be linked, or both claim the cells between them.
     link_hold_steps: int = 3
+    # The target filter (agents.plugins.TargetFilter): "phd", the paper's grid PHD (the settings above),
+    # or "module:Class".
+    filter: str = "phd"
     # Planner (agents.plugins.Planner): "paper" (Algorithm 1, with the settings below) or "module:Class".
     planner: str = "paper"
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
@@ -104,7 +107,7 @@ class RobotConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"must be a finite number >= 0, got {v!r}", f"robot.{name}")
-        for role in ("planner", "partition"):
+        for role in ("planner", "partition", "filter"):
             plugins.resolve(role, getattr(self, role))
         if self.explore_goal not in EXPLORE_GOALS:
             raise ConfigError(f"must be one of {EXPLORE_GOALS}, got {self.explore_goal!r}", "robot.explore_goal")

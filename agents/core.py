@@ -59,12 +59,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents import phd as phdlib
 from agents import planner, plugins, step as protocol
 from agents.config import RobotConfig
 from agents.corrector import IteratedCorrector
 from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint
-from agents.holdings import ESTIMATE_HALO_M, Mirror, PhdHoldings, in_sorted, sorted_unique
+from agents.holdings import ESTIMATE_HALO_M, Mirror, in_sorted, sorted_unique
 from agents.links import Links, Peer, introductions, update_links
 from agents.maprelay import KnownMap
 from agents.partition import adjacent_pairs, cell_owners
@@ -111,7 +110,7 @@ class Knowledge:
 
     map: KnownMap
     links: Links
-    phd: PhdHoldings
+    filter: plugins.TargetFilter  # the targets it holds (the grid PHD for the built-in) and its links' mirrors
     pose_m: np.ndarray
     nusc_U: float
     beta_m: float
@@ -127,7 +126,7 @@ class Knowledge:
     def copy(self) -> Knowledge:
         # Arrays that are only ever replaced (pose, goal, owner, field) and the graph (it only caches
         # distance fields in place, which are the same whoever computed them) are kept as they are.
-        return Knowledge(self.map.copy(), self.links.copy(), self.phd.copy(), self.pose_m, self.nusc_U,
+        return Knowledge(self.map.copy(), self.links.copy(), self.filter.copy(), self.pose_m, self.nusc_U,
                          self.beta_m, self.strategy, self.goal_m, self.planner_payload, self.owner, self.graph,
                          self.dist_self, self.started, self.fields_adopted)
 
@@ -151,26 +150,27 @@ class RobotCore:
         self.config = cfg = config or RobotConfig()
         self.planner: plugins.Planner = plugins.resolve("planner", cfg.planner)(cfg)
         self.partition: plugins.Partition = plugins.resolve("partition", cfg.partition)(cfg)
-        self.model = cfg.phd_model(geometry)
+        flt = plugins.resolve("filter", cfg.filter)(cfg, geometry)
         self.k = Knowledge(
-            map=KnownMap.unknown(geometry), links=Links(), phd=PhdHoldings.empty(geometry.size),
-            pose_m=np.zeros(2), nusc_U=planner.nusc(np.array([self.model.prior_per_cell]), cfg.p_d, cfg.nusc_mu)[2],
+            map=KnownMap.unknown(geometry), links=Links(), filter=flt,
+            pose_m=np.zeros(2), nusc_U=planner.nusc(np.array([flt.prior_view_mass]), cfg.p_d, cfg.nusc_mu)[2],
             beta_m=math.inf, strategy=0, goal_m=np.zeros(2), planner_payload=None, owner=None, graph=None,
             dist_self=None)
         self.cur: StepState | None = None
         self.early: list = []  # messages of the next step that arrived before it began
         self.rejected: deque[str] = deque(maxlen=REJECTIONS_KEPT)  # the latest ignored messages, why (logged)
         self.rejections = 0  # every message ignored over the run
-        self._kernels = phdlib.KernelCache(max_entries=2)
         self.graphs = graphs or GraphCache()  # shared with the other robots of this process, if it runs several
         self._at_step_start: StepStart | None = None  # what this robot began its current step with
 
     # ------------------------------------------------------- what it knows
     states = property(lambda self: self.k.map.states, doc="The explored map, (ny, nx) int8.")
-    weights = property(lambda self: self.k.phd.weights, doc="PHD mass per cell (flat; only where held).")
-    held = property(lambda self: self.k.phd.held, doc="The cells it holds (flat, bool).")
-    mirrors = property(lambda self: self.k.phd.mirrors, doc="Each link's latest Checkpoint (Mirror).")
-    mass_adopted = property(lambda self: self.k.phd.mass_adopted, doc="Mass taken over from dead robots.")
+    target_filter = property(lambda self: self.k.filter, doc="Its target filter (agents.plugins.TargetFilter).")
+    weights = property(lambda self: self.k.filter.weights, doc="Target mass per cell (flat; only where held).")
+    held = property(lambda self: self.k.filter.held, doc="The cells it holds (flat, bool).")
+    mirrors = property(lambda self: self.k.filter.mirrors, doc="Each link's latest Checkpoint (Mirror).")
+    mass_adopted = property(lambda self: self.k.filter.mass_adopted, doc="Mass taken over from dead robots.")
+    model = property(lambda self: self.k.filter.model, doc="The grid PHD's model (the built-in filter).")
     links = property(lambda self: self.k.links.links, doc="The links L_i of the current step.")
     neighbours = property(lambda self: self.k.links.neighbours, doc="The cell neighbours N_i.")
     peers = property(lambda self: self.k.links.peers, doc="What each link last said of itself (Peer).")
@@ -263,8 +263,8 @@ class RobotCore:
             k.nusc_U = self._initial_nusc()
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(k.links.links))
-        for j in [j for j in k.phd.mirrors if j not in k.links.links]:
-            k.phd.mirrors.pop(j)  # not linked this step: its own links hold its Checkpoint
+        for j in [j for j in k.filter.mirrors if j not in k.links.links]:
+            k.filter.mirrors.pop(j)  # not linked this step: its own links hold its Checkpoint
         out = self._send_states()
         early, self.early = self.early, []
         now = (self.cur.step, self.cur.attempt)
@@ -323,7 +323,9 @@ class RobotCore:
         bad = self._check_content(msg)
         if bad:
             return self._reject(msg, bad)
-        self.k.phd.mirrors[msg.sender] = Mirror(msg.step, tuple(msg.link_ids.tolist()), msg.cells, msg.weights)
+        payload = self._payload_of(msg, "filter", self.target_filter.payload_type)
+        self.k.filter.mirrors[msg.sender] = Mirror(msg.step, tuple(msg.link_ids.tolist()), msg.cells, msg.weights,
+                                                   payload)
         if self.cur.phase is Phase.ESTIMATES:
             return protocol.advance(self)
         return []
@@ -338,7 +340,7 @@ class RobotCore:
             log.warning("robot %d: neighbour %d lost", self.id, dead)
         lk.drop(dead)
         step = self.mirrors[dead].step if dead in self.mirrors else None
-        mass = self.k.phd.adopt(dead, self.id, lambda j: j not in lk.dead and self.of_team(j))
+        mass = self.k.filter.adopt(dead, self.id, lambda j: j not in lk.dead and self.of_team(j))
         if mass is not None:
             log.info("robot %d: takes over the PHD mass %.3f of robot %d (its mirror of step %d)",
                      self.id, mass, dead, step)
@@ -393,7 +395,7 @@ class RobotCore:
     @property
     def phd_mass(self) -> float:
         """The PHD mass this robot holds (its expected number of targets, unknown cells included)."""
-        return self.k.phd.mass
+        return self.k.filter.mass
 
     @property
     def phase(self) -> Phase | None:
@@ -465,13 +467,13 @@ class RobotCore:
         return self.cur.missing(LinkUpdate, self.links)
 
     def corrector(self) -> list[Outgoing]:
-        return self.cur.corrector.run(self.model, self.cur.sensors, self.links, self.k.phd, self.states)
+        return self.cur.corrector.run(self.k.filter, self.cur.sensors, self.links, self.states)
 
     def corrector_done(self) -> bool:
-        return self.cur.corrector.done(self.cur.sensors, self.links, self.k.phd)
+        return self.cur.corrector.done(self.cur.sensors, self.links, self.k.filter)
 
     def normalisers_missing(self) -> set[tuple[int, str]]:
-        return self.cur.corrector.missing(self.cur.sensors, self.links, self.k.phd)
+        return self.cur.corrector.missing(self.cur.sensors, self.links, self.k.filter)
 
     def checkpoints_in(self) -> bool:
         return not self.checkpoints_missing()
@@ -560,8 +562,8 @@ class RobotCore:
                              f"numbers [m], got {radii!r}")
         pairs = self._partition(links, sites, radii)
         introduce = introductions(self.id, links, sites.poses_m, pairs, k.links.neighbours, self.config.link_range_m)
-        new_w, new_held = k.phd.predict(self.model, self._kernels, k.map.states)
-        return self._route(links, new_w, new_held, introduce)
+        prediction = k.filter.predict(k.map.states)
+        return self._route(links, prediction, introduce)
 
     def _take_states(self, links: list[int]) -> None:
         """Each link's pose, U, beta, strategy and payload; its map delta into the known map; its sensor."""
@@ -569,26 +571,25 @@ class RobotCore:
         for j in links:
             st: RobotState = cur.got[(RobotState, j)]
             self.peers[j] = Peer(np.array(st.pose_m), float(st.nusc_U), float(st.beta_m), int(st.strategy),
-                                 self._planner_payload_of(j, st))
+                                 self._payload_of(st, "planner", self.planner.payload_type))
             self._integrate(np.asarray(st.map_cells, dtype=np.int64), np.asarray(st.map_states, dtype=np.int8))
             fov = sorted_unique(np.asarray(st.fov_cells, dtype=np.int64))
             cur.sensors[j] = Sensor(fov, np.asarray(st.measurements_m, dtype=float).reshape(-1, 2),
                                     fov.size * g.resolution_m**2)
         cur.corrector.order = sorted(cur.sensors)
 
-    def _planner_payload_of(self, j: int, st: RobotState):
-        """Link ``j``'s planner payload in its RobotState, validated by this robot's planner's payload type.
+    def _payload_of(self, msg, role: str, kind):
+        """The payload of plug-in ``role`` in ``msg``, validated by this robot's plug-in's payload type.
 
-        None when it sends none, or sends one this robot cannot take (the
-        reason is recorded): a bad payload never stops a step.
+        None when it carries none, or one this robot cannot take (the reason
+        is recorded): a bad payload never stops a step.
         """
-        kind = self.planner.payload_type
-        if not st.payload.size or kind is None:
+        if not msg.payload.size or kind is None:
             return None
         try:
-            return unpack_payload(st.payload, "planner", kind)
+            return unpack_payload(msg.payload, role, kind)
         except ProtocolError as exc:
-            self.record_rejection(f"robot {self.id}: refused robot {j}'s planner payload: {exc}")
+            self.record_rejection(f"robot {self.id}: refused robot {msg.sender}'s {role} payload: {exc}")
             return None
 
     def _partition(self, links: list[int], sites: plugins.Sites, radii: np.ndarray) -> set:
@@ -614,43 +615,38 @@ class RobotCore:
                 k.fields_adopted += 1
         diagram = self.partition.diagram(graph, sites, radii)
         k.dist_self = diagram.own_field_m
-        k.owner = cell_owners(diagram, k.map.states, k.phd.held, self.geometry, sites.ids, sites.poses_m, radii)
+        k.owner = cell_owners(diagram, k.map.states, k.filter.held, self.geometry, sites.ids, sites.poses_m, radii)
         pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
         k.links.neighbours = {b for a, b in pairs if a == self.id} & k.links.links
-        if cur.step == 0 and not k.phd.held.any():
-            k.phd.take_initial(k.owner, self.id, self.model.prior_per_cell)
+        if cur.step == 0 and not k.filter.held.any():
+            k.filter.take_initial(k.owner, self.id)
         return pairs
 
-    def _route(self, links: list[int], new_w: np.ndarray, new_held: np.ndarray,
-               introduce: dict[int, list[int]]) -> list[Outgoing]:
+    def _route(self, links: list[int], prediction, introduce: dict[int, list[int]]) -> list[Outgoing]:
         """Keep what this robot owns (or nobody else does), hand the rest to its owner: one LinkUpdate per link."""
         cur, k = self.cur, self.k
-        kept, routed, routed_to = k.phd.route(k.owner, self.id, new_w, new_held)
-        cur.kept = k.phd.held  # (the same array: the hand-offs merged into it count as kept, agents.holdings)
-        kept_cells = kept.astype(np.int32)
+        hand_offs = k.filter.hand_offs(prediction, k.owner, self.id, {j: cur.sensors[j].fov for j in links})
         neighbour_ids = np.array(sorted(k.links.neighbours), dtype=np.int32)
         out: list[Outgoing] = []
         for j in links:
-            cells = routed[routed_to == j]
+            h = hand_offs[j]
             out.append((j, LinkUpdate(
                 step=cur.step, sender=self.id, neighbour_ids=neighbour_ids,
                 introduce_ids=np.array(introduce[j], dtype=np.int32),
                 introduce_poses_m=np.array([self.peers[m].pose_m for m in introduce[j]], dtype=float).reshape(-1, 2),
                 introduce_U=np.array([self.peers[m].nusc_U for m in introduce[j]], dtype=float),
-                handoff_cells=cells.astype(np.int32), handoff_weights=new_w[cells],
-                kept_cells=kept_cells, kept_weights_in_view=new_w[kept[in_sorted(kept, cur.sensors[j].fov)]],
-                attempt=cur.attempt)))
+                handoff_cells=h.handoff_cells, handoff_weights=h.handoff_weights, kept_cells=h.kept_cells,
+                kept_weights_in_view=h.kept_weights_in_view, attempt=cur.attempt,
+                payload=pack_payloads({"filter": h.payload} if h.payload is not None else {}))))
         return out
 
     # ---------------------------------------------------- HANDOFFS: then
     def after_handoffs(self) -> None:
         """Merge the hand-offs (in sender order), drop occupied cells, add birth once per cell (Eq. 1)."""
-        cur, k = self.cur, self.k
-        links = sorted(k.links.links)
-        k.phd.merge_handoffs([cur.got[(LinkUpdate, j)] for j in links], k.map.states)
-        born = k.phd.birth_cells(k.map.states, k.owner, self.id,
-                                 {j: cur.got[(LinkUpdate, j)].kept_cells for j in links}, cur.kept)
-        k.phd.weights[born] += self.model.birth_per_step
+        cur, k, kind = self.cur, self.k, self.target_filter.payload_type
+        updates = [(j, lu, self._payload_of(lu, "filter", kind))
+                   for j in sorted(k.links.links) for lu in (cur.got[(LinkUpdate, j)],)]
+        k.filter.merge(updates, k.map.states, k.owner, self.id)
 
     # --------------------------------------------------- CORRECTOR: then
     def after_corrector(self) -> list[Outgoing]:
@@ -662,10 +658,11 @@ class RobotCore:
         update_links(k.links, self.id, cur.step, k.pose_m, {j: cur.got[(LinkUpdate, j)] for j in k.links.links},
                      self.config.link_range_m, self.config.link_hold_steps, self.of_team, self._refuse)
         # The mirror for the next step's links: the mass this robot begins the next step with.
-        held = np.flatnonzero(k.phd.held)
+        cells, weights, payload = k.filter.checkpoint()
         cur.next_links = tuple(sorted(k.links.links))
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(cur.next_links, dtype=np.int32),
-                        cells=held.astype(np.int32), weights=k.phd.weights[held], attempt=cur.attempt)
+                        cells=cells, weights=weights, attempt=cur.attempt,
+                        payload=pack_payloads({"filter": payload} if payload is not None else {}))
         return [(j, cp) for j in cur.next_links]
 
     def _nusc(self) -> float:
@@ -678,7 +675,7 @@ class RobotCore:
         """
         cur, cfg = self.cur, self.config
         fov = cur.sensors[self.id].fov
-        view = [self.weights[fov[self.held[fov]]]]
+        view = [self.k.filter.view(fov)]
         for j in sorted(self.links):
             lu = cur.got.get((LinkUpdate, j))
             if lu is not None and lu.kept_weights_in_view.size:
@@ -689,14 +686,10 @@ class RobotCore:
         """U_i before the first diagram (the initialisation of Algorithm 1): from the uniform prior over F_i
         updated by this robot's first measurements alone (Eq. 2 with one sensor), which any robot can
         compute by itself, so the step-0 power diagram is weighted by what each robot sees."""
-        r, model = self.cur.reading, self.model
+        r = self.cur.reading
         seen = np.asarray(r.seen_cells, dtype=np.int64)
         fov = np.sort(seen[np.asarray(r.seen_states) == FREE])
-        Z = np.asarray(r.detections_m, dtype=float).reshape(-1, 2)
-        in_view = np.zeros(self.geometry.size, dtype=bool)
-        in_view[fov] = True
-        prior = np.where(in_view, model.prior_per_cell, 0.0).reshape(self.geometry.shape)
-        w = phdlib.update_grid(model, in_view.reshape(self.geometry.shape), prior, fov, Z).reshape(-1)[fov]
+        w = self.k.filter.initial_view(fov, np.asarray(r.detections_m, dtype=float).reshape(-1, 2))
         return planner.nusc(w, self.config.p_d, self.config.nusc_mu)[2]
 
     def _plan(self) -> np.ndarray:
@@ -725,9 +718,7 @@ class RobotCore:
         holds its peak, with the mass of both sides.
         """
         cur, cfg, k = self.cur, self.config, self.k
-        cells, weights, own_cells = self.estimate_input()
-        pos, mass = phdlib.extract_estimates(self.geometry, cells, weights, min_mass=cfg.estimate_min_mass,
-                                             owned_cells=own_cells)
+        pos, mass = k.filter.estimates(k.map.states, k.links.neighbours, cfg.estimate_min_mass)
         cur.result = StepResult(
             step=cur.step,
             command=MotionCommand(step=cur.step, robot=self.id, waypoint_m=np.asarray(cur.waypoint_m, dtype=float),
@@ -740,7 +731,7 @@ class RobotCore:
 
     def estimate_input(self, halo_m: float = ESTIMATE_HALO_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What the estimates are extracted from: ``(cells, weights, own_cells)`` (agents.holdings)."""
-        return self.k.phd.estimate_input(self.states, self.neighbours, self.geometry, halo_m)
+        return self.k.filter.estimate_input(self.states, self.neighbours, halo_m)
 
     # ------------------------------------------------------------ accessors
     def layers(self) -> dict:
@@ -754,4 +745,4 @@ class RobotCore:
 
     def phd_grid(self) -> np.ndarray:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
-        return self.k.phd.phd_grid(self.states)
+        return self.k.filter.density(self.states)

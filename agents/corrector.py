@@ -30,10 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents import phd as phdlib
-from agents.holdings import PhdHoldings
 from agents.step import Outgoing, Sensor
-from protocol.grid import FREE
 from protocol.messages import PartialNormaliser, TotalNormaliser
 
 
@@ -67,12 +64,15 @@ class IteratedCorrector:
         self.totals_in[msg.sender] = msg
         return ""
 
-    def run(self, model: phdlib.PhdModel, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings,
-            states: np.ndarray) -> list[Outgoing]:
-        """Apply the sensors as far as the normalisers that have come allow (the module's table)."""
+    def run(self, flt, sensors: dict[int, Sensor], links: set[int], states: np.ndarray) -> list[Outgoing]:
+        """Apply the sensors as far as the normalisers that have come allow (the module's table).
+
+        ``flt`` is the robot's target filter (:class:`agents.plugins.TargetFilter`),
+        which computes its shares and applies the update to what it holds.
+        """
         out: list[Outgoing] = []
         if self.held_cells is None:
-            self.held_cells = np.flatnonzero(phd.held & (states.reshape(-1) == FREE))
+            self.held_cells = flt.corrector_cells(states)
         cells = self.held_cells
         while self.cursor < len(self.order):
             sid = self.order[self.cursor]
@@ -80,12 +80,11 @@ class IteratedCorrector:
             if len(s.Z) == 0:
                 eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
             elif sid != self.me:  # a link's
-                touches = _touches(s, phd)
+                touches = flt.touches(s.fov)
                 if sid not in self.partials_sent:
-                    part = phdlib.partial_normalisers(model, cells, phd.weights[cells], s.fov, s.Z)
                     out.append((sid, PartialNormaliser(step=self.step, sender=self.me, sensor=sid,
-                                                       eta_partial=part, holds_fov_cells=touches,
-                                                       attempt=self.attempt)))
+                                                       eta_partial=flt.partial(cells, s.fov, s.Z),
+                                                       holds_fov_cells=touches, attempt=self.attempt)))
                     self.partials_sent.add(sid)
                 if not touches:
                     self.cursor += 1
@@ -95,31 +94,30 @@ class IteratedCorrector:
                 eta = np.asarray(self.totals_in[sid].eta)
             else:  # its own
                 if self.own_partial is None:
-                    self.own_partial = phdlib.partial_normalisers(model, cells, phd.weights[cells], s.fov, s.Z)
+                    self.own_partial = flt.partial(cells, s.fov, s.Z)
                 if self.own_eta is None:
                     if not all(j in self.partials_in for j in links):
                         return out  # wait for every link's share
-                    out += self._send_total(model, s, links)
+                    out += self._send_total(flt, s, links)
                 eta = self.own_eta
-            if cells.size:
-                phd.weights[cells] = phdlib.apply_update(model, cells, phd.weights[cells], s.fov, s.Z, eta)
+            flt.apply(cells, s.fov, s.Z, eta)
             self.cursor += 1
         return out
 
-    def _send_total(self, model: phdlib.PhdModel, s: Sensor, links: set[int]) -> list[Outgoing]:
+    def _send_total(self, flt, s: Sensor, links: set[int]) -> list[Outgoing]:
         """This robot's own sensor: sum every share (in id order), Eq. (2)'s total, to the links holding F_s."""
         summed = self.own_partial.copy()
         for j in sorted(links):
             summed = summed + np.asarray(self.partials_in[j].eta_partial)
-        self.own_eta = phdlib.total_normalisers(model, s.area_m2, s.Z, summed)
+        self.own_eta = flt.total(s.area_m2, s.Z, summed)
         total = TotalNormaliser(step=self.step, sender=self.me, eta=self.own_eta, attempt=self.attempt)
         return [(j, total) for j in sorted(links) if self.partials_in[j].holds_fov_cells]
 
-    def done(self, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings) -> bool:
+    def done(self, sensors: dict[int, Sensor], links: set[int], flt) -> bool:
         """Every sensor applied, and every normaliser of the step sent and received (none arrives late)."""
-        return self.cursor >= len(self.order) and not self.missing(sensors, links, phd)
+        return self.cursor >= len(self.order) and not self.missing(sensors, links, flt)
 
-    def missing(self, sensors: dict[int, Sensor], links: set[int], phd: PhdHoldings) -> set[tuple[int, str]]:
+    def missing(self, sensors: dict[int, Sensor], links: set[int], flt) -> set[tuple[int, str]]:
         """The normalisers this robot still waits for: ``(robot, kind)``."""
         out = set()
         own = sensors.get(self.me)
@@ -127,11 +125,7 @@ class IteratedCorrector:
             out |= {(j, PartialNormaliser.KIND) for j in links if j not in self.partials_in}
         for j in links:
             s = sensors.get(j)
-            if s is not None and len(s.Z) and _touches(s, phd) and j not in self.totals_in:
+            if s is not None and len(s.Z) and flt.touches(s.fov) and j not in self.totals_in:
                 out.add((j, TotalNormaliser.KIND))
         return out
 
-
-def _touches(s: Sensor, phd: PhdHoldings) -> bool:
-    """Whether this robot holds a cell of sensor ``s``'s field of view."""
-    return bool(s.fov.size) and bool(phd.held[s.fov].any())

@@ -24,14 +24,14 @@ between robots by hand-off, so mass is never duplicated or lost:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
 
 from agents import phd as phdlib
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
-from protocol.messages import LinkUpdate
 
 #: How far beyond its own cells a robot looks at its neighbours' PHD when it extracts estimates [m]:
 #: the ``region_radius_m`` (2 m) plus the ``merge_radius_m`` (1 m) of ``phd.extract_estimates``.
@@ -40,42 +40,80 @@ ESTIMATE_HALO_M = 3.0
 
 @dataclass
 class Mirror:
-    """A link's PHD mass as it begins ``step`` (its Checkpoint), and its links of that step."""
+    """A link's target filter as it begins ``step`` (its Checkpoint), and its links of that step."""
 
     step: int
     links: tuple[int, ...]
     cells: np.ndarray
     weights: np.ndarray
+    payload: object = None  # the filter's own payload in the Checkpoint (None for the grid PHD)
 
 
-@dataclass
-class PhdHoldings:
-    """The cells a robot holds (``held``) with their PHD mass (``weights``, flat), and its links' mirrors."""
+class HandOff(NamedTuple):
+    """What a robot's filter tells one link in its LinkUpdate (the fields of that name)."""
 
-    weights: np.ndarray
-    held: np.ndarray
-    mirrors: dict[int, Mirror] = field(default_factory=dict)  # link -> its latest Checkpoint
-    mass_adopted: float = 0.0  # over the run: mass taken over from dead robots' mirrors
+    handoff_cells: np.ndarray  # the cells that left this robot's cell for the link's, with their mass
+    handoff_weights: np.ndarray
+    kept_cells: np.ndarray  # every cell this robot keeps (the same array for every link)
+    kept_weights_in_view: np.ndarray  # their mass in the link's field of view, in kept_cells order (its NUSC)
+    payload: object = None  # the filter's own payload (None for the grid PHD)
 
-    @classmethod
-    def empty(cls, n_cells: int) -> PhdHoldings:
-        return cls(np.zeros(n_cells), np.zeros(n_cells, dtype=bool))
 
-    def copy(self) -> PhdHoldings:
+class GridPhd:
+    """The paper's target filter (``robot.filter = "phd"``): the grid PHD of the cells a robot holds.
+
+    ``held`` (flat, bool) are the cells it holds, ``weights`` their PHD mass,
+    ``mirrors`` its links' latest Checkpoints. Built once per robot from its
+    settings (:meth:`agents.config.RobotConfig.phd_model`); a step tried
+    again starts from a :meth:`copy` (the model and the kernel cache, which
+    never change a result, are shared).
+    """
+
+    payload_type = None
+
+    def __init__(self, config, geometry: GridGeometry) -> None:
+        self.model = config.phd_model(geometry)
+        self.kernels = phdlib.KernelCache(max_entries=2)
+        self.geometry = geometry
+        self.weights = np.zeros(geometry.size)
+        self.held = np.zeros(geometry.size, dtype=bool)
+        self.mirrors: dict[int, Mirror] = {}  # link -> its latest Checkpoint
+        self.mass_adopted = 0.0  # over the run: mass taken over from dead robots' mirrors
+        self._kept: np.ndarray | None = None  # this step's kept cells (the held array itself, see hand_offs)
+
+    def copy(self) -> GridPhd:
+        other = object.__new__(type(self))
+        other.model, other.kernels, other.geometry = self.model, self.kernels, self.geometry
         # Mirrors are replaced, never changed in place: a copy of the dict keeps them as they are.
-        return PhdHoldings(self.weights.copy(), self.held.copy(), dict(self.mirrors), self.mass_adopted)
+        other.weights, other.held, other.mirrors = self.weights.copy(), self.held.copy(), dict(self.mirrors)
+        other.mass_adopted, other._kept = self.mass_adopted, None
+        return other
 
     @property
     def mass(self) -> float:
         """The PHD mass held (the expected number of targets, unknown cells included)."""
         return float(self.weights.sum())
 
-    def take_initial(self, owner_flat: np.ndarray, me: int, prior_per_cell: float) -> None:
+    @property
+    def prior_view_mass(self) -> float:
+        """The prior PHD mass of one cell (what NUSC starts from before any step)."""
+        return self.model.prior_per_cell
+
+    def initial_view(self, fov: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """The PHD over the field of view ``fov`` before the first diagram: the uniform prior updated by this
+        robot's first measurements alone (Eq. 2 with one sensor), which any robot can compute by itself."""
+        model, g = self.model, self.geometry
+        in_view = np.zeros(g.size, dtype=bool)
+        in_view[fov] = True
+        prior = np.where(in_view, model.prior_per_cell, 0.0).reshape(g.shape)
+        return phdlib.update_grid(model, in_view.reshape(g.shape), prior, fov, Z).reshape(-1)[fov]
+
+    def take_initial(self, owner_flat: np.ndarray, me: int) -> None:
         """The initial holdings: every cell this robot owns in its step-0 diagram, with the prior mass."""
         self.held[:] = owner_flat == me
-        self.weights[:] = np.where(self.held, prior_per_cell, 0.0)
+        self.weights[:] = np.where(self.held, self.model.prior_per_cell, 0.0)
 
-    def predict(self, model: phdlib.PhdModel, kernels: phdlib.KernelCache, states: np.ndarray):
+    def predict(self, states: np.ndarray):
         """Predict (Eq. 1, without birth) the mass held, in push form: K applied to its mass.
 
         Mass on unknown cells stays as it is. Returns the predicted mass
@@ -85,32 +123,45 @@ class PhdHoldings:
         free = flat_states == FREE
         held_free = self.held & free
         w = np.where(held_free, self.weights, 0.0)
-        pushed = kernels.push(model, free.reshape(states.shape), w, np.flatnonzero(held_free))
+        pushed = self.kernels.push(self.model, free.reshape(states.shape), w, np.flatnonzero(held_free))
         unknown_held = self.held & (flat_states == UNKNOWN)
         return np.where(unknown_held, self.weights, 0.0) + pushed, unknown_held | (pushed > 0)
 
-    def route(self, owner_flat: np.ndarray, me: int, new_w: np.ndarray, new_held: np.ndarray):
-        """Keep what this robot owns (or nobody else does); the rest goes to its owner.
+    def hand_offs(self, prediction, owner_flat: np.ndarray, me: int, views: dict[int, np.ndarray]) -> dict:
+        """Keep what this robot owns (or nobody else does); the rest goes to its owner: a HandOff per link.
 
-        Returns ``(kept, routed, routed_to)``: the flat cells kept, those
-        handed off and the robot each goes to. ``new_w`` keeps the mass of both.
+        ``prediction``: :meth:`predict`'s; ``views``: each link's field of
+        view of this step (sorted flat cells), for its NUSC.
         """
+        new_w, new_held = prediction
         route = new_held & (owner_flat != me) & (owner_flat >= 0)
         keep = new_held & ~route
         routed = np.flatnonzero(route)
+        routed_to = owner_flat[routed]
         self.held = keep
+        # The same array: the hand-offs merged into it later count as kept for the birth rule.
+        self._kept = self.held
         self.weights = np.where(keep, new_w, 0.0)
-        return np.flatnonzero(keep), routed, owner_flat[routed]
+        kept = np.flatnonzero(keep)
+        kept_cells = kept.astype(np.int32)
+        out = {}
+        for j, fov in views.items():
+            cells = routed[routed_to == j]
+            out[j] = HandOff(cells.astype(np.int32), new_w[cells], kept_cells, new_w[kept[in_sorted(kept, fov)]])
+        return out
 
-    def merge_handoffs(self, updates: list[LinkUpdate], states: np.ndarray) -> None:
-        """Add the hand-offs (in sender order, so sums are reproducible) and drop the occupied cells."""
-        for h in updates:
+    def merge(self, updates: list, states: np.ndarray, owner_flat: np.ndarray, me: int) -> None:
+        """The links' hand-offs ``[(link, LinkUpdate, payload)]`` in link order: their mass added (so sums are
+        reproducible), occupied cells dropped, then the birth b(x) of Eq. (1) once per cell across the team."""
+        for _j, h, _payload in updates:
             cells = np.asarray(h.handoff_cells, dtype=np.int64)
             np.add.at(self.weights, cells, np.asarray(h.handoff_weights))
             self.held[cells] = True
         occupied = states.reshape(-1) == OCCUPIED
         self.weights[occupied] = 0.0
         self.held[occupied] = False
+        born = self.birth_cells(states, owner_flat, me, {j: h.kept_cells for j, h, _ in updates}, self._kept)
+        self.weights[born] += self.model.birth_per_step
 
     def birth_cells(self, states: np.ndarray, owner_flat: np.ndarray, me: int, kept_by_link: dict,
                     kept: np.ndarray) -> np.ndarray:
@@ -132,6 +183,34 @@ class PhdHoldings:
             born[theirs[(j < me) | ~kept[theirs]]] = False
         return born
 
+    # The iterated corrector's share (agents.corrector), Eq. (2), over the cells it holds.
+    def corrector_cells(self, states: np.ndarray) -> np.ndarray:
+        """The cells the corrector updates: the known free cells held (fixed through the corrector)."""
+        return np.flatnonzero(self.held & (states.reshape(-1) == FREE))
+
+    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        return phdlib.partial_normalisers(self.model, cells, self.weights[cells], fov, Z)
+
+    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray) -> np.ndarray:
+        return phdlib.total_normalisers(self.model, area_m2, Z, summed)
+
+    def apply(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray, eta: np.ndarray) -> None:
+        if cells.size:
+            self.weights[cells] = phdlib.apply_update(self.model, cells, self.weights[cells], fov, Z, eta)
+
+    def touches(self, fov: np.ndarray) -> bool:
+        """Whether this robot holds a cell of a field of view ``fov``."""
+        return bool(fov.size) and bool(self.held[fov].any())
+
+    def view(self, fov: np.ndarray) -> np.ndarray:
+        """The mass it holds on the cells of its field of view ``fov`` (its part of NUSC, Eqs. 5-7)."""
+        return self.weights[fov[self.held[fov]]]
+
+    def checkpoint(self) -> tuple[np.ndarray, np.ndarray, object]:
+        """``(cells, weights, payload)`` of its Checkpoint: all it holds (its links' mirror of it)."""
+        held = np.flatnonzero(self.held)
+        return held.astype(np.int32), self.weights[held], None
+
     def adopt(self, dead: int, me: int, is_live) -> float | None:
         """Robot ``dead`` died: if this robot is the lowest-id live robot of its links, take over the mass
         ``dead`` began the step with (its mirror). Returns that mass, or None if it is not this robot's."""
@@ -148,7 +227,13 @@ class PhdHoldings:
         self.mass_adopted += mass
         return mass
 
-    def estimate_input(self, states: np.ndarray, neighbours, geometry: GridGeometry,
+    def estimates(self, states: np.ndarray, neighbours, min_mass: float) -> tuple[np.ndarray, np.ndarray]:
+        """The targets it reports: the peaks of the PHD it holds plus its cell neighbours' near its cells
+        (their Checkpoint of this step), among its own cells (:func:`agents.phd.extract_estimates`)."""
+        cells, weights, own_cells = self.estimate_input(states, neighbours)
+        return phdlib.extract_estimates(self.geometry, cells, weights, min_mass=min_mass, owned_cells=own_cells)
+
+    def estimate_input(self, states: np.ndarray, neighbours,
                        halo_m: float = ESTIMATE_HALO_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What the estimates are extracted from: ``(cells, weights, own_cells)``.
 
@@ -157,7 +242,7 @@ class PhdHoldings:
         estimates are the peaks among ``own_cells``, so a target on a cell
         border is reported once, by the robot that holds its peak.
         """
-        g = geometry
+        g = self.geometry
         free = states.reshape(-1) == FREE
         own = self.held & free
         own_cells = np.flatnonzero(own)
@@ -171,8 +256,8 @@ class PhdHoldings:
             weights.append(np.asarray(m.weights)[keep])
         return np.concatenate(cells), np.concatenate(weights), cells[0]
 
-    def phd_grid(self, states: np.ndarray) -> np.ndarray:
-        """The PHD mass held on known free cells, as an (ny, nx) grid."""
+    def density(self, states: np.ndarray) -> np.ndarray:
+        """The PHD mass held on known free cells, as an (ny, nx) grid (the planner's, the recording's)."""
         free_held = self.held & (states.reshape(-1) == FREE)
         return np.where(free_held, self.weights, 0.0).reshape(states.shape)
 

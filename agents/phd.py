@@ -702,36 +702,12 @@ def extract_estimates(
     order = np.argsort(c, kind="stable")
     c, w = c[order], w[order]
     ixy = geometry.unflat(c)
-    lo = ixy.min(axis=0)
-    hi = ixy.max(axis=0)
-    shape = (int(hi[1] - lo[1]) + 3, int(hi[0] - lo[0]) + 3)
-    wgrid = np.full(shape, -np.inf)
-    igrid = np.full(shape, np.iinfo(np.int64).max, dtype=np.int64)
-    ly, lx = ixy[:, 1] - lo[1] + 1, ixy[:, 0] - lo[0] + 1
-    wgrid[ly, lx] = w
-    igrid[ly, lx] = c
-    is_peak = w >= peak_density_m2 * geometry.resolution_m**2
-    for dx, dy in _MOVES:
-        wn = wgrid[ly + dy, lx + dx]
-        inb = igrid[ly + dy, lx + dx]
-        is_peak &= (w > wn) | ((w == wn) & (c < inb))
-    peaks = np.flatnonzero(is_peak)
+    peaks = _peaks(c, w, ixy, peak_density_m2 * geometry.resolution_m**2)
     if peaks.size == 0:
         return empty
-    peaks = peaks[np.lexsort((c[peaks], -w[peaks]))]  # strongest first
     centres = geometry.cell_to_world(ixy)
-    kept: list[int] = []
-    for p in peaks:
-        if all(np.sum((centres[p] - centres[k]) ** 2) > merge_radius_m**2 for k in kept):
-            kept.append(int(p))
-    seeds = np.asarray(kept)
-    d2 = np.sum((centres[:, None, :] - centres[None, seeds, :]) ** 2, axis=-1)
-    label = np.argmin(d2, axis=1)  # first minimum = the stronger seed
-    inside = d2[np.arange(c.size), label] <= region_radius_m**2
-    label = np.where(inside, label, seeds.size)
-    mass = np.bincount(label, weights=w, minlength=seeds.size + 1)[: seeds.size]
-    sx = np.bincount(label, weights=w * centres[:, 0], minlength=seeds.size + 1)[: seeds.size]
-    sy = np.bincount(label, weights=w * centres[:, 1], minlength=seeds.size + 1)[: seeds.size]
+    seeds = _suppress_near_peaks(centres, peaks, merge_radius_m)
+    mass, sx, sy = _grow_regions(centres, w, seeds, region_radius_m)
     owned = None if owned_cells is None else np.asarray(owned_cells, dtype=np.int64).reshape(-1)
     pos, masses = [], []
     for k, s in enumerate(seeds):
@@ -747,3 +723,48 @@ def extract_estimates(
     if not pos:
         return empty
     return np.asarray(pos), np.asarray(masses)
+
+
+def _peaks(c, w, ixy, min_weight: float) -> np.ndarray:
+    """Rule 1 of :func:`extract_estimates`: the indices into ``c`` (sorted cells, weights ``w``, grid
+    indices ``ixy``) of the cells of weight at least ``min_weight`` that beat every held 8-neighbour,
+    strongest first (ties to the lower cell)."""
+    lo = ixy.min(axis=0)
+    hi = ixy.max(axis=0)
+    shape = (int(hi[1] - lo[1]) + 3, int(hi[0] - lo[0]) + 3)  # the cells' bounding box and a border
+    wgrid = np.full(shape, -np.inf)
+    igrid = np.full(shape, np.iinfo(np.int64).max, dtype=np.int64)
+    ly, lx = ixy[:, 1] - lo[1] + 1, ixy[:, 0] - lo[0] + 1
+    wgrid[ly, lx] = w
+    igrid[ly, lx] = c
+    is_peak = w >= min_weight
+    for dx, dy in _MOVES:
+        wn = wgrid[ly + dy, lx + dx]
+        inb = igrid[ly + dy, lx + dx]
+        is_peak &= (w > wn) | ((w == wn) & (c < inb))
+    peaks = np.flatnonzero(is_peak)
+    return peaks[np.lexsort((c[peaks], -w[peaks]))]
+
+
+def _suppress_near_peaks(centres, peaks, merge_radius_m: float) -> np.ndarray:
+    """Rule 2 of :func:`extract_estimates`: the ``peaks`` (strongest first) kept, in order, dropping each
+    within ``merge_radius_m`` of one kept before it."""
+    kept: list[int] = []
+    for p in peaks:
+        if all(np.sum((centres[p] - centres[k]) ** 2) > merge_radius_m**2 for k in kept):
+            kept.append(int(p))
+    return np.asarray(kept)
+
+
+def _grow_regions(centres, w, seeds, region_radius_m: float):
+    """Rule 3 of :func:`extract_estimates`: each cell (centre ``centres``, weight ``w``) within
+    ``region_radius_m`` of a seed joins the nearest (ties to the stronger, the earlier in ``seeds``);
+    per seed, ``(mass, sum of w x, sum of w y)`` of its region."""
+    d2 = np.sum((centres[:, None, :] - centres[None, seeds, :]) ** 2, axis=-1)
+    label = np.argmin(d2, axis=1)  # first minimum = the stronger seed
+    inside = d2[np.arange(len(centres)), label] <= region_radius_m**2
+    label = np.where(inside, label, seeds.size)  # the cells of no region: one more label, cut off below
+    mass = np.bincount(label, weights=w, minlength=seeds.size + 1)[: seeds.size]
+    sx = np.bincount(label, weights=w * centres[:, 0], minlength=seeds.size + 1)[: seeds.size]
+    sy = np.bincount(label, weights=w * centres[:, 1], minlength=seeds.size + 1)[: seeds.size]
+    return mass, sx, sy

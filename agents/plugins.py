@@ -1,14 +1,15 @@
-"""The plug-in points of a robot: the goal rule (planner) and the partition, with the paper's as built-ins.
+"""The plug-in points of a robot: the goal rule, the partition and the target filter, the paper's built in.
 
-A researcher who tries a new planner or partition writes one class and
-names it in the scenario, by a built-in name or as ``module:Class``::
+A researcher who tries a new planner, partition or filter writes one class
+and names it in the scenario, by a built-in name or as ``module:Class``::
 
     [robot]
     planner = "mypkg.plans:Greedy"      # built-in: "paper" (Algorithm 1)
     partition = "voronoi"               # built-ins: "power" (NUSC, Eq. 8), "voronoi"
+    filter = "mypkg.filters:Tracks"     # built-in: "phd" (the grid PHD, Dames 2020)
 
-The class is built once per robot with the robot's :class:`RobotConfig`
-(``cls(config)``) and must keep no state between calls: a step that is tried
+A planner or partition class is built once per robot with the robot's
+:class:`RobotConfig` (``cls(config)``) and must keep no state between calls: a step that is tried
 again (a robot died before the world moved) calls it again with the same
 inputs, and must get the same answer. What it wants its links to know goes
 in its :class:`Plan`'s ``payload``: a typed :class:`~protocol.messages.Payload`
@@ -16,12 +17,21 @@ the core sends in its next RobotState and its links receive, validated, in
 their :class:`NeighbourPlan`. So a plug-in needs no new wire kind, and a bad
 payload from a peer reaches it as ``None`` (the core records why).
 
-Every robot of a team runs the same plug-ins (the scenario's). The
-interfaces are :class:`Planner` and :class:`Partition`; the same core runs
-them in a robot process and in memory, so a plug-in that works in one works
-in the other (``tests/test_plugins.py`` runs an example through both, with a
-robot killed). The target filter is the paper's grid PHD (:mod:`agents.phd`)
-and is not yet a plug-in point.
+A target filter is built with ``cls(config, geometry)`` and *is* state:
+what the robot holds of the team's targets. The core calls it at fixed
+points of the step (:class:`TargetFilter`) and keeps the copy a step that is
+tried again starts from (:meth:`TargetFilter.copy`). What it exchanges
+travels in the existing messages: the per-cell mass of the hand-offs, the
+kept cells and the Checkpoints in their fields (the framework's common
+currency: NUSC and the tracking goal are defined on a per-cell target
+density), the per-measurement normalisers of the iterated corrector, and
+anything else (tracks, labels) as its typed payload (``payload_type``) in
+LinkUpdate and Checkpoint.
+
+Every robot of a team runs the same plug-ins (the scenario's). The same
+core runs them in a robot process and in memory, so a plug-in that works in
+one works in the other (``tests/test_plugins.py`` runs an example through
+both, with a robot killed).
 """
 
 from __future__ import annotations
@@ -130,13 +140,87 @@ class Partition(Protocol):
     def diagram(self, graph: FreeSpaceGraph, sites: Sites, radii_m: np.ndarray) -> PowerDiagram: ...
 
 
+# ------------------------------------------------------------------ filter
+@runtime_checkable
+class TargetFilter(Protocol):
+    """A distributed target filter over the robots' cells; the built-in is :class:`agents.holdings.GridPhd`.
+
+    Its state is what this robot holds: ``held`` (flat bool, the cells it
+    holds), ``weights`` (flat, its target mass per cell), ``mirrors`` (link
+    -> :class:`agents.holdings.Mirror`, the links' latest Checkpoints, kept
+    so that a dead robot's mass is taken over) and ``mass_adopted``. The
+    core calls, in the order of a step (``docs/design.md``):
+
+    - at step 0: ``initial_view(fov, Z)`` (its density over F_i after its own
+      first measurements, for the first NUSC), ``take_initial(owner, me)``
+      (it holds its step-0 cell);
+    - STATES done: ``predict(states)``, then ``hand_offs(prediction, owner,
+      me, views)`` -> link -> :class:`agents.holdings.HandOff` (what leaves
+      its cell for each link's, what it keeps, its mass in the link's view);
+    - HANDOFFS done: ``merge([(link, LinkUpdate, payload)], states, owner, me)``
+      (in link order; birth, if any, here);
+    - CORRECTOR (:mod:`agents.corrector`, Eq. 2 sensor by sensor):
+      ``corrector_cells(states)``, ``touches(fov)``, ``partial(cells, fov, Z)``
+      -> per-measurement shares, ``total(area_m2, Z, summed)`` -> normalisers,
+      ``apply(cells, fov, Z, eta)``;
+    - after it: ``view(fov)`` (its mass on its field of view, for NUSC),
+      ``checkpoint()`` -> ``(cells, weights, payload)``;
+    - ESTIMATES done: ``estimates(states, neighbours, min_mass)`` ->
+      ``(positions (K, 2) [m], weights (K,))``, the targets it reports (once
+      across the team);
+    - a death: ``adopt(dead, me, is_live)``; the planner and recording:
+      ``density(states)`` (ny, nx), ``mass``, ``prior_view_mass``.
+    """
+
+    payload_type: ClassVar[type[Payload] | None]
+    held: np.ndarray
+    weights: np.ndarray
+    mirrors: dict
+    mass_adopted: float
+    mass: float
+    prior_view_mass: float
+
+    def copy(self) -> TargetFilter: ...
+
+    def initial_view(self, fov: np.ndarray, Z: np.ndarray) -> np.ndarray: ...
+
+    def take_initial(self, owner_flat: np.ndarray, me: int) -> None: ...
+
+    def predict(self, states: np.ndarray) -> object: ...
+
+    def hand_offs(self, prediction: object, owner_flat: np.ndarray, me: int, views: dict) -> dict: ...
+
+    def merge(self, updates: list, states: np.ndarray, owner_flat: np.ndarray, me: int) -> None: ...
+
+    def corrector_cells(self, states: np.ndarray) -> np.ndarray: ...
+
+    def touches(self, fov: np.ndarray) -> bool: ...
+
+    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> np.ndarray: ...
+
+    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray) -> np.ndarray: ...
+
+    def apply(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray, eta: np.ndarray) -> None: ...
+
+    def view(self, fov: np.ndarray) -> np.ndarray: ...
+
+    def checkpoint(self) -> tuple: ...
+
+    def adopt(self, dead: int, me: int, is_live) -> float | None: ...
+
+    def estimates(self, states: np.ndarray, neighbours, min_mass: float) -> tuple: ...
+
+    def density(self, states: np.ndarray) -> np.ndarray: ...
+
+
 # ------------------------------------------------------------------ loading
 #: The built-ins of each role, by the names a scenario uses.
 BUILT_IN: dict[str, dict[str, str]] = {
     "planner": {"paper": "agents.planner:PaperPlanner"},
     "partition": {"power": "agents.partition:NuscPowerPartition", "voronoi": "agents.partition:VoronoiPartition"},
+    "filter": {"phd": "agents.holdings:GridPhd"},
 }
-_INTERFACES: dict[str, type] = {"planner": Planner, "partition": Partition}
+_INTERFACES: dict[str, type] = {"planner": Planner, "partition": Partition, "filter": TargetFilter}
 
 
 def resolve(role: str, spec: str) -> type:
@@ -169,8 +253,12 @@ def resolve(role: str, spec: str) -> type:
 
 
 def _members(interface: type) -> list[str]:
-    """The public methods and attributes an implementation of ``interface`` must have."""
-    return sorted(n for n in (*vars(interface), *getattr(interface, "__annotations__", {})) if not n.startswith("_"))
+    """The methods and class attributes an implementation of ``interface`` must have (its instance
+    attributes are set by its constructor, so a class cannot be checked for them)."""
+    notes = getattr(interface, "__annotations__", {})
+    class_vars = [n for n, t in notes.items() if str(t).startswith("ClassVar")]
+    return sorted(n for n in (*vars(interface), *class_vars) if not n.startswith("_") and n not in notes
+                  or n in class_vars)
 
 
 def check_plan(plan: object, planner: object, step: int) -> Plan:

@@ -140,7 +140,6 @@ class StepState:
     links_at_start: tuple[int, ...] = ()  # the links messages of this step may go to
     got: dict = field(default_factory=dict)  # (kind, sender) -> message, phases STATES and HANDOFFS
     sensors: dict[int, Sensor] = field(default_factory=dict)  # own and links' sensors of this step
-    kept: np.ndarray | None = None  # the cells it held after its prediction and did not route away
     waypoint_m: np.ndarray | None = None  # Algorithm 1's next waypoint, once the corrector is done
     neighbours: tuple[int, ...] = ()  # the cell neighbours of this step's diagram
     next_links: tuple[int, ...] = ()  # the links of the next step (where the Checkpoint went)

@@ -1,4 +1,4 @@
-"""The plug-in points (agents.plugins): a researcher's planner or partition in the same fleet.
+"""The plug-in points (agents.plugins): a researcher's planner, partition or filter in the same fleet.
 
 - Conformance: every planner (the paper's and the example's) and every
   partition, built-in or not, keeps the interface's rules on a real step.
@@ -6,8 +6,9 @@
   name that leads nowhere is one clear ConfigError.
 - Payloads: a plug-in's typed payload travels in RobotState, is validated
   like a message, and a bad one reaches the neighbour as None.
-- The example (tests/plugins/greedy.py) runs through both engines, with a
-  robot killed, and both give the same results to the byte.
+- The examples (tests/plugins/: a greedy planner, a grid PHD that notes its
+  mass in payloads) run through both engines, with a robot killed, and both
+  give the same results to the byte.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ ROOT = TESTS.parent
 GREEDY = "plugins.greedy:GreedyPlanner"
 
 
-def _mission(planner: str = "paper", partition: str = "power", steps: int = 12, robots: int = 4):
+def _mission(planner: str = "paper", partition: str = "power", steps: int = 12, robots: int = 4,
+             target_filter: str = "phd"):
     """The world and in-memory cores of a small seeded mission after ``steps`` steps."""
     from deploy import scenario as scen
     from deploy.inmemory import InMemoryRun
@@ -44,7 +46,7 @@ def _mission(planner: str = "paper", partition: str = "power", steps: int = 12, 
     from world.sim import World
 
     sc = scen.with_overrides(scen.Scenario(), mission=dict(map="procedural:3", robots=robots, targets=4, seed=3),
-                             robot=dict(planner=planner, partition=partition))
+                             robot=dict(planner=planner, partition=partition, filter=target_filter))
     sc, _ = scen.resolve_map(sc)
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
@@ -144,8 +146,8 @@ def test_a_neighbours_bad_payload_reaches_the_planner_as_none_and_the_step_goes_
     good = _last_state(cores[j], 0)
     bad = dataclasses.replace(good, payload=np.frombuffer(b"\x81\xa7planner\x92\xacgreedy_claim\x80", np.uint8))
     before = core.rejections
-    assert core._planner_payload_of(j, good) is not None
-    assert core._planner_payload_of(j, bad) is None  # missing field goal_m
+    assert core._payload_of(good, "planner", GreedyClaim) is not None
+    assert core._payload_of(bad, "planner", GreedyClaim) is None  # missing field goal_m
     assert core.rejections == before + 1 and "goal_m: missing field" in core.rejected[-1]
 
 
@@ -169,22 +171,60 @@ def test_a_planner_that_breaks_the_rules_is_named():
         plugins.check_plan(plugins.Plan(np.zeros(2), 1, 0.0, GreedyClaim(np.zeros(2))), Bad(), 4)
 
 
-def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
-    # Six robots for 60 s with robot 2 killed at step 11, through the robot processes (two robots each,
-    # a whole process killed) and in memory: the same files, byte for byte.
-    scenario = tmp_path / "greedy.toml"
-    scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 6\ntargets = 6\nduration_s = 60.0\nseed = 4\n'
-                        f'[robot]\nplanner = "{GREEDY}"\n')
+def _both_engines(tmp_path: Path, scenario: Path, kill: str) -> dict[str, Path]:
+    """The output folders of ``scenario`` run with the fault ``kill`` through the robot processes (one robot
+    each) and in memory, with tests/ on the robots' PYTHONPATH (where the example plug-ins are)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS), os.environ.get("PYTHONPATH", "")])}
     outs = {}
     for engine, extra in [("processes", ["--agents-per-process", "1"]), ("inmemory", [])]:
         out = outs[engine] = tmp_path / engine
         res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--scenario", str(scenario), "--engine",
-                              engine, "--fault", "kill:2@11", "--out", str(out), *extra],
+                              engine, "--fault", kill, "--out", str(out), *extra],
                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
+    return outs
+
+
+def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
+    # Six robots for 60 s with robot 2 killed at step 11, through the robot processes (one robot each) and
+    # in memory: the same files, byte for byte.
+    scenario = tmp_path / "greedy.toml"
+    scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 6\ntargets = 6\nduration_s = 60.0\nseed = 4\n'
+                        f'[robot]\nplanner = "{GREEDY}"\n')
+    outs = _both_engines(tmp_path, scenario, "kill:2@11")
     for name in ("metrics.csv", "targets.csv"):
         assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
     s = json.loads((outs["processes"] / "summary.json").read_text())
     assert s["failed"] is None and [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 11)]
     assert s["scenario"]["robot"]["planner"] == GREEDY
+
+
+NOTED = "plugins.noted_phd:NotedPhd"
+
+
+def test_a_filter_plug_in_exchanges_its_payloads_and_keeps_the_interface():
+    from plugins.noted_phd import MassNote, NotedPhd
+
+    _, paper = _mission(steps=10)
+    _, noted = _mission(steps=10, target_filter=NOTED)
+    for i in paper:
+        flt = noted[i].target_filter
+        assert isinstance(flt, NotedPhd) and flt.notes_checked >= 10 * len(noted[i].links) > 0
+        assert all(isinstance(m.payload, MassNote) and m.payload.mass == pytest.approx(float(m.weights.sum()))
+                   for m in flt.mirrors.values()) and flt.mirrors
+        # Only the payloads are new: the grid PHD's targets, to the bit.
+        np.testing.assert_array_equal(noted[i].weights, paper[i].weights)
+        np.testing.assert_array_equal(noted[i].result.estimates.positions_m, paper[i].result.estimates.positions_m)
+    with pytest.raises(ConfigError, match="robot.filter: .*is no TargetFilter: it has no adopt"):
+        RobotConfig(filter="plugins.greedy:GreedyPlanner")
+
+
+def test_the_filter_plug_in_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
+    scenario = tmp_path / "noted.toml"
+    scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 5\ntargets = 5\nduration_s = 40.0\nseed = 2\n'
+                        f'[robot]\nfilter = "{NOTED}"\n')
+    outs = _both_engines(tmp_path, scenario, "kill:1@9")
+    for name in ("metrics.csv", "targets.csv"):
+        assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
+    s = json.loads((outs["processes"] / "summary.json").read_text())
+    assert s["failed"] is None and s["stalled"] is None and s["scenario"]["robot"]["filter"] == NOTED

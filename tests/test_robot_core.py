@@ -7,7 +7,7 @@ import pytest
 
 from agents.config import RobotConfig
 from agents.core import RobotCore
-from agents.holdings import PhdHoldings
+from agents.holdings import GridPhd
 from agents.planner import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
@@ -387,13 +387,13 @@ def test_birth_is_added_once_per_cell_while_diagrams_disagree():
     # its 60 steps happen to have none)
     run = InMemoryRun.create(World(grid, fleet_starts(grid, 12), seed=0), RobotConfig(birth_per_m2=1e-6))
     born = {}
-    rule = PhdHoldings.birth_cells
+    rule = GridPhd.birth_cells
 
     def spy(holdings, *args):
         born[id(holdings)] = b = rule(holdings, *args)
         return b
 
-    PhdHoldings.birth_cells = spy
+    GridPhd.birth_cells = spy
     twice = split = 0
     try:
         for _ in range(60):
@@ -404,7 +404,7 @@ def test_birth_is_added_once_per_cell_while_diagrams_disagree():
             twice += int((n > 1).sum())
             split += int((held > 1).sum())
     finally:
-        PhdHoldings.birth_cells = rule
+        GridPhd.birth_cells = rule
     # Cells held by two robots happen (split > 0: the test can fail; birth on every held cell would give
     # twice == split). Birth twice is left only between two robots whose cells touch unlinked, which the
     # link hold makes rare: measured 0 of 33 here.
@@ -418,11 +418,11 @@ def test_everything_a_step_changes_lives_in_the_knowledge_that_a_step_tried_agai
     run = _run()
     for _ in range(3):
         run.step()
-    fixed = {"id", "team_size", "geometry", "config", "planner", "partition", "model", "_kernels", "graphs"}
+    fixed = {"id", "team_size", "geometry", "config", "planner", "partition", "graphs"}
     step = {"cur", "early", "_at_step_start"}
     record = {"rejected", "rejections"}
     for core in run.router.cores.values():
         assert set(vars(core)) == fixed | step | record | {"k"}
         start = core._at_step_start
         assert start.step == core.cur.step and start.knowledge is not core.k
-        assert start.knowledge.map.states is not core.k.map.states and start.knowledge.phd.held is not core.held
+        assert start.knowledge.map.states is not core.k.map.states and start.knowledge.filter.held is not core.held

@@ -93,7 +93,6 @@ class RobotTask:
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
         self.taken_in_at = 0.0  # time.monotonic() of the last message taken in (progress) [s]
-        self.trajectory: list[np.ndarray] = []
         self.log = rec_mod.RobotLog(self.rec, self.core.geometry, self.id) if self.rec is not None else None
         self._last_step_done = -1
         self.finished = (-1, 0)  # the newest (step, attempt) this robot has commanded
@@ -242,6 +241,27 @@ class RobotTask:
             return True  # this try is done already (the world's reading is of it)
         if self.id in reading.retired.tolist():
             raise Retired(f"robot {self.id}: the world has retired it (step {tick.step})")
+        if not await self._start(reading):
+            return None
+        ended = await self._wait_for_end(tick, clock, reading)
+        if ended is not True:
+            return ended
+        r = self.core.result
+        t = time.thread_time()
+        self._publish(r, reading.attempt)
+        t2 = time.thread_time()
+        self.cpu_s["publish"] += t2 - t
+        if self.log is not None:
+            heavy = r.step % self.log_every == 0
+            self.log.add(self.core.pose_m, r, tick.time_s, rec_mod.robot_layers(self.core) if heavy else None)
+            if heavy:  # the steps so far
+                self.log.flush()
+        self.cpu_s["rerun"] += time.thread_time() - t2
+        return True
+
+    async def _start(self, reading) -> bool:
+        """Begin the step of ``reading`` in the core and send what it sends; False (after a pause) if the core
+        raised on the reading (it is then back where it was, ``RobotCore.start_step``)."""
         self.done.clear()
         t = time.thread_time()
         try:
@@ -249,11 +269,16 @@ class RobotTask:
         except Exception as e:  # the core is back where it was (start_step): ask again, after a pause
             self.bad_messages += 1
             self._dropped("reading the core refused", "robot %d: dropped its reading of step %d: the core raised "
-                          "%s: %s", self.id, tick.step, type(e).__name__, e, exc_info=True)
+                          "%s: %s", self.id, reading.step, type(e).__name__, e, exc_info=True)
             await asyncio.sleep(lockstep.QUERY_SLICE_S)
-            return None
+            return False
         self.cpu_s["core"] += time.thread_time() - t
         self.send(out)
+        return True
+
+    async def _wait_for_end(self, tick: ClockTick, clock: lockstep.Clock, reading) -> bool | None:
+        """Wait until the core has finished the try of ``reading`` (True), asking the robots it waits for
+        again while nothing comes; False if the world is gone, None if it begins the step again."""
         waited_s = 0.0
         report_s = 5.0
         quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
@@ -293,28 +318,18 @@ class RobotTask:
                 self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
                     WaitReport(step=tick.step, role="robot", id=self.id,
                                waiting_for=f"{what[:3900]} (waited {waited_s:.0f} s)")))
-        r = self.core.result
-        t = time.thread_time()
+        return True
+
+    def _publish(self, r, attempt: int) -> None:
+        """Publish the finished step's result ``r`` (estimates, status, then the command) and count the step."""
         self.bus.put(keys.est_key(self.run_id, self.id), codec.encode(r.estimates))
         status = self.core.status(self.messages_sent, self.bytes_sent)
         self.bus.put(keys.status_key(self.run_id, self.id), codec.encode(status))
         self.bus.put(keys.cmd_key(self.run_id, self.id), codec.encode(r.command))
-        self.finished = (r.step, reading.attempt)
+        self.finished = (r.step, attempt)
         if r.step != self._last_step_done:  # (a step tried again counts once)
             self.steps_done += 1
             self._last_step_done = r.step
-        t2 = time.thread_time()
-        self.cpu_s["publish"] += t2 - t
-        if self.log is not None:
-            heavy = r.step % self.log_every == 0
-            self.trajectory.append(self.core.pose_m.copy())
-            self.log.add(self.core.pose_m, r, tick.time_s, self.core.layers() if heavy else None)
-            if heavy:  # the steps so far; the path so far, thinned to at most ~500 points (re-logged each time)
-                self.log.flush()
-                path = np.array(self.trajectory)
-                rec_mod.log_trajectory(self.rec, self.core.geometry, self.id, path[:: max(1, len(path) // 500)])
-        self.cpu_s["rerun"] += time.thread_time() - t2
-        return True
 
 
 async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config: RobotConfig,
@@ -365,23 +380,28 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
         if rec is not None:
             for t in tasks.values():
                 try:
-                    t.log.flush()
+                    t.log.flush(rec_mod.robot_layers(t.core))  # the last steps, and the layers of the last
                 except Exception:  # never lose the rest of the recording over the last few rows
                     log.exception("robot %d: could not log its last steps", t.id)
             rec_mod.close_recording(rec)
         if stats_dir:
-            for i, t in tasks.items():
-                stats = dict(robot=i, steps=t.steps_done, messages_sent=t.messages_sent, bytes_sent=t.bytes_sent,
-                             sent_by_kind={k: list(v) for k, v in sorted(t.sent_by_kind.items())},
-                             cpu_s={k: round(v, 3) for k, v in t.cpu_s.items()},
-                             process_cpu_s=round(time.process_time(), 3),
-                             main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
-                             robots_in_process=len(tasks),
-                             bad_messages=t.bad_messages, rejected=t.core.rejections,
-                             resend_requests=t.resend_requests, resent=t.resent,
-                             fields_adopted=t.core.fields_adopted,
-                             faults=dict(t.faults.counts) if t.faults is not None else {},
-                             retired=retired)
-                (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
+            _write_stats(stats_dir, tasks, startup_cpu_s, retired)
     return {i: t.steps_done for i, t in tasks.items()}
+
+
+def _write_stats(stats_dir: str, tasks: dict[int, RobotTask], startup_cpu_s: float, retired: str) -> None:
+    """Write each robot's counters to ``<stats_dir>/robot-<id>.json``."""
+    for i, t in tasks.items():
+        stats = dict(robot=i, steps=t.steps_done, messages_sent=t.messages_sent, bytes_sent=t.bytes_sent,
+                     sent_by_kind={k: list(v) for k, v in sorted(t.sent_by_kind.items())},
+                     cpu_s={k: round(v, 3) for k, v in t.cpu_s.items()},
+                     process_cpu_s=round(time.process_time(), 3),
+                     main_thread_cpu_s=round(time.thread_time(), 3), startup_cpu_s=round(startup_cpu_s, 3),
+                     robots_in_process=len(tasks),
+                     bad_messages=t.bad_messages, rejected=t.core.rejections,
+                     resend_requests=t.resend_requests, resent=t.resent,
+                     fields_adopted=t.core.fields_adopted,
+                     faults=dict(t.faults.counts) if t.faults is not None else {},
+                     retired=retired)
+        (Path(stats_dir) / f"robot-{i}.json").write_text(json.dumps(stats))
 
