@@ -27,7 +27,7 @@ from agents import plugins
 from agents.config import RobotConfig
 from agents.core import RobotCore
 from agents.router import InMemoryRouter
-from plugins.greedy import GreedyClaim, GreedyPlanner
+from plugins.greedy import GreedyClaim
 from protocol.codec import decode, encode, pack_payloads, unpack_payload
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import RobotState
@@ -171,9 +171,10 @@ def test_a_planner_that_breaks_the_rules_is_named():
         plugins.check_plan(plugins.Plan(np.zeros(2), 1, 0.0, GreedyClaim(np.zeros(2))), Bad(), 4)
 
 
-def _both_engines(tmp_path: Path, scenario: Path, kill: str) -> dict[str, Path]:
-    """The output folders of ``scenario`` run with the fault ``kill`` through the robot processes (one robot
-    each) and in memory, with tests/ on the robots' PYTHONPATH (where the example plug-ins are)."""
+def _same_in_both_engines(tmp_path: Path, scenario: Path, kill: str) -> dict:
+    """Run ``scenario`` with the fault ``kill`` through the robot processes (one robot each) and in memory,
+    with tests/ on the robots' PYTHONPATH (where the example plug-ins are); check that both wrote the same
+    results, byte for byte, and return the process engine's summary."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS), os.environ.get("PYTHONPATH", "")])}
     outs = {}
     for engine, extra in [("processes", ["--agents-per-process", "1"]), ("inmemory", [])]:
@@ -182,7 +183,9 @@ def _both_engines(tmp_path: Path, scenario: Path, kill: str) -> dict[str, Path]:
                               engine, "--fault", kill, "--out", str(out), *extra],
                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
-    return outs
+    for name in ("metrics.csv", "targets.csv"):
+        assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
+    return json.loads((outs["processes"] / "summary.json").read_text())
 
 
 def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
@@ -191,10 +194,7 @@ def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_kil
     scenario = tmp_path / "greedy.toml"
     scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 6\ntargets = 6\nduration_s = 60.0\nseed = 4\n'
                         f'[robot]\nplanner = "{GREEDY}"\n')
-    outs = _both_engines(tmp_path, scenario, "kill:2@11")
-    for name in ("metrics.csv", "targets.csv"):
-        assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
-    s = json.loads((outs["processes"] / "summary.json").read_text())
+    s = _same_in_both_engines(tmp_path, scenario, "kill:2@11")
     assert s["failed"] is None and [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 11)]
     assert s["scenario"]["robot"]["planner"] == GREEDY
 
@@ -223,8 +223,5 @@ def test_the_filter_plug_in_gives_the_same_run_in_both_engines_with_a_robot_kill
     scenario = tmp_path / "noted.toml"
     scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 5\ntargets = 5\nduration_s = 40.0\nseed = 2\n'
                         f'[robot]\nfilter = "{NOTED}"\n')
-    outs = _both_engines(tmp_path, scenario, "kill:1@9")
-    for name in ("metrics.csv", "targets.csv"):
-        assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
-    s = json.loads((outs["processes"] / "summary.json").read_text())
+    s = _same_in_both_engines(tmp_path, scenario, "kill:1@9")
     assert s["failed"] is None and s["stalled"] is None and s["scenario"]["robot"]["filter"] == NOTED

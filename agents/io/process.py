@@ -49,7 +49,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from agents.config import RobotConfig
 from agents.core import RobotCore

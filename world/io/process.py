@@ -265,7 +265,7 @@ class WorldServer:
         truth = self.world.truth()
         self.bus.put(keys.truth_key(self.run.run_id), codec.encode(truth))
         if self.rec is not None:
-            recording.log_truth(self.rec, self.world.geometry, truth)
+            recording.log_truth(self.rec, self.world.geometry, truth, self.world.known)
 
     async def _wait_until(self, predicate) -> None:
         """Wait, however long, until ``predicate()``; report what is awaited every ``report_every_s``."""
