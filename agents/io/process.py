@@ -49,7 +49,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from agents.config import RobotConfig
 from agents.core import RobotCore
 from agents.geodesic import GraphCache
