@@ -108,3 +108,22 @@ def test_an_inmemory_run_never_imports_rerun(tmp_path):
     assert got["code"] in (0, None) and (out / "summary.json").exists() and (out / "metrics.csv").exists(), got
     assert got["after_run"] == [], got
     assert got["after_probe"] == ["rerun"] and got["loaded"]  # the watcher does see an import
+
+
+def test_no_function_of_agents_or_deploy_is_longer_than_a_page():
+    # A function reads on one screen: at most 60 lines, its docstring not counted (a table or a long
+    # docstring may make a function longer on the page, never its code).
+    import ast
+
+    long = []
+    for folder in ("agents", "deploy"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if ast.get_docstring(node, clean=False) is not None:
+                        doc = node.body[0]
+                        n -= doc.end_lineno - doc.lineno + 1
+                    if n > 60:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, long
