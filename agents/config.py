@@ -3,9 +3,9 @@
 Defaults follow the paper (Chen, Ma, Dames, Sec. IV) where it gives a
 value; the others are documented choices. The paper's Fig. 4 ablations are
 settings too: ``partition`` ("power" or "voronoi"), ``d_f_m`` (50, inf, 20)
-and ``strategy`` ("full", "coverage", "tracking"). ``planner`` and
-``partition`` also name a researcher's own class (``module:Class``,
-:mod:`agents.plugins`).
+and ``strategy`` ("full", "coverage", "tracking"). ``planner``,
+``partition`` and ``filter`` also name a researcher's own class
+(``module:Class``, :mod:`agents.plugins`).
 """
 
 from __future__ import annotations

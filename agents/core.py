@@ -52,6 +52,7 @@ robot's :class:`Knowledge` as it began the step (:class:`agents.step.StepStart`)
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -117,6 +118,7 @@ class Knowledge:
     strategy: int
     goal_m: np.ndarray
     planner_payload: object  # what the planner tells the links in the next RobotState (None: nothing)
+    planner_wire: np.ndarray  # the same, packed (checked when the planner made it)
     owner: np.ndarray | None  # the owner of every cell in the last diagram (flat ids, -1: none)
     graph: FreeSpaceGraph | None  # the known free space of the last diagram (None: the map changed since)
     dist_self: np.ndarray | None  # this robot's geodesic field in the last diagram [m]
@@ -126,9 +128,7 @@ class Knowledge:
     def copy(self) -> Knowledge:
         # Arrays that are only ever replaced (pose, goal, owner, field) and the graph (it only caches
         # distance fields in place, which are the same whoever computed them) are kept as they are.
-        return Knowledge(self.map.copy(), self.links.copy(), self.filter.copy(), self.pose_m, self.nusc_U,
-                         self.beta_m, self.strategy, self.goal_m, self.planner_payload, self.owner, self.graph,
-                         self.dist_self, self.started, self.fields_adopted)
+        return dataclasses.replace(self, map=self.map.copy(), links=self.links.copy(), filter=self.filter.copy())
 
 
 class RobotCore:
@@ -154,7 +154,8 @@ class RobotCore:
         self.k = Knowledge(
             map=KnownMap.unknown(geometry), links=Links(), filter=flt,
             pose_m=np.zeros(2), nusc_U=planner.nusc(np.array([flt.prior_view_mass]), cfg.p_d, cfg.nusc_mu)[2],
-            beta_m=math.inf, strategy=0, goal_m=np.zeros(2), planner_payload=None, owner=None, graph=None,
+            beta_m=math.inf, strategy=0, goal_m=np.zeros(2), planner_payload=None, planner_wire=pack_payloads({}),
+            owner=None, graph=None,
             dist_self=None)
         self.cur: StepState | None = None
         self.early: list = []  # messages of the next step that arrived before it began
@@ -229,13 +230,16 @@ class RobotCore:
         if cur is not None and reading.step == cur.step and reading.attempt <= cur.attempt:
             raise ValueError(f"robot {self.id}: attempt {reading.attempt} of step {reading.step} after "
                              f"attempt {cur.attempt}")
-        before = (cur, list(self.early), self._at_step_start)
+        k, early, start = self.k, list(self.early), self._at_step_start
         try:
             return self._start_step(reading)
         except Exception:
-            if self._at_step_start is not None:  # the state it began this step with (before the call, if new)
-                self.k = self._at_step_start.knowledge.copy()
-            self.cur, self.early, self._at_step_start = before
+            made = self._at_step_start
+            self.cur, self.early, self._at_step_start = cur, early, start
+            if self.k is not k:  # a try again replaced it: the Knowledge of before the call is intact
+                self.k = k
+            elif made is not start:  # a new step changed it in place: back to the copy taken as it began
+                self.k = made.knowledge.copy()
             raise
 
     def _start_step(self, reading: SensorReading) -> list[Outgoing]:
@@ -505,7 +509,7 @@ class RobotCore:
         cur.sensors[self.id] = Sensor(fov, Z, fov.size * g.resolution_m**2)
         fov_wire = fov.astype(np.int32)
         digest, node, tree, field_m = self._own_field()
-        payload = pack_payloads({"planner": k.planner_payload} if k.planner_payload is not None else {})
+        payload = k.planner_wire
 
         def state(cells: np.ndarray) -> RobotState:
             return RobotState(
@@ -551,7 +555,7 @@ class RobotCore:
         k = self.k
         links = sorted(k.links.links)
         self._take_states(links)
-        sites = plugins.Sites(
+        sites = plugins.Sites(  # (new arrays: a partition may keep or change them)
             ids=np.array([self.id] + links, dtype=np.int64),
             poses_m=np.array([k.pose_m] + [k.links.peers[j].pose_m for j in links]).reshape(-1, 2),
             nusc_U=np.array([k.nusc_U] + [k.links.peers[j].nusc_U for j in links]),
@@ -637,7 +641,7 @@ class RobotCore:
                 introduce_U=np.array([self.peers[m].nusc_U for m in introduce[j]], dtype=float),
                 handoff_cells=h.handoff_cells, handoff_weights=h.handoff_weights, kept_cells=h.kept_cells,
                 kept_weights_in_view=h.kept_weights_in_view, attempt=cur.attempt,
-                payload=pack_payloads({"filter": h.payload} if h.payload is not None else {}))))
+                payload=plugins.packed("filter", k.filter, h.payload))))
         return out
 
     # ---------------------------------------------------- HANDOFFS: then
@@ -655,14 +659,14 @@ class RobotCore:
         k.nusc_U = self._nusc()
         cur.waypoint_m = self._plan()
         cur.neighbours = tuple(sorted(k.links.neighbours))
+        cells, weights, payload = k.filter.checkpoint()
+        payload = plugins.packed("filter", k.filter, payload)  # (before the links change: nothing to undo)
         update_links(k.links, self.id, cur.step, k.pose_m, {j: cur.got[(LinkUpdate, j)] for j in k.links.links},
                      self.config.link_range_m, self.config.link_hold_steps, self.of_team, self._refuse)
         # The mirror for the next step's links: the mass this robot begins the next step with.
-        cells, weights, payload = k.filter.checkpoint()
         cur.next_links = tuple(sorted(k.links.links))
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(cur.next_links, dtype=np.int32),
-                        cells=cells, weights=weights, attempt=cur.attempt,
-                        payload=pack_payloads({"filter": payload} if payload is not None else {}))
+                        cells=cells, weights=weights, attempt=cur.attempt, payload=payload)
         return [(j, cp) for j in cur.next_links]
 
     def _nusc(self) -> float:
@@ -697,12 +701,14 @@ class RobotCore:
         it along the geodesic path [m]; beta, the strategy and the payload it tells the links next step."""
         cfg, k = self.config, self.k
         view = plugins.PlanInput(
-            step=self.cur.step, robot=self.id, pose_m=k.pose_m, geometry=self.geometry, states=k.map.states,
-            cell=(self.owner == self.id) & (k.map.states == FREE), graph=k.graph, distance_m=k.dist_self,
-            neighbours=tuple(plugins.NeighbourPlan(j, p.pose_m, p.beta_m, p.strategy, p.planner_payload)
+            step=self.cur.step, robot=self.id, pose_m=_read_only(k.pose_m), geometry=self.geometry,
+            states=_read_only(k.map.states), cell=_read_only((self.owner == self.id) & (k.map.states == FREE)),
+            graph=k.graph, distance_m=_read_only(k.dist_self),
+            neighbours=tuple(plugins.NeighbourPlan(j, _read_only(p.pose_m), p.beta_m, p.strategy, p.planner_payload)
                              for j in sorted(k.links.neighbours) for p in (k.links.peers[j],)),
             config=cfg, phd_source=self.phd_grid)
         plan = plugins.check_plan(self.planner.plan(view), self.planner, self.cur.step)
+        k.planner_wire = plugins.packed("planner", self.planner, plan.payload)
         k.beta_m, k.strategy, k.planner_payload = plan.beta_m, int(plan.strategy), plan.payload
         k.goal_m = np.asarray(plan.goal_m, dtype=float)
         return next_waypoint(k.graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self)
@@ -746,3 +752,10 @@ class RobotCore:
     def phd_grid(self) -> np.ndarray:
         """The PHD mass this robot holds on known free cells, as an (ny, nx) grid."""
         return self.k.filter.density(self.states)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """A view of ``a`` that a plug-in cannot write to (what it is given is the robot's own state)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v

@@ -18,11 +18,12 @@ between robots by hand-off, so mass is never duplicated or lost:
 - after the corrector it sends its links of the next step a Checkpoint of
   all it holds: their *mirror* of it. A robot that dies leaves its mass in
   its links' mirrors, and the lowest-id live robot of its links takes it
-  over (``docs/design.md``, "A robot that dies").
+  over (``docs/design.md``, "Checkpoints keep a dead robot's mass").
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -82,11 +83,11 @@ class GridPhd:
         self._kept: np.ndarray | None = None  # this step's kept cells (the held array itself, see hand_offs)
 
     def copy(self) -> GridPhd:
-        other = object.__new__(type(self))
-        other.model, other.kernels, other.geometry = self.model, self.kernels, self.geometry
+        """The state a step tried again starts from. A subclass copies here what it changes in place."""
+        other = copy.copy(self)  # (the model and the kernel cache are shared: they never change a result)
         # Mirrors are replaced, never changed in place: a copy of the dict keeps them as they are.
         other.weights, other.held, other.mirrors = self.weights.copy(), self.held.copy(), dict(self.mirrors)
-        other.mass_adopted, other._kept = self.mass_adopted, None
+        other._kept = None
         return other
 
     @property

@@ -37,13 +37,14 @@ both, with a robot killed).
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from protocol.errors import ConfigError
+from protocol.errors import ConfigError, ProtocolError
 from protocol.grid import GridGeometry
 from protocol.messages import STRATEGY_COVER, STRATEGY_EXPLORE, STRATEGY_TRACK, Payload
 
@@ -132,7 +133,10 @@ class Partition(Protocol):
     of every known free cell by geodesic distance (unknown cells go to the
     least Euclidean power with the same radii, so that the PHD mass on them
     has an owner). :class:`agents.partition.PowerPartition` implements
-    ``diagram`` as Eq. (8); a subclass need only set the radii.
+    ``diagram`` as Eq. (8); a subclass need only set the radii. A diagram's
+    ``owner`` holds ``sites.ids`` (or -1) on the grid, and its
+    ``own_field_m`` is the geodesic distance from site 0 (the robot) on
+    ``graph``, which the planner and the path to the goal use.
     """
 
     def radii_m(self, sites: Sites) -> np.ndarray: ...
@@ -170,6 +174,15 @@ class TargetFilter(Protocol):
       across the team);
     - a death: ``adopt(dead, me, is_live)``; the planner and recording:
       ``density(states)`` (ny, nx), ``mass``, ``prior_view_mass``.
+
+    Contracts the core relies on: ``held`` is a flat bool array of the
+    grid's size (the partition gives an owner to every unknown cell it
+    holds); the core writes each link's Checkpoint into ``mirrors`` as an
+    :class:`agents.holdings.Mirror` (its payload decoded, or None); a
+    HandOff's ``kept_weights_in_view`` follows ``kept_cells`` order, on the
+    receiver's field of view only (the receiver refuses any other count).
+    ``GridPhd.model`` and ``GridPhd.estimate_input`` are the grid PHD's own
+    (benchmarks use them), not part of this interface.
     """
 
     payload_type: ClassVar[type[Payload] | None]
@@ -249,7 +262,28 @@ def resolve(role: str, spec: str) -> type:
     missing = [name for name in _members(interface) if not hasattr(cls, name)]
     if missing:
         raise ConfigError(f"{target} is no {interface.__name__}: it has no {', '.join(missing)}", setting)
+    _check_payload_type(cls, target, setting)
+    try:
+        inspect.signature(cls).bind(*(("config", "geometry") if role == "filter" else ("config",)))
+    except (TypeError, ValueError):
+        args = "(config, geometry)" if role == "filter" else "(config)"
+        raise ConfigError(f"{target} cannot be built as {class_name}{args}", setting) from None
     return cls
+
+
+def _check_payload_type(cls: type, target: str, setting: str) -> None:
+    """``cls.payload_type`` is None or a Payload class that the codec can pack (else a ConfigError)."""
+    from protocol.codec import _payload_codec  # the codec's own check of a payload class
+
+    kind = getattr(cls, "payload_type", None)
+    if kind is None:
+        return
+    try:
+        codec = _payload_codec(kind)
+    except TypeError as exc:
+        raise ConfigError(f"{target}.payload_type: {exc}", setting) from None
+    if not isinstance(codec.kind, str) or not codec.kind:
+        raise ConfigError(f"{target}.payload_type: {kind.__name__} needs a KIND (a snake_case name)", setting)
 
 
 def _members(interface: type) -> list[str]:
@@ -271,7 +305,10 @@ def check_plan(plan: object, planner: object, step: int) -> Plan:
         raise ValueError(f"planner {name}: goal_m must be 2 finite numbers [m], got {plan.goal_m!r}")
     if plan.strategy not in STRATEGIES:
         raise ValueError(f"planner {name}: strategy must be one of {STRATEGIES}, got {plan.strategy!r}")
-    beta = float(plan.beta_m)
+    try:
+        beta = float(plan.beta_m)
+    except (TypeError, ValueError):
+        beta = math.nan
     if math.isnan(beta) or beta < 0:
         raise ValueError(f"planner {name}: beta_m must be >= 0 (inf allowed), got {plan.beta_m!r}")
     kind = getattr(planner, "payload_type", None)
@@ -279,3 +316,20 @@ def check_plan(plan: object, planner: object, step: int) -> Plan:
         raise ValueError(f"planner {name}: payload must be a {getattr(kind, '__name__', 'None')}, "
                          f"got {type(plan.payload).__name__}")
     return plan
+
+
+def packed(role: str, plugin: object, payload: Payload | None) -> np.ndarray:
+    """The ``payload`` field carrying ``plugin``'s ``payload`` for ``role``, checked now (not when a peer
+    decodes it): a ValueError names the plug-in and what is wrong."""
+    from protocol.codec import pack_payloads
+
+    if payload is None:
+        return pack_payloads({})
+    kind = getattr(plugin, "payload_type", None)
+    if kind is None or type(payload) is not kind:
+        raise ValueError(f"{role} {type(plugin).__name__}: payload must be a {getattr(kind, '__name__', 'None')}, "
+                         f"got {type(payload).__name__}")
+    try:
+        return pack_payloads({role: payload})
+    except ProtocolError as exc:
+        raise ValueError(f"{role} {type(plugin).__name__}: its payload is refused: {exc}") from None

@@ -1,9 +1,9 @@
 """The protocol of one step: its phases, what each waits for, and what a robot does when it is complete.
 
 Everything that affects the step's state machine lives in this module (the
-h11 rule): :data:`STEP_PROTOCOL` holds, for each phase, the message kind it
-waits for, the condition that completes it, the handler that then runs and
-the phase that follows, as data; :func:`advance` is the whole machine. The
+h11 rule): :data:`STEP_PROTOCOL` holds, for each phase, what it waits for,
+the condition that completes it, the handler that then runs, what that
+sends and the phase that follows, as data (the names of the core's methods); :func:`advance` is the whole machine. The
 robot core (:class:`agents.core.RobotCore`) supplies the conditions and
 handlers by the names the table gives; the tries of a step are
 :class:`StepStart` (what a step that is tried again starts from) and
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from protocol.messages import Checkpoint, LinkUpdate, MotionCommand, RobotState, SensorReading, TargetEstimates
+from protocol.messages import Checkpoint, MotionCommand, SensorReading, TargetEstimates
 
 if TYPE_CHECKING:
     from agents.corrector import IteratedCorrector
@@ -75,15 +75,25 @@ STEP_PROTOCOL: dict[Phase, Rule] = {
 
 
 def advance(core) -> list[Outgoing]:
-    """Move ``core``'s current step through :data:`STEP_PROTOCOL` as far as what has arrived allows."""
+    """Move ``core``'s current step through :data:`STEP_PROTOCOL` as far as what has arrived allows.
+
+    A part that raises fails the step: the exception goes to the caller (the
+    shell logs it), ``cur.failed`` says where, and the step goes no further
+    (a half-done handler is never run again). The robot then never commands
+    the step, which the world reports as a stall.
+    """
     out: list[Outgoing] = []
-    while (cur := core.cur) is not None and cur.phase is not Phase.DONE:
+    while (cur := core.cur) is not None and cur.phase is not Phase.DONE and not cur.failed:
         rule = STEP_PROTOCOL[cur.phase]
-        if rule.work is not None:
-            out += getattr(core, rule.work)()
-        if not getattr(core, rule.complete)():
-            break
-        out += getattr(core, rule.then)() or []
+        try:
+            if rule.work is not None:
+                out += getattr(core, rule.work)()
+            if not getattr(core, rule.complete)():
+                break
+            out += getattr(core, rule.then)() or []
+        except Exception as exc:
+            cur.failed = f"phase {cur.phase.name}: {type(exc).__name__}: {exc}"
+            raise
         cur.phase = rule.next
     return out
 
@@ -144,6 +154,7 @@ class StepState:
     neighbours: tuple[int, ...] = ()  # the cell neighbours of this step's diagram
     next_links: tuple[int, ...] = ()  # the links of the next step (where the Checkpoint went)
     result: StepResult | None = None
+    failed: str = ""  # where and why a part of the step raised (the step then goes no further)
     # Bookkeeping of the map relay and of the distance fields taken from links (a Dijkstra saved each).
     sent_seq_before: dict = field(default_factory=dict)  # peer -> its map-delta mark before this step
     fields_from: set = field(default_factory=set)  # links whose distance field was taken
@@ -155,10 +166,6 @@ class StepState:
 
     def missing(self, kind: type, links) -> list[tuple[int, str]]:
         return [(j, kind.KIND) for j in links if (kind, j) not in self.got]
-
-
-#: The message kinds a phase's ``got`` holds (the others are kept by the corrector and the mirrors).
-GOT_KINDS = (RobotState, LinkUpdate)
 
 
 @dataclass

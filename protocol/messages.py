@@ -163,7 +163,7 @@ def wire(spec: Spec, *, default: Any = dataclasses.MISSING, default_factory: Any
 # Specs shared by many kinds.
 STEP = Int(min=0, max=MAX_STEP)
 #: Which try of its step a message belongs to: a step is tried again (its attempt + 1) when a robot dies
-#: before it commands it, and every message of an earlier try is stale (``agents.core``, "A robot that dies").
+#: before it commands it, and every message of an earlier try is stale (``docs/design.md``, "A death inside a step").
 ATTEMPT = Int(min=0, max=MAX_STEP)
 ROBOT_ID = Int(min=0, max=MAX_ROBOT_ID)
 POSITION_M = Arr("<f8", (2,), finite=True)
@@ -215,14 +215,14 @@ class MessageBase:
 
 
 class Payload(MessageBase):
-    """Base of a plug-in's typed payload: what a planner, partition or filter sends its links.
+    """Base of a plug-in's typed payload: what a planner or a target filter sends its links.
 
     A payload is a frozen dataclass like a message kind (a ``KIND``, every
     field declared with :func:`wire`, an optional ``validate``), but it is
-    not a message: it travels inside the ``payload`` field of a RobotState,
-    a LinkUpdate or a Checkpoint, under the name of the plug-in's role
-    (``"planner"``, ``"partition"``, ``"filter"``), so a plug-in needs no wire
-    kind of its own. The receiver decodes it with its own plug-in's payload
+    not a message: it travels inside the ``payload`` field of a message
+    under the name of the plug-in's role (a planner's, ``"planner"``, in
+    RobotState; a filter's, ``"filter"``, in LinkUpdate and Checkpoint), so a
+    plug-in needs no wire kind of its own. The receiver decodes it with its own plug-in's payload
     class, and the codec checks every field as it checks a message's.
     """
 
@@ -492,7 +492,7 @@ class Checkpoint(MessageBase):
     finishes that step: the cell neighbours extract their estimates with it
     (the PHD at the border), and a link keeps it as the sender's mirror:
     should the sender die, the lowest-id live robot of ``link_ids`` takes the
-    mass over (``agents.core``, "A robot that dies"). ``cells`` are sorted
+    mass over (``docs/design.md``, "Checkpoints keep a dead robot's mass"). ``cells`` are sorted
     flat cell indices, ``weights`` the mass (expected targets) on each.
     """
 

@@ -7,7 +7,7 @@ neighbours and estimates, all as exact bytes. Traffic (what travels and how
 many bytes) is not in it: a change of the wire may change that, never the
 results.
 
-``python tests/fingerprint.py --write`` records the fingerprints of
+``python tests/fingerprint.py --write [NAME]`` records the fingerprints of
 :data:`MISSIONS` in ``tests/data/fingerprints.json`` (do so only for a change
 that is meant to change results, a named bug fix, and say so in its commit);
 ``tests/test_fingerprint.py`` checks them.
@@ -26,17 +26,21 @@ from agents.core import RobotCore
 from agents.geodesic import GraphCache
 from agents.router import InMemoryRouter
 from deploy import scenario as scen
-from deploy.inmemory import InMemoryRun
+from deploy.inmemory import InMemoryKills, InMemoryRun
 from deploy.maps import fleet_starts, load_map
 from world.sim import World
 
 FILE = Path(__file__).parent / "data" / "fingerprints.json"
 
-#: name -> (mission overrides, robot overrides). The paper mission while it explores, and a small
-#: building explored early, whose late steps share distance fields (the steady state).
+#: name -> (mission overrides, robot overrides[, kills]). The paper mission while it explores, a small
+#: building explored early, whose late steps share distance fields (the steady state), and one whose
+#: robots die inside their steps (kills as ``--fault kill:ROBOT@STEP`` does them in memory: steps tried
+#: again, mirrors taken over).
 MISSIONS = {
     "paper-20-robots": (dict(map="paper", robots=20, targets=20, duration_s=30.0, seed=0), {}),
     "procedural-6-robots": (dict(map="procedural:3", robots=6, targets=6, duration_s=130.0, seed=2), {}),
+    "procedural-6-robots-two-killed": (dict(map="procedural:3", robots=6, targets=6, duration_s=60.0, seed=5), {},
+                                       [(2, 17), (4, 31)]),
 }
 
 
@@ -47,11 +51,13 @@ def _update(h, *arrays) -> None:
         h.update(a.tobytes())
 
 
-def mission_fingerprint(mission: dict, robot: dict | None = None, shared: bool = False) -> list[str]:
+def mission_fingerprint(mission: dict, robot: dict | None = None, kills: list = (), shared: bool = False) -> list[str]:
     """The per-step digests (hex) of the in-memory mission with these scenario overrides.
 
-    ``shared``: the cores share one :class:`~agents.geodesic.GraphCache` (as the in-memory engine's do);
-    else each has its own, as a robot alone in its process.
+    ``kills``: ``(robot, step)`` pairs, each killed at a moment inside its step
+    (:class:`~deploy.inmemory.InMemoryKills`). ``shared``: the cores share one
+    :class:`~agents.geodesic.GraphCache` (as the in-memory engine's do); else
+    each has its own, as a robot alone in its process.
     """
     sc = scen.with_overrides(scen.Scenario(), mission=mission, robot=robot or {})
     sc, _ = scen.resolve_map(sc)
@@ -60,14 +66,17 @@ def mission_fingerprint(mission: dict, robot: dict | None = None, shared: bool =
     world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
     graphs = GraphCache() if shared else None
     cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs) for i in world.robots}
-    run = InMemoryRun(world, InMemoryRouter(dict(cores)))
+    deaths = InMemoryKills([("kill", r, k, 0.0) for r, k in kills], seed=m.seed)
+    run = InMemoryRun(world, InMemoryRouter(dict(cores), on_delivery=deaths.on_delivery))
     out = []
-    for _ in range(sc.steps):
+    for step in range(sc.steps):
+        deaths.begin_step(step, run.router)
         met = run.step(m.ospa_c_m, m.ospa_p)
+        deaths.end_step(run.router)
         h = hashlib.blake2b(digest_size=16)
         _update(h, np.array([met.time_s, met.explored, met.ospa_m]), np.array([met.true_count, met.est_count]),
                 np.array(sorted(met.strategies.items()), dtype=np.int64).reshape(-1, 2))
-        for i in sorted(cores):
+        for i in sorted(run.router.cores):  # (the live ones)
             c, r = cores[i], cores[i].result
             _update(h, c.weights, c.held, r.command.waypoint_m, r.goal_m, np.array([r.beta_m, r.nusc_U]),
                     np.array(r.links, dtype=np.int64), np.array(r.neighbours, dtype=np.int64),
@@ -77,10 +86,13 @@ def mission_fingerprint(mission: dict, robot: dict | None = None, shared: bool =
 
 
 def main(argv: list[str]) -> int:
-    if argv != ["--write"]:
+    if argv[:1] != ["--write"]:
         print(__doc__)
         return 2
-    data = {name: mission_fingerprint(*spec) for name, spec in MISSIONS.items()}
+    data = {name: mission_fingerprint(*spec) for name, spec in MISSIONS.items()
+            if argv[1:] in ([], [name])}
+    if FILE.exists():
+        data = {**json.loads(FILE.read_text()), **data}
     FILE.write_text(json.dumps(data, indent=1) + "\n")
     print(f"wrote {FILE}: " + ", ".join(f"{k} ({len(v)} steps)" for k, v in data.items()))
     return 0

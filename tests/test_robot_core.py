@@ -426,3 +426,37 @@ def test_everything_a_step_changes_lives_in_the_knowledge_that_a_step_tried_agai
         start = core._at_step_start
         assert start.step == core.cur.step and start.knowledge is not core.k
         assert start.knowledge.map.states is not core.k.map.states and start.knowledge.filter.held is not core.held
+
+
+def test_a_start_step_that_raises_leaves_the_robot_as_it_was_before_the_call(monkeypatch):
+    import copy
+    import dataclasses
+
+    run = _run(robots=3)
+    for _ in range(3):
+        run.step()
+    core = run.router.cores[0]
+    reading = run.world.reading(0)  # the next step's
+
+    def boom():
+        raise RuntimeError("a part of the step failed")
+
+    def same(a, b) -> bool:
+        return (np.array_equal(a.map.states, b.map.states) and np.array_equal(a.filter.weights, b.filter.weights)
+                and np.array_equal(a.filter.held, b.filter.held) and a.links.links == b.links.links
+                and a.map.sent_seq == b.map.sent_seq and np.array_equal(a.pose_m, b.pose_m))
+
+    # A new step: what the call changed in place is undone.
+    before, cur = copy.deepcopy(core.k), core.cur
+    monkeypatch.setattr(core, "_send_states", boom)
+    with pytest.raises(RuntimeError):
+        core.start_step(reading)
+    assert core.cur is cur and same(core.k, before)
+    # A try again of a step begun: the robot is back in the (unfinished) try it was in.
+    monkeypatch.undo()
+    core.start_step(reading)
+    mid, cur = core.k, core.cur
+    monkeypatch.setattr(core, "_send_states", boom)
+    with pytest.raises(RuntimeError):
+        core.start_step(dataclasses.replace(reading, attempt=1))
+    assert core.k is mid and core.cur is cur and cur.attempt == 0

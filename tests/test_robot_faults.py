@@ -187,7 +187,7 @@ def test_unlink_resolves_a_one_sided_link():
         run.step()
     cores = run.router.cores
     a, b = next((i, j) for i in sorted(cores) for j in sorted(cores) if i != j and j not in cores[i].links)
-    cores[a].links.add(b)  # what a's _update_links does with an introduction
+    cores[a].links.add(b)  # what agents.links.update_links does with an introduction
     cores[a].peers[b] = Peer(cores[b].pose_m.copy(), cores[b].nusc_U, np.inf, 0)
     mark = cores[a].sent_seq.get(b, -1)
     sent = record_deliveries(run.router)

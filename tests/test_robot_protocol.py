@@ -368,3 +368,13 @@ def test_the_rejections_kept_are_bounded_and_every_one_is_counted():
     assert r0.rejections == n and len(r0.rejected) == REJECTIONS_KEPT
     assert all("duplicate robot_state" in r for r in r0.rejected)
     assert r0.phase is Phase.HANDOFFS  # and the step goes on
+
+
+def test_the_step_protocol_table_names_a_method_of_the_core_for_every_part_of_every_phase():
+    from agents.step import STEP_PROTOCOL
+
+    assert set(STEP_PROTOCOL) | {Phase.DONE} == set(Phase)  # every phase but the last has its rule
+    for phase, rule in STEP_PROTOCOL.items():
+        for name in (rule.work, rule.complete, rule.missing, rule.then):
+            assert name is None or callable(getattr(RobotCore, name, None)), (phase, name)
+        assert rule.next == phase + 1  # the phases follow one another, in order

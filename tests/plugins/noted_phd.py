@@ -3,7 +3,8 @@
 An example of a filter plug-in (:class:`agents.plugins.TargetFilter`):
 ``robot.filter = "plugins.noted_phd:NotedPhd"``. Each hand-off and each
 Checkpoint carries a :class:`MassNote` with the mass of its cells, and the
-receiver checks the note against the cells before it uses them. Its
+receiver checks the note against the cells before it uses them (a note
+missing or wrong fails the step, so the run stalls and a test sees it). Its
 targets are the grid PHD's, to the bit: only the payloads are new, which is
 what ``tests/test_plugins.py`` checks through both engines.
 """
@@ -34,11 +35,6 @@ class NotedPhd(GridPhd):
     def __init__(self, config, geometry) -> None:
         super().__init__(config, geometry)
         self.notes_checked = 0  # hand-off notes that matched their cells (over the run)
-
-    def copy(self) -> NotedPhd:
-        other = super().copy()
-        other.notes_checked = self.notes_checked
-        return other
 
     def hand_offs(self, prediction, owner_flat, me, views) -> dict:
         return {j: h._replace(payload=MassNote(mass=float(h.handoff_weights.sum())))
