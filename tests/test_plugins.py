@@ -110,6 +110,18 @@ def test_a_scenario_names_a_plug_in_by_name_or_module_and_class():
         RobotConfig(partition="plugins.greedy:GreedyPlanner")
 
 
+def test_a_plug_in_with_a_bad_payload_type_or_constructor_is_refused_when_the_scenario_loads(tmp_path, monkeypatch):
+    (tmp_path / "bad_plugins.py").write_text(
+        "from plugins.greedy import GreedyPlanner\n"
+        "class IntPayload(GreedyPlanner):\n    payload_type = int\n"
+        "class NoArgs(GreedyPlanner):\n    def __init__(self):\n        pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ConfigError, match="robot.planner: bad_plugins:IntPayload.payload_type: .*Payload"):
+        RobotConfig(planner="bad_plugins:IntPayload")
+    with pytest.raises(ConfigError, match=r"robot.planner: bad_plugins:NoArgs cannot be built as NoArgs\(config\)"):
+        RobotConfig(planner="bad_plugins:NoArgs")
+
+
 def test_a_payload_travels_typed_and_validated():
     field = pack_payloads({"planner": GreedyClaim(goal_m=np.array([3.0, -1.5]))})
     got = unpack_payload(field, "planner", GreedyClaim)
@@ -139,7 +151,7 @@ def test_a_payload_travels_typed_and_validated():
     assert unpack_payload(decode(encode(st)).payload, "planner", GreedyClaim).goal_m.tolist() == [3.0, -1.5]
 
 
-def test_a_neighbours_bad_payload_reaches_the_planner_as_none_and_the_step_goes_on():
+def test_a_neighbours_bad_payload_reaches_the_planner_as_none_with_the_reason_recorded():
     world, cores = _mission(planner=GREEDY, steps=3)
     core = cores[0]
     j = min(core.links)
