@@ -275,6 +275,7 @@ class _Mission:
     progress: _Progress
     run_id: str
     robot_steps: int = 0
+    failed_world: str = ""  # why the world could not go on (every robot died)
 
     @classmethod
     def build(cls, sc, out: Path) -> _Mission:
@@ -323,6 +324,9 @@ class _Mission:
                 if stop.requested:  # Ctrl-C or SIGTERM: the steps done so far are the run
                     return True
                 readings = self.run.readings()  # (a robot killed after it finished the previous step is retired)
+                if not readings:  # nobody left to sense, move or estimate: no mission (as the world process)
+                    self.failed_world = f"every robot ({self.sc.mission.robots}) died by step {step}"
+                    break
                 self.kills.begin_step(step, self.router)
                 self.publish_truth()  # (step - 1 is evaluated now)
                 self.progress.show(self.mon.records)
@@ -347,6 +351,8 @@ class _Mission:
                   "steps_tried_again": {str(k): a for k, a in sorted(mon.tries.items())},
                   "redone_steps": self.router.redone_steps}
         failed = unexplained_losses([(r, k) for r, k, _mass in mon.robots_lost], explained_losses(kills.done))
+        if self.failed_world:
+            failed["world"] = self.failed_world
         return {
             **mission_summary(sc, code_version(), mon, mission_map, wall_s, interrupted=interrupted, stalled=None,
                               failed=failed, faults=faults),

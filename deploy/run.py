@@ -300,9 +300,11 @@ def _report_world_end(fleet: Fleet, mon: Monitor, stop_event: asyncio.Event, out
         outcome.failed["world"] = f"exited with code {world.returncode}: {_last_line(fleet.world_log)}"
         print(f"\nscout run: the world process died: {outcome.failed['world']}", file=sys.stderr, flush=True)
     elif not mon.complete and outcome.stalled is None and not stop_event.is_set() and not outcome.failed:
-        # The world goes only after this supervisor has left: it went early (it lost the token).
-        log.warning("monitor: the world ended early, and steps after %d were never complete "
-                    "(estimates or statuses missing)", mon.done_step)
+        # The world goes only after this supervisor has left: it went early (it lost the token), and the
+        # steps after the last complete one have no result: the run has failed.
+        outcome.failed["world"] = (f"ended early: steps after {mon.done_step} were never complete (estimates or "
+                                   f"statuses missing)")
+        print(f"\nscout run: the world {outcome.failed['world']}", file=sys.stderr, flush=True)
 
 
 def _check_robot_processes(fleet: Fleet, bus: Bus, run_id: str, outcome: Outcome, reported: set[int],

@@ -379,3 +379,18 @@ def test_a_run_whose_robots_all_die_before_the_first_step_fails(tmp_path):
         assert "FAILED" in (tmp_path / "supervisor.log").read_text()
     finally:
         stop_all(proc, out)
+
+
+def test_a_run_whose_robots_all_die_mid_mission_fails_in_both_engines(tmp_path):
+    # With no robot left, nobody senses, moves or estimates: the world stops and the run fails (exit 1),
+    # instead of ticking the remaining steps for nobody and ending "early" in the supervisor's eyes.
+    for engine in ("processes", "inmemory"):
+        out = tmp_path / engine
+        res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--map", "procedural:3", "--robots", "2",
+                              "--targets", "2", "--duration", "20", "--seed", "1", "--engine", engine,
+                              "--fault", "kill:0@4", "--fault", "kill:1@4", "--out", str(out)],
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 1, (engine, res.stderr[-2000:])
+        summary = json.loads((out / "summary.json").read_text())
+        assert "every robot (2) died by step" in summary["failed"]["world"], (engine, summary["failed"])
+        assert "FAILED" in res.stderr or "FAILED" in res.stdout

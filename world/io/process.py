@@ -309,6 +309,8 @@ class WorldServer:
             t0 = time.perf_counter()
             clock_key = keys.clock_key(run.run_id)
             while gate.state == RUNNING:
+                if gate.expected and not gate.live:  # nobody left to sense, move or estimate: no mission
+                    raise ScoutError(f"every robot ({len(gate.expected)}) died by step {w.step}")
                 attempt = gate.attempt
                 self.commands = {}
                 self._prepare_replies()
