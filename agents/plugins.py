@@ -273,17 +273,15 @@ def resolve(role: str, spec: str) -> type:
 
 def _check_payload_type(cls: type, target: str, setting: str) -> None:
     """``cls.payload_type`` is None or a Payload class that the codec can pack (else a ConfigError)."""
-    from protocol.codec import _payload_codec  # the codec's own check of a payload class
+    from protocol.codec import payload_kind
 
     kind = getattr(cls, "payload_type", None)
     if kind is None:
         return
     try:
-        codec = _payload_codec(kind)
-    except TypeError as exc:
+        payload_kind(kind)
+    except (TypeError, AttributeError) as exc:
         raise ConfigError(f"{target}.payload_type: {exc}", setting) from None
-    if not isinstance(codec.kind, str) or not codec.kind:
-        raise ConfigError(f"{target}.payload_type: {kind.__name__} needs a KIND (a snake_case name)", setting)
 
 
 def _members(interface: type) -> list[str]:

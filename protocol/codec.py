@@ -784,6 +784,14 @@ def _payload_codec(cls: type) -> _KindCodec:
     return codec
 
 
+def payload_kind(cls: type) -> str:
+    """The ``KIND`` of a payload class the codec can pack; TypeError naming what is wrong otherwise."""
+    kind = _payload_codec(cls).kind
+    if not isinstance(kind, str) or not kind:
+        raise TypeError(f"{cls.__name__} needs a KIND (a snake_case name)")
+    return kind
+
+
 def pack_payloads(payloads: dict[str, Payload]) -> np.ndarray:
     """The ``payload`` field of a message carrying ``payloads`` (role name -> typed payload), validated.
 
@@ -855,6 +863,7 @@ __all__ = [
     "decode",
     "encode",
     "pack_payloads",
+    "payload_kind",
     "unpack_payload",
     "peek_step",
     "peek_step_attempt",

@@ -183,21 +183,34 @@ def test_a_planner_that_breaks_the_rules_is_named():
         plugins.check_plan(plugins.Plan(np.zeros(2), 1, 0.0, GreedyClaim(np.zeros(2))), Bad(), 4)
 
 
-def _same_in_both_engines(tmp_path: Path, scenario: Path, kill: str) -> dict:
-    """Run ``scenario`` with the fault ``kill`` through the robot processes (one robot each) and in memory,
-    with tests/ on the robots' PYTHONPATH (where the example plug-ins are); check that both wrote the same
-    results, byte for byte, and return the process engine's summary."""
+def _same_in_both_engines(tmp_path: Path, scenario: Path, robot: int, step: int) -> dict:
+    """Run ``scenario`` with ``robot`` killed at a random moment of ``step`` through the robot processes (one
+    robot each, tests/ on their PYTHONPATH, where the example plug-ins are), then in memory with the kill in
+    the step the processes' run lost it from; check both wrote the same results, byte for byte, and return
+    the process engine's summary.
+
+    A kill at a moment of step S loses the robot from S (it had not commanded S: S is tried again without
+    it) or, on a busy machine, from S + 1 (it had: S stands). Either way the run is that of the robot gone
+    from the first step it is missing from (docs/design.md), which is what the in-memory kill reproduces.
+    """
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    outs = {}
-    for engine, extra in [("processes", ["--agents-per-process", "1"]), ("inmemory", [])]:
-        out = outs[engine] = tmp_path / engine
+
+    def run(engine: str, kill_step: int, *extra: str) -> dict:
+        out = tmp_path / engine
         res = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--scenario", str(scenario), "--engine",
-                              engine, "--fault", kill, "--out", str(out), *extra],
+                              engine, "--fault", f"kill:{robot}@{kill_step}", "--out", str(out), *extra],
                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
+        return json.loads((out / "summary.json").read_text())
+
+    processes = run("processes", step, "--agents-per-process", "1")
+    lost = [(d["robot"], d["step"]) for d in processes["faults"]["robots_lost"]]
+    assert len(lost) == 1 and lost[0][0] == robot and lost[0][1] in (step, step + 1), lost
+    inmemory = run("inmemory", lost[0][1])
+    assert [(d["robot"], d["step"]) for d in inmemory["faults"]["robots_lost"]] == lost
     for name in ("metrics.csv", "targets.csv"):
-        assert (outs["processes"] / name).read_bytes() == (outs["inmemory"] / name).read_bytes(), name
-    return json.loads((outs["processes"] / "summary.json").read_text())
+        assert (tmp_path / "processes" / name).read_bytes() == (tmp_path / "inmemory" / name).read_bytes(), name
+    return processes
 
 
 def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
@@ -206,8 +219,8 @@ def test_the_example_plug_in_gives_the_same_run_in_both_engines_with_a_robot_kil
     scenario = tmp_path / "greedy.toml"
     scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 6\ntargets = 6\nduration_s = 60.0\nseed = 4\n'
                         f'[robot]\nplanner = "{GREEDY}"\n')
-    s = _same_in_both_engines(tmp_path, scenario, "kill:2@11")
-    assert s["failed"] is None and [(d["robot"], d["step"]) for d in s["faults"]["robots_lost"]] == [(2, 11)]
+    s = _same_in_both_engines(tmp_path, scenario, robot=2, step=11)
+    assert s["failed"] is None
     assert s["scenario"]["robot"]["planner"] == GREEDY
 
 
@@ -235,5 +248,5 @@ def test_the_filter_plug_in_gives_the_same_run_in_both_engines_with_a_robot_kill
     scenario = tmp_path / "noted.toml"
     scenario.write_text(f'[mission]\nmap = "procedural:3"\nrobots = 5\ntargets = 5\nduration_s = 40.0\nseed = 2\n'
                         f'[robot]\nfilter = "{NOTED}"\n')
-    s = _same_in_both_engines(tmp_path, scenario, "kill:1@9")
+    s = _same_in_both_engines(tmp_path, scenario, robot=1, step=9)
     assert s["failed"] is None and s["stalled"] is None and s["scenario"]["robot"]["filter"] == NOTED
