@@ -19,6 +19,7 @@ from protocol.errors import ConfigError
 
 EXPLORE_GOALS = ("cell", "frontier")
 STRATEGY_MODES = ("full", "coverage", "tracking")
+LINK_DISCOVERY = ("start", "radio")  # RobotConfig.link_discovery
 FIELD_FORMATS = ("tree", "full")  # how a shared distance field travels (RobotConfig.field_format)
 
 
@@ -61,6 +62,19 @@ class RobotConfig:
     # can lose and regain its border with a neighbour from one step to the next as U changes; two
     # robots whose cells touch again must still be linked, or both claim the cells between them.
     link_hold_steps: int = 3
+    # How a robot finds robots it is not linked to: "start" (the world's radio list at step 0, then
+    # introductions by links, as in the paper's runs) or "radio" (the world's radio list at every step
+    # as well, so that two robots that come within radio range link even if nobody introduces them:
+    # a fleet that starts spread out over a building, whose robots lose their links before their
+    # cells meet, needs it).
+    link_discovery: str = "start"
+    # How far [m] a robot's power diagram reaches: its cell is the part of P_i (Eq. 8) within this
+    # geodesic distance of it, worked out exactly there from fields searched only as far as a
+    # neighbour could win a cell of it, so its cost follows its neighbourhood, not the building (the
+    # paper's "constant per-robot requirements"). inf (the default): the whole explored map, exact.
+    # With a horizon, fields are not shared (share_fields is ignored): a field searched to one
+    # robot's horizon is not the one its links need.
+    cell_horizon_m: float = math.inf
     # The target filter (agents.plugins.TargetFilter): "phd", the paper's grid PHD (the settings above),
     # or "module:Class".
     filter: str = "phd"
@@ -120,10 +134,20 @@ class RobotConfig:
             raise ConfigError(f"must be true or false, got {self.share_fields!r}", "robot.share_fields")
         if self.field_format not in FIELD_FORMATS:
             raise ConfigError(f"must be one of {FIELD_FORMATS}, got {self.field_format!r}", "robot.field_format")
+        if self.link_discovery not in LINK_DISCOVERY:
+            raise ConfigError(f"must be one of {LINK_DISCOVERY}, got {self.link_discovery!r}",
+                              "robot.link_discovery")
+        if not self.cell_horizon_m > 0:
+            raise ConfigError(f"must be > 0 (inf: no horizon), got {self.cell_horizon_m!r}", "robot.cell_horizon_m")
         if not (isinstance(self.link_hold_steps, int) and self.link_hold_steps >= 0):
             raise ConfigError(f"must be an integer >= 0, got {self.link_hold_steps!r}", "robot.link_hold_steps")
         if not (isinstance(self.centre_sources, int) and self.centre_sources >= 2):
             raise ConfigError(f"must be an integer >= 2, got {self.centre_sources!r}", "robot.centre_sources")
+
+    @property
+    def fields_shared(self) -> bool:
+        """Are distance fields sent and taken (``share_fields``, and no ``cell_horizon_m``)?"""
+        return self.share_fields and math.isinf(self.cell_horizon_m)
 
     def phd_model(self, geometry) -> phd.PhdModel:
         """The grid PHD's model (Eqs. 1-2) of these settings on ``geometry``'s cells."""

@@ -265,6 +265,9 @@ class RobotCore:
             k.links.links = {int(j) for j in reading.radio_neighbours if int(j) != self.id} - k.links.dead
             k.started = True
             k.nusc_U = self._initial_nusc()
+        elif self.config.link_discovery == "radio":  # (both ends hear the same symmetric list)
+            k.links.links |= {int(j) for j in reading.radio_neighbours
+                              if int(j) != self.id and self.of_team(int(j))} - k.links.dead
         self._integrate(np.asarray(reading.seen_cells, dtype=np.int64), np.asarray(reading.seen_states, dtype=np.int8))
         self.cur.links_at_start = tuple(sorted(k.links.links))
         for j in [j for j in k.filter.mirrors if j not in k.links.links]:
@@ -543,7 +546,7 @@ class RobotCore:
         costs nothing extra unless a link's map delta changes the map again.
         """
         graph = self.k.graph
-        if graph is None or graph.n_nodes == 0 or not self.config.share_fields:
+        if graph is None or graph.n_nodes == 0 or not self.config.fields_shared:
             return 0, -1, _NO_TREE, _NO_FIELD
         node = int(graph.snap(self.pose_m)[0])
         if self.config.field_format == "full":
@@ -606,7 +609,7 @@ class RobotCore:
         graph = k.graph or self.graphs.graph(k.map.states, self.geometry)
         k.graph = graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
-        link_nodes = graph.snap(sites.poses_m[1:]).tolist() if cfg.share_fields and links else []  # one call
+        link_nodes = graph.snap(sites.poses_m[1:]).tolist() if cfg.fields_shared and links else []  # one call
         for j, node in zip(links, link_nodes):
             st = cur.got[(RobotState, j)]
             if st.field_node < 0 or st.map_digest != graph.digest or node != st.field_node:
@@ -619,7 +622,8 @@ class RobotCore:
                 k.fields_adopted += 1
         diagram = self.partition.diagram(graph, sites, radii)
         k.dist_self = diagram.own_field_m
-        k.owner = cell_owners(diagram, k.map.states, k.filter.held, self.geometry, sites.ids, sites.poses_m, radii)
+        k.owner = cell_owners(diagram, k.map.states, k.filter.held, self.geometry, sites.ids, sites.poses_m, radii,
+                              cfg.cell_horizon_m)
         pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
         k.links.neighbours = {b for a, b in pairs if a == self.id} & k.links.links
         if cur.step == 0 and not k.filter.held.any():
@@ -711,7 +715,8 @@ class RobotCore:
         k.planner_wire = plugins.packed("planner", self.planner, plan.payload)
         k.beta_m, k.strategy, k.planner_payload = plan.beta_m, int(plan.strategy), plan.payload
         k.goal_m = np.asarray(plan.goal_m, dtype=float)
-        return next_waypoint(k.graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self)
+        return next_waypoint(k.graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self,
+                             cfg.cell_horizon_m)
 
     # --------------------------------------------------- ESTIMATES: then
     def finish(self) -> None:

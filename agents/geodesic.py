@@ -68,7 +68,7 @@ class FreeSpaceGraph:
             compact tree's codes are read (:meth:`adopt_tree`).
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees",
+    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees", "_limited",
                  "_digest", "_users", "__weakref__")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
@@ -121,6 +121,7 @@ class FreeSpaceGraph:
         self._centres_m: np.ndarray | None = None
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
+        self._limited: OrderedDict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._digest: int | None = None
         self._users = 1  # the robots that took it from a GraphCache
 
@@ -185,6 +186,33 @@ class FreeSpaceGraph:
             out[row] = self._trees[node][0]
         self._trim(src.size)
         return out
+
+    def limited_fields(self, sources: np.ndarray, limits_m: np.ndarray) -> np.ndarray:
+        """Distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``, searched only to ``limits_m``
+        ``(k,)``: exact at every node at most its limit away, ``inf`` beyond (Dijkstra stops there, so the
+        cost follows the ball, not the graph). Row 0's tree is kept (:meth:`limited_tree`); the others are
+        not (their limits change with the robots' radii)."""
+        src = np.asarray(sources, dtype=np.int64).reshape(-1)
+        limits = np.asarray(limits_m, dtype=float).reshape(-1)
+        out = np.empty((src.size, self.n_nodes))
+        for row, (node, limit) in enumerate(zip(src.tolist(), limits.tolist())):
+            out[row] = self.limited_tree(node, limit)[0] if row == 0 else \
+                dijkstra(self.csr, directed=True, indices=node, limit=limit)
+        return out
+
+    def limited_tree(self, node: int, limit_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(dist_m, pred)`` ``(n_nodes,)`` from ``node`` searched to ``limit_m`` (``inf`` and ``-9999``
+        beyond it): the path tree of a robot with a cell horizon. The last :attr:`MAX_TREES` are kept."""
+        key = (int(node), float(limit_m))
+        if key not in self._limited:
+            d, p = dijkstra(self.csr, directed=True, indices=key[0], limit=key[1], return_predecessors=True)
+            d.flags.writeable = False
+            p.flags.writeable = False
+            self._limited[key] = (d, p)
+            while len(self._limited) > max(self.MAX_TREES, 2 * self._users):
+                self._limited.popitem(last=False)
+        self._limited.move_to_end(key)
+        return self._limited[key]
 
     def trees(self, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unlimited single-source shortest paths from each node of ``sources`` ``(k,)``.
@@ -466,6 +494,7 @@ def shortest_path_m(
     start_m: np.ndarray,
     goal_m: np.ndarray,
     dist_from_start_m: np.ndarray | None = None,
+    limit_m: float = math.inf,
 ) -> np.ndarray | None:
     """The geodesic path from ``start_m`` to ``goal_m`` as an ``(m, 2)`` polyline [m], or None.
 
@@ -482,7 +511,9 @@ def shortest_path_m(
     and kept for callers; the path comes from the start's shortest-path tree,
     :meth:`FreeSpaceGraph.trees`, which the field's computation kept).
     Among equally short paths the one Dijkstra's predecessor tree holds is
-    taken (deterministic for a given graph).
+    taken (deterministic for a given graph). With ``limit_m`` the tree is
+    searched only that far (:meth:`FreeSpaceGraph.limited_tree`): a goal
+    farther away is unreachable.
     """
     start = np.asarray(start_m, dtype=float).reshape(2)
     goal = np.asarray(goal_m, dtype=float).reshape(2)
@@ -499,7 +530,8 @@ def shortest_path_m(
                 raise ConfigError(f"has shape {field.shape}, grid is {graph.geometry.shape}", "dist_from_start_m")
             if field.reshape(-1)[graph.flat_of_node[s]] != 0.0:
                 raise ConfigError("is not the distance field of start_m on this graph", "dist_from_start_m")
-        pred = graph.trees(np.array([s]))[1][0]  # the start's tree (usually already kept)
+        pred = graph.trees(np.array([s]))[1][0] if math.isinf(limit_m) else graph.limited_tree(s, limit_m)[1]
+        # (the start's tree, usually already kept)
         if pred[t] < 0:
             return None
         nodes = [t]
@@ -540,6 +572,7 @@ def next_waypoint(
     goal_m: np.ndarray,
     max_step_m: float,
     dist_from_start_m: np.ndarray | None = None,
+    limit_m: float = math.inf,
 ) -> np.ndarray:
     """Where to drive next ``(2,)`` [m]: along the geodesic path, in a straight wall-free line.
 
@@ -555,7 +588,7 @@ def next_waypoint(
     point in a free start cell). So the straight move to the returned point
     is at most ``max_step_m`` long and stays in known free space whenever
     ``start_m`` is in a known free cell. Returns a copy of ``start_m`` when the goal is
-    unreachable (stay put). ``dist_from_start_m`` is passed on to
+    unreachable (stay put). ``dist_from_start_m`` and ``limit_m`` are passed on to
     :func:`shortest_path_m`.
     """
     if not (np.isfinite(max_step_m) and max_step_m > 0):
@@ -568,7 +601,7 @@ def next_waypoint(
         and segment_box_free(graph, start, goal)
     ):
         return goal.copy()  # in plain sight and within reach
-    poly = shortest_path_m(graph, start, goal, dist_from_start_m)
+    poly = shortest_path_m(graph, start, goal, dist_from_start_m, limit_m)
     if poly is None or poly.shape[0] == 1:
         return start.copy()
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)

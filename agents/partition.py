@@ -31,6 +31,7 @@ Distances are exact (no Dijkstra search limit). All functions are pure.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,27 +160,45 @@ def power_diagram(
     radii_m: np.ndarray,
     ids: np.ndarray | None = None,
     tie_tol_m2: float = DEFAULT_TIE_TOL_M2,
+    horizon_m: float = math.inf,
 ) -> PowerDiagram:
     """Robot ``ids[0]``'s power diagram from generators at ``points_m`` ``(k, 2)`` [m] (Eq. 8).
 
     Row 0 is the robot itself, the others its neighbours, ``radii_m`` their
-    power radii [m]. Exact fields (no search limit: a limit small enough to
-    save time leaves the robot's own cell bounded only by fields that do not
-    reach its far cells), then :func:`power_cells`'s rule, worked out on the
-    graph's nodes (the known free cells) rather than the whole grid: every
-    other cell has an infinite field, so it is ``-1`` either way.
+    power radii [m]. With no horizon: exact fields over the whole graph,
+    then :func:`power_cells`'s rule, worked out on the graph's nodes (the
+    known free cells) rather than the whole grid: every other cell has an
+    infinite field, so it is ``-1`` either way.
+
+    With a horizon ``H``: the diagram on the ball ``B = {x : d_0(x) <= H}``
+    only (``-1`` elsewhere, and the robot's field ``inf`` past ``H``), equal
+    there to the whole diagram. Generator ``j`` can win or tie a node of
+    ``B`` only where ``d_j(x)^2 - r_j^2 <= H^2 - r_0^2`` up to the tie
+    rounding, that is ``d_j(x) <= sqrt(H^2 + r_j^2 + tie_tol)``; its field is
+    searched that far and no farther (:meth:`FreeSpaceGraph.limited_fields`),
+    so every field costs a ball of about ``H`` around its generator.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
     if k == 0:
         raise ConfigError("need at least the robot itself", "points_m")
     radii, id_arr = _check_radii_ids(k, radii_m, ids)
+    if not horizon_m > 0:
+        raise ConfigError(f"must be > 0 (inf: none), got {horizon_m!r}", "horizon_m")
     owner = np.full(graph.geometry.size, -1, dtype=np.int64)
     if graph.n_nodes == 0:
         _check_tol(tie_tol_m2)
         return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=np.full(graph.geometry.shape, np.inf))
-    node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
-    owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
+    if math.isinf(horizon_m):
+        node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
+        owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
+        return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
+    limits_m = np.sqrt(horizon_m**2 + radii**2 + tie_tol_m2)
+    limits_m[0] = horizon_m
+    node_dist = graph.limited_fields(graph.snap(pts), limits_m)
+    ball = np.flatnonzero(np.isfinite(node_dist[0]))
+    owner[graph.flat_of_node[ball]] = power_cells(node_dist[:, ball], radii, np.ones(ball.size, bool), id_arr,
+                                                  tie_tol_m2)
     return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
 
 
@@ -206,7 +225,8 @@ def euclidean_power_owner(centres_m: np.ndarray, poses_m: np.ndarray, radii_m: n
 
 
 def cell_owners(diagram: PowerDiagram, states: np.ndarray, held: np.ndarray, geometry: GridGeometry,
-                ids: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+                ids: np.ndarray, poses_m: np.ndarray, radii_m: np.ndarray,
+                horizon_m: float = math.inf) -> np.ndarray:
     """The owner of every cell that can carry PHD mass, flat: the diagram's, else the least Euclidean power.
 
     Unknown cells (and known free cells no generator reaches) have no owner
@@ -214,7 +234,10 @@ def cell_owners(diagram: PowerDiagram, states: np.ndarray, held: np.ndarray, geo
     same radii (:func:`euclidean_power_owner`). After the initial partition
     only the cells that can carry this robot's mass need an owner (free
     cells, and the unknown cells it holds, ``held``), so the cost follows
-    its holdings, not the building. ``-1``: no owner needed.
+    its holdings, not the building. With a horizon ``H`` (the diagram's),
+    only unknown cells within ``H`` of the robot (row 0 of ``poses_m``) on
+    either axis get one: a known free cell past the horizon is nobody's
+    in this robot's view. ``-1``: no owner (or none needed).
     """
     g = geometry
     owner = diagram.owner.reshape(-1).copy()
@@ -224,7 +247,14 @@ def cell_owners(diagram: PowerDiagram, states: np.ndarray, held: np.ndarray, geo
         need &= (flat_states == FREE) | (held & (flat_states == UNKNOWN))
     else:
         need &= flat_states != OCCUPIED
-    rest = np.flatnonzero(need)
+    if math.isinf(horizon_m):
+        rest = np.flatnonzero(need)
+    else:
+        need &= flat_states == UNKNOWN
+        (x0, y0), (x1, y1) = g.world_to_cell(poses_m[0] - horizon_m), g.world_to_cell(poses_m[0] + horizon_m)
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1 + 1, g.nx), min(y1 + 1, g.ny)
+        iy, ix = np.nonzero(need.reshape(g.shape)[y0:y1, x0:x1])
+        rest = (iy + y0) * g.nx + (ix + x0)
     if rest.size:
         owner[rest] = ids[euclidean_power_owner(g.cell_to_world(g.unflat(rest)), poses_m, radii_m)]
     return owner
@@ -244,7 +274,7 @@ class PowerPartition:
         raise NotImplementedError
 
     def diagram(self, graph: FreeSpaceGraph, sites, radii_m: np.ndarray) -> PowerDiagram:
-        return power_diagram(graph, sites.poses_m, radii_m, sites.ids)
+        return power_diagram(graph, sites.poses_m, radii_m, sites.ids, horizon_m=self.config.cell_horizon_m)
 
 
 class NuscPowerPartition(PowerPartition):

@@ -230,7 +230,7 @@ def _paper_mission(seed: int):
     sc = scen.with_overrides(scen.Scenario(), mission={"seed": seed})
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
     return sc, world, InMemoryRun.create(world, sc.robot_config())
 
 

@@ -57,7 +57,7 @@ def build_world(args):
         sc = scen.load(args.scenario)
         m = sc.mission
         grid = load_map(m.map, m.resolution_m, m.start_m)
-        return World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+        return World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
     grid = load_map(args.map, args.resolution)
     cfg = WorldConfig(targets=TargetModel(count=args.targets))
     if args.clutter_rate is not None:

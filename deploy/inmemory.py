@@ -284,7 +284,7 @@ class _Mission:
 
         m = sc.mission
         grid = load_map(m.map, m.resolution_m, m.start_m)
-        world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+        world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
         graphs = GraphCache()  # the cores share graphs and fields (a memo: results are the same)
         cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs, team_size=m.robots) for i in world.robots}
         kills = InMemoryKills(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), sc.faults_seed)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world.building import builtin_map, start_poses
+from world.building import builtin_map, spread_poses, start_poses
 from world.grid import OccupancyGrid, with_default_start
 from world.resolution import CutOff, check_start, coarsen, coarsest_keeping, cut_off
 from world.rosmap import load_ros_map
@@ -80,6 +80,7 @@ def load_map(spec: str, resolution_m: float | None = None,
     return load_mission_map(spec, resolution_m, start_m).grid
 
 
-def fleet_starts(grid: OccupancyGrid, n: int) -> np.ndarray:
-    """Start poses (n, 2) [m] of robots 0..n-1, packed around the map's start."""
-    return start_poses(grid, n)
+def fleet_starts(grid: OccupancyGrid, n: int, deployment: str = "entrance") -> np.ndarray:
+    """Start poses (n, 2) [m] of robots 0..n-1: packed around the map's start (``"entrance"``), or spread
+    over the building's free space by farthest-point sampling (``"spread"``, ``world.building.spread_poses``)."""
+    return spread_poses(grid, n) if deployment == "spread" else start_poses(grid, n)

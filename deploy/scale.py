@@ -112,7 +112,7 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
     sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec))
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
     cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
     run = InMemoryRun(world, InMemoryRouter(dict(cores)))
     cpu, wall, links = [], [], []

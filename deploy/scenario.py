@@ -11,6 +11,7 @@ the paper's scenario (Sec. IV)::
     start_m = [14.5, 12.0]    # where the team enters [m]; default: the most open free cell of the
                               # largest free region (the map's own start for built-in maps)
     robots = 20
+    deployment = "entrance"   # entrance: packed around start_m | spread: over the whole building
     targets = 20
     duration_s = 4000.0
     seed = 0
@@ -70,6 +71,8 @@ from world.targets import TargetModel
 
 #: How much neighbour traffic the supervisor's monitor checks (see ``deploy.run``).
 NEIGHBOUR_AUDITS = ("full", "sampled")
+#: Where the robots start (``deploy.maps.fleet_starts``).
+DEPLOYMENTS = ("entrance", "spread")
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,7 @@ class MissionSettings:
     resolution_m: float | None = None  # None: 1.0 m for built-in maps, the coarsest that keeps a ROS map's building
     start_m: tuple[float, float] | None = None  # None: the map's own start, or the default (deploy.maps)
     robots: int = 20
+    deployment: str = "entrance"  # "entrance": packed around start_m; "spread": over the whole building
     targets: int = 20
     duration_s: float = 4000.0
     seed: int = 0
@@ -89,6 +93,8 @@ class MissionSettings:
     stall_timeout_s: float = 300.0
 
     def __post_init__(self) -> None:
+        if self.deployment not in DEPLOYMENTS:
+            raise ConfigError(f"must be one of {DEPLOYMENTS}, got {self.deployment!r}", "mission.deployment")
         if self.neighbour_audit not in NEIGHBOUR_AUDITS:
             raise ConfigError(f"must be one of {NEIGHBOUR_AUDITS}, got {self.neighbour_audit!r}",
                               "mission.neighbour_audit")

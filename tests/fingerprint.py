@@ -63,7 +63,7 @@ def mission_fingerprint(mission: dict, robot: dict | None = None, kills: list = 
     sc, _ = scen.resolve_map(sc)
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
-    world = World(grid, fleet_starts(grid, m.robots), sc.world_config(), seed=m.seed)
+    world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
     graphs = GraphCache() if shared else None
     cores = {i: RobotCore(i, grid.geometry, sc.robot_config(), graphs) for i in world.robots}
     deaths = InMemoryKills([("kill", r, k, 0.0) for r, k in kills], seed=m.seed)

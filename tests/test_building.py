@@ -349,3 +349,21 @@ def test_start_poses_on_a_fine_ros_map():
     poses = start_poses(grid, 20)
     check_poses(grid, poses, 20, 1.0)
     assert np.hypot(*(poses - start).T).max() <= 8.0  # narrow corridors: the fleet strings out
+
+
+def test_spread_poses_cover_the_building_far_apart_and_deterministically():
+    from world.building import spread_poses
+
+    grid = builtin_map("procedural:0:107x107", resolution_m=1.0)
+    poses = spread_poses(grid, 20)
+    check_poses(grid, poses, 20, 1.0)
+    np.testing.assert_array_equal(poses, spread_poses(grid, 20))
+    np.testing.assert_array_equal(poses[:5], spread_poses(grid, 5))  # farthest-point order: prefixes
+    assert np.hypot(*(poses[0] - grid.start_m)) < 1.5  # the roomy cell nearest the start
+    # Spread, not packed: 20 robots over ~8500 m^2 sit about sqrt(8500 / 20) ~ 21 m apart; a packed
+    # start (start_poses) keeps them within a few metres.
+    nearest = np.sort(np.hypot(*(poses[:, None] - poses[None]).transpose(2, 0, 1)), axis=1)[:, 1]
+    assert nearest.min() > 10.0, nearest.min()
+    assert pdist(start_poses(grid, 20)).max() < 10.0
+    with pytest.raises(ConfigError, match="spread"):
+        spread_poses(grid, 10**6)

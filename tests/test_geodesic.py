@@ -564,3 +564,32 @@ def test_a_graph_cache_copies_empty():
     for twin in (pickle.loads(pickle.dumps(cache)), copy.deepcopy(cache)):
         assert isinstance(twin, GraphCache) and len(twin._graphs) == 0
         assert twin.graph(states, kept.geometry) is not kept
+
+
+# ---------------------------------------------------------------- searches with a limit (a cell horizon)
+
+
+@settings(max_examples=60, deadline=None)
+@given(states=maps, seed=st.integers(0, 2**32 - 1), limit_m=st.floats(0.0, 15.0))
+def test_a_limited_search_is_exact_to_its_limit_and_its_paths_are_the_whole_searchs(states, seed, limit_m):
+    if not np.any(states == FREE):
+        return
+    rng = np.random.default_rng(seed)
+    g = _geom(states, 1.0)
+    graph = FreeSpaceGraph(states, g)
+    a, b = _random_free_point(rng, states, g), _random_free_point(rng, states, g)
+    s = int(graph.snap(a)[0])
+    whole = graph.fields(np.array([s]))[0]
+    near, pred = graph.limited_tree(s, limit_m)
+    within = whole <= limit_m
+    np.testing.assert_array_equal(near[within], whole[within])
+    assert np.isinf(near[~within]).all() and (pred[~within] < 0).all()
+    np.testing.assert_array_equal(graph.limited_fields(np.array([s, s]), np.array([limit_m, limit_m])),
+                                  np.stack([near, near]))
+    path = shortest_path_m(graph, a, b, limit_m=limit_m)
+    t = int(graph.snap(b)[0])
+    if whole[t] <= limit_m:
+        full = shortest_path_m(graph, a, b)
+        np.testing.assert_array_equal(path, full)
+    else:
+        assert path is None

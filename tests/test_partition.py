@@ -275,3 +275,52 @@ def test_power_diagram_needs_the_robot_itself():
         power_diagram(graph, np.zeros((0, 2)), [])
     with pytest.raises(ConfigError):
         power_diagram(graph, [[0.5, 0.5]], [1.0, 2.0])
+
+
+# ---------------------------------------------------------------- the cell horizon
+
+
+@settings(max_examples=60, deadline=None)
+@given(states=maps, seed=st.integers(0, 2**32 - 1), horizon_m=st.floats(0.5, 12.0))
+def test_a_horizon_gives_the_whole_diagram_inside_its_ball_and_nothing_outside(states, seed, horizon_m):
+    """Inside B = {d_0 <= H} the diagram with a horizon is the unbounded one, cell for cell; outside it
+    every cell is -1 and the robot's own field inf; inside, its own field is the unbounded field."""
+    if not np.any(states == FREE):
+        return
+    graph, pts, radii, ids = _setup(states, seed)
+    whole = power_diagram(graph, pts, radii, ids)
+    near = power_diagram(graph, pts, radii, ids, horizon_m=horizon_m)
+    ball = whole.own_field_m <= horizon_m
+    np.testing.assert_array_equal(near.owner[ball], whole.owner[ball])
+    np.testing.assert_array_equal(near.own_field_m[ball], whole.own_field_m[ball])
+    assert (near.owner[~ball] == -1).all()
+    assert np.isinf(near.own_field_m[~ball]).all()
+
+
+def test_a_horizon_must_be_positive():
+    g = GridGeometry(1.0, (0.0, 0.0), (2, 2))
+    graph = FreeSpaceGraph(np.zeros((2, 2), np.int8), g)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ConfigError, match="horizon_m"):
+            power_diagram(graph, [[0.5, 0.5]], [1.0], horizon_m=bad)
+
+
+def test_with_a_horizon_only_unknown_cells_near_the_robot_get_a_euclidean_owner():
+    from agents.partition import cell_owners
+
+    states = np.full((20, 40), UNKNOWN, dtype=np.int8)
+    states[8:12, :] = FREE  # a corridor, unknown space above and below
+    g = GridGeometry(1.0, (0.0, 0.0), states.shape)
+    graph = FreeSpaceGraph(states, g)
+    pts, radii, ids = np.array([[5.5, 10.5], [30.5, 10.5]]), np.zeros(2), np.array([0, 1])
+    held = np.zeros(states.size, bool)
+    whole = cell_owners(power_diagram(graph, pts, radii, ids), states, held, g, ids, pts, radii)
+    diagram = power_diagram(graph, pts, radii, ids, horizon_m=6.0)
+    near = cell_owners(diagram, states, held, g, ids, pts, radii, horizon_m=6.0).reshape(states.shape)
+    centres = g.centres_m()
+    box = (np.abs(centres[..., 0] - 5.5) <= 6.5) & (np.abs(centres[..., 1] - 10.5) <= 6.5)
+    unknown = states == UNKNOWN
+    np.testing.assert_array_equal(near[box & unknown], whole.reshape(states.shape)[box & unknown])
+    assert (near[~box & unknown] == -1).all()
+    # Known free cells: the diagram's (its ball), never the Euclidean rule.
+    np.testing.assert_array_equal(near[states == FREE], diagram.owner[states == FREE])

@@ -35,3 +35,54 @@ def test_a_small_scale_run_writes_its_table_and_plot(tmp_path, capsys):
     assert float(rows[0]["cpu_ms"]) > 0 and float(rows[0]["kb"]) > 0 and float(rows[0]["links"]) >= 1
     assert float(rows[0]["kb:robot_state"]) > 0 and (tmp_path / "scale.png").stat().st_size > 1000
     assert "| inmemory | 4 |" in capsys.readouterr().out
+
+
+def test_a_spread_fleet_links_by_radio_only_with_radio_discovery():
+    """Robots spread over a building start out of one another's range; with link_discovery = "radio"
+    every pair within radio range at a step's start is linked in that step, with "start" none ever is."""
+    from agents.core import RobotCore
+    from agents.router import InMemoryRouter
+    from deploy import scenario as scen
+    from deploy.inmemory import InMemoryRun
+    from deploy.maps import fleet_starts, load_map
+    from world.sim import World
+
+    unlinked = {}
+    for discovery in ("start", "radio"):
+        sc = scen.with_overrides(scen.Scenario(), mission=dict(map="procedural:1:60x60", robots=6, targets=3,
+                                                               deployment="spread", duration_s=30.0),
+                                 world=dict(radio_range_m=24.0), robot=dict(link_discovery=discovery))
+        m = sc.mission
+        grid = load_map(m.map, m.resolution_m, m.start_m)
+        world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
+        cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
+        run = InMemoryRun(world, InMemoryRouter(dict(cores)))
+        in_range = missing = 0
+        for _ in range(30):
+            poses = {i: world.poses_m[i].copy() for i in world.robots}
+            run.step()
+            for i in cores:
+                for j in cores:
+                    if i != j and np.linalg.norm(poses[i] - poses[j]) <= 24.0:
+                        in_range += 1
+                        missing += j not in cores[i].cur.links_at_start
+        assert in_range > 20, (discovery, in_range)  # the robots do come within range
+        unlinked[discovery] = missing
+    assert unlinked["radio"] == 0 and unlinked["start"] > 0, unlinked
+
+
+def test_bad_deployment_discovery_and_horizon_name_their_setting():
+    import pytest
+
+    from agents.config import RobotConfig
+    from deploy import scenario as scen
+    from protocol.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="mission.deployment"):
+        scen.with_overrides(scen.Scenario(), mission=dict(deployment="everywhere"))
+    with pytest.raises(ConfigError, match="robot.link_discovery"):
+        RobotConfig(link_discovery="telepathy")
+    for bad in (0.0, -5.0, float("nan")):
+        with pytest.raises(ConfigError, match="robot.cell_horizon_m"):
+            RobotConfig(cell_horizon_m=bad)
+    assert RobotConfig().fields_shared and not RobotConfig(cell_horizon_m=48.0).fields_shared

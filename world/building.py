@@ -34,6 +34,7 @@ __all__ = [
     "paper_map",
     "procedural_building",
     "start_poses",
+    "spread_poses",
     "wall_thickness_cells",
 ]
 
@@ -447,3 +448,42 @@ def start_poses(
         keep[keep] = reachable[mixy[keep][:, 1], mixy[keep][:, 0]]
         chosen[keep] = moved[keep]
     return chosen
+
+
+def spread_poses(grid: OccupancyGrid, n: int) -> np.ndarray:
+    """``n`` start points ``(n, 2)`` [m] spread over the whole building, one team at its steady density.
+
+    Farthest-point sampling over the centres of the free cells reachable
+    from ``grid.start_m`` that are at least 0.5 m from any other cell
+    (all reachable cells if fewer than ``n`` are): the first point is the
+    start's cell (or the candidate nearest the start), each next one the
+    cell whose Euclidean distance to the points taken is largest (ties: the
+    lowest row, then column). ``n``
+    points over a free area ``A`` end up about ``sqrt(A / n)`` apart, so a
+    fleet sized by its free area per robot starts with the few radio
+    neighbours it has once it has spread out, instead of a clump of ``n``.
+    Deterministic. Raises :class:`ConfigError` if there are fewer than
+    ``n`` such cells.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ConfigError(f"must be a non-negative integer, got {n!r}", "n")
+    if grid.start_m is None:
+        raise MapError(f"map {grid.name!r} has no start point")
+    geometry = grid.geometry
+    reachable = grid.reachable_free()
+    clearance_m = (ndimage.distance_transform_edt(reachable) - 1.0) * geometry.resolution_m
+    roomy = reachable & (clearance_m >= 0.5)
+    cells = roomy if int(roomy.sum()) >= n else reachable
+    iy, ix = np.nonzero(cells)  # row-major: ties go to the lowest row, then column
+    if len(iy) < int(n):
+        raise ConfigError(f"only {len(iy)} free cells in map {grid.name!r}, asked for {n} spread robots", "n")
+    centres_m = geometry.cell_to_world(np.stack([ix, iy], axis=-1))
+    start_ix, start_iy = geometry.world_to_cell(np.asarray(grid.start_m, dtype=float))
+    at_start = np.nonzero((ix == start_ix) & (iy == start_iy))[0]
+    first = int(at_start[0]) if len(at_start) else int(np.argmin(np.hypot(*(centres_m - grid.start_m).T)))
+    chosen = [first]
+    nearest_m2 = np.full(len(iy), np.inf)
+    for _ in range(int(n) - 1):
+        nearest_m2 = np.minimum(nearest_m2, np.sum((centres_m - centres_m[chosen[-1]]) ** 2, axis=-1))
+        chosen.append(int(np.argmax(nearest_m2)))
+    return centres_m[chosen[:int(n)]].reshape(-1, 2).copy()
