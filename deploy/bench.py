@@ -668,8 +668,10 @@ def main(args) -> int:
         if not (0 < args.explored <= 1 and args.window >= 1 and args.max_steps >= 1 and args.agents_per_process >= 1):
             raise ConfigError("need 0 < --explored <= 1, --window >= 1, --max-steps >= 1, --agents-per-process >= 1",
                               "bench.scale")
+        if not args.horizon > 0:
+            raise ConfigError(f"must be > 0, got {args.horizon!r}", "bench.scale --horizon")
         return scale.main(sizes, engines, args.seed, args.explored, args.window, args.max_steps, Path(args.out),
-                          args.agents_per_process, args.map)
+                          args.agents_per_process, args.map, args.fleet, args.horizon)
     else:
         bench_world(args.robots, args.steps)
     return 0

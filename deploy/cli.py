@@ -555,6 +555,10 @@ def _add_bench(sub) -> None:
     p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")
+    p.add_argument("--fleet", choices=["spread", "entrance"], default="spread",
+                   help="scale: spread (robots over the whole building, links by radio, cells within --horizon) "
+                        "or entrance (the paper mission's clump at the start, whole-map cells)")
+    p.add_argument("--horizon", type=float, default=48.0, help="scale, spread fleet: the cell horizon [m]")
     p.set_defaults(func=cmd_bench)
 
 

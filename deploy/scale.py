@@ -5,7 +5,16 @@ environment size or robot count". This benchmark runs fleets of N robots
 (default 10, 20, 50, 100, 200) in procedural buildings grown with the
 fleet: a square building whose side keeps about the paper mission's free
 area per robot (427 m^2: 8532 m^2 of free space for 20 robots), with N
-targets, everything else as in the paper mission. For each size and engine
+targets, everything else as in the paper mission. The fleet (``--fleet``)
+is by default spread over the building at that density from the start
+(:data:`FLEETS`): a fleet that enters in one clump has N - 1 links a robot
+until it has spread out (every robot within ``link_range_m``, whose field
+of view can reach the others' cells), and exploring a building grown for
+200 robots from one door takes hours here. A spread fleet finds its links
+by radio and bounds each robot's power cell by a horizon (``--horizon``,
+``robot.cell_horizon_m``), without which every robot works out the
+diagram over the whole explored map, a cost that grows with the building.
+``--fleet entrance`` runs the paper mission's fleet. For each size and engine
 it takes the figures over a window of steps after the exploration phase
 (from the first step at which the explored fraction reaches ``--explored``
 or stops growing, by :func:`exploration_over`, for ``--window`` steps), and
@@ -56,12 +65,27 @@ def building_for(robots: int, seed: int) -> str:
     return f"procedural:{seed}:{side_m}x{side_m}"
 
 
-def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = None):
+#: How a fleet is deployed and sized (``--fleet``): "spread" starts every robot at the steady density
+#: (``mission.deployment = "spread"``), finds links by radio (``robot.link_discovery = "radio"``, the radio
+#: range the link range, so no radio link lies past it) and bounds each cell by ``--horizon``; "entrance"
+#: is the paper mission's fleet (one clump at the map's start, exact whole-map cells).
+FLEETS = ("spread", "entrance")
+#: The default cell horizon of a spread fleet [m]: twice the link range, past any steady-state cell.
+SPREAD_HORIZON_M = 48.0
+
+
+def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = None, fleet: str = "spread",
+              horizon_m: float = SPREAD_HORIZON_M, agents_per_process: int = 1):
+    from agents.config import RobotConfig
     from deploy import scenario as scen
 
     mission = dict(map=map_spec or building_for(robots, seed), robots=robots, targets=robots, seed=seed,
-                   duration_s=float(max_steps))
-    return scen.with_overrides(scen.Scenario(), mission=mission)
+                   duration_s=float(max_steps), agents_per_process=agents_per_process)
+    if fleet == "entrance":
+        return scen.with_overrides(scen.Scenario(), mission=mission)
+    return scen.with_overrides(scen.Scenario(), mission=dict(mission, deployment="spread"),
+                               world=dict(radio_range_m=RobotConfig.link_range_m),
+                               robot=dict(link_discovery="radio", cell_horizon_m=float(horizon_m)))
 
 
 #: The exploration phase is over when the explored fraction reaches the threshold, or when it grew by
@@ -100,7 +124,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps: int,
-                 map_spec: str | None = None) -> dict:
+                 map_spec: str | None = None, fleet: str = "spread", horizon_m: float = SPREAD_HORIZON_M) -> dict:
     """One size in the in-memory engine: per-step CPU and wall, traffic by kind, links, PSS."""
     from agents.core import RobotCore
     from agents.router import InMemoryRouter
@@ -109,7 +133,7 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
     from deploy.maps import fleet_starts, load_map
     from world.sim import World
 
-    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec))
+    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec, fleet, horizon_m))
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
     world = World(grid, fleet_starts(grid, m.robots, m.deployment), sc.world_config(), seed=m.seed)
@@ -151,17 +175,19 @@ def run_inmemory(robots: int, seed: int, explored: float, window: int, max_steps
 
 
 def run_processes(robots: int, seed: int, explored: float, window: int, max_steps: int, out: Path,
-                  agents_per_process: int, map_spec: str | None = None) -> dict:
+                  agents_per_process: int, map_spec: str | None = None, fleet: str = "spread",
+                  horizon_m: float = SPREAD_HORIZON_M) -> dict:
     """One size as processes (``scout run``): CPU of every process over the window, wall per step, PSS."""
     from deploy import scenario as scen
     from deploy.launch import scout_command
 
-    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec))
+    sc, _ = scen.resolve_map(_scenario(robots, seed, max_steps, map_spec, fleet, horizon_m, agents_per_process))
     out.mkdir(parents=True, exist_ok=True)
     run_out = out / f"processes-{robots}"
-    args = scout_command("run", "--map", sc.mission.map, "--robots", str(robots), "--targets", str(robots),
-                         "--seed", str(seed), "--duration", str(float(max_steps)), "--agents-per-process",
-                         str(agents_per_process), "--out", str(run_out), "--force")  # (an earlier bench's run)
+    scenario_file = out / f"processes-{robots}.toml"
+    scenario_file.write_text(sc.to_toml())
+    args = scout_command("run", "--scenario", str(scenario_file), "--out", str(run_out),
+                         "--force")  # (an earlier bench's run)
     log = open(out / f"processes-{robots}.log", "wb")
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)
@@ -300,17 +326,20 @@ def _plot(rows: list[dict], path: Path) -> None:
 
 
 def main(sizes: list[int], engines: list[str], seed: int, explored: float, window: int, max_steps: int,
-         out: Path, agents_per_process: int, map_spec: str | None = None) -> int:
+         out: Path, agents_per_process: int, map_spec: str | None = None, fleet: str = "spread",
+         horizon_m: float = SPREAD_HORIZON_M) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for n in sizes:
         for engine in engines:
             t = time.perf_counter()
             if engine == "inmemory":
-                r = run_inmemory(n, seed, explored, window, max_steps, map_spec)
+                r = run_inmemory(n, seed, explored, window, max_steps, map_spec, fleet, horizon_m)
             else:
-                r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process, map_spec)
+                r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process, map_spec, fleet,
+                                  horizon_m)
             r["bench_wall_s"] = time.perf_counter() - t
+            r["fleet"] = fleet if fleet == "entrance" else f"spread, horizon {horizon_m:g} m"
             rows.append(r)
             print(f"{engine:9s} {n:4d} robots {r['map']:26s} window from step {r['window_start_step']} "
                   f"({r['explored_at_window']:.1%} explored): "
