@@ -176,7 +176,8 @@ def power_diagram(
     ``B`` only where ``d_j(x)^2 - r_j^2 <= H^2 - r_0^2`` up to the tie
     rounding, that is ``d_j(x) <= sqrt(H^2 + r_j^2 + tie_tol)``; its field is
     searched that far and no farther (:meth:`FreeSpaceGraph.limited_fields`),
-    so every field costs a ball of about ``H`` around its generator.
+    so every field costs a ball of about ``H`` around its generator, and not
+    at all for a generator farther than ``limit_j + H`` in a straight line.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
@@ -195,7 +196,13 @@ def power_diagram(
         return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
     limits_m = np.sqrt(horizon_m**2 + radii**2 + tie_tol_m2)
     limits_m[0] = horizon_m
-    node_dist = graph.limited_fields(graph.snap(pts), limits_m)
+    nodes = graph.snap(pts)
+    # A generator farther (straight line, a lower bound of the path) than its limit plus H from the robot
+    # reaches no node of the ball within its limit: its row is inf without a search.
+    centres = graph.node_centres_m[nodes]
+    near = np.hypot(*(centres - centres[0]).T) <= limits_m + horizon_m
+    node_dist = np.full((k, graph.n_nodes), np.inf)
+    node_dist[near] = graph.limited_fields(nodes[near], limits_m[near])
     ball = np.flatnonzero(np.isfinite(node_dist[0]))
     owner[graph.flat_of_node[ball]] = power_cells(node_dist[:, ball], radii, np.ones(ball.size, bool), id_arr,
                                                   tie_tol_m2)

@@ -163,6 +163,7 @@ class Scenario:
         w = self.world
         return WorldConfig(
             dt_s=w.dt_s, robot_max_speed_mps=w.robot_max_speed_mps, radio_range_m=w.radio_range_m,
+            team_linked_at_start=self.mission.deployment == "spread",
             sensor=SensorModel(range_m=w.sensor_range_m, p_d=w.p_d, noise_var_m2=w.noise_var_m2,
                                clutter_rate=w.clutter_rate),
             targets=TargetModel(count=self.mission.targets, max_speed_mps=w.target_max_speed_mps,

@@ -35,6 +35,10 @@ class WorldConfig:
     dt_s: float = paper.DT_S  # length of one lock-step [s]
     robot_max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS  # v_max of every robot [m/s]
     radio_range_m: float = 30.0  # robots within this Euclidean range are reported as radio neighbours [m]
+    # Step 0's radio list is the whole team, wherever it stands: a fleet placed over a building by its
+    # operator knows who was placed, so its first diagram (and the prior PHD it shares out) covers the
+    # team, not one robot alone (mission.deployment = "spread" sets it).
+    team_linked_at_start: bool = False
     sensor: SensorModel = field(default_factory=SensorModel)
     targets: TargetModel = field(default_factory=TargetModel)
     # Optional per-robot sensor ranges for heterogeneous teams (robot id -> range [m]).
@@ -113,6 +117,8 @@ class World:
         return sorted(self.poses_m)
 
     def radio_neighbours(self, robot: int) -> np.ndarray:
+        if self.step == 0 and self.config.team_linked_at_start:
+            return np.array([j for j in self.robots if j != robot], dtype=np.int32)
         q = self.poses_m[robot]
         r2 = self.config.radio_range_m ** 2
         return np.array([j for j in self.robots if j != robot and np.sum((self.poses_m[j] - q) ** 2) <= r2],
