@@ -86,3 +86,42 @@ def test_bad_deployment_discovery_and_horizon_name_their_setting():
         with pytest.raises(ConfigError, match="robot.cell_horizon_m"):
             RobotConfig(cell_horizon_m=bad)
     assert RobotConfig().fields_shared and not RobotConfig(cell_horizon_m=48.0).fields_shared
+
+
+def test_a_spread_fleet_linked_as_one_team_at_step_0_shares_the_prior_out_once():
+    """Spread robots out of radio range of one another: with the team linked at step 0 their first
+    diagram gives each cell to one robot (the prior PHD held once); unlinked, each holds it all."""
+    import dataclasses
+
+    from agents.core import RobotCore
+    from agents.router import InMemoryRouter
+    from deploy import scenario as scen
+    from deploy.inmemory import InMemoryRun
+    from deploy.maps import fleet_starts, load_map
+    from protocol.grid import OCCUPIED
+    from world.sim import World
+
+    sc = scen.with_overrides(scen.Scenario(), mission=dict(map="procedural:1:60x60", robots=6, targets=3,
+                                                           deployment="spread", duration_s=5.0),
+                             world=dict(radio_range_m=24.0), robot=dict(link_discovery="radio", cell_horizon_m=48.0))
+    m = sc.mission
+    grid = load_map(m.map, m.resolution_m, m.start_m)
+    assert sc.world_config().team_linked_at_start
+    held_sum = {}
+    for linked in (True, False):
+        world = World(grid, fleet_starts(grid, m.robots, m.deployment),
+                      dataclasses.replace(sc.world_config(), team_linked_at_start=linked), seed=m.seed)
+        radio0 = {i: set(world.radio_neighbours(i).tolist()) for i in world.robots}
+        cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
+        InMemoryRun(world, InMemoryRouter(dict(cores))).step()
+        held = np.array([c.k.filter.held for c in cores.values()])
+        not_occupied = ~np.any([c.k.map.states.reshape(-1) == OCCUPIED for c in cores.values()], axis=0)
+        # Every cell that can carry mass is held, but for known free cells that no robot reaches within
+        # its horizon (with one, such a cell is nobody's rather than the least Euclidean power's).
+        assert not any((c.k.filter.held & (c.k.map.states.reshape(-1) == OCCUPIED)).any() for c in cores.values())
+        assert held.any(axis=0)[not_occupied].mean() > 0.999
+        held_sum[linked] = held.sum() / not_occupied.sum()
+        if linked:
+            assert all(radio0[i] == set(world.robots) - {i} for i in world.robots)
+            assert all(len(world.radio_neighbours(i)) < m.robots - 1 for i in world.robots)  # by range after
+    assert held_sum[True] < 1.01 and held_sum[False] > 3.0, held_sum
