@@ -123,6 +123,7 @@ class Knowledge:
     graph: FreeSpaceGraph | None  # the known free space of the last diagram (None: the map changed since)
     dist_self: np.ndarray | None  # this robot's geodesic field in the last diagram [m]
     started: bool = False
+    dist_self_limit_m: float = math.inf  # how far dist_self was searched (a cell horizon's; inf: everywhere)
     fields_adopted: int = 0  # over the run: links' distance fields used (a Dijkstra saved each)
 
     def copy(self) -> Knowledge:
@@ -621,7 +622,7 @@ class RobotCore:
                 cur.fields_from.add(j)
                 k.fields_adopted += 1
         diagram = self.partition.diagram(graph, sites, radii)
-        k.dist_self = diagram.own_field_m
+        k.dist_self, k.dist_self_limit_m = diagram.own_field_m, diagram.own_limit_m
         k.owner = cell_owners(diagram, k.map.states, k.filter.held, self.geometry, sites.ids, sites.poses_m, radii,
                               cfg.cell_horizon_m)
         pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
@@ -716,7 +717,7 @@ class RobotCore:
         k.beta_m, k.strategy, k.planner_payload = plan.beta_m, int(plan.strategy), plan.payload
         k.goal_m = np.asarray(plan.goal_m, dtype=float)
         return next_waypoint(k.graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self,
-                             cfg.cell_horizon_m)
+                             k.dist_self_limit_m)
 
     # --------------------------------------------------- ESTIMATES: then
     def finish(self) -> None:

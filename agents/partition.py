@@ -152,6 +152,7 @@ class PowerDiagram:
 
     owner: np.ndarray
     own_field_m: np.ndarray
+    own_limit_m: float = math.inf  # how far own_field_m was searched [m] (inf: the whole graph)
 
 
 def power_diagram(
@@ -170,14 +171,19 @@ def power_diagram(
     known free cells) rather than the whole grid: every other cell has an
     infinite field, so it is ``-1`` either way.
 
-    With a horizon ``H``: the diagram on the ball ``B = {x : d_0(x) <= H}``
-    only (``-1`` elsewhere, and the robot's field ``inf`` past ``H``), equal
-    there to the whole diagram. Generator ``j`` can win or tie a node of
-    ``B`` only where ``d_j(x)^2 - r_j^2 <= H^2 - r_0^2`` up to the tie
-    rounding, that is ``d_j(x) <= sqrt(H^2 + r_j^2 + tie_tol)``; its field is
-    searched that far and no farther (:meth:`FreeSpaceGraph.limited_fields`),
-    so every field costs a ball of about ``H`` around its generator, and not
-    at all for a generator farther than ``limit_j + H`` in a straight line.
+    With a horizon ``H``: the diagram on the region ``R`` where some
+    generator's power is at most ``H^2`` (``d_j(x)^2 - r_j^2 <= H^2``, the
+    union of the generators' power balls), ``-1`` elsewhere, and equal there
+    to the whole diagram. Every field is searched to
+    ``sqrt(H^2 + r_j^2 + 2 tie_tol)`` and no farther
+    (:meth:`FreeSpaceGraph.limited_fields`): a generator past its limit has
+    a power above ``H^2 + 2 tie_tol``, which the tie rounding keeps above
+    the least power at any node of ``R``, so it owns none of it. The rule is
+    the same for every robot: a node one robot gives another (inside that
+    other's own power ball) is given the same way by the other. A generator
+    farther than its limit plus the robot's in a straight line (a lower
+    bound of the path) has no search at all, and the robot's own field
+    (``inf`` past its limit, ``own_limit_m``) is the one its paths use.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
     k = pts.shape[0]
@@ -194,19 +200,47 @@ def power_diagram(
         node_dist = graph.fields(graph.snap(pts))  # (k, n_nodes)
         owner[graph.flat_of_node] = power_cells(node_dist, radii, np.ones(graph.n_nodes, bool), id_arr, tie_tol_m2)
         return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
-    limits_m = np.sqrt(horizon_m**2 + radii**2 + tie_tol_m2)
-    limits_m[0] = horizon_m
+    return _horizon_diagram(graph, pts, radii, id_arr, tie_tol_m2, horizon_m, owner)
+
+
+def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, id_arr: np.ndarray,
+                     tie_tol_m2: float, horizon_m: float, owner: np.ndarray) -> PowerDiagram:
+    """:func:`power_diagram` with a horizon ``H``, one generator at a time (no ``(k, n_nodes)`` array).
+
+    ``S0``: the generators whose power ball can meet the robot's (straight
+    line between their nodes within both limits); the region is the union
+    of their balls, inside ``reach`` of the robot. Every generator that can
+    reach that far within its limit is searched, so the region's owners
+    are exact: the least rounded power, the lowest id among equal ones.
+    """
+    _check_tol(tie_tol_m2)
+    limits_m = np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2)
     nodes = graph.snap(pts)
-    # A generator farther (straight line, a lower bound of the path) than its limit plus H from the robot
-    # reaches no node of the ball within its limit: its row is inf without a search.
     centres = graph.node_centres_m[nodes]
-    near = np.hypot(*(centres - centres[0]).T) <= limits_m + horizon_m
-    node_dist = np.full((k, graph.n_nodes), np.inf)
-    node_dist[near] = graph.limited_fields(nodes[near], limits_m[near])
-    ball = np.flatnonzero(np.isfinite(node_dist[0]))
-    owner[graph.flat_of_node[ball]] = power_cells(node_dist[:, ball], radii, np.ones(ball.size, bool), id_arr,
-                                                  tie_tol_m2)
-    return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(node_dist[0]))
+    apart_m = np.hypot(*(centres - centres[0]).T)  # a lower bound of every path between their nodes
+    in_s0 = apart_m <= limits_m + limits_m[0]
+    reach_m = float(np.max((apart_m + limits_m)[in_s0]))
+    best_q = np.full(graph.n_nodes, np.inf)
+    best_id = np.full(graph.n_nodes, -1, dtype=np.int64)
+    region = np.zeros(graph.n_nodes, dtype=bool)
+    own_field = None
+    for j in np.flatnonzero(apart_m <= limits_m + reach_m):
+        if j == 0:
+            own_field = d = graph.limited_tree(int(nodes[0]), float(limits_m[0]))[0]
+        else:
+            d = graph.limited_fields(nodes[j : j + 1], limits_m[j : j + 1])[0]
+        reached = np.flatnonzero(np.isfinite(d))
+        dj = d[reached]
+        if in_s0[j]:
+            region[reached[dj * dj - radii[j] ** 2 <= horizon_m**2]] = True
+        q = _power(dj[None], radii[j : j + 1], tie_tol_m2)[0]
+        held_q, held_id = best_q[reached], best_id[reached]
+        better = (q < held_q) | ((q == held_q) & (id_arr[j] < held_id))
+        best_q[reached[better]] = q[better]
+        best_id[reached[better]] = id_arr[j]
+    owner[graph.flat_of_node[region]] = best_id[region]
+    return PowerDiagram(owner=owner.reshape(graph.geometry.shape), own_field_m=graph.to_field(own_field),
+                        own_limit_m=float(limits_m[0]))
 
 
 _EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by euclidean_power_owner (8 MB)

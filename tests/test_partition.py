@@ -280,21 +280,29 @@ def test_power_diagram_needs_the_robot_itself():
 # ---------------------------------------------------------------- the cell horizon
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(states=maps, seed=st.integers(0, 2**32 - 1), horizon_m=st.floats(0.5, 12.0))
-def test_a_horizon_gives_the_whole_diagram_inside_its_ball_and_nothing_outside(states, seed, horizon_m):
-    """Inside B = {d_0 <= H} the diagram with a horizon is the unbounded one, cell for cell; outside it
-    every cell is -1 and the robot's own field inf; inside, its own field is the unbounded field."""
+def test_a_horizon_gives_the_whole_diagram_where_some_power_is_within_it_and_nothing_elsewhere(
+        states, seed, horizon_m):
+    """With a horizon H the diagram is the unbounded one, cell for cell, wherever a generator whose power
+    ball can meet the robot's has power at most H^2 (d^2 - r^2, geodesic), and -1 elsewhere; the robot's
+    own field is the unbounded one as far as it was searched, inf beyond."""
     if not np.any(states == FREE):
         return
     graph, pts, radii, ids = _setup(states, seed)
     whole = power_diagram(graph, pts, radii, ids)
     near = power_diagram(graph, pts, radii, ids, horizon_m=horizon_m)
-    ball = whole.own_field_m <= horizon_m
-    np.testing.assert_array_equal(near.owner[ball], whole.owner[ball])
-    np.testing.assert_array_equal(near.own_field_m[ball], whole.own_field_m[ball])
-    assert (near.owner[~ball] == -1).all()
-    assert np.isinf(near.own_field_m[~ball]).all()
+    dist = distances_from(graph, pts)
+    limits = np.sqrt(horizon_m**2 + radii**2 + 2 * DEFAULT_TIE_TOL_M2)
+    centres = graph.geometry.cell_to_world(graph.geometry.world_to_cell(pts))
+    meets = np.hypot(*(centres - centres[0]).T) <= limits + limits[0]
+    region = np.any((dist**2 - (radii**2)[:, None, None] <= horizon_m**2) & meets[:, None, None], axis=0)
+    np.testing.assert_array_equal(near.owner[region], whole.owner[region])
+    assert (near.owner[~region] == -1).all()
+    searched = dist[0] <= near.own_limit_m
+    assert near.own_limit_m >= horizon_m
+    np.testing.assert_array_equal(near.own_field_m[searched], whole.own_field_m[searched])
+    assert np.isinf(near.own_field_m[~searched]).all()
 
 
 def test_a_horizon_must_be_positive():
