@@ -202,14 +202,15 @@ class FreeSpaceGraph:
 
     def limited_tree(self, node: int, limit_m: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dist_m, pred)`` ``(n_nodes,)`` from ``node`` searched to ``limit_m`` (``inf`` and ``-9999``
-        beyond it): the path tree of a robot with a cell horizon. The last :attr:`MAX_TREES` are kept."""
+        beyond it): the path tree of a robot with a cell horizon. Two per robot using the graph are kept
+        (a robot that stays put reuses its own; whole-graph arrays, so no more)."""
         key = (int(node), float(limit_m))
         if key not in self._limited:
             d, p = dijkstra(self.csr, directed=True, indices=key[0], limit=key[1], return_predecessors=True)
             d.flags.writeable = False
             p.flags.writeable = False
             self._limited[key] = (d, p)
-            while len(self._limited) > max(self.MAX_TREES, 2 * self._users):
+            while len(self._limited) > 2 * self._users:
                 self._limited.popitem(last=False)
         self._limited.move_to_end(key)
         return self._limited[key]
