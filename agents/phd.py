@@ -521,21 +521,73 @@ class KernelCache:
         (:meth:`full`), whichever way it is computed: the kernel's sparse
         product adds each target's terms in increasing source order from 0,
         and so does :func:`push_from`; the zero terms of other sources change
-        no sum. A mask seen in two calls in a row (a map that stopped
-        changing) gets its full kernel built and kept; a mask that changes
-        every call (a robot exploring) is pushed from its sources only,
-        without building the kernel of the whole known map.
+        no sum. The kernel is that of the free cells in the sources' box
+        (snapped out to a lattice): a box whose free cells and their
+        surroundings are the same in two calls in a row (a neighbourhood
+        that stopped changing, whatever the rest of the map does) gets its
+        kernel built and kept; one that changes every call (a robot
+        exploring) is pushed from its sources only. So the cost follows the
+        robot's holdings, not the building.
         """
         free = _free_mask(model, free_mask)
-        key = ("full", model, _mask_key(free))
+        src = np.asarray(sources, dtype=np.int64)
+        if src.size == 0:
+            return np.zeros(model.geometry.size)
+        box = _source_box(model, src)
+        key = ("box", model, box, _mask_key(_box_window(model, free, box)))
         stable, self._last_key = key in self._store or key == self._last_key, key
         if not stable:
-            return model.survival_prob * push_from(model, free, weights, sources)
-        kernel = self._get(key, lambda: motion_kernel(model, free))
+            return model.survival_prob * push_from(model, free, weights, src)
+        kernel = self._get(key, lambda: _box_kernel(model, free, box))
         out = np.zeros(model.geometry.size)
         if kernel.free_cells.size:
-            out[kernel.free_cells] = model.survival_prob * (kernel.matrix @ weights[kernel.free_cells])
+            out[kernel.targets] = model.survival_prob * (kernel.matrix @ weights[kernel.free_cells])
         return out
+
+
+#: The side [cells] of the lattice a push's box of sources is snapped out to, so that a robot's
+#: holdings, which move a little every step, keep their box (and its kernel) for many steps.
+_BOX_CELLS = 16
+
+
+def _source_box(model: PhdModel, src: np.ndarray) -> tuple[int, int, int, int]:
+    """``(y0, y1, x0, x1)``: the sources' bounding box, snapped out to the ``_BOX_CELLS`` lattice."""
+    ny, nx = model.geometry.shape
+    iy, ix = np.divmod(src, nx)
+    b = _BOX_CELLS
+    return (int(iy.min()) // b * b, min(ny, -(-(int(iy.max()) + 1) // b) * b),
+            int(ix.min()) // b * b, min(nx, -(-(int(ix.max()) + 1) // b) * b))
+
+
+def _box_window(model: PhdModel, free: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """The free cells that decide the kernel of every cell of ``box``: the box grown by the motion reach."""
+    pad = model.motion_radius_cells + 1
+    y0, y1, x0, x1 = box
+    return free[max(0, y0 - pad) : y1 + pad, max(0, x0 - pad) : x1 + pad]
+
+
+@dataclass(frozen=True, eq=False)
+class BoxKernel:
+    """The motion kernel of the free cells of a box: ``matrix[a, b] = K(targets[a] | free_cells[b])``."""
+
+    free_cells: np.ndarray  # sorted flat indices of the known free cells in the box (the columns)
+    targets: np.ndarray  # sorted flat indices of every cell they reach (the rows)
+    matrix: sparse.csr_matrix
+
+
+def _box_kernel(model: PhdModel, free: np.ndarray, box: tuple[int, int, int, int]) -> BoxKernel:
+    """The kernel's columns of the box's free cells. Each entry depends only on the free cells around
+    its source, and each row's terms are added in increasing source order as in the whole map's
+    kernel (:func:`motion_kernel`), whose other columns carry no mass here: the product is the same."""
+    y0, y1, x0, x1 = box
+    iy, ix = np.nonzero(free[y0:y1, x0:x1])
+    cells = (iy + y0) * model.geometry.nx + (ix + x0)  # row-major: sorted
+    if cells.size == 0:
+        return BoxKernel(cells, cells, sparse.csr_matrix((0, 0)))
+    s, tgt, vals = _kernel_entries(model, free, cells)
+    targets = np.unique(tgt)
+    mat = sparse.csr_matrix((vals, (np.searchsorted(targets, tgt), s)), shape=(targets.size, cells.size))
+    return BoxKernel(cells, targets, mat)
 
 # -- prediction (Eq. 1) -----------------------------------------------------------
 

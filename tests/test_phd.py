@@ -592,3 +592,34 @@ def test_pushing_from_the_held_cells_is_bit_identical_to_the_full_kernel(seed, r
     cache = phd.KernelCache(max_entries=2)
     assert np.array_equal(cache.push(model, free, w, src), full)  # a new mask: from the sources
     assert np.array_equal(cache.push(model, free, w, src), full)  # the same mask again: the full kernel
+
+
+def test_a_push_keeps_its_kernel_when_the_map_changes_far_from_the_sources_only():
+    """The kept kernel is that of the sources' box: a change of the map outside the box and its motion
+    reach keeps it (and the product stays the full kernel's, bit for bit); a change inside does not."""
+    g = GridGeometry(1.0, (0.0, 0.0), (80, 80))
+    free = np.ones(g.shape, bool)
+    free[:, 40] = False
+    model = PhdModel(g, survival_prob=0.97)
+    src = np.sort(np.ravel_multi_index(np.nonzero(np.pad(np.ones((6, 6), bool), ((5, 69), (5, 69)))), g.shape))
+    w = np.zeros(g.size)
+    w[src] = np.linspace(0.1, 1.0, src.size)
+    cache = phd.KernelCache(max_entries=2)
+    cache.push(model, free, w, src)
+    first = cache.push(model, free, w, src)  # the same neighbourhood twice: its kernel is built and kept
+    kept = dict(cache._store)
+    far = free.copy()
+    far[70, 70] = False  # far from the sources
+    again = cache.push(model, far, w, src)
+    assert dict(cache._store) == kept  # a hit: nothing built
+    k = phd.motion_kernel(model, far)
+    full = np.zeros(g.size)
+    full[k.free_cells] = model.survival_prob * (k.matrix @ w[k.free_cells])
+    assert np.array_equal(again, full) and np.array_equal(first, again)
+    near = free.copy()
+    near[8, 11] = False  # next to the sources: their kernel changes
+    changed = cache.push(model, near, w, src)
+    k = phd.motion_kernel(model, near)
+    full = np.zeros(g.size)
+    full[k.free_cells] = model.survival_prob * (k.matrix @ w[k.free_cells])
+    assert np.array_equal(changed, full) and not np.array_equal(changed, first)
