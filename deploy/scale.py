@@ -66,12 +66,16 @@ def building_for(robots: int, seed: int) -> str:
 
 
 #: How a fleet is deployed and sized (``--fleet``): "spread" starts every robot at the steady density
-#: (``mission.deployment = "spread"``), finds links by radio (``robot.link_discovery = "radio"``, the radio
-#: range the link range, so no radio link lies past it) and bounds each cell by ``--horizon``; "entrance"
+#: (``mission.deployment = "spread"``, linked at step 0 up to ``SPREAD_START_RADIO_M``), finds links by radio
+#: (``robot.link_discovery = "radio"``, the radio range the link range, so no radio link lies past it) and
+#: bounds each cell by ``--horizon``; "entrance"
 #: is the paper mission's fleet (one clump at the map's start, exact whole-map cells).
 FLEETS = ("spread", "entrance")
 #: The default cell horizon of a spread fleet [m]: twice the link range, past any steady-state cell.
 SPREAD_HORIZON_M = 48.0
+#: A spread fleet's step-0 radio range [m]: about twice its spacing (sqrt(427 m^2 / 0.75) ~ 24 m apart),
+#: so that the robots whose first cells can border are linked when they share out the prior PHD.
+SPREAD_START_RADIO_M = 48.0
 
 
 def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = None, fleet: str = "spread",
@@ -84,7 +88,8 @@ def _scenario(robots: int, seed: int, max_steps: int, map_spec: str | None = Non
     if fleet == "entrance":
         return scen.with_overrides(scen.Scenario(), mission=mission)
     return scen.with_overrides(scen.Scenario(), mission=dict(mission, deployment="spread"),
-                               world=dict(radio_range_m=RobotConfig.link_range_m),
+                               world=dict(radio_range_m=RobotConfig.link_range_m,
+                                          start_radio_range_m=SPREAD_START_RADIO_M),
                                robot=dict(link_discovery="radio", cell_horizon_m=float(horizon_m)))
 
 

@@ -11,7 +11,8 @@ the paper's scenario (Sec. IV)::
     start_m = [14.5, 12.0]    # where the team enters [m]; default: the most open free cell of the
                               # largest free region (the map's own start for built-in maps)
     robots = 20
-    deployment = "entrance"   # entrance: packed around start_m | spread: over the whole building
+    deployment = "entrance"   # entrance: packed around start_m | spread: over the whole building (with
+                              # a start_radio_range_m that links every robot whose cell can border one's own)
     targets = 20
     duration_s = 4000.0
     seed = 0
@@ -27,6 +28,7 @@ the paper's scenario (Sec. IV)::
     dt_s = 1.0
     robot_max_speed_mps = 2.0
     radio_range_m = 30.0
+    start_radio_range_m = 48.0  # step 0's radio range (default: radio_range_m; see deployment)
     sensor_range_m = 12.0
     p_d = 0.8
     noise_var_m2 = 0.25
@@ -131,6 +133,7 @@ class WorldSettings:
     dt_s: float = WorldConfig.dt_s
     robot_max_speed_mps: float = WorldConfig.robot_max_speed_mps
     radio_range_m: float = WorldConfig.radio_range_m
+    start_radio_range_m: float | None = None  # step 0's radio range [m] (None: radio_range_m)
     sensor_range_m: float = SensorModel.range_m
     p_d: float = SensorModel.p_d
     noise_var_m2: float = SensorModel.noise_var_m2
@@ -163,7 +166,7 @@ class Scenario:
         w = self.world
         return WorldConfig(
             dt_s=w.dt_s, robot_max_speed_mps=w.robot_max_speed_mps, radio_range_m=w.radio_range_m,
-            team_linked_at_start=self.mission.deployment == "spread",
+            start_radio_range_m=w.start_radio_range_m,
             sensor=SensorModel(range_m=w.sensor_range_m, p_d=w.p_d, noise_var_m2=w.noise_var_m2,
                                clutter_rate=w.clutter_rate),
             targets=TargetModel(count=self.mission.targets, max_speed_mps=w.target_max_speed_mps,
@@ -192,7 +195,8 @@ class Scenario:
         lines += [f"{f.name} = {_toml_value(getattr(self.mission, f.name))}" for f in fields(self.mission)
                   if getattr(self.mission, f.name) is not None]  # (None: the default, which TOML cannot say)
         lines += ["", "[world]"]
-        lines += [f"{f.name} = {_toml_value(getattr(self.world, f.name))}" for f in fields(self.world)]
+        lines += [f"{f.name} = {_toml_value(getattr(self.world, f.name))}" for f in fields(self.world)
+                  if getattr(self.world, f.name) is not None]
         lines += ["", "[robot]"]
         rc = self.robot_config()
         lines += [f"{f.name} = {_toml_value(getattr(rc, f.name))}" for f in fields(rc)]
@@ -223,7 +227,7 @@ def _coerce(table: str, cls, raw: dict[str, Any]) -> dict[str, Any]:
         if k not in known:
             raise ConfigError(f"unknown setting (known: {', '.join(sorted(known))})", f"{table}.{k}")
         default = known[k].default
-        if default is None and k == "resolution_m":
+        if default is None and k in ("resolution_m", "start_radio_range_m"):
             default = 1.0  # a number (None is only the default)
         if default is None and k == "start_m":
             if isinstance(v, str):  # "X,Y" from the command line

@@ -80,6 +80,8 @@ def test_bad_deployment_discovery_and_horizon_name_their_setting():
 
     with pytest.raises(ConfigError, match="mission.deployment"):
         scen.with_overrides(scen.Scenario(), mission=dict(deployment="everywhere"))
+    with pytest.raises(ConfigError, match="world.start_radio_range_m"):
+        scen.with_overrides(scen.Scenario(), world=dict(start_radio_range_m=-1.0))
     with pytest.raises(ConfigError, match="robot.link_discovery"):
         RobotConfig(link_discovery="telepathy")
     for bad in (0.0, -5.0, float("nan")):
@@ -88,40 +90,38 @@ def test_bad_deployment_discovery_and_horizon_name_their_setting():
     assert RobotConfig().fields_shared and not RobotConfig(cell_horizon_m=48.0).fields_shared
 
 
-def test_a_spread_fleet_linked_as_one_team_at_step_0_shares_the_prior_out_once():
-    """Spread robots out of radio range of one another: with the team linked at step 0 their first
-    diagram gives each cell to one robot (the prior PHD held once); unlinked, each holds it all."""
+def test_a_spread_fleet_linked_widely_at_step_0_shares_the_prior_out_once():
+    """Spread robots, most out of radio range of one another: with a step-0 radio range of about twice
+    their spacing their first diagram gives each cell to one robot (the prior PHD held once); with the
+    link range only, robots that are not linked both take the cells between them."""
     import dataclasses
 
     from agents.core import RobotCore
     from agents.router import InMemoryRouter
-    from deploy import scenario as scen
     from deploy.inmemory import InMemoryRun
     from deploy.maps import fleet_starts, load_map
     from protocol.grid import OCCUPIED
     from world.sim import World
 
-    sc = scen.with_overrides(scen.Scenario(), mission=dict(map="procedural:1:60x60", robots=6, targets=3,
-                                                           deployment="spread", duration_s=5.0),
-                             world=dict(radio_range_m=24.0), robot=dict(link_discovery="radio", cell_horizon_m=48.0))
+    sc = scale._scenario(12, 0, 5)
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)
-    assert sc.world_config().team_linked_at_start
+    assert sc.world_config().start_radio_range_m == scale.SPREAD_START_RADIO_M
     held_sum = {}
-    for linked in (True, False):
+    for start_radio_m in (scale.SPREAD_START_RADIO_M, None):
         world = World(grid, fleet_starts(grid, m.robots, m.deployment),
-                      dataclasses.replace(sc.world_config(), team_linked_at_start=linked), seed=m.seed)
-        radio0 = {i: set(world.radio_neighbours(i).tolist()) for i in world.robots}
+                      dataclasses.replace(sc.world_config(), start_radio_range_m=start_radio_m), seed=m.seed)
+        linked0 = {i: len(world.radio_neighbours(i)) for i in world.robots}
         cores = {i: RobotCore(i, grid.geometry, sc.robot_config()) for i in world.robots}
         InMemoryRun(world, InMemoryRouter(dict(cores))).step()
         held = np.array([c.k.filter.held for c in cores.values()])
         not_occupied = ~np.any([c.k.map.states.reshape(-1) == OCCUPIED for c in cores.values()], axis=0)
-        # Every cell that can carry mass is held, but for known free cells that no robot reaches within
-        # its horizon (with one, such a cell is nobody's rather than the least Euclidean power's).
+        # Every cell that can carry mass is held (but for a few known free cells no robot reaches within its
+        # horizon: with one, such a cell is nobody's rather than the least Euclidean power's), never a wall.
         assert not any((c.k.filter.held & (c.k.map.states.reshape(-1) == OCCUPIED)).any() for c in cores.values())
         assert held.any(axis=0)[not_occupied].mean() > 0.999
-        held_sum[linked] = held.sum() / not_occupied.sum()
-        if linked:
-            assert all(radio0[i] == set(world.robots) - {i} for i in world.robots)
-            assert all(len(world.radio_neighbours(i)) < m.robots - 1 for i in world.robots)  # by range after
-    assert held_sum[True] < 1.01 and held_sum[False] > 3.0, held_sum
+        held_sum[start_radio_m] = held.sum() / not_occupied.sum()
+        if start_radio_m:
+            assert max(linked0.values()) < m.robots - 1  # not the whole team: the spacing's neighbourhood
+            assert all(len(world.radio_neighbours(i)) < linked0[i] for i in world.robots)  # link range after
+    assert held_sum[scale.SPREAD_START_RADIO_M] < 1.01 and held_sum[None] > 1.2, held_sum

@@ -35,10 +35,11 @@ class WorldConfig:
     dt_s: float = paper.DT_S  # length of one lock-step [s]
     robot_max_speed_mps: float = paper.ROBOT_MAX_SPEED_MPS  # v_max of every robot [m/s]
     radio_range_m: float = 30.0  # robots within this Euclidean range are reported as radio neighbours [m]
-    # Step 0's radio list is the whole team, wherever it stands: a fleet placed over a building by its
-    # operator knows who was placed, so its first diagram (and the prior PHD it shares out) covers the
-    # team, not one robot alone (mission.deployment = "spread" sets it).
-    team_linked_at_start: bool = False
+    # The range of step 0's radio list [m] (None: radio_range_m). A fleet spread over a building shares
+    # out the prior PHD in its first diagram; robots that are not linked then both take the cells between
+    # them, so the first links must reach every robot whose cell can border one's own (about twice the
+    # spacing of the fleet), which the operator who placed it can see to.
+    start_radio_range_m: float | None = None
     sensor: SensorModel = field(default_factory=SensorModel)
     targets: TargetModel = field(default_factory=TargetModel)
     # Optional per-robot sensor ranges for heterogeneous teams (robot id -> range [m]).
@@ -51,6 +52,8 @@ class WorldConfig:
             raise ConfigError(f"must be > 0, got {self.robot_max_speed_mps!r}", "world.robot_max_speed_mps")
         if not (self.radio_range_m > 0):
             raise ConfigError(f"must be > 0, got {self.radio_range_m!r}", "world.radio_range_m")
+        if self.start_radio_range_m is not None and not (self.start_radio_range_m > 0):
+            raise ConfigError(f"must be > 0, got {self.start_radio_range_m!r}", "world.start_radio_range_m")
         for rid, r in self.sensor_range_by_robot:
             if not (np.isfinite(r) and r > 0):
                 raise ConfigError(f"robot {rid}: must be > 0, got {r!r}", "world.sensor_range_by_robot")
@@ -117,10 +120,9 @@ class World:
         return sorted(self.poses_m)
 
     def radio_neighbours(self, robot: int) -> np.ndarray:
-        if self.step == 0 and self.config.team_linked_at_start:
-            return np.array([j for j in self.robots if j != robot], dtype=np.int32)
         q = self.poses_m[robot]
-        r2 = self.config.radio_range_m ** 2
+        start = self.config.start_radio_range_m
+        r2 = (self.config.radio_range_m if self.step > 0 or start is None else start) ** 2
         return np.array([j for j in self.robots if j != robot and np.sum((self.poses_m[j] - q) ** 2) <= r2],
                         dtype=np.int32)
 
