@@ -190,14 +190,12 @@ class FreeSpaceGraph:
     def limited_fields(self, sources: np.ndarray, limits_m: np.ndarray) -> np.ndarray:
         """Distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``, searched only to ``limits_m``
         ``(k,)``: exact at every node at most its limit away, ``inf`` beyond (Dijkstra stops there, so the
-        cost follows the ball, not the graph). Row 0's tree is kept (:meth:`limited_tree`); the others are
-        not (their limits change with the robots' radii)."""
+        cost follows the ball, not the graph). Not kept: limits change with the robots' radii."""
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         limits = np.asarray(limits_m, dtype=float).reshape(-1)
         out = np.empty((src.size, self.n_nodes))
         for row, (node, limit) in enumerate(zip(src.tolist(), limits.tolist())):
-            out[row] = self.limited_tree(node, limit)[0] if row == 0 else \
-                dijkstra(self.csr, directed=True, indices=node, limit=limit)
+            out[row] = dijkstra(self.csr, directed=True, indices=node, limit=limit)
         return out
 
     def limited_tree(self, node: int, limit_m: float) -> tuple[np.ndarray, np.ndarray]:
