@@ -26,7 +26,8 @@ Conventions:
 - Adjacency is 4-adjacency (shared cell edge): cells touching only at a
   corner are not neighbours.
 
-Distances are exact (no Dijkstra search limit). All functions are pure.
+Distances are exact: searched over the whole known map, or with a cell horizon
+(:func:`power_diagram`) only as far as they can decide an owner. All functions are pure.
 """
 
 from __future__ import annotations
@@ -180,9 +181,10 @@ def power_diagram(
     a power above ``H^2 + 2 tie_tol``, which the tie rounding keeps above
     the least power at any node of ``R``, so it owns none of it. The rule is
     the same for every robot: a node one robot gives another (inside that
-    other's own power ball) is given the same way by the other. A generator
-    farther than its limit plus the robot's in a straight line (a lower
-    bound of the path) has no search at all, and the robot's own field
+    other's own power ball) is given the same way by the other. The region
+    is that of the generators whose balls can meet the robot's; one that
+    cannot reach the region within its limit (straight-line distance, a
+    lower bound of the path) is not searched at all. The robot's own field
     (``inf`` past its limit, ``own_limit_m``) is the one its paths use.
     """
     pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
