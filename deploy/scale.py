@@ -35,7 +35,7 @@ reports medians over the window:
 
 It writes ``scale.csv`` and ``scale.png`` (matplotlib) to ``--out`` and
 prints a table. ``--map`` runs every size on that map instead (e.g. the
-paper mission in both engines: ``--sizes 20 --map paper
+paper mission in both engines: ``--sizes 20 --map paper --fleet entrance
 --agents-per-process 1``). Figures only: nothing is asserted.
 """
 
