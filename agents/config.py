@@ -68,10 +68,11 @@ class RobotConfig:
     # a fleet that starts spread out over a building, whose robots lose their links before their
     # cells meet, needs it).
     link_discovery: str = "start"
-    # How far [m] a robot's power diagram reaches: its cell is the part of P_i (Eq. 8) within this
-    # geodesic distance of it, worked out exactly there from fields searched only as far as a
-    # neighbour could win a cell of it, so its cost follows its neighbourhood, not the building (the
-    # paper's "constant per-robot requirements"). inf (the default): the whole explored map, exact.
+    # How far [m] a robot's power diagram reaches (H): the diagram only where a nearby robot's power
+    # d^2 - r^2 is at most H^2 (its cell: the part of P_i, Eq. 8, there), exact there from fields
+    # searched only as far as their robot could win a cell, so its cost follows its neighbourhood, not
+    # the building (the paper's "constant per-robot requirements"; agents.partition.power_diagram).
+    # inf (the default): the whole explored map, exact.
     # With a horizon, fields are not shared (share_fields is ignored): a field searched to one
     # robot's horizon is not the one its links need.
     cell_horizon_m: float = math.inf
