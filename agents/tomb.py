@@ -1,0 +1,378 @@
+"""Track-oriented marginal multi-Bernoulli/Poisson filter (TOMB/P): Bernoulli tracks over the grid PHD.
+
+The paper's grid PHD (:mod:`agents.phd`) loses a target it misses: with
+``p_d = 0.8`` a missed target keeps 0.2 of its mass, two misses 0.04, and
+its random-walk motion model lags a target that keeps its velocity. This
+filter keeps the grid PHD for what it does well, the targets nobody has
+seen yet, and follows every detected target as a Bernoulli track with a
+constant-velocity Gaussian state:
+
+- the **Poisson part** ``D_u`` is the intensity of the *undetected* targets
+  on the grid cells: the paper's prior, birth and motion kernel (Eq. 1,
+  :func:`agents.phd.predict_grid`), and after a scan the miss factor
+  ``(1 - p_d)`` inside the field of view;
+- the **multi-Bernoulli part** is the tracks: track ``i`` exists with
+  probability ``r_i`` and, if it does, its state ``x = (x, y, vx, vy)`` is
+  ``N(m_i, P_i)``. After a miss its existence falls from ``r`` to
+  ``r (1 - p_d) / (1 - r p_d)`` (0.99 becomes 0.95), where the PHD keeps
+  ``1 - p_d`` of the mass.
+
+Each scan's measurements are associated by their *marginal* probabilities
+(Williams 2015): every measurement is either a track's, a first detection of
+an undetected target (weight ``lambda_u(z) = sum_c D_u(c) p_d g(z | c)``,
+the PHD's own normaliser term) or clutter (``kappa = clutter_rate /
+area(F)``). The marginals come from loopy belief propagation over that
+association graph (Williams & Lau 2014), which converges, is exact on a
+tree (one track, or one measurement), and needs only sums over tracks for
+each measurement and sums over measurements for each track: what the
+distributed corrector already exchanges, one round per iteration (the PHD's
+corrector is one such round). Each track becomes the mixture of its miss and
+of its detections weighted by those marginals, moment-matched to one
+Gaussian; each measurement opens a new track whose existence is its
+probability of being a first detection (:func:`new_tracks`).
+
+Why this filter (issue 30's candidates: a labelled multi-Bernoulli filter, a
+CPHD, Bernoulli tracks born from the PHD): a CPHD keeps the PHD's random
+walk and loses a missed target's position; an LMB/GLMB update needs ranked
+assignments (Murty) or Gibbs sampling over joint hypotheses of the whole
+team's measurements, which a team cannot split by cells and whose sampling
+would make the distributed filter differ from its centralised version. The
+TOMB/P keeps one Bernoulli per track, needs only the per-measurement sums
+the paper's distributed PHD already passes between neighbours, and keeps the
+grid density that the NUSC (Eqs. 5-7) and the tracking goal are defined on.
+
+References: J. L. Williams, "Marginal multi-Bernoulli filters: RFS
+derivation of MHT, JIPDA, and association-based MeMBer", IEEE Trans.
+Aerospace and Electronic Systems 51(3), 2015 (the TOMB/P, its Section V);
+J. L. Williams and R. A. Lau, "Approximate evaluation of marginal
+association probabilities with belief propagation", IEEE TAES 50(4), 2014
+(the iteration of :func:`association_marginals`); Y. Bar-Shalom, X. R. Li,
+T. Kirubarajan, "Estimation with Applications to Tracking and Navigation",
+2001, Sec. 6.3 (the constant-velocity model, the discretised continuous
+white-noise acceleration).
+
+Pure functions over numpy arrays, no I/O. Units: metres, seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents import phd as phdlib
+from protocol.errors import ConfigError
+
+#: Acceleration spectral density of the constant-velocity model per axis [m^2/s^3]: the paper's targets
+#: keep a random velocity (speed uniform below 1.5 m/s, E|v|^2 = 0.75 m^2/s^2) and draw a new one at
+#: about 0.1 per second, so E|dv|^2 = 2 * 0.75 per change, 0.15 m^2/s^3 in all, 0.075 per axis.
+DEFAULT_ACCEL_PSD_M2_S3 = 0.075
+
+
+@dataclass(frozen=True)
+class TombModel:
+    """The TOMB/P's settings besides the grid PHD's (which :class:`agents.phd.PhdModel` holds).
+
+    ``accel_psd_m2_s3``: the constant-velocity model's ``q``;
+    ``track_survival``: a track's ``p_s`` per step (below 1 even where
+    targets never vanish: a track that has lost its target must fade, and a
+    track at ``r = 1`` would keep ``r = 1`` through any run of misses);
+    ``new_speed_var_m2_s2``: the velocity variance per axis of a new track
+    (speed uniform below ``v_max``: ``v_max^2 / 6``); ``gate_sigmas``: a
+    measurement farther than this many sigmas (Mahalanobis) from a track
+    is not its; ``prune_below``: tracks with a smaller existence are
+    dropped; ``report_above``: tracks at least this likely are the
+    estimates; ``lbp_iterations`` / ``lbp_tol``: the belief propagation's
+    cap and its stop (largest change of a message).
+    """
+
+    accel_psd_m2_s3: float = DEFAULT_ACCEL_PSD_M2_S3
+    track_survival: float = 0.99
+    new_speed_var_m2_s2: float = 1.5**2 / 6.0
+    gate_sigmas: float = 4.0
+    prune_below: float = 1e-4
+    report_above: float = 0.5
+    lbp_iterations: int = 200
+    lbp_tol: float = 1e-12
+
+    def __post_init__(self) -> None:
+        for name in ("accel_psd_m2_s3", "new_speed_var_m2_s2", "gate_sigmas", "lbp_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"must be a finite number > 0, got {v!r}", f"tomb.{name}")
+        if not (isinstance(self.track_survival, (int, float)) and 0.0 < self.track_survival <= 1.0):
+            raise ConfigError(f"must be in (0, 1], got {self.track_survival!r}", "tomb.track_survival")
+        for name in ("prune_below", "report_above"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
+                raise ConfigError(f"must be in [0, 1), got {v!r}", f"tomb.{name}")
+        if not (isinstance(self.lbp_iterations, int) and self.lbp_iterations >= 1):
+            raise ConfigError(f"must be an integer >= 1, got {self.lbp_iterations!r}", "tomb.lbp_iterations")
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """The multi-Bernoulli part: ``n`` tracks, each with its existence, Gaussian state and label.
+
+    ``r`` (n,) existence probabilities; ``m`` (n, 4) means ``(x, y, vx,
+    vy)`` [m, m/s]; ``P`` (n, 4, 4) covariances; ``label`` (n, 2) int64,
+    ``(step, index)`` of the measurement that opened the track (unique, so
+    the order of tracks never depends on how they were computed).
+    """
+
+    r: np.ndarray
+    m: np.ndarray
+    P: np.ndarray
+    label: np.ndarray
+
+    @staticmethod
+    def empty() -> Tracks:
+        return Tracks(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros((0, 2), np.int64))
+
+    def __len__(self) -> int:
+        return int(self.r.size)
+
+    def select(self, keep: np.ndarray) -> Tracks:
+        return Tracks(self.r[keep], self.m[keep], self.P[keep], self.label[keep])
+
+    @staticmethod
+    def concat(parts: list[Tracks]) -> Tracks:
+        """The tracks of ``parts``, sorted by label."""
+        if not parts:
+            return Tracks.empty()
+        t = Tracks(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("r", "m", "P", "label")))
+        order = np.lexsort((t.label[:, 1], t.label[:, 0]))
+        return t.select(order)
+
+
+def cv_matrices(dt_s: float, accel_psd_m2_s3: float) -> tuple[np.ndarray, np.ndarray]:
+    """The constant-velocity model's ``F`` and ``Q`` (4, 4) for a step of ``dt_s`` (Bar-Shalom Eq. 6.3.2-4)::
+
+        F = [[I, dt I], [0, I]]
+        Q = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]
+    """
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt_s
+    q1 = accel_psd_m2_s3 * np.array([[dt_s**3 / 3.0, dt_s**2 / 2.0], [dt_s**2 / 2.0, dt_s]])
+    Q = np.zeros((4, 4))
+    Q[np.ix_([0, 2], [0, 2])] = q1
+    Q[np.ix_([1, 3], [1, 3])] = q1
+    return F, Q
+
+
+def predict_tracks(tracks: Tracks, F: np.ndarray, Q: np.ndarray, p_s: float) -> Tracks:
+    """Every track one step on: ``r p_s``, ``F m``, ``F P F^T + Q``."""
+    m = tracks.m @ F.T
+    P = F @ tracks.P @ F.T + Q
+    return Tracks(tracks.r * p_s, m, 0.5 * (P + np.swapaxes(P, 1, 2)), tracks.label)
+
+
+def detection_probabilities(tracks: Tracks, p_d: float, geometry, free_flat_mask: np.ndarray,
+                            fov_flat_mask: np.ndarray) -> np.ndarray:
+    """Each track's ``p_d`` (n,): ``p_d`` times the share of its position's density on free cells that is in
+    the field of view.
+
+    The density is ``N(m_xy, P_xy)`` at the centres of the cells within 3
+    sigmas of its mean; targets are only on free cells, so the share is
+    taken over those. A track with no free cell near is not detectable.
+    """
+    out = np.zeros(len(tracks))
+    nx, ny = geometry.nx, geometry.ny
+    for i in range(len(tracks)):
+        mu, S = tracks.m[i, :2], tracks.P[i, :2, :2]
+        half = 3.0 * math.sqrt(max(S[0, 0], S[1, 1]))
+        lo = geometry.world_to_cell((mu - half)[None])[0]
+        hi = geometry.world_to_cell((mu + half)[None])[0]
+        ix = np.arange(max(lo[0], 0), min(hi[0], nx - 1) + 1)
+        iy = np.arange(max(lo[1], 0), min(hi[1], ny - 1) + 1)
+        if ix.size == 0 or iy.size == 0:
+            continue
+        gx, gy = np.meshgrid(ix, iy)
+        flat = (gy * nx + gx).ravel()
+        free = free_flat_mask[flat]
+        if not free.any():
+            continue
+        flat = flat[free]
+        centres = geometry.cell_to_world(geometry.unflat(flat))
+        d = centres - mu
+        w = np.exp(-0.5 * np.einsum("ki,ij,kj->k", d, np.linalg.inv(S), d))
+        total = w.sum()
+        if total > 0:
+            out[i] = p_d * w[fov_flat_mask[flat]].sum() / total
+        elif fov_flat_mask[flat].all():
+            out[i] = p_d
+    return out
+
+
+def track_likelihoods(tracks: Tracks, Z: np.ndarray, noise_var_m2: float,
+                      gate_sigmas: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``g(z_j | track i)`` (n, M): the Gaussian ``N(z_j; H m_i, S_i)`` with ``S_i = H P_i H^T + R``, 0 beyond
+    the gate; and each track's innovation covariance ``S`` (n, 2, 2) and gain ``K`` (n, 4, 2)."""
+    n, M = len(tracks), len(Z)
+    R = noise_var_m2 * np.eye(2)
+    S = tracks.P[:, :2, :2] + R
+    Sinv = np.linalg.inv(S) if n else np.zeros((0, 2, 2))
+    K = tracks.P[:, :, :2] @ Sinv
+    if n == 0 or M == 0:
+        return np.zeros((n, M)), S, K
+    d = Z[None, :, :] - tracks.m[:, None, :2]  # (n, M, 2)
+    d2 = np.einsum("nmi,nij,nmj->nm", d, Sinv, d)
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    g = np.exp(-0.5 * d2) / (2.0 * math.pi * np.sqrt(det))[:, None]
+    g[d2 > gate_sigmas**2] = 0.0
+    return g, S, K
+
+
+def association_marginals(psi: np.ndarray, c: np.ndarray, iterations: int,
+                          tol: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Marginal association probabilities by loopy belief propagation (Williams & Lau 2014, Eqs. 30-31).
+
+    ``psi`` (n, M): track ``i``'s weight for measurement ``j`` relative to its
+    miss, ``r_i p_d,i g(z_j | i) / (1 - r_i p_d,i)``; ``c`` (M,): measurement
+    ``j``'s weight of being no track's (a first detection or clutter,
+    ``lambda_u(z_j) + kappa``). Messages, from ``mu = 1``::
+
+        nu_ij = psi_ij / (1 + sum_{j' != j} psi_ij' mu_ij')
+        mu_ij = 1 / (c_j + sum_{i' != i} nu_i'j)
+
+    until no message changes by more than ``tol`` or ``iterations`` rounds.
+    Returns ``p`` (n, M + 1): column 0 the probability that track ``i`` took
+    no measurement, column ``j + 1`` that it took ``z_j`` (rows sum to 1);
+    ``p_free`` (M,): the probability that ``z_j`` is no track's; and the
+    rounds done.
+    """
+    n, M = psi.shape
+    c = np.maximum(np.asarray(c, float), 1e-300)  # (a measurement nothing else can explain: c = 0)
+    mu = np.ones((n, M))
+    nu = psi.copy()
+    done = 0
+    if n and M:
+        for done in range(1, iterations + 1):
+            pm = psi * mu
+            nu_new = psi / (1.0 + pm.sum(axis=1, keepdims=True) - pm)
+            mu = 1.0 / (c[None, :] + nu_new.sum(axis=0, keepdims=True) - nu_new)
+            change = float(np.max(np.abs(nu_new - nu)))
+            nu = nu_new
+            if change <= tol:
+                break
+    pm = psi * mu
+    denom = 1.0 + pm.sum(axis=1, keepdims=True)
+    p = np.concatenate([1.0 / denom, pm / denom], axis=1)
+    p_free = c / (c + nu.sum(axis=0)) if M else np.zeros(0)
+    return p, p_free, done
+
+
+def update_tracks(tracks: Tracks, pd: np.ndarray, Z: np.ndarray, p: np.ndarray, K: np.ndarray,
+                  noise_var_m2: float) -> Tracks:
+    """Each track after the scan: the mixture of its miss and its detections, moment-matched (Williams 2015).
+
+    The miss keeps the prediction with existence ``r (1 - p_d) / (1 - r
+    p_d)``; a detection ``z_j`` (existence 1) is the Kalman update
+    ``m + K (z_j - H m)``, ``(I - K H) P (I - K H)^T + K R K^T`` (Joseph
+    form). The track's existence is ``p_0 r_miss + sum_j p_j`` and its state
+    the moments of the mixture with those weights.
+    """
+    n, M = len(tracks), len(Z)
+    if n == 0:
+        return tracks
+    r = tracks.r
+    denom = 1.0 - r * pd
+    r_miss = np.divide(r * (1.0 - pd), denom, out=np.zeros(n), where=denom > 0)
+    w0 = p[:, 0] * r_miss
+    wj = p[:, 1:]
+    r_new = w0 + wj.sum(axis=1)
+    H = np.eye(2, 4)
+    R = noise_var_m2 * np.eye(2)
+    I_KH = np.eye(4)[None] - K @ H  # (n, 4, 4)
+    P_upd = I_KH @ tracks.P @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+    if M:
+        innov = Z[None, :, :] - tracks.m[:, None, :2]  # (n, M, 2)
+        m_upd = tracks.m[:, None, :] + np.einsum("nij,nmj->nmi", K, innov)  # (n, M, 4)
+    else:
+        m_upd = np.zeros((n, 0, 4))
+    a0 = np.divide(w0, r_new, out=np.zeros(n), where=r_new > 0)
+    aj = np.divide(wj, r_new[:, None], out=np.zeros((n, M)), where=r_new[:, None] > 0)
+    m = a0[:, None] * tracks.m + np.einsum("nm,nmi->ni", aj, m_upd)
+    d0 = tracks.m - m
+    dj = m_upd - m[:, None, :]
+    P = (a0[:, None, None] * (tracks.P + np.einsum("ni,nj->nij", d0, d0))
+         + aj.sum(axis=1)[:, None, None] * P_upd + np.einsum("nm,nmi,nmj->nij", aj, dj, dj))
+    return Tracks(np.minimum(r_new, 1.0), m, 0.5 * (P + np.swapaxes(P, 1, 2)), tracks.label)
+
+
+def new_tracks(model: phdlib.PhdModel, tomb: TombModel, fov_cells: np.ndarray, undetected: np.ndarray,
+               Z: np.ndarray, p_free: np.ndarray, kappa: float, step: int) -> Tracks:
+    """The tracks the scan opens: one per measurement, existing with its probability of being a first
+    detection (Williams 2015, Sec. V).
+
+    ``undetected`` (F,): ``D_u`` on the free cells ``fov_cells`` of the field
+    of view. ``lambda_u(z_j) = sum_c D_u(c) p_d g(z_j | c)``; the track's
+    existence is ``p_free_j lambda_u / (lambda_u + kappa)`` and its position
+    the mean and covariance of ``D_u(c) g(z_j | c)`` over the cells' centres
+    (plus a cell's own ``res^2 / 12`` per axis); its velocity is 0 with
+    ``new_speed_var_m2_s2`` per axis.
+    """
+    M = len(Z)
+    if M == 0 or fov_cells.size == 0:
+        return Tracks.empty()
+    psi = phdlib._psi(model, fov_cells, Z)  # (M, F): p_d g(z | c)
+    wz = psi * undetected[None, :]
+    lam = wz.sum(axis=1)
+    r = np.divide(p_free * lam, lam + kappa, out=np.zeros(M), where=lam + kappa > 0)
+    keep = np.flatnonzero((r >= tomb.prune_below) & (lam > 0))
+    if keep.size == 0:
+        return Tracks.empty()
+    centres = model.geometry.cell_to_world(model.geometry.unflat(fov_cells))
+    w = wz[keep] / lam[keep, None]
+    mean = w @ centres
+    d = centres[None, :, :] - mean[:, None, :]
+    cov = np.einsum("kc,kci,kcj->kij", w, d, d) + (model.geometry.resolution_m**2 / 12.0) * np.eye(2)
+    m = np.zeros((keep.size, 4))
+    m[:, :2] = mean
+    P = np.zeros((keep.size, 4, 4))
+    P[:, :2, :2] = cov
+    P[:, 2, 2] = P[:, 3, 3] = tomb.new_speed_var_m2_s2
+    label = np.stack([np.full(keep.size, step, np.int64), keep.astype(np.int64)], axis=1)
+    return Tracks(r[keep], m, P, label)
+
+
+def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_flat: np.ndarray,
+                free_flat_mask: np.ndarray, fov_cells: np.ndarray, Z: np.ndarray,
+                step: int) -> tuple[Tracks, np.ndarray, int]:
+    """One sensor's scan, centralised: the tracks and the undetected intensity after it, and the LBP rounds.
+
+    ``undetected_flat`` is ``D_u`` on the whole grid (flat); ``fov_cells``
+    the scan's field of view (flat indices, any state: only the free ones
+    count). The undetected intensity keeps ``1 - p_d`` inside the field of
+    view; the tracks it opens are appended (sorted by label), and tracks
+    less likely than ``prune_below`` are dropped.
+    """
+    g = model.geometry
+    Z = np.asarray(Z, float).reshape(-1, 2)
+    fov = np.asarray(fov_cells, np.int64)
+    fov = np.unique(fov[free_flat_mask[fov]])
+    fov_mask = np.zeros(free_flat_mask.size, bool)
+    fov_mask[fov] = True
+    area = fov.size * model.cell_area_m2
+    kappa = model.clutter_rate / area if area > 0 else 0.0
+    pd = detection_probabilities(tracks, model.p_d, g, free_flat_mask, fov_mask)
+    lik, _, K = track_likelihoods(tracks, Z, model.noise_var_m2, tomb.gate_sigmas)
+    r = tracks.r
+    miss = 1.0 - r * pd
+    psi = np.divide((r * pd)[:, None] * lik, miss[:, None], out=np.zeros_like(lik), where=miss[:, None] > 0)
+    D = undetected_flat[fov]
+    lam = phdlib._psi(model, fov, Z) @ D if len(Z) and fov.size else np.zeros(len(Z))
+    p, p_free, rounds = association_marginals(psi, lam + kappa, tomb.lbp_iterations, tomb.lbp_tol)
+    updated = update_tracks(tracks, pd, Z, p, K, model.noise_var_m2)
+    born = new_tracks(model, tomb, fov, D, Z, p_free, kappa, step)
+    out = Tracks.concat([updated, born])
+    out = out.select(out.r >= tomb.prune_below)
+    undetected = undetected_flat.copy()
+    undetected[fov] = D * (1.0 - model.p_d)
+    return out, undetected, rounds
+
+
+def estimates(tracks: Tracks, tomb: TombModel) -> np.ndarray:
+    """The targets the filter reports (K, 2) [m]: the positions of the tracks with ``r >= report_above``."""
+    return tracks.m[tracks.r >= tomb.report_above, :2].copy()

@@ -1,0 +1,235 @@
+"""The TOMB/P filter's equations (agents/tomb.py) against independent math on small cases."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from agents import phd as phdlib
+from agents import tomb as tb
+from protocol.errors import ConfigError
+from protocol.grid import GridGeometry
+
+
+def _tracks(r, m, P) -> tb.Tracks:
+    r = np.asarray(r, float)
+    return tb.Tracks(r, np.asarray(m, float).reshape(-1, 4), np.asarray(P, float).reshape(-1, 4, 4),
+                     np.stack([np.zeros(r.size, np.int64), np.arange(r.size)], axis=1))
+
+
+def _exact_marginals(psi: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Marginals by enumerating every joint association (each track at most one measurement and the
+    reverse): weight prod_i psi_i(a_i) (1 for a miss) times prod of c_j over the measurements no track took."""
+    n, M = psi.shape
+    p = np.zeros((n, M + 1))
+    p_free = np.zeros(M)
+    total = 0.0
+    for a in itertools.product(range(M + 1), repeat=n):
+        taken = [j - 1 for j in a if j]
+        if len(taken) != len(set(taken)):
+            continue
+        w = math.prod(psi[i, j - 1] for i, j in enumerate(a) if j)
+        w *= math.prod(c[j] for j in range(M) if j not in taken)
+        total += w
+        for i, j in enumerate(a):
+            p[i, j] += w
+        for j in range(M):
+            if j not in taken:
+                p_free[j] += w
+    return p / total, p_free / total
+
+
+def test_cv_matrices_match_the_continuous_white_noise_acceleration_model():
+    # Van Loan's method: the discretisation of dx = A x dt + G dw with E[dw dw^T] = q I dt.
+    dt, q = 0.7, 0.3
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    G = np.zeros((4, 2))
+    G[2, 0] = G[3, 1] = 1.0
+    big = np.zeros((8, 8))
+    big[:4, :4] = -A
+    big[:4, 4:] = G @ (q * np.eye(2)) @ G.T
+    big[4:, 4:] = A.T
+    B = scipy.linalg.expm(big * dt)
+    F_ref = B[4:, 4:].T
+    Q_ref = F_ref @ B[:4, 4:]
+    F, Q = tb.cv_matrices(dt, q)
+    np.testing.assert_allclose(F, F_ref, atol=1e-12)
+    np.testing.assert_allclose(Q, Q_ref, atol=1e-12)
+
+
+def test_a_certain_detection_is_the_kalman_update_in_information_form():
+    P0 = np.diag([0.5, 0.8, 0.3, 0.4])
+    P0[0, 2] = P0[2, 0] = 0.1
+    t = _tracks([0.6], [1.0, 2.0, 0.5, -0.2], P0)
+    z = np.array([[1.4, 1.7]])
+    var = 0.25
+    _, _, K = tb.track_likelihoods(t, z, var, 4.0)
+    p = np.array([[0.0, 1.0]])
+    out = tb.update_tracks(t, np.array([0.8]), z, p, K, var)
+    H = np.eye(2, 4)
+    Rinv = np.eye(2) / var
+    P_ref = np.linalg.inv(np.linalg.inv(P0) + H.T @ Rinv @ H)
+    m_ref = P_ref @ (np.linalg.inv(P0) @ t.m[0] + H.T @ Rinv @ z[0])
+    assert out.r[0] == pytest.approx(1.0)
+    np.testing.assert_allclose(out.m[0], m_ref, atol=1e-12)
+    np.testing.assert_allclose(out.P[0], P_ref, atol=1e-12)
+
+
+def test_a_miss_lowers_existence_as_a_bernoulli_and_keeps_the_state():
+    t = _tracks([0.99], [3.0, 4.0, 1.0, 0.0], np.eye(4))
+    out = tb.update_tracks(t, np.array([0.8]), np.zeros((0, 2)), np.array([[1.0]]), np.zeros((1, 4, 2)), 0.25)
+    assert out.r[0] == pytest.approx(0.99 * 0.2 / (1 - 0.99 * 0.8))  # 0.952 (the PHD keeps 0.2)
+    assert out.r[0] == pytest.approx(0.952, abs=5e-4)
+    np.testing.assert_allclose(out.m, t.m)
+    np.testing.assert_allclose(out.P, t.P)
+
+
+def test_the_mixture_of_a_miss_and_a_detection_has_the_mixture_moments():
+    P0 = np.eye(4) * 0.6
+    t = _tracks([0.7], [0.0, 0.0, 0.2, 0.1], P0)
+    z = np.array([[0.5, -0.3]])
+    pd, var = 0.8, 0.25
+    _, _, K = tb.track_likelihoods(t, z, var, 4.0)
+    p = np.array([[0.35, 0.65]])
+    out = tb.update_tracks(t, np.array([pd]), z, p, K, var)
+    r_miss = 0.7 * 0.2 / (1 - 0.7 * 0.8)
+    w0, w1 = 0.35 * r_miss, 0.65
+    H = np.eye(2, 4)
+    S = H @ P0 @ H.T + var * np.eye(2)
+    Kr = P0 @ H.T @ np.linalg.inv(S)
+    m1 = t.m[0] + Kr @ (z[0] - H @ t.m[0])
+    P1 = (np.eye(4) - Kr @ H) @ P0
+    a0, a1 = w0 / (w0 + w1), w1 / (w0 + w1)
+    m = a0 * t.m[0] + a1 * m1
+    P = a0 * (P0 + np.outer(t.m[0] - m, t.m[0] - m)) + a1 * (P1 + np.outer(m1 - m, m1 - m))
+    assert out.r[0] == pytest.approx(w0 + w1)
+    np.testing.assert_allclose(out.m[0], m, atol=1e-12)
+    np.testing.assert_allclose(out.P[0], P, atol=1e-12)
+
+
+def test_likelihood_is_the_innovation_gaussian_and_zero_beyond_the_gate():
+    P0 = np.diag([0.3, 0.2, 1.0, 1.0])
+    t = _tracks([1.0], [0.0, 0.0, 0.0, 0.0], P0)
+    z = np.array([[0.4, -0.2], [5.0, 0.0]])
+    g, S, _ = tb.track_likelihoods(t, z, 0.25, 4.0)
+    from scipy.stats import multivariate_normal
+
+    assert g[0, 0] == pytest.approx(multivariate_normal(mean=[0, 0], cov=S[0]).pdf(z[0]), rel=1e-12)
+    assert g[0, 1] == 0.0  # 5 m away: far beyond 4 sigmas
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_belief_propagation_is_exact_on_a_tree(seed):
+    rng = np.random.default_rng(seed)
+    # One track and several measurements, then several tracks and one measurement: trees.
+    for n, M in ((1, 4), (4, 1)):
+        psi = rng.uniform(0.01, 5.0, (n, M))
+        c = rng.uniform(0.01, 2.0, M)
+        p, p_free, _ = tb.association_marginals(psi, c, 200, 1e-14)
+        p_ref, free_ref = _exact_marginals(psi, c)
+        np.testing.assert_allclose(p, p_ref, atol=1e-12)
+        np.testing.assert_allclose(p_free, free_ref, atol=1e-12)
+    # A chain: track 0 - z0 - track 1 - z1 - track 2 (no loop).
+    psi = np.array([[2.0, 0.0], [1.5, 0.7], [0.0, 3.0]])
+    c = np.array([0.4, 0.9])
+    p, p_free, _ = tb.association_marginals(psi, c, 200, 1e-14)
+    p_ref, free_ref = _exact_marginals(psi, c)
+    np.testing.assert_allclose(p, p_ref, atol=1e-12)
+    np.testing.assert_allclose(p_free, free_ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_belief_propagation_is_close_to_the_exact_marginals_with_loops(seed):
+    rng = np.random.default_rng(100 + seed)
+    psi = rng.uniform(0.0, 3.0, (3, 3)) * (rng.random((3, 3)) < 0.8)
+    c = rng.uniform(0.1, 1.0, 3)
+    p, p_free, rounds = tb.association_marginals(psi, c, 500, 1e-13)
+    p_ref, free_ref = _exact_marginals(psi, c)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
+    assert rounds < 500  # converged
+    assert np.max(np.abs(p - p_ref)) < 0.08
+    assert np.max(np.abs(p_free - free_ref)) < 0.08
+
+
+def test_new_tracks_take_the_undetected_density_given_the_measurement():
+    g = GridGeometry(shape=(12, 14), resolution_m=1.0, origin_m=(0.0, 0.0))
+    model = phdlib.PhdModel(geometry=g, p_d=0.8, noise_var_m2=0.25, clutter_rate=2.0)
+    tomb = tb.TombModel()
+    cells = np.arange(g.nx * g.ny, dtype=np.int64)
+    rng = np.random.default_rng(3)
+    D = rng.uniform(0.0, 0.01, cells.size)
+    Z = np.array([[6.3, 5.6], [2.2, 9.1]])
+    p_free = np.array([0.9, 0.4])
+    kappa = 2.0 / cells.size
+    out = tb.new_tracks(model, tomb, cells, D, Z, p_free, kappa, step=7)
+    centres = g.cell_to_world(g.unflat(cells))
+    for j in range(2):
+        w = np.array([D[k] * 0.8 * math.exp(-0.5 * np.sum((Z[j] - centres[k]) ** 2) / 0.25) / (2 * math.pi * 0.25)
+                      if np.sum((Z[j] - centres[k]) ** 2) <= model.gate_radius_m**2 else 0.0
+                      for k in range(cells.size)])
+        lam = w.sum()
+        mean = (w[:, None] * centres).sum(axis=0) / lam
+        cov = sum(w[k] * np.outer(centres[k] - mean, centres[k] - mean) for k in range(cells.size)) / lam
+        cov += np.eye(2) / 12.0
+        assert out.r[j] == pytest.approx(p_free[j] * lam / (lam + kappa), rel=1e-12)
+        np.testing.assert_allclose(out.m[j], [*mean, 0.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(out.P[j][:2, :2], cov, atol=1e-12)
+        assert out.P[j][2, 2] == out.P[j][3, 3] == pytest.approx(tomb.new_speed_var_m2_s2)
+    np.testing.assert_array_equal(out.label, [[7, 0], [7, 1]])
+
+
+def test_detection_probability_is_the_share_of_the_track_in_view():
+    g = GridGeometry(shape=(20, 20), resolution_m=1.0, origin_m=(0.0, 0.0))
+    free = np.ones(400, bool)
+    left = np.zeros(400, bool)
+    left[(np.arange(400) % 20) < 10] = True  # columns 0-9 (x < 10 m)
+    t = _tracks([0.9, 0.9, 0.9], [[10.0, 10.5, 0, 0], [3.5, 3.5, 0, 0], [16.5, 5.5, 0, 0]],
+                np.stack([np.diag([0.5, 0.5, 1, 1])] * 3))
+    pd = tb.detection_probabilities(t, 0.8, g, free, left)
+    assert pd[0] == pytest.approx(0.4, abs=0.02)  # on the edge: half of it in view
+    assert pd[1] == pytest.approx(0.8, abs=1e-9)
+    assert pd[2] == pytest.approx(0.0, abs=1e-9)
+    assert tb.detection_probabilities(t, 0.8, g, free, free) == pytest.approx([0.8] * 3)
+
+
+def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_learnt():
+    g = GridGeometry(shape=(60, 60), resolution_m=1.0, origin_m=(0.0, 0.0))
+    free = np.ones((60, 60), bool)
+    model = phdlib.PhdModel(geometry=g, p_d=0.8, noise_var_m2=0.25, clutter_rate=0.5)
+    tomb = tb.TombModel()
+    F, Q = tb.cv_matrices(1.0, tomb.accel_psd_m2_s3)
+    kernel = phdlib.motion_kernel(model, free)
+    rng = np.random.default_rng(5)
+    tracks, D = tb.Tracks.empty(), phdlib.prior_grid(model, free).ravel()
+    all_cells = np.arange(3600)
+    x, v = np.array([10.0, 12.0]), np.array([0.6, 0.3])
+    lowest, velocities = 1.0, []
+    for k in range(60):
+        x = x + v
+        seen = k not in (24, 30, 31, 38, 45, 52)  # single misses, and two in a row at 30-31
+        Z = (x + rng.normal(0, 0.5, 2))[None] if seen else np.zeros((0, 2))
+        tracks = tb.predict_tracks(tracks, F, Q, tomb.track_survival)
+        D = phdlib.predict_grid(model, free, D.reshape(60, 60), kernel=kernel).ravel()
+        tracks, D, _ = tb.scan_update(model, tomb, tracks, D, free.ravel(), all_cells, Z, k)
+        if k >= 20:
+            best = int(np.argmax(tracks.r))
+            lowest = min(lowest, tracks.r[best])
+            velocities.append(tracks.m[best, 2:])
+    est = tb.estimates(tracks, tomb)
+    assert len(est) == 1
+    assert np.linalg.norm(est[0] - x) < 1.0
+    np.testing.assert_allclose(np.mean(velocities, axis=0), v, atol=0.1)
+    assert lowest > 0.5  # reported through the two misses (the PHD would keep 0.04 of the mass)
+
+
+@pytest.mark.parametrize("field, value", [("accel_psd_m2_s3", 0.0), ("track_survival", 1.5), ("report_above", 1.0),
+                                          ("lbp_iterations", 0), ("gate_sigmas", float("nan"))])
+def test_impossible_settings_are_refused_by_name(field, value):
+    with pytest.raises(ConfigError) as e:
+        tb.TombModel(**{field: value})
+    assert field in str(e.value)
