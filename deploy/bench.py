@@ -532,15 +532,18 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     free cells) or none. No planner is involved: this is what the filter
     can reach once every target is in view. Its estimates use the robots'
     extraction, and the "hold" variant of ``scout bench estimators``.
-    Beside it, over the same true tracks: the study's oracle (a
-    constant-velocity Kalman filter on the true associations, every target
-    measured in every step) and the same oracle with the sensor's misses
-    (it coasts through them), the limit of a filter that never loses a
-    missed target.
+    Beside it, on the very same scans, the TOMB/P (:mod:`agents.tomb`:
+    Bernoulli tracks with a constant-velocity model over the grid PHD of the
+    undetected targets), and over the same true tracks: the study's oracle
+    (a constant-velocity Kalman filter on the true associations, every
+    target measured in every step) and the same oracle with the sensor's
+    misses (it coasts through them), the limit of a filter that never loses
+    a missed target.
     """
     import dataclasses
 
     from agents import phd as phdlib
+    from agents import tomb as tomblib
     from protocol.grid import FREE
     from world.metrics import ospa_components
     from world.sensing import detect
@@ -563,6 +566,11 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     scores = {name: {"robots' extraction": [], "hold": []} for name in variants}
     counts = {name: {"robots' extraction": [], "hold": []} for name in variants}
     held = {name: np.zeros((0, 2)) for name in variants}
+    tomb = tomblib.TombModel()
+    F, Q = tomblib.cv_matrices(model.dt_s, tomb.accel_psd_m2_s3)
+    tombs = {name: (tomblib.Tracks.empty(), w.ravel()) for name, (_, w) in filters.items()}
+    tomb_scores: dict[str, list] = {name: [] for name in variants}
+    tomb_counts: dict[str, list] = {name: [] for name in variants}
     tracks_by_id: dict[int, list] = {}
     for k in range(steps):
         truth = _record_truth(world, tracks_by_id)
@@ -570,8 +578,16 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             z = detect(rng, sensors[name], g, cells, free_flat, truth)
             w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
             filters[name] = (m, w)
+            tr, und = tombs[name]
+            tr = tomblib.predict_tracks(tr, F, Q, tomb.track_survival)
+            und = phdlib.predict_grid(m, free, und.reshape(g.shape), kernel=kernel).ravel()
+            tr, und, _ = tomblib.scan_update(m, tomb, tr, und, free.ravel(), free_flat, z, k)
+            tombs[name] = (tr, und)
             if k < skip:
                 continue
+            est_t = tomblib.estimates(tr, tomb)
+            tomb_scores[name].append(ospa_components(truth, est_t, c_m, 1.0))
+            tomb_counts[name].append(len(est_t))
             est, held[name] = _floor_estimates(g, free_flat, w.ravel()[free_flat], cfg.estimate_min_mass, held[name])
             for label, e in (("robots' extraction", est), ("hold", held[name])):
                 scores[name][label].append(ospa_components(truth, e, c_m, 1.0))
@@ -589,6 +605,11 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             print(f"  PHD, {name:31s} {label:19s} OSPA {P['ospa_m'].mean():.3f} m = localisation "
                   f"{P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; estimates "
                   f"{np.mean(counts[name][label]):.2f} for {targets:.2f} targets")
+    for name in variants:
+        P = np.array(tomb_scores[name], dtype=OSPA_PARTS)
+        print(f"  TOMB/P, {name:31s} {'r >= ' + format(tomb.report_above, 'g'):16s} OSPA {P['ospa_m'].mean():.3f} m = "
+              f"localisation {P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; "
+              f"estimates {np.mean(tomb_counts[name]):.2f} for {targets:.2f} targets")
     for p_d in (1.0, sensor.p_d):
         floor = _oracle_floor(tracks, truth_at, sensor.noise_var_m2, sc.world.dt_s, seed, skip, c_m, p_d)
         print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"

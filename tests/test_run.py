@@ -614,3 +614,14 @@ def test_ctrl_c_while_the_processes_start_writes_an_interrupted_summary(tmp_path
         proc.stdout.close()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary.get("steps_evaluated", 0) < 60
+
+
+def test_the_phd_floor_bench_scores_the_tomb_filter_on_the_same_scans():
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", "phd-floor", "--steps", "12", "--skip", "4",
+                          "--seed", "3"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-800:]
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("TOMB/P,")]
+    assert len(lines) == 2  # with the robots' clutter, and without
+    for ln in lines:
+        total, loc, card = (float(v) for v in re.findall(r"OSPA ([\d.]+) m = localisation ([\d.]+) \+ cardinality ([\d.]+)", ln)[0])
+        assert 0.0 <= total <= 10.0 and total == pytest.approx(loc + card, abs=2e-3)
