@@ -224,23 +224,50 @@ def track_likelihoods(tracks: Tracks, Z: np.ndarray, noise_var_m2: float,
     return g, S, K
 
 
+def association_weights(tracks: Tracks, pd: np.ndarray, lik: np.ndarray) -> np.ndarray:
+    """``psi`` (n, M): track ``i``'s weight for measurement ``j`` relative to its miss,
+    ``r_i p_d,i g(z_j | i) / (1 - r_i p_d,i)`` (Williams 2015, Eq. 47)."""
+    r = tracks.r
+    miss = 1.0 - r * pd
+    return np.divide((r * pd)[:, None] * lik, miss[:, None], out=np.zeros_like(lik), where=miss[:, None] > 0)
+
+
+def track_messages(psi: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Williams & Lau 2014, Eq. (30): ``nu_ij = psi_ij / (1 + sum_{j' != j} psi_ij' mu_ij')`` (n, M).
+
+    Each track's own measurements only: a robot computes it for the tracks it holds."""
+    pm = psi * mu
+    return psi / (1.0 + pm.sum(axis=1, keepdims=True) - pm)
+
+
+def measurement_messages(eta: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """Williams & Lau 2014, Eq. (31): ``mu_ij = 1 / (c_j + sum_{i' != i} nu_i'j) = 1 / (eta_j - nu_ij)`` (n, M).
+
+    ``eta_j = c_j + sum_i nu_ij`` (M,) is a sum over every track of the team:
+    the one number per measurement the robots exchange in each round."""
+    return 1.0 / np.maximum(eta[None, :] - nu, 1e-300)
+
+
+def marginals(psi: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """``p`` (n, M + 1): column 0 the probability that track ``i`` took no measurement, column ``j + 1`` that it
+    took ``z_j``: ``psi_ij mu_ij / (1 + sum_j' psi_ij' mu_ij')`` (rows sum to 1)."""
+    pm = psi * mu
+    denom = 1.0 + pm.sum(axis=1, keepdims=True)
+    return np.concatenate([1.0 / denom, pm / denom], axis=1)
+
+
 def association_marginals(psi: np.ndarray, c: np.ndarray, iterations: int,
                           tol: float) -> tuple[np.ndarray, np.ndarray, int]:
     """Marginal association probabilities by loopy belief propagation (Williams & Lau 2014, Eqs. 30-31).
 
-    ``psi`` (n, M): track ``i``'s weight for measurement ``j`` relative to its
-    miss, ``r_i p_d,i g(z_j | i) / (1 - r_i p_d,i)``; ``c`` (M,): measurement
+    ``psi`` (n, M): :func:`association_weights`; ``c`` (M,): measurement
     ``j``'s weight of being no track's (a first detection or clutter,
-    ``lambda_u(z_j) + kappa``). Messages, from ``mu = 1``::
-
-        nu_ij = psi_ij / (1 + sum_{j' != j} psi_ij' mu_ij')
-        mu_ij = 1 / (c_j + sum_{i' != i} nu_i'j)
-
-    until no message changes by more than ``tol`` or ``iterations`` rounds.
-    Returns ``p`` (n, M + 1): column 0 the probability that track ``i`` took
-    no measurement, column ``j + 1`` that it took ``z_j`` (rows sum to 1);
-    ``p_free`` (M,): the probability that ``z_j`` is no track's; and the
-    rounds done.
+    ``lambda_u(z_j) + kappa``). From ``mu = 1``, rounds of
+    :func:`track_messages` and :func:`measurement_messages` until no
+    message changes by more than ``tol`` or ``iterations`` rounds. Returns
+    ``p`` (n, M + 1) (:func:`marginals`); ``eta`` (M,), ``c_j + sum_i nu_ij``
+    of the last round (``c_j / eta_j`` is the probability that ``z_j`` is no
+    track's); and the rounds done.
     """
     n, M = psi.shape
     c = np.maximum(np.asarray(c, float), 1e-300)  # (a measurement nothing else can explain: c = 0)
@@ -249,18 +276,13 @@ def association_marginals(psi: np.ndarray, c: np.ndarray, iterations: int,
     done = 0
     if n and M:
         for done in range(1, iterations + 1):
-            pm = psi * mu
-            nu_new = psi / (1.0 + pm.sum(axis=1, keepdims=True) - pm)
-            mu = 1.0 / (c[None, :] + nu_new.sum(axis=0, keepdims=True) - nu_new)
+            nu_new = track_messages(psi, mu)
+            mu = measurement_messages(c + nu_new.sum(axis=0), nu_new)
             change = float(np.max(np.abs(nu_new - nu)))
             nu = nu_new
             if change <= tol:
                 break
-    pm = psi * mu
-    denom = 1.0 + pm.sum(axis=1, keepdims=True)
-    p = np.concatenate([1.0 / denom, pm / denom], axis=1)
-    p_free = c / (c + nu.sum(axis=0)) if M else np.zeros(0)
-    return p, p_free, done
+    return marginals(psi, mu), c + nu.sum(axis=0), done
 
 
 def update_tracks(tracks: Tracks, pd: np.ndarray, Z: np.ndarray, p: np.ndarray, K: np.ndarray,
@@ -301,35 +323,65 @@ def update_tracks(tracks: Tracks, pd: np.ndarray, Z: np.ndarray, p: np.ndarray, 
     return Tracks(np.minimum(r_new, 1.0), m, 0.5 * (P + np.swapaxes(P, 1, 2)), tracks.label)
 
 
-def new_tracks(model: phdlib.PhdModel, tomb: TombModel, fov_cells: np.ndarray, undetected: np.ndarray,
-               Z: np.ndarray, p_free: np.ndarray, kappa: float, step: int) -> Tracks:
-    """The tracks the scan opens: one per measurement, existing with its probability of being a first
-    detection (Williams 2015, Sec. V).
+#: The columns of :func:`undetected_moments`: ``lambda_u(z)`` and the first and second moments of its cells
+#: about ``z`` [m, m^2].
+MOMENTS = ("lambda", "dx", "dy", "dxx", "dxy", "dyy")
 
-    ``undetected`` (F,): ``D_u`` on the free cells ``fov_cells`` of the field
-    of view. ``lambda_u(z_j) = sum_c D_u(c) p_d g(z_j | c)``; the track's
-    existence is ``p_free_j lambda_u / (lambda_u + kappa)`` and its position
-    the mean and covariance of ``D_u(c) g(z_j | c)`` over the cells' centres
-    (plus a cell's own ``res^2 / 12`` per axis); its velocity is 0 with
-    ``new_speed_var_m2_s2`` per axis.
+
+def undetected_moments(model: phdlib.PhdModel, cells: np.ndarray, undetected: np.ndarray, Z: np.ndarray,
+                       psi: np.ndarray | None = None) -> np.ndarray:
+    """For each measurement (M, 6): ``lambda_u(z_j) = sum_c w_jc`` with ``w_jc = D_u(c) p_d g(z_j | c)``, and
+    ``sum_c w_jc d``, ``sum_c w_jc d d^T`` (xx, xy, yy) of the offsets ``d = centre(c) - z_j`` (:data:`MOMENTS`).
+
+    Sums over cells: the parts of robots that hold different cells add up
+    to those of the whole. ``psi`` (M, F): ``p_d g(z_j | c)`` if the caller
+    has it.
     """
     M = len(Z)
-    if M == 0 or fov_cells.size == 0:
-        return Tracks.empty()
-    psi = phdlib._psi(model, fov_cells, Z)  # (M, F): p_d g(z | c)
-    wz = psi * undetected[None, :]
-    lam = wz.sum(axis=1)
-    r = np.divide(p_free * lam, lam + kappa, out=np.zeros(M), where=lam + kappa > 0)
+    out = np.zeros((M, 6))
+    if M == 0 or cells.size == 0:
+        return out
+    if psi is None:
+        psi = phdlib._psi(model, cells, Z)
+    w = psi * undetected[None, :]
+    d = model.geometry.cell_to_world(model.geometry.unflat(cells))[None, :, :] - Z[:, None, :]  # (M, F, 2)
+    out[:, 0] = w.sum(axis=1)
+    out[:, 1:3] = np.einsum("mc,mci->mi", w, d)
+    out[:, 3] = np.einsum("mc,mc->m", w, d[..., 0] ** 2)
+    out[:, 4] = np.einsum("mc,mc->m", w, d[..., 0] * d[..., 1])
+    out[:, 5] = np.einsum("mc,mc->m", w, d[..., 1] ** 2)
+    return out
+
+
+def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: np.ndarray, eta: np.ndarray,
+               step: int) -> Tracks:
+    """The tracks a scan opens: one per measurement, existing with its probability of being a first detection
+    (Williams 2015, Sec. V).
+
+    ``moments`` (M, 6): :func:`undetected_moments` over all the undetected
+    intensity in view; ``eta`` (M,): the last round's ``kappa + lambda_u +
+    sum_i nu_ij``. The track from ``z_j`` exists with ``lambda_u(z_j) /
+    eta_j`` (its probability of being no track's, ``c_j / eta_j``, times that
+    of a first detection rather than clutter, ``lambda_u / c_j``); its position
+    is the mean and covariance of ``D_u(c) g(z_j | c)`` over the cells'
+    centres (plus a cell's own ``res^2 / 12`` per axis), its velocity 0 with
+    ``new_speed_var_m2_s2`` per axis. Labels ``(step, j)``.
+    """
+    M = len(Z)
+    lam = moments[:, 0] if M else np.zeros(0)
+    r = np.divide(lam, eta, out=np.zeros(M), where=eta > 0)
     keep = np.flatnonzero((r >= tomb.prune_below) & (lam > 0))
     if keep.size == 0:
         return Tracks.empty()
-    centres = model.geometry.cell_to_world(model.geometry.unflat(fov_cells))
-    w = wz[keep] / lam[keep, None]
-    mean = w @ centres
-    d = centres[None, :, :] - mean[:, None, :]
-    cov = np.einsum("kc,kci,kcj->kij", w, d, d) + (model.geometry.resolution_m**2 / 12.0) * np.eye(2)
+    mo = moments[keep] / lam[keep, None]
+    mean_d = mo[:, 1:3]
+    cov = np.empty((keep.size, 2, 2))
+    cov[:, 0, 0] = mo[:, 3] - mean_d[:, 0] ** 2
+    cov[:, 0, 1] = cov[:, 1, 0] = mo[:, 4] - mean_d[:, 0] * mean_d[:, 1]
+    cov[:, 1, 1] = mo[:, 5] - mean_d[:, 1] ** 2
+    cov += (model.geometry.resolution_m**2 / 12.0) * np.eye(2)
     m = np.zeros((keep.size, 4))
-    m[:, :2] = mean
+    m[:, :2] = Z[keep] + mean_d
     P = np.zeros((keep.size, 4, 4))
     P[:, :2, :2] = cov
     P[:, 2, 2] = P[:, 3, 3] = tomb.new_speed_var_m2_s2
@@ -358,14 +410,12 @@ def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetec
     kappa = model.clutter_rate / area if area > 0 else 0.0
     pd = detection_probabilities(tracks, model.p_d, g, free_flat_mask, fov_mask)
     lik, _, K = track_likelihoods(tracks, Z, model.noise_var_m2, tomb.gate_sigmas)
-    r = tracks.r
-    miss = 1.0 - r * pd
-    psi = np.divide((r * pd)[:, None] * lik, miss[:, None], out=np.zeros_like(lik), where=miss[:, None] > 0)
+    psi = association_weights(tracks, pd, lik)
     D = undetected_flat[fov]
-    lam = phdlib._psi(model, fov, Z) @ D if len(Z) and fov.size else np.zeros(len(Z))
-    p, p_free, rounds = association_marginals(psi, lam + kappa, tomb.lbp_iterations, tomb.lbp_tol)
+    moments = undetected_moments(model, fov, D, Z)
+    p, eta, rounds = association_marginals(psi, moments[:, 0] + kappa, tomb.lbp_iterations, tomb.lbp_tol)
     updated = update_tracks(tracks, pd, Z, p, K, model.noise_var_m2)
-    born = new_tracks(model, tomb, fov, D, Z, p_free, kappa, step)
+    born = new_tracks(model, tomb, Z, moments, eta, step)
     out = Tracks.concat([updated, born])
     out = out.select(out.r >= tomb.prune_below)
     undetected = undetected_flat.copy()

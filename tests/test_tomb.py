@@ -130,17 +130,17 @@ def test_belief_propagation_is_exact_on_a_tree(seed):
     for n, M in ((1, 4), (4, 1)):
         psi = rng.uniform(0.01, 5.0, (n, M))
         c = rng.uniform(0.01, 2.0, M)
-        p, p_free, _ = tb.association_marginals(psi, c, 200, 1e-14)
+        p, eta, _ = tb.association_marginals(psi, c, 200, 1e-14)
         p_ref, free_ref = _exact_marginals(psi, c)
         np.testing.assert_allclose(p, p_ref, atol=1e-12)
-        np.testing.assert_allclose(p_free, free_ref, atol=1e-12)
+        np.testing.assert_allclose(c / eta, free_ref, atol=1e-12)
     # A chain: track 0 - z0 - track 1 - z1 - track 2 (no loop).
     psi = np.array([[2.0, 0.0], [1.5, 0.7], [0.0, 3.0]])
     c = np.array([0.4, 0.9])
-    p, p_free, _ = tb.association_marginals(psi, c, 200, 1e-14)
+    p, eta, _ = tb.association_marginals(psi, c, 200, 1e-14)
     p_ref, free_ref = _exact_marginals(psi, c)
     np.testing.assert_allclose(p, p_ref, atol=1e-12)
-    np.testing.assert_allclose(p_free, free_ref, atol=1e-12)
+    np.testing.assert_allclose(c / eta, free_ref, atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -148,12 +148,12 @@ def test_belief_propagation_is_close_to_the_exact_marginals_with_loops(seed):
     rng = np.random.default_rng(100 + seed)
     psi = rng.uniform(0.0, 3.0, (3, 3)) * (rng.random((3, 3)) < 0.8)
     c = rng.uniform(0.1, 1.0, 3)
-    p, p_free, rounds = tb.association_marginals(psi, c, 500, 1e-13)
+    p, eta, rounds = tb.association_marginals(psi, c, 500, 1e-13)
     p_ref, free_ref = _exact_marginals(psi, c)
     np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
     assert rounds < 500  # converged
     assert np.max(np.abs(p - p_ref)) < 0.08
-    assert np.max(np.abs(p_free - free_ref)) < 0.08
+    assert np.max(np.abs(c / eta - free_ref)) < 0.08
 
 
 def test_new_tracks_take_the_undetected_density_given_the_measurement():
@@ -164,9 +164,9 @@ def test_new_tracks_take_the_undetected_density_given_the_measurement():
     rng = np.random.default_rng(3)
     D = rng.uniform(0.0, 0.01, cells.size)
     Z = np.array([[6.3, 5.6], [2.2, 9.1]])
-    p_free = np.array([0.9, 0.4])
-    kappa = 2.0 / cells.size
-    out = tb.new_tracks(model, tomb, cells, D, Z, p_free, kappa, step=7)
+    eta = np.array([0.05, 0.02])
+    moments = tb.undetected_moments(model, cells, D, Z)
+    out = tb.new_tracks(model, tomb, Z, moments, eta, step=7)
     centres = g.cell_to_world(g.unflat(cells))
     for j in range(2):
         w = np.array([D[k] * 0.8 * math.exp(-0.5 * np.sum((Z[j] - centres[k]) ** 2) / 0.25) / (2 * math.pi * 0.25)
@@ -176,11 +176,15 @@ def test_new_tracks_take_the_undetected_density_given_the_measurement():
         mean = (w[:, None] * centres).sum(axis=0) / lam
         cov = sum(w[k] * np.outer(centres[k] - mean, centres[k] - mean) for k in range(cells.size)) / lam
         cov += np.eye(2) / 12.0
-        assert out.r[j] == pytest.approx(p_free[j] * lam / (lam + kappa), rel=1e-12)
+        assert moments[j, 0] == pytest.approx(lam, rel=1e-12)
+        assert out.r[j] == pytest.approx(lam / eta[j], rel=1e-12)
         np.testing.assert_allclose(out.m[j], [*mean, 0.0, 0.0], atol=1e-12)
         np.testing.assert_allclose(out.P[j][:2, :2], cov, atol=1e-12)
         assert out.P[j][2, 2] == out.P[j][3, 3] == pytest.approx(tomb.new_speed_var_m2_s2)
     np.testing.assert_array_equal(out.label, [[7, 0], [7, 1]])
+    # Moments are sums over cells: those of two halves add up to the whole's.
+    halves = [tb.undetected_moments(model, cells[k::2], D[k::2], Z) for k in (0, 1)]
+    np.testing.assert_allclose(halves[0] + halves[1], moments, rtol=1e-12, atol=1e-15)
 
 
 def test_detection_probability_is_the_share_of_the_track_in_view():
