@@ -83,21 +83,23 @@ class TombModel:
     measurement farther than this many sigmas (Mahalanobis) from a track
     is not its; ``prune_below``: tracks with a smaller existence are
     dropped; ``report_above``: tracks at least this likely are the
-    estimates; ``lbp_iterations`` / ``lbp_tol``: the belief propagation's
-    cap and its stop (largest change of a message).
+    estimates; ``lbp_rounds``: the rounds of belief propagation per scan
+    (always all of them, so a team that exchanges one sum per measurement
+    and round computes what one filter does; on the paper mission's scans
+    three rounds give the OSPA of rounds to convergence, one round 0.07 m
+    more).
     """
 
     accel_psd_m2_s3: float = DEFAULT_ACCEL_PSD_M2_S3
-    track_survival: float = 0.99
+    track_survival: float = 0.999
     new_speed_var_m2_s2: float = 1.5**2 / 6.0
     gate_sigmas: float = 4.0
     prune_below: float = 1e-4
     report_above: float = 0.5
-    lbp_iterations: int = 200
-    lbp_tol: float = 1e-12
+    lbp_rounds: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("accel_psd_m2_s3", "new_speed_var_m2_s2", "gate_sigmas", "lbp_tol"):
+        for name in ("accel_psd_m2_s3", "new_speed_var_m2_s2", "gate_sigmas"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", f"tomb.{name}")
@@ -107,8 +109,8 @@ class TombModel:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
                 raise ConfigError(f"must be in [0, 1), got {v!r}", f"tomb.{name}")
-        if not (isinstance(self.lbp_iterations, int) and self.lbp_iterations >= 1):
-            raise ConfigError(f"must be an integer >= 1, got {self.lbp_iterations!r}", "tomb.lbp_iterations")
+        if not (isinstance(self.lbp_rounds, int) and self.lbp_rounds >= 1):
+            raise ConfigError(f"must be an integer >= 1, got {self.lbp_rounds!r}", "tomb.lbp_rounds")
 
 
 @dataclass(frozen=True)
@@ -413,7 +415,7 @@ def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetec
     psi = association_weights(tracks, pd, lik)
     D = undetected_flat[fov]
     moments = undetected_moments(model, fov, D, Z)
-    p, eta, rounds = association_marginals(psi, moments[:, 0] + kappa, tomb.lbp_iterations, tomb.lbp_tol)
+    p, eta, rounds = association_marginals(psi, moments[:, 0] + kappa, tomb.lbp_rounds, 0.0)
     updated = update_tracks(tracks, pd, Z, p, K, model.noise_var_m2)
     born = new_tracks(model, tomb, Z, moments, eta, step)
     out = Tracks.concat([updated, born])

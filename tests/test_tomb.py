@@ -232,8 +232,59 @@ def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_lear
 
 
 @pytest.mark.parametrize("field, value", [("accel_psd_m2_s3", 0.0), ("track_survival", 1.5), ("report_above", 1.0),
-                                          ("lbp_iterations", 0), ("gate_sigmas", float("nan"))])
+                                          ("lbp_rounds", 0), ("gate_sigmas", float("nan"))])
 def test_impossible_settings_are_refused_by_name(field, value):
     with pytest.raises(ConfigError) as e:
         tb.TombModel(**{field: value})
     assert field in str(e.value)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_robots_holding_parts_of_the_tracks_and_cells_get_the_centralised_scan_by_exchanging_sums(seed):
+    """The scan update split among robots: each holds some tracks and some cells of the undetected intensity,
+    and sends one number per measurement each round (lambda_u of its cells + sum of its tracks' nu); the
+    sensing robot sums them (eta) and the moments of the first detections. Equal to the centralised update."""
+    rng = np.random.default_rng(seed)
+    g = GridGeometry(shape=(30, 30), resolution_m=1.0, origin_m=(0.0, 0.0))
+    model = phdlib.PhdModel(geometry=g, p_d=0.8, noise_var_m2=0.25, clutter_rate=1.5)
+    rounds = 3
+    tomb = tb.TombModel(lbp_rounds=rounds)
+    free = np.ones(900, bool)
+    fov = np.flatnonzero((np.arange(900) % 30) < 20)
+    n = 8
+    m = np.column_stack([rng.uniform(2, 18, n), rng.uniform(2, 28, n), rng.normal(0, 0.5, (n, 2))])
+    P = np.stack([np.diag(rng.uniform(0.1, 0.6, 4)) for _ in range(n)])
+    tracks = tb.Tracks(rng.uniform(0.2, 1.0, n), m, P, np.stack([np.zeros(n, np.int64), np.arange(n)], axis=1))
+    Z = np.concatenate([m[:5, :2] + rng.normal(0, 0.5, (5, 2)), rng.uniform(0, 20, (3, 2))])
+    D = rng.uniform(0, 0.003, 900)
+    central, und_c, _ = tb.scan_update(model, tomb, tracks, D, free, fov, Z, step=4)
+
+    area = fov.size * model.cell_area_m2
+    kappa = model.clutter_rate / area
+    owner_track = rng.integers(0, 3, n)  # three robots
+    owner_cell = rng.integers(0, 3, 900)
+    fov_mask = np.zeros(900, bool)
+    fov_mask[fov] = True
+    parts = []
+    for k in range(3):
+        mine = tracks.select(owner_track == k)
+        pd = tb.detection_probabilities(mine, model.p_d, g, free, fov_mask)
+        lik, _, K = tb.track_likelihoods(mine, Z, model.noise_var_m2, tomb.gate_sigmas)
+        cells = fov[owner_cell[fov] == k]
+        parts.append(dict(tracks=mine, pd=pd, K=K, psi=tb.association_weights(mine, pd, lik),
+                          moments=tb.undetected_moments(model, cells, D[cells], Z)))
+    mu = [np.ones_like(p["psi"]) for p in parts]
+    for _ in range(rounds):
+        nu = [tb.track_messages(p["psi"], mu_k) for p, mu_k in zip(parts, mu)]
+        eta = kappa + sum(p["moments"][:, 0] + nu_k.sum(axis=0) for p, nu_k in zip(parts, nu))  # the exchange
+        mu = [tb.measurement_messages(eta, nu_k) for nu_k in nu]
+    updated = [tb.update_tracks(p["tracks"], p["pd"], Z, tb.marginals(p["psi"], mu_k), p["K"], model.noise_var_m2)
+               for p, mu_k in zip(parts, mu)]
+    born = tb.new_tracks(model, tomb, Z, sum(p["moments"] for p in parts), eta, step=4)  # by the sensing robot
+    team = tb.Tracks.concat([*updated, born])
+    team = team.select(team.r >= tomb.prune_below)
+    np.testing.assert_array_equal(team.label, central.label)
+    np.testing.assert_allclose(team.r, central.r, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(team.m, central.m, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(team.P, central.P, rtol=0, atol=1e-11)
+    assert len(born) > 0 and len(central) > n  # the scan opened tracks
