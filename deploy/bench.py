@@ -571,18 +571,23 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     tombs = {name: (tomblib.Tracks.empty(), w.ravel()) for name, (_, w) in filters.items()}
     tomb_scores: dict[str, list] = {name: [] for name in variants}
     tomb_counts: dict[str, list] = {name: [] for name in variants}
+    cpu_s = {"PHD": 0.0, "TOMB/P": 0.0}  # predict and update, over every step and both variants
     tracks_by_id: dict[int, list] = {}
     for k in range(steps):
         truth = _record_truth(world, tracks_by_id)
         for name, (m, w) in filters.items():
             z = detect(rng, sensors[name], g, cells, free_flat, truth)
+            t0 = time.process_time()
             w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
             filters[name] = (m, w)
+            t1 = time.process_time()
             tr, und = tombs[name]
             tr = tomblib.predict_tracks(tr, F, Q, tomb.track_survival)
             und = phdlib.predict_grid(m, free, und.reshape(g.shape), kernel=kernel).ravel()
             tr, und, _ = tomblib.scan_update(m, tomb, tr, und, free.ravel(), free_flat, z, k)
             tombs[name] = (tr, und)
+            cpu_s["PHD"] += t1 - t0
+            cpu_s["TOMB/P"] += time.process_time() - t1
             if k < skip:
                 continue
             est_t = tomblib.estimates(tr, tomb)
@@ -610,6 +615,8 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
         print(f"  TOMB/P, {name:31s} {'r >= ' + format(tomb.report_above, 'g'):16s} OSPA {P['ospa_m'].mean():.3f} m = "
               f"localisation {P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; "
               f"estimates {np.mean(tomb_counts[name]):.2f} for {targets:.2f} targets")
+    print("  CPU per filter step (predict and update of the whole map): "
+          + ", ".join(f"{name} {1e3 * v / (steps * len(variants)):.1f} ms" for name, v in cpu_s.items()))
     for p_d in (1.0, sensor.p_d):
         floor = _oracle_floor(tracks, truth_at, sensor.noise_var_m2, sc.world.dt_s, seed, skip, c_m, p_d)
         print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"
