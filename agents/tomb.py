@@ -118,9 +118,9 @@ class Tracks:
     """The multi-Bernoulli part: ``n`` tracks, each with its existence, Gaussian state and label.
 
     ``r`` (n,) existence probabilities; ``m`` (n, 4) means ``(x, y, vx,
-    vy)`` [m, m/s]; ``P`` (n, 4, 4) covariances; ``label`` (n, 2) int64,
-    ``(step, index)`` of the measurement that opened the track (unique, so
-    the order of tracks never depends on how they were computed).
+    vy)`` [m, m/s]; ``P`` (n, 4, 4) covariances; ``label`` (n, 3) int64,
+    ``(step, sensor, index)`` of the measurement that opened the track
+    (unique, so the order of tracks never depends on how they were computed).
     """
 
     r: np.ndarray
@@ -130,7 +130,7 @@ class Tracks:
 
     @staticmethod
     def empty() -> Tracks:
-        return Tracks(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros((0, 2), np.int64))
+        return Tracks(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros((0, 3), np.int64))
 
     def __len__(self) -> int:
         return int(self.r.size)
@@ -144,7 +144,7 @@ class Tracks:
         if not parts:
             return Tracks.empty()
         t = Tracks(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("r", "m", "P", "label")))
-        order = np.lexsort((t.label[:, 1], t.label[:, 0]))
+        order = np.lexsort((t.label[:, 2], t.label[:, 1], t.label[:, 0]))
         return t.select(order)
 
 
@@ -356,7 +356,7 @@ def undetected_moments(model: phdlib.PhdModel, cells: np.ndarray, undetected: np
 
 
 def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: np.ndarray, eta: np.ndarray,
-               step: int) -> Tracks:
+               step: int, sensor: int = 0) -> Tracks:
     """The tracks a scan opens: one per measurement, existing with its probability of being a first detection
     (Williams 2015, Sec. V).
 
@@ -367,7 +367,7 @@ def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: 
     of a first detection rather than clutter, ``lambda_u / c_j``); its position
     is the mean and covariance of ``D_u(c) g(z_j | c)`` over the cells'
     centres (plus a cell's own ``res^2 / 12`` per axis), its velocity 0 with
-    ``new_speed_var_m2_s2`` per axis. Labels ``(step, j)``.
+    ``new_speed_var_m2_s2`` per axis. Labels ``(step, sensor, j)``.
     """
     M = len(Z)
     lam = moments[:, 0] if M else np.zeros(0)
@@ -387,18 +387,19 @@ def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: 
     P = np.zeros((keep.size, 4, 4))
     P[:, :2, :2] = cov
     P[:, 2, 2] = P[:, 3, 3] = tomb.new_speed_var_m2_s2
-    label = np.stack([np.full(keep.size, step, np.int64), keep.astype(np.int64)], axis=1)
+    label = np.stack([np.full(keep.size, step, np.int64), np.full(keep.size, sensor, np.int64),
+                      keep.astype(np.int64)], axis=1)
     return Tracks(r[keep], m, P, label)
 
 
 def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_flat: np.ndarray,
                 free_flat_mask: np.ndarray, fov_cells: np.ndarray, Z: np.ndarray,
-                step: int) -> tuple[Tracks, np.ndarray, int]:
+                step: int, sensor: int = 0) -> tuple[Tracks, np.ndarray, int]:
     """One sensor's scan, centralised: the tracks and the undetected intensity after it, and the LBP rounds.
 
     ``undetected_flat`` is ``D_u`` on the whole grid (flat); ``fov_cells``
     the scan's field of view (flat indices, any state: only the free ones
-    count). The undetected intensity keeps ``1 - p_d`` inside the field of
+    count); ``sensor`` names the scan in the labels of the tracks it opens. The undetected intensity keeps ``1 - p_d`` inside the field of
     view; the tracks it opens are appended (sorted by label), and tracks
     less likely than ``prune_below`` are dropped.
     """
@@ -417,7 +418,7 @@ def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetec
     moments = undetected_moments(model, fov, D, Z)
     p, eta, rounds = association_marginals(psi, moments[:, 0] + kappa, tomb.lbp_rounds, 0.0)
     updated = update_tracks(tracks, pd, Z, p, K, model.noise_var_m2)
-    born = new_tracks(model, tomb, Z, moments, eta, step)
+    born = new_tracks(model, tomb, Z, moments, eta, step, sensor)
     out = Tracks.concat([updated, born])
     out = out.select(out.r >= tomb.prune_below)
     undetected = undetected_flat.copy()

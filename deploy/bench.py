@@ -23,6 +23,10 @@
 - ``scout bench phd-floor``: the paper's filter, centralised, seeing every
   target in every step (the targets of the paper mission, no robots): the
   floor of the PHD itself, beside the oracle Kalman filters' floors.
+- ``scout bench shadow``: the paper mission with the team's PHD steering,
+  and beside it two omniscient centralised filters fed every robot's scans
+  on the true map, the paper's PHD and the TOMB/P (:mod:`agents.tomb`): what
+  each filter makes of the very measurements the team took.
 - ``scout bench scale``: a robot's cost as the team and its building grow
   together, in both engines (``deploy/scale.py``).
 """
@@ -219,6 +223,70 @@ def bench_phd_gap(robots: int, steps: int, plot: str | None) -> None:
         fig.tight_layout()
         fig.savefig(plot, dpi=110)
         print(f"  plot: {plot}")
+
+
+def bench_shadow(seed: int, steps: int, skip: int) -> None:
+    """The paper mission (in memory, seed ``seed``) and two shadow filters on its scans (c = 10 m, p = 1).
+
+    The team runs the paper's method (its PHD steers it). Beside it, on the
+    true map and from the same prior, an omniscient centralised PHD
+    (:func:`agents.phd.centralised_step`) and an omniscient centralised
+    TOMB/P take every robot's scan of each step, sensor by sensor in id
+    order. Their OSPA over steps ``skip``..``steps - 1`` against the team's
+    says what each filter makes of the same measurements; the TOMB/P does not
+    steer, so its figure is not the full method's with it.
+    """
+    from agents import phd as phdlib
+    from agents import tomb as tomblib
+    from protocol.grid import FREE
+    from world.metrics import ospa_components
+
+    c_m = 10.0
+    sc, world, run = _paper_mission(seed)
+    cores = run.router.cores
+    cfg = sc.robot_config()
+    g = world.geometry
+    model = cfg.phd_model(g)
+    free = world.grid.cells == FREE
+    kernel = phdlib.motion_kernel(model, free)
+    central = phdlib.prior_grid(model, free)
+    tomb = tomblib.TombModel()
+    F, Q = tomblib.cv_matrices(model.dt_s, tomb.accel_psd_m2_s3)
+    tracks, undetected = tomblib.Tracks.empty(), phdlib.prior_grid(model, free).ravel()
+    free_flat = free.ravel()
+    parts: dict[str, list] = {"team (its PHD)": [], "central PHD": [], "central TOMB/P": []}
+    cpu_s = {"central PHD": 0.0, "central TOMB/P": 0.0}
+    for k in range(steps):
+        readings = {i: world.reading(i) for i in cores}
+        sensors = [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
+                   for i, r in sorted(readings.items())]
+        results = run.router.run_step(readings)
+        t0 = time.process_time()
+        central = phdlib.centralised_step(model, free, central, sensors, kernel=kernel)
+        t1 = time.process_time()
+        tracks = tomblib.predict_tracks(tracks, F, Q, tomb.track_survival)
+        undetected = phdlib.predict_grid(model, free, undetected.reshape(g.shape), kernel=kernel).ravel()
+        for i, fov, z in sensors:
+            tracks, undetected, _ = tomblib.scan_update(model, tomb, tracks, undetected, free_flat, fov, z, k, i)
+        cpu_s["central PHD"] += t1 - t0
+        cpu_s["central TOMB/P"] += time.process_time() - t1
+        if k >= skip:
+            truth = world.targets.positions_m
+            team = np.concatenate([res.estimates.positions_m for res in results.values()] or [np.zeros((0, 2))])
+            cells = np.flatnonzero(free_flat)
+            est_c = phdlib.extract_estimates(g, cells, central.ravel()[cells], min_mass=cfg.estimate_min_mass)[0]
+            for name, est in (("team (its PHD)", team), ("central PHD", est_c.reshape(-1, 2)),
+                              ("central TOMB/P", tomblib.estimates(tracks, tomb))):
+                parts[name].append(ospa_components(truth, est, c_m, 1.0))
+        world.advance({i: res.command.waypoint_m for i, res in results.items()})
+    print(f"shadow filters on the paper mission's scans, seed {seed}, steps {skip}-{steps - 1} (c = {c_m:g} m, p = 1), "
+          f"{len(cores)} robots:")
+    for name, rows in parts.items():
+        P = np.array(rows, dtype=OSPA_PARTS)
+        print(f"  {name:16s} OSPA {P['ospa_m'].mean():.3f} m = localisation {P['localisation_m'].mean():.3f} + "
+              f"cardinality {P['cardinality_m'].mean():.3f}")
+    print("  CPU per step (all the robots' scans): "
+          + ", ".join(f"{name} {1e3 * v / steps:.1f} ms" for name, v in cpu_s.items()))
 
 
 def _paper_mission(seed: int):
@@ -665,7 +733,7 @@ def _min_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def main(args) -> int:
-    if args.which in ("tracking", "estimators", "phd-floor") and not 0 <= args.skip < args.steps:
+    if args.which in ("tracking", "estimators", "phd-floor", "shadow") and not 0 <= args.skip < args.steps:
         from protocol.errors import ConfigError
 
         raise ConfigError(f"the figures are taken over steps --skip..--steps-1: need 0 <= skip < steps, "
@@ -682,6 +750,8 @@ def main(args) -> int:
         bench_estimators(args.seed, args.steps, args.skip)
     elif args.which == "phd-floor":
         bench_phd_floor(args.seed, args.steps, args.skip)
+    elif args.which == "shadow":
+        bench_shadow(args.seed, args.steps, args.skip)
     elif args.which == "scale":
         from pathlib import Path
 

@@ -14,7 +14,7 @@ Subcommands:
   peered with others by ``--connect`` (for multi-host set-ups).
 - ``scout credentials``: a run's credentials and access rules, for a run across hosts.
 - ``scout experiment STUDY --out DIR``: a study of many runs and its figures.
-- ``scout bench visibility|world|robot|phd-gap|tracking|estimators|phd-floor``: benchmarks that print figures.
+- ``scout bench visibility|world|robot|phd-gap|tracking|estimators|phd-floor|shadow``: benchmarks that print figures.
 """
 
 from __future__ import annotations
@@ -538,14 +538,14 @@ def _add_bench(sub) -> None:
     """``scout bench``: the benchmarks."""
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("which", choices=["visibility", "world", "robot", "phd-gap", "tracking", "estimators", "phd-floor",
-                                     "scale"], help="which benchmark (see the README's list)")
+                                     "shadow", "scale"], help="which benchmark (see the README's list)")
     p.add_argument("--robots", type=int, default=20, help="world, robot: robots of the mission")
     p.add_argument("--steps", type=int, default=100, help="steps measured")
     p.add_argument("--repeats", type=int, default=200, help="visibility: repeats of each field of view")
     p.add_argument("--warmup", type=int, default=20, help="robot: mission steps before measuring")
     p.add_argument("--plot", help="phd-gap: write the gap against the step to this PNG")
-    p.add_argument("--seed", type=int, default=0, help="tracking, estimators, phd-floor: the mission's seed")
-    p.add_argument("--skip", type=int, default=0, help="tracking, estimators, phd-floor: steps run before the figures are taken")
+    p.add_argument("--seed", type=int, default=0, help="tracking, estimators, phd-floor, shadow: the mission's seed")
+    p.add_argument("--skip", type=int, default=0, help="tracking, estimators, phd-floor, shadow: steps run before the figures are taken")
     p.add_argument("--sizes", default="10,20,50,100,200", help="scale: fleet sizes (comma-separated)")
     p.add_argument("--engines", default="inmemory,processes", help="scale: inmemory, processes or both")
     p.add_argument("--explored", type=float, default=0.95,

@@ -570,7 +570,7 @@ def test_profile_dir_gets_a_cprofile_dump_per_process(tmp_path):
     assert "field_of_view" in names
 
 
-@pytest.mark.parametrize("which", ["tracking", "estimators", "phd-floor"])
+@pytest.mark.parametrize("which", ["tracking", "estimators", "phd-floor", "shadow"])
 def test_a_bench_with_no_step_to_measure_is_refused_in_one_line(which):
     res = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", which, "--steps", "5", "--skip", "5"],
                          capture_output=True, text=True, timeout=120)
@@ -625,3 +625,11 @@ def test_the_phd_floor_bench_scores_the_tomb_filter_on_the_same_scans():
     for ln in lines:
         total, loc, card = (float(v) for v in re.findall(r"OSPA ([\d.]+) m = localisation ([\d.]+) \+ cardinality ([\d.]+)", ln)[0])
         assert 0.0 <= total <= 10.0 and total == pytest.approx(loc + card, abs=2e-3)
+
+
+def test_the_shadow_bench_scores_the_team_and_two_central_filters_on_the_same_scans():
+    res = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", "shadow", "--steps", "6", "--skip", "3",
+                          "--seed", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-800:]
+    names = [ln.split("OSPA")[0].strip() for ln in res.stdout.splitlines() if " OSPA " in ln]
+    assert names == ["team (its PHD)", "central PHD", "central TOMB/P"]

@@ -18,7 +18,7 @@ from protocol.grid import GridGeometry
 def _tracks(r, m, P) -> tb.Tracks:
     r = np.asarray(r, float)
     return tb.Tracks(r, np.asarray(m, float).reshape(-1, 4), np.asarray(P, float).reshape(-1, 4, 4),
-                     np.stack([np.zeros(r.size, np.int64), np.arange(r.size)], axis=1))
+                     np.stack([np.zeros(r.size, np.int64), np.zeros(r.size, np.int64), np.arange(r.size)], axis=1))
 
 
 def _exact_marginals(psi: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +166,7 @@ def test_new_tracks_take_the_undetected_density_given_the_measurement():
     Z = np.array([[6.3, 5.6], [2.2, 9.1]])
     eta = np.array([0.05, 0.02])
     moments = tb.undetected_moments(model, cells, D, Z)
-    out = tb.new_tracks(model, tomb, Z, moments, eta, step=7)
+    out = tb.new_tracks(model, tomb, Z, moments, eta, step=7, sensor=2)
     centres = g.cell_to_world(g.unflat(cells))
     for j in range(2):
         w = np.array([D[k] * 0.8 * math.exp(-0.5 * np.sum((Z[j] - centres[k]) ** 2) / 0.25) / (2 * math.pi * 0.25)
@@ -181,7 +181,7 @@ def test_new_tracks_take_the_undetected_density_given_the_measurement():
         np.testing.assert_allclose(out.m[j], [*mean, 0.0, 0.0], atol=1e-12)
         np.testing.assert_allclose(out.P[j][:2, :2], cov, atol=1e-12)
         assert out.P[j][2, 2] == out.P[j][3, 3] == pytest.approx(tomb.new_speed_var_m2_s2)
-    np.testing.assert_array_equal(out.label, [[7, 0], [7, 1]])
+    np.testing.assert_array_equal(out.label, [[7, 2, 0], [7, 2, 1]])
     # Moments are sums over cells: those of two halves add up to the whole's.
     halves = [tb.undetected_moments(model, cells[k::2], D[k::2], Z) for k in (0, 1)]
     np.testing.assert_allclose(halves[0] + halves[1], moments, rtol=1e-12, atol=1e-15)
@@ -254,7 +254,8 @@ def test_robots_holding_parts_of_the_tracks_and_cells_get_the_centralised_scan_b
     n = 8
     m = np.column_stack([rng.uniform(2, 18, n), rng.uniform(2, 28, n), rng.normal(0, 0.5, (n, 2))])
     P = np.stack([np.diag(rng.uniform(0.1, 0.6, 4)) for _ in range(n)])
-    tracks = tb.Tracks(rng.uniform(0.2, 1.0, n), m, P, np.stack([np.zeros(n, np.int64), np.arange(n)], axis=1))
+    tracks = tb.Tracks(rng.uniform(0.2, 1.0, n), m, P,
+                       np.stack([np.zeros(n, np.int64), np.zeros(n, np.int64), np.arange(n)], axis=1))
     Z = np.concatenate([m[:5, :2] + rng.normal(0, 0.5, (5, 2)), rng.uniform(0, 20, (3, 2))])
     D = rng.uniform(0, 0.003, 900)
     central, und_c, _ = tb.scan_update(model, tomb, tracks, D, free, fov, Z, step=4)
