@@ -177,33 +177,48 @@ def detection_probabilities(tracks: Tracks, p_d: float, geometry, free_flat_mask
 
     The density is ``N(m_xy, P_xy)`` at the centres of the cells within 3
     sigmas of its mean; targets are only on free cells, so the share is
-    taken over those. A track with no free cell near is not detectable.
+    taken over those. A track with no free cell near is not detectable, nor
+    is one whose box misses the field of view's. Tracks are taken together,
+    in groups of boxes of about the same size.
     """
-    out = np.zeros(len(tracks))
+    n = len(tracks)
+    out = np.zeros(n)
+    fov = np.flatnonzero(fov_flat_mask)
+    if n == 0 or fov.size == 0:
+        return out
     nx, ny = geometry.nx, geometry.ny
-    for i in range(len(tracks)):
-        mu, S = tracks.m[i, :2], tracks.P[i, :2, :2]
-        half = 3.0 * math.sqrt(max(S[0, 0], S[1, 1]))
-        lo = geometry.world_to_cell((mu - half)[None])[0]
-        hi = geometry.world_to_cell((mu + half)[None])[0]
-        ix = np.arange(max(lo[0], 0), min(hi[0], nx - 1) + 1)
-        iy = np.arange(max(lo[1], 0), min(hi[1], ny - 1) + 1)
-        if ix.size == 0 or iy.size == 0:
-            continue
-        gx, gy = np.meshgrid(ix, iy)
-        flat = (gy * nx + gx).ravel()
-        free = free_flat_mask[flat]
-        if not free.any():
-            continue
-        flat = flat[free]
-        centres = geometry.cell_to_world(geometry.unflat(flat))
-        d = centres - mu
-        w = np.exp(-0.5 * np.einsum("ki,ij,kj->k", d, np.linalg.inv(S), d))
-        total = w.sum()
-        if total > 0:
-            out[i] = p_d * w[fov_flat_mask[flat]].sum() / total
-        elif fov_flat_mask[flat].all():
-            out[i] = p_d
+    fy, fx = np.divmod(fov, nx)
+    mu, S = tracks.m[:, :2], tracks.P[:, :2, :2]
+    half = 3.0 * np.sqrt(np.maximum(S[:, 0, 0], S[:, 1, 1]))
+    lo = np.maximum(geometry.world_to_cell(mu - half[:, None]), 0)
+    hi = np.minimum(geometry.world_to_cell(mu + half[:, None]), [nx - 1, ny - 1])
+    near = ((lo[:, 0] <= fx.max()) & (hi[:, 0] >= fx.min()) & (lo[:, 1] <= fy.max()) & (hi[:, 1] >= fy.min())
+            & (hi >= lo).all(axis=1))
+    span = (hi - lo).max(axis=1) + 1
+    bucket = np.ceil(np.log2(np.maximum(span, 1))).astype(int)
+    Sinv = np.linalg.inv(S[near]) if near.any() else None
+    inv_of = dict(zip(np.flatnonzero(near).tolist(), range(int(near.sum()))))
+    for b in np.unique(bucket[near]):
+        idx = np.flatnonzero(near & (bucket == b))
+        w = int(span[idx].max())
+        o = np.arange(w)
+        ix = lo[idx, 0][:, None, None] + o[None, None, :]  # (k, 1, w)
+        iy = lo[idx, 1][:, None, None] + o[None, :, None]  # (k, w, 1)
+        inside = (ix <= hi[idx, 0][:, None, None]) & (iy <= hi[idx, 1][:, None, None])
+        flat = np.where(inside, iy * nx + ix, 0)
+        free = inside & free_flat_mask[flat]
+        x0, y0 = geometry.origin_m
+        res = geometry.resolution_m
+        dx = x0 + (ix + 0.5) * res - mu[idx, 0][:, None, None]  # (k, 1, w): the cell centres' offsets [m]
+        dy = y0 + (iy + 0.5) * res - mu[idx, 1][:, None, None]  # (k, w, 1)
+        Si = Sinv[[inv_of[i] for i in idx.tolist()]]
+        q = Si[:, 0, 0, None, None] * dx**2 + 2.0 * Si[:, 0, 1, None, None] * dx * dy + Si[:, 1, 1, None, None] * dy**2
+        g = np.where(free, np.exp(-0.5 * q), 0.0)
+        total = g.sum(axis=(1, 2))
+        seen = (g * fov_flat_mask[flat]).sum(axis=(1, 2))
+        all_seen = ~(free & ~fov_flat_mask[flat]).any(axis=(1, 2)) & free.any(axis=(1, 2))
+        out[idx] = np.where(total > 0, p_d * np.divide(seen, total, out=np.zeros(idx.size), where=total > 0),
+                            np.where(all_seen, p_d, 0.0))
     return out
 
 

@@ -201,6 +201,38 @@ def test_detection_probability_is_the_share_of_the_track_in_view():
     assert tb.detection_probabilities(t, 0.8, g, free, free) == pytest.approx([0.8] * 3)
 
 
+def test_detection_probability_matches_a_cell_by_cell_sum_on_random_maps_and_views():
+    rng = np.random.default_rng(11)
+    g = GridGeometry(shape=(25, 30), resolution_m=0.5, origin_m=(-3.0, 2.0))
+    for _ in range(5):
+        free = rng.random(750) < 0.8
+        fov = free & (rng.random(750) < 0.6)
+        n = 12
+        m = np.column_stack([rng.uniform(-4, 13, n), rng.uniform(1, 15, n), np.zeros((n, 2))])
+        A = rng.normal(0, 0.6, (n, 2, 2))
+        P = np.zeros((n, 4, 4))
+        P[:, :2, :2] = A @ np.swapaxes(A, 1, 2) + 0.05 * np.eye(2) * rng.uniform(0.5, 40, (n, 1, 1))
+        P[:, 2, 2] = P[:, 3, 3] = 1.0
+        t = _tracks(np.full(n, 0.5), m, P)
+        got = tb.detection_probabilities(t, 0.7, g, free, fov)
+        for i in range(n):  # every cell of the grid, by hand
+            half = 3 * math.sqrt(max(P[i, 0, 0], P[i, 1, 1]))
+            Sinv = np.linalg.inv(P[i, :2, :2])
+            total = seen = 0.0
+            for k in range(750):
+                iy, ix = divmod(k, 30)
+                c = np.array([-3.0 + (ix + 0.5) * 0.5, 2.0 + (iy + 0.5) * 0.5])
+                lo = np.floor((m[i, :2] - half - [-3.0, 2.0]) / 0.5)
+                hi = np.floor((m[i, :2] + half - [-3.0, 2.0]) / 0.5)
+                if not (lo[0] <= ix <= hi[0] and lo[1] <= iy <= hi[1]) or not free[k]:
+                    continue
+                d = c - m[i, :2]
+                wk = math.exp(-0.5 * d @ Sinv @ d)
+                total += wk
+                seen += wk * fov[k]
+            assert got[i] == pytest.approx(0.7 * seen / total if total > 0 else 0.0, abs=1e-12)
+
+
 def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_learnt():
     g = GridGeometry(shape=(60, 60), resolution_m=1.0, origin_m=(0.0, 0.0))
     free = np.ones((60, 60), bool)
