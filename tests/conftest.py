@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
+import sys
+
+_NUMPY_BEFORE_SCOUT = "numpy" in sys.modules  # (protocol/__init__.py must come first; checked by a test)
+
+import protocol  # noqa: E402,F401  (first: it holds numpy's SIMD dispatch below AVX-512)
+import subprocess  # noqa: E402
 from pathlib import Path
 
 import pytest
