@@ -442,7 +442,7 @@ class RobotCore:
                 return f"{name} outside the grid"
         if isinstance(msg, PartialNormaliser):
             mine = self.cur.sensors.get(self.id)
-            if mine is not None and msg.eta_partial.size != len(mine.Z):
+            if mine is not None and msg.eta_partial.size != len(mine.Z) * self.k.filter.share_columns:
                 return "partial normalisers do not match my measurements"
         if isinstance(msg, LinkUpdate):
             mine = self.cur.sensors.get(self.id)

@@ -43,7 +43,7 @@ class IteratedCorrector:
     attempt: int
     order: list[int] = field(default_factory=list)  # sensor ids, increasing
     cursor: int = 0  # order[cursor] is the next sensor to apply
-    partials_sent: set = field(default_factory=set)  # links' sensors this robot sent its share of
+    partials_sent: dict = field(default_factory=dict)  # links' sensors it sent its share of -> it touched them
     partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # links' shares of its own
     own_partial: np.ndarray | None = None  # its own share of its own sensor
     own_eta: np.ndarray | None = None  # its own sensor's total, once computed (and sent)
@@ -80,12 +80,14 @@ class IteratedCorrector:
             if len(s.Z) == 0:
                 eta = np.zeros(0)  # Eq. (2) is the factor 1 - p_d on F_s
             elif sid != self.me:  # a link's
-                touches = flt.touches(s.fov)
                 if sid not in self.partials_sent:
+                    # Whether it touches F_s is decided once, with its share: what it holds changes as it
+                    # applies sensors (a filter's tracks), and the sensing robot answers by the share's word.
+                    touches = self.partials_sent[sid] = flt.touches(s.fov)
                     out.append((sid, PartialNormaliser(step=self.step, sender=self.me, sensor=sid,
                                                        eta_partial=flt.partial(cells, s.fov, s.Z),
                                                        holds_fov_cells=touches, attempt=self.attempt)))
-                    self.partials_sent.add(sid)
+                touches = self.partials_sent[sid]
                 if not touches:
                     self.cursor += 1
                     continue
@@ -125,7 +127,10 @@ class IteratedCorrector:
             out |= {(j, PartialNormaliser.KIND) for j in links if j not in self.partials_in}
         for j in links:
             s = sensors.get(j)
-            if s is not None and len(s.Z) and flt.touches(s.fov) and j not in self.totals_in:
+            if s is None or not len(s.Z) or j in self.totals_in:
+                continue
+            touches = self.partials_sent.get(j)  # (as its share said, once sent)
+            if touches if touches is not None else flt.touches(s.fov):
                 out.add((j, TotalNormaliser.KIND))
         return out
 

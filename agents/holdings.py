@@ -71,6 +71,8 @@ class GridPhd:
     """
 
     payload_type = None
+    #: Numbers per measurement in its share of a sensor's normalisers (``partial``): one, Eq. (2)'s sum.
+    share_columns = 1
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         self.model = config.phd_model(geometry)

@@ -165,8 +165,9 @@ class TargetFilter(Protocol):
       (in link order; birth, if any, here);
     - CORRECTOR (:mod:`agents.corrector`, Eq. 2 sensor by sensor):
       ``corrector_cells(states)``, ``touches(fov)``, ``partial(cells, fov, Z)``
-      -> per-measurement shares, ``total(area_m2, Z, summed)`` -> normalisers,
-      ``apply(cells, fov, Z, eta)``;
+      -> per-measurement shares (``share_columns`` numbers each, flat; the
+      sensing robot sums them over its links), ``total(area_m2, Z, summed)``
+      -> normalisers (one per measurement), ``apply(cells, fov, Z, eta)``;
     - after it: ``view(fov)`` (its mass on its field of view, for NUSC),
       ``checkpoint()`` -> ``(cells, weights, payload)``;
     - ESTIMATES done: ``estimates(states, neighbours, min_mass)`` ->
@@ -186,6 +187,7 @@ class TargetFilter(Protocol):
     """
 
     payload_type: ClassVar[type[Payload] | None]
+    share_columns: ClassVar[int]  # numbers per measurement in ``partial``'s share (the grid PHD: 1)
     held: np.ndarray
     weights: np.ndarray
     mirrors: dict
@@ -231,7 +233,7 @@ class TargetFilter(Protocol):
 BUILT_IN: dict[str, dict[str, str]] = {
     "planner": {"paper": "agents.planner:PaperPlanner"},
     "partition": {"power": "agents.partition:NuscPowerPartition", "voronoi": "agents.partition:VoronoiPartition"},
-    "filter": {"phd": "agents.holdings:GridPhd"},
+    "filter": {"phd": "agents.holdings:GridPhd", "tomb": "agents.tomb_filter:TombFilter"},
 }
 _INTERFACES: dict[str, type] = {"planner": Planner, "partition": Partition, "filter": TargetFilter}
 

@@ -170,56 +170,37 @@ def predict_tracks(tracks: Tracks, F: np.ndarray, Q: np.ndarray, p_s: float) -> 
     return Tracks(tracks.r * p_s, m, 0.5 * (P + np.swapaxes(P, 1, 2)), tracks.label)
 
 
+#: The cells a track's cell is looked for in, about its mean's cell: itself first, then its 8 neighbours.
+_NEAR = ((0, 0), (0, -1), (-1, 0), (1, 0), (0, 1), (-1, -1), (1, -1), (-1, 1), (1, 1))
+
+
+def track_cells(tracks: Tracks, geometry, free_flat_mask: np.ndarray) -> np.ndarray:
+    """The cell of each track (n,), flat: the cell of its mean if free, else the first free one of its 8
+    neighbours (:data:`_NEAR`; a constant-velocity mean can stray into a wall by the target it follows), else
+    the mean's cell. Who holds the track (the owner of this cell) and whether a sensor can detect it (this
+    cell in view) both follow it, so a sensor that can detect a track always reaches its holder: its field
+    of view meets the holder's cell, as the links of the PHD's corrector require."""
+    n = len(tracks)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    nx, ny = geometry.nx, geometry.ny
+    base = geometry.world_to_cell(tracks.m[:, :2])  # (n, 2) as (ix, iy)
+    off = np.array(_NEAR)
+    cand = base[:, None, :] + off[None, :, :]  # (n, 9, 2)
+    inside = (cand[..., 0] >= 0) & (cand[..., 0] < nx) & (cand[..., 1] >= 0) & (cand[..., 1] < ny)
+    flat = np.where(inside, cand[..., 1] * nx + cand[..., 0], 0)
+    ok = inside & free_flat_mask[flat]
+    first = np.argmax(ok, axis=1)
+    clipped = np.clip(base, 0, [nx - 1, ny - 1])
+    own = clipped[:, 1] * nx + clipped[:, 0]
+    return np.where(ok.any(axis=1), flat[np.arange(n), first], own).astype(np.int64)
+
+
 def detection_probabilities(tracks: Tracks, p_d: float, geometry, free_flat_mask: np.ndarray,
                             fov_flat_mask: np.ndarray) -> np.ndarray:
-    """Each track's ``p_d`` (n,): ``p_d`` times the share of its position's density on free cells that is in
-    the field of view.
-
-    The density is ``N(m_xy, P_xy)`` at the centres of the cells within 3
-    sigmas of its mean; targets are only on free cells, so the share is
-    taken over those. A track with no free cell near is not detectable, nor
-    is one whose box misses the field of view's. Tracks are taken together,
-    in groups of boxes of about the same size.
-    """
-    n = len(tracks)
-    out = np.zeros(n)
-    fov = np.flatnonzero(fov_flat_mask)
-    if n == 0 or fov.size == 0:
-        return out
-    nx, ny = geometry.nx, geometry.ny
-    fy, fx = np.divmod(fov, nx)
-    mu, S = tracks.m[:, :2], tracks.P[:, :2, :2]
-    half = 3.0 * np.sqrt(np.maximum(S[:, 0, 0], S[:, 1, 1]))
-    lo = np.maximum(geometry.world_to_cell(mu - half[:, None]), 0)
-    hi = np.minimum(geometry.world_to_cell(mu + half[:, None]), [nx - 1, ny - 1])
-    near = ((lo[:, 0] <= fx.max()) & (hi[:, 0] >= fx.min()) & (lo[:, 1] <= fy.max()) & (hi[:, 1] >= fy.min())
-            & (hi >= lo).all(axis=1))
-    span = (hi - lo).max(axis=1) + 1
-    bucket = np.ceil(np.log2(np.maximum(span, 1))).astype(int)
-    Sinv = np.linalg.inv(S[near]) if near.any() else None
-    inv_of = dict(zip(np.flatnonzero(near).tolist(), range(int(near.sum()))))
-    for b in np.unique(bucket[near]):
-        idx = np.flatnonzero(near & (bucket == b))
-        w = int(span[idx].max())
-        o = np.arange(w)
-        ix = lo[idx, 0][:, None, None] + o[None, None, :]  # (k, 1, w)
-        iy = lo[idx, 1][:, None, None] + o[None, :, None]  # (k, w, 1)
-        inside = (ix <= hi[idx, 0][:, None, None]) & (iy <= hi[idx, 1][:, None, None])
-        flat = np.where(inside, iy * nx + ix, 0)
-        free = inside & free_flat_mask[flat]
-        x0, y0 = geometry.origin_m
-        res = geometry.resolution_m
-        dx = x0 + (ix + 0.5) * res - mu[idx, 0][:, None, None]  # (k, 1, w): the cell centres' offsets [m]
-        dy = y0 + (iy + 0.5) * res - mu[idx, 1][:, None, None]  # (k, w, 1)
-        Si = Sinv[[inv_of[i] for i in idx.tolist()]]
-        q = Si[:, 0, 0, None, None] * dx**2 + 2.0 * Si[:, 0, 1, None, None] * dx * dy + Si[:, 1, 1, None, None] * dy**2
-        g = np.where(free, np.exp(-0.5 * q), 0.0)
-        total = g.sum(axis=(1, 2))
-        seen = (g * fov_flat_mask[flat]).sum(axis=(1, 2))
-        all_seen = ~(free & ~fov_flat_mask[flat]).any(axis=(1, 2)) & free.any(axis=(1, 2))
-        out[idx] = np.where(total > 0, p_d * np.divide(seen, total, out=np.zeros(idx.size), where=total > 0),
-                            np.where(all_seen, p_d, 0.0))
-    return out
+    """Each track's ``p_d`` (n,): ``p_d`` if its cell (:func:`track_cells`) is in the field of view, else 0."""
+    cells = track_cells(tracks, geometry, free_flat_mask)
+    return np.where(fov_flat_mask[cells], p_d, 0.0) if cells.size else np.zeros(0)
 
 
 def track_likelihoods(tracks: Tracks, Z: np.ndarray, noise_var_m2: float,
@@ -346,13 +327,15 @@ MOMENTS = ("lambda", "dx", "dy", "dxx", "dxy", "dyy")
 
 
 def undetected_moments(model: phdlib.PhdModel, cells: np.ndarray, undetected: np.ndarray, Z: np.ndarray,
-                       psi: np.ndarray | None = None) -> np.ndarray:
+                       psi: np.ndarray | None = None, about: np.ndarray | None = None) -> np.ndarray:
     """For each measurement (M, 6): ``lambda_u(z_j) = sum_c w_jc`` with ``w_jc = D_u(c) p_d g(z_j | c)``, and
-    ``sum_c w_jc d``, ``sum_c w_jc d d^T`` (xx, xy, yy) of the offsets ``d = centre(c) - z_j`` (:data:`MOMENTS`).
+    ``sum_c w_jc d``, ``sum_c w_jc d d^T`` (xx, xy, yy) of the offsets ``d = centre(c) - a_j`` from ``about``
+    (M, 2), ``Z`` itself by default (:data:`MOMENTS`).
 
     Sums over cells: the parts of robots that hold different cells add up
-    to those of the whole. ``psi`` (M, F): ``p_d g(z_j | c)`` if the caller
-    has it.
+    to those of the whole. About ``Z - gate_radius_m`` every term is ``>= 0``
+    (``g`` is 0 beyond the gate), as the normalisers on the wire must be.
+    ``psi`` (M, F): ``p_d g(z_j | c)`` if the caller has it.
     """
     M = len(Z)
     out = np.zeros((M, 6))
@@ -361,7 +344,8 @@ def undetected_moments(model: phdlib.PhdModel, cells: np.ndarray, undetected: np
     if psi is None:
         psi = phdlib._psi(model, cells, Z)
     w = psi * undetected[None, :]
-    d = model.geometry.cell_to_world(model.geometry.unflat(cells))[None, :, :] - Z[:, None, :]  # (M, F, 2)
+    origin = Z if about is None else about
+    d = model.geometry.cell_to_world(model.geometry.unflat(cells))[None, :, :] - origin[:, None, :]  # (M, F, 2)
     out[:, 0] = w.sum(axis=1)
     out[:, 1:3] = np.einsum("mc,mci->mi", w, d)
     out[:, 3] = np.einsum("mc,mc->m", w, d[..., 0] ** 2)
@@ -371,12 +355,12 @@ def undetected_moments(model: phdlib.PhdModel, cells: np.ndarray, undetected: np
 
 
 def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: np.ndarray, eta: np.ndarray,
-               step: int, sensor: int = 0) -> Tracks:
+               step: int, sensor: int = 0, about: np.ndarray | None = None) -> Tracks:
     """The tracks a scan opens: one per measurement, existing with its probability of being a first detection
     (Williams 2015, Sec. V).
 
     ``moments`` (M, 6): :func:`undetected_moments` over all the undetected
-    intensity in view; ``eta`` (M,): the last round's ``kappa + lambda_u +
+    intensity in view, about ``about`` (``Z`` by default); ``eta`` (M,): the last round's ``kappa + lambda_u +
     sum_i nu_ij``. The track from ``z_j`` exists with ``lambda_u(z_j) /
     eta_j`` (its probability of being no track's, ``c_j / eta_j``, times that
     of a first detection rather than clutter, ``lambda_u / c_j``); its position
@@ -398,7 +382,7 @@ def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: 
     cov[:, 1, 1] = mo[:, 5] - mean_d[:, 1] ** 2
     cov += (model.geometry.resolution_m**2 / 12.0) * np.eye(2)
     m = np.zeros((keep.size, 4))
-    m[:, :2] = Z[keep] + mean_d
+    m[:, :2] = (Z if about is None else about)[keep] + mean_d
     P = np.zeros((keep.size, 4, 4))
     P[:, :2, :2] = cov
     P[:, 2, 2] = P[:, 3, 3] = tomb.new_speed_var_m2_s2

@@ -187,50 +187,21 @@ def test_new_tracks_take_the_undetected_density_given_the_measurement():
     np.testing.assert_allclose(halves[0] + halves[1], moments, rtol=1e-12, atol=1e-15)
 
 
-def test_detection_probability_is_the_share_of_the_track_in_view():
-    g = GridGeometry(shape=(20, 20), resolution_m=1.0, origin_m=(0.0, 0.0))
-    free = np.ones(400, bool)
-    left = np.zeros(400, bool)
-    left[(np.arange(400) % 20) < 10] = True  # columns 0-9 (x < 10 m)
-    t = _tracks([0.9, 0.9, 0.9], [[10.0, 10.5, 0, 0], [3.5, 3.5, 0, 0], [16.5, 5.5, 0, 0]],
-                np.stack([np.diag([0.5, 0.5, 1, 1])] * 3))
-    pd = tb.detection_probabilities(t, 0.8, g, free, left)
-    assert pd[0] == pytest.approx(0.4, abs=0.02)  # on the edge: half of it in view
-    assert pd[1] == pytest.approx(0.8, abs=1e-9)
-    assert pd[2] == pytest.approx(0.0, abs=1e-9)
-    assert tb.detection_probabilities(t, 0.8, g, free, free) == pytest.approx([0.8] * 3)
-
-
-def test_detection_probability_matches_a_cell_by_cell_sum_on_random_maps_and_views():
-    rng = np.random.default_rng(11)
-    g = GridGeometry(shape=(25, 30), resolution_m=0.5, origin_m=(-3.0, 2.0))
-    for _ in range(5):
-        free = rng.random(750) < 0.8
-        fov = free & (rng.random(750) < 0.6)
-        n = 12
-        m = np.column_stack([rng.uniform(-4, 13, n), rng.uniform(1, 15, n), np.zeros((n, 2))])
-        A = rng.normal(0, 0.6, (n, 2, 2))
-        P = np.zeros((n, 4, 4))
-        P[:, :2, :2] = A @ np.swapaxes(A, 1, 2) + 0.05 * np.eye(2) * rng.uniform(0.5, 40, (n, 1, 1))
-        P[:, 2, 2] = P[:, 3, 3] = 1.0
-        t = _tracks(np.full(n, 0.5), m, P)
-        got = tb.detection_probabilities(t, 0.7, g, free, fov)
-        for i in range(n):  # every cell of the grid, by hand
-            half = 3 * math.sqrt(max(P[i, 0, 0], P[i, 1, 1]))
-            Sinv = np.linalg.inv(P[i, :2, :2])
-            total = seen = 0.0
-            for k in range(750):
-                iy, ix = divmod(k, 30)
-                c = np.array([-3.0 + (ix + 0.5) * 0.5, 2.0 + (iy + 0.5) * 0.5])
-                lo = np.floor((m[i, :2] - half - [-3.0, 2.0]) / 0.5)
-                hi = np.floor((m[i, :2] + half - [-3.0, 2.0]) / 0.5)
-                if not (lo[0] <= ix <= hi[0] and lo[1] <= iy <= hi[1]) or not free[k]:
-                    continue
-                d = c - m[i, :2]
-                wk = math.exp(-0.5 * d @ Sinv @ d)
-                total += wk
-                seen += wk * fov[k]
-            assert got[i] == pytest.approx(0.7 * seen / total if total > 0 else 0.0, abs=1e-12)
+def test_a_track_is_detectable_where_its_cell_is_in_view_and_its_cell_avoids_walls():
+    g = GridGeometry(shape=(6, 8), resolution_m=1.0, origin_m=(0.0, 0.0))
+    free = np.ones(48, bool)
+    free[2 * 8 + 3] = False  # a wall cell at (ix 3, iy 2)
+    fov = np.zeros(48, bool)
+    fov[[2 * 8 + 2, 1 * 8 + 5]] = True
+    t = _tracks([0.9, 0.9, 0.9, 0.9], [[3.5, 2.5, 0, 0], [5.2, 1.7, 0, 0], [0.5, 0.5, 0, 0], [-3.0, 9.0, 0, 0]],
+                np.stack([np.eye(4)] * 4))
+    cells = tb.track_cells(t, g, free)
+    # In the wall: the first free neighbour in _NEAR's order, (0, -1) then (-1, 0): (3, 1) is free.
+    assert cells.tolist() == [1 * 8 + 3, 1 * 8 + 5, 0, 5 * 8 + 0]  # the last: off the grid, clipped
+    np.testing.assert_array_equal(tb.detection_probabilities(t, 0.8, g, free, fov), [0.0, 0.8, 0.0, 0.0])
+    free[1 * 8 + 3] = False  # (3, 1) now a wall too: (2, 2) is next
+    assert tb.track_cells(t, g, free)[0] == 2 * 8 + 2
+    assert tb.detection_probabilities(t, 0.8, g, free, fov)[0] == 0.8
 
 
 def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_learnt():

@@ -1,0 +1,97 @@
+"""The TOMB/P as a robot's filter (agents/tomb_filter.py): the team equals the centralised TOMB/P."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents import phd as phdlib
+from agents import tomb as tb
+from agents.config import RobotConfig
+from deploy.inmemory import InMemoryRun
+from deploy.maps import fleet_starts, load_map
+from protocol.grid import FREE
+from world.sim import World, WorldConfig
+from world.targets import TargetModel
+
+
+def _centralised(cores, grid):
+    """The centralised TOMB/P's step (the robots' model, on the true map): every sensor in id order."""
+    flt = next(iter(cores.values())).target_filter
+    model, tomb = flt.model, flt.tomb
+    free = grid.cells == FREE
+    kernel = phdlib.motion_kernel(model, free)
+    F, Q = tb.cv_matrices(model.dt_s, tomb.accel_psd_m2_s3)
+    state = {"tracks": tb.Tracks.empty(), "D": phdlib.prior_grid(model, free).ravel()}
+
+    def step(k: int, sensors) -> tuple[tb.Tracks, np.ndarray]:
+        tracks = tb.predict_tracks(state["tracks"], F, Q, tomb.track_survival)
+        D = phdlib.predict_grid(model, free, state["D"].reshape(free.shape), kernel=kernel).ravel()
+        for i, fov, z in sorted(sensors, key=lambda s: s[0]):
+            tracks, D, _ = tb.scan_update(model, tomb, tracks, D, free.ravel(), fov, z, k, i)
+        state.update(tracks=tracks, D=D)
+        return tracks, D
+
+    return step
+
+
+def _team_equals(cores, tracks: tb.Tracks, D: np.ndarray, k: int) -> None:
+    team = tb.Tracks.concat([c.target_filter.tracks for c in cores.values()])
+    np.testing.assert_array_equal(team.label, tracks.label, err_msg=f"step {k}")
+    for name in ("r", "m", "P"):
+        np.testing.assert_allclose(getattr(team, name), getattr(tracks, name), rtol=0, atol=1e-9, err_msg=f"step {k}")
+    undetected = sum(np.where(c.held, c.target_filter.weights, 0.0) for c in cores.values())
+    np.testing.assert_allclose(undetected, D, rtol=0, atol=1e-9, err_msg=f"step {k}")
+
+
+def test_moving_robots_on_real_links_hold_the_centralised_tomb_over_200_steps():
+    """8 robots that move by Algorithm 1 on the paper map (knowing it), linked by radio and cells, with the
+    world's clutter: after every step the tracks the team holds (each by one robot) are the centralised
+    TOMB/P's, label for label, and the undetected intensity they hold is its. Tracks change hands."""
+    grid = load_map("paper")
+    world = World(grid, fleet_starts(grid, 8), WorldConfig(targets=TargetModel(count=10)), seed=4)
+    run = InMemoryRun.create(world, RobotConfig(filter="tomb"))
+    cores = run.router.cores
+    for c in cores.values():
+        c.states[:] = grid.cells
+    central = _centralised(cores, grid)
+    handed = reported = 0
+    holder_before: dict = {}
+    for k in range(200):
+        readings = run.readings()
+        sensors = [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
+                   for i, r in readings.items()]
+        results = run.router.run_step(readings)
+        tracks, D = central(k, sensors)
+        _team_equals(cores, tracks, D, k)
+        holders = {tuple(lab): i for i, c in cores.items() for lab in c.target_filter.tracks.label.tolist()}
+        handed += sum(1 for lab, i in holders.items() if lab in holder_before and holder_before[lab] != i)
+        holder_before = holders
+        reported += sum(len(r.estimates.positions_m) for r in results.values())
+        world.advance({i: r.command.waypoint_m for i, r in results.items()})
+    assert handed > 5 and reported > 500, (handed, reported)
+
+
+def test_a_dead_robots_tracks_are_taken_over_and_the_team_still_equals_the_centralised_tomb():
+    """As above, and robot 3 dies after step 50 holding tracks: the lowest-id live robot of its links takes
+    over its Checkpoint (undetected mass and tracks); the team equals the centralised TOMB/P fed by the live
+    robots' scans, and no track is lost."""
+    grid = load_map("paper")
+    world = World(grid, fleet_starts(grid, 8), WorldConfig(targets=TargetModel(count=10)), seed=4)
+    run = InMemoryRun.create(world, RobotConfig(filter="tomb"))
+    cores = run.router.cores
+    for c in cores.values():
+        c.states[:] = grid.cells
+    central = _centralised(cores, grid)
+    victim, held_at_death = 3, 0
+    for k in range(90):
+        if k == 51:
+            held_at_death = len(cores[victim].target_filter.tracks)
+            run.router.kill(victim)
+        readings = run.readings()
+        sensors = [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
+                   for i, r in readings.items()]
+        results = run.router.run_step(readings)
+        tracks, D = central(k, sensors)
+        _team_equals(cores, tracks, D, k)
+        world.advance({i: r.command.waypoint_m for i, r in results.items()})
+    assert victim not in cores and held_at_death > 0
