@@ -77,7 +77,7 @@ class RobotConfig:
     # robot's horizon is not the one its links need.
     cell_horizon_m: float = math.inf
     # The target filter (agents.plugins.TargetFilter): "phd", the paper's grid PHD (the settings above),
-    # or "module:Class".
+    # "tomb", Bernoulli tracks over the grid PHD of undetected targets (agents.tomb_filter), or "module:Class".
     filter: str = "phd"
     # Planner (agents.plugins.Planner): "paper" (Algorithm 1, with the settings below) or "module:Class".
     planner: str = "paper"

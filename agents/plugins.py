@@ -6,7 +6,7 @@ and names it in the scenario, by a built-in name or as ``module:Class``::
     [robot]
     planner = "mypkg.plans:Greedy"      # built-in: "paper" (Algorithm 1)
     partition = "voronoi"               # built-ins: "power" (NUSC, Eq. 8), "voronoi"
-    filter = "mypkg.filters:Tracks"     # built-in: "phd" (the grid PHD, Dames 2020)
+    filter = "mypkg.filters:Tracks"     # built-ins: "phd" (the grid PHD, Dames 2020), "tomb" (agents.tomb_filter)
 
 A planner or partition class is built once per robot with the robot's
 :class:`RobotConfig` (``cls(config)``) and must keep no state between calls: a step that is tried

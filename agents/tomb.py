@@ -78,6 +78,11 @@ class TombModel:
     ``track_survival``: a track's ``p_s`` per step (below 1 even where
     targets never vanish: a track that has lost its target must fade, and a
     track at ``r = 1`` would keep ``r = 1`` through any run of misses);
+    ``recycle_sigma_m``: a track whose position's standard deviation (its
+    covariance's larger axis) grows past this goes back into the undetected
+    intensity (:func:`recycle`): out of view a track coasts and spreads, and
+    its mean says no more than the PHD's diffuse mass would (2 m: the PHD
+    estimates' region radius);
     ``new_speed_var_m2_s2``: the velocity variance per axis of a new track
     (speed uniform below ``v_max``: ``v_max^2 / 6``); ``gate_sigmas``: a
     measurement farther than this many sigmas (Mahalanobis) from a track
@@ -92,6 +97,7 @@ class TombModel:
 
     accel_psd_m2_s3: float = DEFAULT_ACCEL_PSD_M2_S3
     track_survival: float = 0.999
+    recycle_sigma_m: float = 2.0
     new_speed_var_m2_s2: float = 1.5**2 / 6.0
     gate_sigmas: float = 4.0
     prune_below: float = 1e-4
@@ -99,7 +105,7 @@ class TombModel:
     lbp_rounds: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("accel_psd_m2_s3", "new_speed_var_m2_s2", "gate_sigmas"):
+        for name in ("accel_psd_m2_s3", "new_speed_var_m2_s2", "gate_sigmas", "recycle_sigma_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", f"tomb.{name}")
@@ -168,6 +174,40 @@ def predict_tracks(tracks: Tracks, F: np.ndarray, Q: np.ndarray, p_s: float) -> 
     m = tracks.m @ F.T
     P = F @ tracks.P @ F.T + Q
     return Tracks(tracks.r * p_s, m, 0.5 * (P + np.swapaxes(P, 1, 2)), tracks.label)
+
+
+def recycle(tracks: Tracks, tomb: TombModel, geometry, free_flat_mask: np.ndarray) -> tuple[Tracks, np.ndarray]:
+    """Tracks too spread to locate a target, back into the undetected intensity (Williams 2015's recycling,
+    Sec. VI, by spread instead of existence): the tracks kept, and the mass to add per cell (flat).
+
+    A track whose position covariance has an axis beyond ``recycle_sigma_m``
+    leaves its existence ``r`` on the free cells within 3 sigmas of its mean,
+    in proportion to its Gaussian at their centres (on its cell, if none).
+    """
+    add = np.zeros(geometry.size)
+    if len(tracks) == 0:
+        return tracks, add
+    S = tracks.P[:, :2, :2]
+    sigma_max = np.sqrt(np.linalg.eigvalsh(S)[:, -1])
+    spread = np.flatnonzero(sigma_max > tomb.recycle_sigma_m)
+    nx, ny = geometry.nx, geometry.ny
+    for i in spread.tolist():
+        mu, half = tracks.m[i, :2], 3.0 * sigma_max[i]
+        lo = np.maximum(geometry.world_to_cell((mu - half)[None])[0], 0)
+        hi = np.minimum(geometry.world_to_cell((mu + half)[None])[0], [nx - 1, ny - 1])
+        ix, iy = np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1)
+        flat = (iy[:, None] * nx + ix[None, :]).ravel()
+        flat = flat[free_flat_mask[flat]] if flat.size else flat
+        if flat.size:
+            d = geometry.cell_to_world(geometry.unflat(flat)) - mu
+            w = np.exp(-0.5 * np.einsum("ki,ij,kj->k", d, np.linalg.inv(S[i]), d))
+        if flat.size and w.sum() > 0:
+            add[flat] += tracks.r[i] * w / w.sum()
+        else:
+            add[track_cells(tracks.select([i]), geometry, free_flat_mask)[0]] += tracks.r[i]
+    keep = np.ones(len(tracks), bool)
+    keep[spread] = False
+    return tracks.select(keep), add
 
 
 #: The cells a track's cell is looked for in, about its mean's cell: itself first, then its 8 neighbours.
@@ -389,6 +429,16 @@ def new_tracks(model: phdlib.PhdModel, tomb: TombModel, Z: np.ndarray, moments: 
     label = np.stack([np.full(keep.size, step, np.int64), np.full(keep.size, sensor, np.int64),
                       keep.astype(np.int64)], axis=1)
     return Tracks(r[keep], m, P, label)
+
+
+def predict(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_flat: np.ndarray,
+            free_mask: np.ndarray, kernel, F: np.ndarray, Q: np.ndarray) -> tuple[Tracks, np.ndarray]:
+    """One step's prediction, centralised: ``D_u`` by Eq. (1) (:func:`agents.phd.predict_grid`, with birth),
+    the tracks by the constant-velocity model, and the tracks too spread back into ``D_u`` (:func:`recycle`)."""
+    g = model.geometry
+    undetected = phdlib.predict_grid(model, free_mask, undetected_flat.reshape(g.shape), kernel=kernel).ravel()
+    tracks, add = recycle(predict_tracks(tracks, F, Q, tomb.track_survival), tomb, g, free_mask.ravel())
+    return tracks, undetected + add
 
 
 def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_flat: np.ndarray,

@@ -107,10 +107,14 @@ class TombFilter(GridPhd):
         self.me = me
 
     def predict(self, states: np.ndarray):
+        """``GridPhd``'s prediction of ``D_u`` (Eq. 1, push form) and the tracks'; the tracks too spread to
+        locate a target go back into the predicted ``D_u`` (:func:`agents.tomb.recycle`)."""
         self.step += 1
         self._free = states.reshape(-1) == FREE
-        self.tracks = tb.predict_tracks(self.tracks, self.F, self.Q, self.tomb.track_survival)
-        return super().predict(states)
+        self.tracks, add = tb.recycle(tb.predict_tracks(self.tracks, self.F, self.Q, self.tomb.track_survival),
+                                      self.tomb, self.geometry, self._free)
+        w, held = super().predict(states)
+        return w + add, held | (add > 0)
 
     def hand_offs(self, prediction, owner_flat: np.ndarray, me: int, views: dict[int, np.ndarray]) -> dict:
         """``GridPhd``'s hand-offs of ``D_u``, and each track to the link that owns the cell of its mean (the

@@ -264,8 +264,7 @@ def bench_shadow(seed: int, steps: int, skip: int) -> None:
         t0 = time.process_time()
         central = phdlib.centralised_step(model, free, central, sensors, kernel=kernel)
         t1 = time.process_time()
-        tracks = tomblib.predict_tracks(tracks, F, Q, tomb.track_survival)
-        undetected = phdlib.predict_grid(model, free, undetected.reshape(g.shape), kernel=kernel).ravel()
+        tracks, undetected = tomblib.predict(model, tomb, tracks, undetected, free, kernel, F, Q)
         for i, fov, z in sensors:
             tracks, undetected, _ = tomblib.scan_update(model, tomb, tracks, undetected, free_flat, fov, z, k, i)
         cpu_s["central PHD"] += t1 - t0
@@ -634,12 +633,15 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     scores = {name: {"robots' extraction": [], "hold": []} for name in variants}
     counts = {name: {"robots' extraction": [], "hold": []} for name in variants}
     held = {name: np.zeros((0, 2)) for name in variants}
-    tomb = tomblib.TombModel()
+    # The TOMB/P with three rounds of belief propagation (its default), and with one (as a team runs it).
+    tomb_models = {"3 rounds": tomblib.TombModel(), "1 round": tomblib.TombModel(lbp_rounds=1)}
+    tomb = tomb_models["3 rounds"]
     F, Q = tomblib.cv_matrices(model.dt_s, tomb.accel_psd_m2_s3)
-    tombs = {name: (tomblib.Tracks.empty(), w.ravel()) for name, (_, w) in filters.items()}
-    tomb_scores: dict[str, list] = {name: [] for name in variants}
-    tomb_counts: dict[str, list] = {name: [] for name in variants}
-    cpu_s = {"PHD": 0.0, "TOMB/P": 0.0}  # predict and update, over every step and both variants
+    runs = [(name, r) for name in variants for r in tomb_models]
+    tombs = {(name, r): (tomblib.Tracks.empty(), filters[name][1].ravel()) for name, r in runs}
+    tomb_scores: dict[tuple, list] = {key: [] for key in runs}
+    tomb_counts: dict[tuple, list] = {key: [] for key in runs}
+    cpu_s = {"PHD": 0.0, "TOMB/P": 0.0}  # predict and update, over every step and variant
     tracks_by_id: dict[int, list] = {}
     for k in range(steps):
         truth = _record_truth(world, tracks_by_id)
@@ -649,18 +651,21 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
             filters[name] = (m, w)
             t1 = time.process_time()
-            tr, und = tombs[name]
-            tr = tomblib.predict_tracks(tr, F, Q, tomb.track_survival)
-            und = phdlib.predict_grid(m, free, und.reshape(g.shape), kernel=kernel).ravel()
-            tr, und, _ = tomblib.scan_update(m, tomb, tr, und, free.ravel(), free_flat, z, k)
-            tombs[name] = (tr, und)
+            for rounds, tm in tomb_models.items():
+                t2 = time.process_time()
+                tr, und = tombs[(name, rounds)]
+                tr, und = tomblib.predict(m, tm, tr, und, free, kernel, F, Q)
+                tr, und, _ = tomblib.scan_update(m, tm, tr, und, free.ravel(), free_flat, z, k)
+                tombs[(name, rounds)] = (tr, und)
+                if rounds == "3 rounds":
+                    cpu_s["TOMB/P"] += time.process_time() - t2
+                if k >= skip:
+                    est_t = tomblib.estimates(tr, tm)
+                    tomb_scores[(name, rounds)].append(ospa_components(truth, est_t, c_m, 1.0))
+                    tomb_counts[(name, rounds)].append(len(est_t))
             cpu_s["PHD"] += t1 - t0
-            cpu_s["TOMB/P"] += time.process_time() - t1
             if k < skip:
                 continue
-            est_t = tomblib.estimates(tr, tomb)
-            tomb_scores[name].append(ospa_components(truth, est_t, c_m, 1.0))
-            tomb_counts[name].append(len(est_t))
             est, held[name] = _floor_estimates(g, free_flat, w.ravel()[free_flat], cfg.estimate_min_mass, held[name])
             for label, e in (("robots' extraction", est), ("hold", held[name])):
                 scores[name][label].append(ospa_components(truth, e, c_m, 1.0))
@@ -678,12 +683,12 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             print(f"  PHD, {name:31s} {label:19s} OSPA {P['ospa_m'].mean():.3f} m = localisation "
                   f"{P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; estimates "
                   f"{np.mean(counts[name][label]):.2f} for {targets:.2f} targets")
-    for name in variants:
-        P = np.array(tomb_scores[name], dtype=OSPA_PARTS)
-        print(f"  TOMB/P, {name:31s} {'r >= ' + format(tomb.report_above, 'g'):16s} OSPA {P['ospa_m'].mean():.3f} m = "
+    for name, rounds in runs:
+        P = np.array(tomb_scores[(name, rounds)], dtype=OSPA_PARTS)
+        print(f"  TOMB/P, {name:31s} {rounds:16s} OSPA {P['ospa_m'].mean():.3f} m = "
               f"localisation {P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; "
-              f"estimates {np.mean(tomb_counts[name]):.2f} for {targets:.2f} targets")
-    print("  CPU per filter step (predict and update of the whole map): "
+              f"estimates {np.mean(tomb_counts[(name, rounds)]):.2f} for {targets:.2f} targets")
+    print("  CPU per filter step (predict and update of the whole map; the TOMB/P's with 3 rounds): "
           + ", ".join(f"{name} {1e3 * v / (steps * len(variants)):.1f} ms" for name, v in cpu_s.items()))
     for p_d in (1.0, sensor.p_d):
         floor = _oracle_floor(tracks, truth_at, sensor.noise_var_m2, sc.world.dt_s, seed, skip, c_m, p_d)

@@ -621,7 +621,7 @@ def test_the_phd_floor_bench_scores_the_tomb_filter_on_the_same_scans():
                           "--seed", "3"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-800:]
     lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("TOMB/P,")]
-    assert len(lines) == 2  # with the robots' clutter, and without
+    assert len(lines) == 4  # with the robots' clutter and without, each with 3 rounds and with 1
     for ln in lines:
         total, loc, card = (float(v) for v in re.findall(r"OSPA ([\d.]+) m = localisation ([\d.]+) \+ cardinality ([\d.]+)", ln)[0])
         assert 0.0 <= total <= 10.0 and total == pytest.approx(loc + card, abs=2e-3)

@@ -204,6 +204,28 @@ def test_a_track_is_detectable_where_its_cell_is_in_view_and_its_cell_avoids_wal
     assert tb.detection_probabilities(t, 0.8, g, free, fov)[0] == 0.8
 
 
+def test_a_track_too_spread_goes_back_into_the_undetected_intensity():
+    g = GridGeometry(shape=(20, 20), resolution_m=1.0, origin_m=(0.0, 0.0))
+    free = np.ones(400, bool)
+    free[(np.arange(400) % 20) == 9] = False  # a wall along x = 9..10 m
+    tomb = tb.TombModel(recycle_sigma_m=2.0)
+    P_wide = np.diag([6.0, 2.0, 1.0, 1.0])  # sigma 2.45 m along x: recycled
+    P_narrow = np.diag([3.0, 3.9, 1.0, 1.0])  # sigma 1.97 m: kept
+    t = _tracks([0.8, 0.6], [[8.2, 10.4, 0, 0], [4.0, 4.0, 0, 0]], np.stack([P_wide, P_narrow]))
+    kept, add = tb.recycle(t, tomb, g, free)
+    np.testing.assert_array_equal(kept.label, t.label[1:])
+    assert add.sum() == pytest.approx(0.8, rel=1e-12) and (add[~free] == 0).all()
+    # By hand: the free cells within 3 sigmas, weighted by the Gaussian at their centres.
+    half = 3 * math.sqrt(6.0)
+    w = np.zeros(400)
+    for k in np.flatnonzero(free):
+        iy, ix = divmod(int(k), 20)
+        if math.floor(8.2 - half) <= ix <= math.floor(8.2 + half) and math.floor(10.4 - half) <= iy <= math.floor(10.4 + half):
+            dx, dy = ix + 0.5 - 8.2, iy + 0.5 - 10.4
+            w[k] = math.exp(-0.5 * (dx * dx / 6.0 + dy * dy / 2.0))
+    np.testing.assert_allclose(add, 0.8 * w / w.sum(), rtol=0, atol=1e-15)
+
+
 def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_learnt():
     g = GridGeometry(shape=(60, 60), resolution_m=1.0, origin_m=(0.0, 0.0))
     free = np.ones((60, 60), bool)
@@ -220,8 +242,7 @@ def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_lear
         x = x + v
         seen = k not in (24, 30, 31, 38, 45, 52)  # single misses, and two in a row at 30-31
         Z = (x + rng.normal(0, 0.5, 2))[None] if seen else np.zeros((0, 2))
-        tracks = tb.predict_tracks(tracks, F, Q, tomb.track_survival)
-        D = phdlib.predict_grid(model, free, D.reshape(60, 60), kernel=kernel).ravel()
+        tracks, D = tb.predict(model, tomb, tracks, D, free, kernel, F, Q)
         tracks, D, _ = tb.scan_update(model, tomb, tracks, D, free.ravel(), all_cells, Z, k)
         if k >= 20:
             best = int(np.argmax(tracks.r))
