@@ -79,6 +79,11 @@ class RobotConfig:
     # The target filter (agents.plugins.TargetFilter): "phd", the paper's grid PHD (the settings above),
     # "tomb", Bernoulli tracks over the grid PHD of undetected targets (agents.tomb_filter), or "module:Class".
     filter: str = "phd"
+    # The "tomb" filter's tracks (agents.tomb.TombModel): a track's survival per step, and how spread [m]
+    # (its position's larger standard deviation) a track may grow, out of view, before it goes back into
+    # the undetected intensity.
+    track_survival: float = 0.999
+    track_recycle_sigma_m: float = 2.0
     # Planner (agents.plugins.Planner): "paper" (Algorithm 1, with the settings below) or "module:Class".
     planner: str = "paper"
     d_f_m: float = 50.0  # frontier-distance threshold of Strategy 3 [m]
@@ -111,10 +116,12 @@ class RobotConfig:
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v):
                     raise ConfigError(f"must be a number, got {v!r}", f"robot.{f.name}")
         positive = ("max_speed_mps", "dt_s", "noise_var_m2", "target_max_speed_mps", "kde_bandwidth_m",
-                    "nusc_radius_scale_m", "nusc_mu", "d_f_m", "link_range_m")
+                    "nusc_radius_scale_m", "nusc_mu", "d_f_m", "link_range_m", "track_recycle_sigma_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", f"robot.{name}")
+        if not 0.0 < self.track_survival <= 1.0:
+            raise ConfigError(f"must be in (0, 1], got {self.track_survival!r}", "robot.track_survival")
         for name in ("p_d", "p_s"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", f"robot.{name}")

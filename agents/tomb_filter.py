@@ -74,7 +74,8 @@ class TombFilter(GridPhd):
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         super().__init__(config, geometry)
-        self.tomb = tb.TombModel(lbp_rounds=1)
+        self.tomb = tb.TombModel(lbp_rounds=1, track_survival=config.track_survival,
+                                 recycle_sigma_m=config.track_recycle_sigma_m)
         if self.tomb.lbp_rounds != 1:  # (the corrector exchanges one sum per measurement and sensor)
             raise ConfigError("the distributed TOMB/P runs one round of belief propagation", "tomb.lbp_rounds")
         self.F, self.Q = tb.cv_matrices(self.model.dt_s, self.tomb.accel_psd_m2_s3)
