@@ -94,3 +94,15 @@ def test_a_dead_robots_tracks_are_taken_over_and_the_team_still_equals_the_centr
         _team_equals(cores, tracks, D, k)
         world.advance({i: r.command.waypoint_m for i, r in results.items()})
     assert victim not in cores and held_at_death > 0
+
+
+def test_the_tomb_filter_gives_the_same_run_in_both_engines_with_a_robot_killed(tmp_path):
+    """Robot processes over Zenoh (its tracks in LinkUpdate and Checkpoint payloads, its shares in the
+    partial normalisers) and the in-memory engine, robot 1 killed at step 9: the same files, byte for byte."""
+    from test_plugins import _same_in_both_engines
+
+    scenario = tmp_path / "tomb.toml"
+    scenario.write_text('[mission]\nmap = "procedural:3"\nrobots = 5\ntargets = 5\nduration_s = 40.0\nseed = 2\n'
+                        '[robot]\nfilter = "tomb"\n')
+    s = _same_in_both_engines(tmp_path, scenario, robot=1, step=9)
+    assert s["failed"] is None and s["stalled"] is None and s["scenario"]["robot"]["filter"] == "tomb"
