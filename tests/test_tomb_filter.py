@@ -106,3 +106,16 @@ def test_the_tomb_filter_gives_the_same_run_in_both_engines_with_a_robot_killed(
                         '[robot]\nfilter = "tomb"\n')
     s = _same_in_both_engines(tmp_path, scenario, robot=1, step=9)
     assert s["failed"] is None and s["stalled"] is None and s["scenario"]["robot"]["filter"] == "tomb"
+
+
+def test_the_filters_study_runs_the_paper_mission_with_each_filter():
+    from deploy.scenario import from_dict
+    from deploy.study import load_study, scenario_for, study_path
+
+    study = load_study(study_path("filters"))
+    filters = {}
+    for config in ("phd", "tomb"):
+        sc = scenario_for(study, config, 2)
+        assert (sc.mission.duration_s, sc.mission.robots, sc.mission.targets, sc.mission.seed) == (4000.0, 20, 20, 2)
+        filters[config] = from_dict({"robot": sc.robot}).robot_config().filter
+    assert filters == {"phd": "phd", "tomb": "tomb"}
