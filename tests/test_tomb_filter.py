@@ -42,23 +42,33 @@ def _team_equals(cores, tracks: tb.Tracks, D: np.ndarray, k: int) -> None:
     np.testing.assert_allclose(undetected, D, rtol=0, atol=1e-9, err_msg=f"step {k}")
 
 
-def test_moving_robots_on_real_links_hold_the_centralised_tomb_over_200_steps():
-    """8 robots that move by Algorithm 1 on the paper map (knowing it), linked by radio and cells, with the
-    world's clutter: after every step the tracks the team holds (each by one robot) are the centralised
-    TOMB/P's, label for label, and the undetected intensity they hold is its. Tracks change hands."""
+def _team_of_eight():
+    """8 robots with the tomb filter on the paper map, knowing it, and the centralised TOMB/P beside them."""
     grid = load_map("paper")
     world = World(grid, fleet_starts(grid, 8), WorldConfig(targets=TargetModel(count=10)), seed=4)
     run = InMemoryRun.create(world, RobotConfig(filter="tomb"))
     cores = run.router.cores
     for c in cores.values():
         c.states[:] = grid.cells
-    central = _centralised(cores, grid)
+    return world, run, cores, _centralised(cores, grid)
+
+
+def _scans(readings) -> list:
+    """Each robot's scan of the step: ``(robot, its free field of view, its measurements)``."""
+    return [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
+            for i, r in readings.items()]
+
+
+def test_moving_robots_on_real_links_hold_the_centralised_tomb_over_200_steps():
+    """8 robots that move by Algorithm 1 on the paper map (knowing it), linked by radio and cells, with the
+    world's clutter: after every step the tracks the team holds (each by one robot) are the centralised
+    TOMB/P's, label for label, and the undetected intensity they hold is its. Tracks change hands."""
+    world, run, cores, central = _team_of_eight()
     handed = reported = 0
     holder_before: dict = {}
     for k in range(200):
         readings = run.readings()
-        sensors = [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
-                   for i, r in readings.items()]
+        sensors = _scans(readings)
         results = run.router.run_step(readings)
         tracks, D = central(k, sensors)
         _team_equals(cores, tracks, D, k)
@@ -74,21 +84,14 @@ def test_a_dead_robots_tracks_are_taken_over_and_the_team_still_equals_the_centr
     """As above, and robot 3 dies after step 50 holding tracks: the lowest-id live robot of its links takes
     over its Checkpoint (undetected mass and tracks); the team equals the centralised TOMB/P fed by the live
     robots' scans, and no track is lost."""
-    grid = load_map("paper")
-    world = World(grid, fleet_starts(grid, 8), WorldConfig(targets=TargetModel(count=10)), seed=4)
-    run = InMemoryRun.create(world, RobotConfig(filter="tomb"))
-    cores = run.router.cores
-    for c in cores.values():
-        c.states[:] = grid.cells
-    central = _centralised(cores, grid)
+    world, run, cores, central = _team_of_eight()
     victim, held_at_death = 3, 0
     for k in range(90):
         if k == 51:
             held_at_death = len(cores[victim].target_filter.tracks)
             run.router.kill(victim)
         readings = run.readings()
-        sensors = [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
-                   for i, r in readings.items()]
+        sensors = _scans(readings)
         results = run.router.run_step(readings)
         tracks, D = central(k, sensors)
         _team_equals(cores, tracks, D, k)
