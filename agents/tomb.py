@@ -210,14 +210,18 @@ def recycle(tracks: Tracks, tomb: TombModel, geometry, free_flat_mask: np.ndarra
     return tracks.select(keep), add
 
 
-#: The cells a track's cell is looked for in, about its mean's cell: itself first, then its 8 neighbours.
-_NEAR = ((0, 0), (0, -1), (-1, 0), (1, 0), (0, 1), (-1, -1), (1, -1), (-1, 1), (1, 1))
+#: How far [cells] from its mean's cell a track's cell is looked for (:func:`track_cells`).
+TRACK_CELL_REACH = 3
+#: The offsets ``(dx, dy)`` looked at, nearest first (ties: by ``dy``, then ``dx``).
+_NEAR = tuple(sorted(((dx, dy) for dy in range(-TRACK_CELL_REACH, TRACK_CELL_REACH + 1)
+                      for dx in range(-TRACK_CELL_REACH, TRACK_CELL_REACH + 1)),
+                     key=lambda o: (o[0] ** 2 + o[1] ** 2, o[1], o[0])))
 
 
 def track_cells(tracks: Tracks, geometry, free_flat_mask: np.ndarray) -> np.ndarray:
-    """The cell of each track (n,), flat: the cell of its mean if free, else the first free one of its 8
-    neighbours (:data:`_NEAR`; a constant-velocity mean can stray into a wall by the target it follows), else
-    the mean's cell. Who holds the track (the owner of this cell) and whether a sensor can detect it (this
+    """The cell of each track (n,), flat: the cell of its mean if free, else the nearest free cell within
+    :data:`TRACK_CELL_REACH` cells (:data:`_NEAR`; a constant-velocity mean can stray into a wall by the
+    target it follows), else the mean's cell. Who holds the track (the owner of this cell) and whether a sensor can detect it (this
     cell in view) both follow it, so a sensor that can detect a track always reaches its holder: its field
     of view meets the holder's cell, as the links of the PHD's corrector require."""
     n = len(tracks)
@@ -226,7 +230,7 @@ def track_cells(tracks: Tracks, geometry, free_flat_mask: np.ndarray) -> np.ndar
     nx, ny = geometry.nx, geometry.ny
     base = geometry.world_to_cell(tracks.m[:, :2])  # (n, 2) as (ix, iy)
     off = np.array(_NEAR)
-    cand = base[:, None, :] + off[None, :, :]  # (n, 9, 2)
+    cand = base[:, None, :] + off[None, :, :]  # (n, len(_NEAR), 2)
     inside = (cand[..., 0] >= 0) & (cand[..., 0] < nx) & (cand[..., 1] >= 0) & (cand[..., 1] < ny)
     flat = np.where(inside, cand[..., 1] * nx + cand[..., 0], 0)
     ok = inside & free_flat_mask[flat]
