@@ -29,7 +29,11 @@ distributed corrector already exchanges, one round per iteration (the PHD's
 corrector is one such round). Each track becomes the mixture of its miss and
 of its detections weighted by those marginals, moment-matched to one
 Gaussian; each measurement opens a new track whose existence is its
-probability of being a first detection (:func:`new_tracks`).
+probability of being a first detection (:func:`new_tracks`). A track is
+detectable where its cell (:func:`track_cells`) is in view, so a sensor that
+can detect it always reaches the robot that holds it; a track that has
+spread too far to locate its target (out of view it coasts) goes back into
+the undetected intensity (:func:`recycle`).
 
 Why this filter (issue 30's candidates: a labelled multi-Bernoulli filter, a
 CPHD, Bernoulli tracks born from the PHD): a CPHD keeps the PHD's random
