@@ -515,9 +515,12 @@ class PartialNormaliser(MessageBase):
     """The sender's share of the PHD update normaliser for the measurements of robot ``sensor``.
 
     ``eta_partial[j]`` sums detection-likelihood times PHD weight over the
-    sender's cells for measurement ``j`` of the sensing robot.
-    ``holds_fov_cells``: whether the sender holds any cell of the sensor's
-    field of view; only then does it need the TotalNormaliser back.
+    sender's cells for measurement ``j`` of the sensing robot (the grid PHD;
+    a filter with ``share_columns = k``, ``agents.plugins``, sends ``k``
+    numbers per measurement, row by row, which the sensing robot checks and
+    sums the same way). ``holds_fov_cells``: whether the sender holds
+    anything of the sensor's field of view; only then does it need the
+    TotalNormaliser back.
     """
 
     KIND: ClassVar[str] = "partial_normaliser"
