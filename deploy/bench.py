@@ -610,7 +610,6 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     import dataclasses
 
     from agents import phd as phdlib
-    from agents import tomb as tomblib
     from protocol.grid import FREE
     from world.metrics import ospa_components
     from world.sensing import detect
@@ -633,15 +632,8 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     scores = {name: {"robots' extraction": [], "hold": []} for name in variants}
     counts = {name: {"robots' extraction": [], "hold": []} for name in variants}
     held = {name: np.zeros((0, 2)) for name in variants}
-    # The TOMB/P with three rounds of belief propagation (its default), and with one (as a team runs it).
-    tomb_models = {"3 rounds": tomblib.TombModel(), "1 round": tomblib.TombModel(lbp_rounds=1)}
-    tomb = tomb_models["3 rounds"]
-    F, Q = tomblib.cv_matrices(model.dt_s, tomb.accel_psd_m2_s3)
-    runs = [(name, r) for name in variants for r in tomb_models]
-    tombs = {(name, r): (tomblib.Tracks.empty(), filters[name][1].ravel()) for name, r in runs}
-    tomb_scores: dict[tuple, list] = {key: [] for key in runs}
-    tomb_counts: dict[tuple, list] = {key: [] for key in runs}
-    cpu_s = {"PHD": 0.0, "TOMB/P": 0.0}  # predict and update, over every step and variant
+    tombs = _FloorTombs(model, free, kernel, {name: w for name, (_, w) in filters.items()})
+    phd_cpu_s = 0.0  # predict and update, over every step and variant
     tracks_by_id: dict[int, list] = {}
     for k in range(steps):
         truth = _record_truth(world, tracks_by_id)
@@ -650,20 +642,8 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
             t0 = time.process_time()
             w = phdlib.update_grid(m, free, phdlib.predict_grid(m, free, w, kernel=kernel), free_flat, z)
             filters[name] = (m, w)
-            t1 = time.process_time()
-            for rounds, tm in tomb_models.items():
-                t2 = time.process_time()
-                tr, und = tombs[(name, rounds)]
-                tr, und = tomblib.predict(m, tm, tr, und, free, kernel, F, Q)
-                tr, und, _ = tomblib.scan_update(m, tm, tr, und, free.ravel(), free_flat, z, k)
-                tombs[(name, rounds)] = (tr, und)
-                if rounds == "3 rounds":
-                    cpu_s["TOMB/P"] += time.process_time() - t2
-                if k >= skip:
-                    est_t = tomblib.estimates(tr, tm)
-                    tomb_scores[(name, rounds)].append(ospa_components(truth, est_t, c_m, 1.0))
-                    tomb_counts[(name, rounds)].append(len(est_t))
-            cpu_s["PHD"] += t1 - t0
+            phd_cpu_s += time.process_time() - t0
+            tombs.step(name, m, z, k, truth if k >= skip else None, c_m)
             if k < skip:
                 continue
             est, held[name] = _floor_estimates(g, free_flat, w.ravel()[free_flat], cfg.estimate_min_mass, held[name])
@@ -677,23 +657,63 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
     print(f"  clutter at the robots' density: {lam:.2f} false alarms per scan of the whole map "
           f"({sensor.clutter_rate:g} per {fov_area_m2:.0f} m^2 of mean free field of view)")
     targets = np.mean([len(truth_at[t]) for t in sorted(truth_at)[skip:]])
-    for name in variants:
-        for label in ("robots' extraction", "hold"):
-            P = np.array(scores[name][label], dtype=OSPA_PARTS)
-            print(f"  PHD, {name:31s} {label:19s} OSPA {P['ospa_m'].mean():.3f} m = localisation "
-                  f"{P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; estimates "
-                  f"{np.mean(counts[name][label]):.2f} for {targets:.2f} targets")
-    for name, rounds in runs:
-        P = np.array(tomb_scores[(name, rounds)], dtype=OSPA_PARTS)
-        print(f"  TOMB/P, {name:31s} {rounds:16s} OSPA {P['ospa_m'].mean():.3f} m = "
-              f"localisation {P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; "
-              f"estimates {np.mean(tomb_counts[(name, rounds)]):.2f} for {targets:.2f} targets")
-    print("  CPU per filter step (predict and update of the whole map; the TOMB/P's with 3 rounds): "
-          + ", ".join(f"{name} {1e3 * v / (steps * len(variants)):.1f} ms" for name, v in cpu_s.items()))
+    _print_parts("PHD, ", {(name, label): (scores[name][label], counts[name][label])
+                           for name in variants for label in ("robots' extraction", "hold")}, 19, targets)
+    tombs.report(targets)
+    print(f"  CPU per filter step (predict and update of the whole map; the TOMB/P's with 3 rounds): PHD "
+          f"{1e3 * phd_cpu_s / (steps * len(variants)):.1f} ms, TOMB/P {1e3 * tombs.cpu_s / (steps * len(variants)):.1f} ms")
     for p_d in (1.0, sensor.p_d):
         floor = _oracle_floor(tracks, truth_at, sensor.noise_var_m2, sc.world.dt_s, seed, skip, c_m, p_d)
         print(f"  oracle Kalman filter, p_d {p_d:g}{' (the study floor)' if p_d == 1.0 else ' (coasts through misses)'}"
               f": OSPA {floor:.3f} m")
+
+
+class _FloorTombs:
+    """The TOMB/P beside the PHD's floor, on each variant's very scans: with 3 rounds of belief propagation (its
+    default) and with 1 (as a team runs it, :mod:`agents.tomb_filter`)."""
+
+    def __init__(self, model, free: np.ndarray, kernel, priors: dict) -> None:
+        from agents import tomb as tomblib
+
+        self.lib, self.free, self.kernel = tomblib, free, kernel
+        self.models = {"3 rounds": tomblib.TombModel(), "1 round": tomblib.TombModel(lbp_rounds=1)}
+        self.F, self.Q = tomblib.cv_matrices(model.dt_s, self.models["3 rounds"].accel_psd_m2_s3)
+        self.runs = [(name, r) for name in priors for r in self.models]
+        self.state = {(name, r): (tomblib.Tracks.empty(), priors[name].ravel()) for name, r in self.runs}
+        self.scores: dict[tuple, list] = {key: [] for key in self.runs}
+        self.counts: dict[tuple, list] = {key: [] for key in self.runs}
+        self.cpu_s = 0.0  # the 3-round filter's predict and update
+
+    def step(self, name: str, model, z: np.ndarray, k: int, truth: np.ndarray | None, c_m: float) -> None:
+        """Step ``k`` of variant ``name`` with its scan ``z``; scored against ``truth`` unless it is None."""
+        from world.metrics import ospa_components
+
+        tb, free = self.lib, self.free
+        for rounds, tm in self.models.items():
+            t0 = time.process_time()
+            tracks, undetected = self.state[(name, rounds)]
+            tracks, undetected = tb.predict(model, tm, tracks, undetected, free, self.kernel, self.F, self.Q)
+            tracks, undetected, _ = tb.scan_update(model, tm, tracks, undetected, free.ravel(),
+                                                   np.flatnonzero(free.ravel()), z, k)
+            self.state[(name, rounds)] = (tracks, undetected)
+            if rounds == "3 rounds":
+                self.cpu_s += time.process_time() - t0
+            if truth is not None:
+                est = tb.estimates(tracks, tm)
+                self.scores[(name, rounds)].append(ospa_components(truth, est, c_m, 1.0))
+                self.counts[(name, rounds)].append(len(est))
+
+    def report(self, targets: float) -> None:
+        _print_parts("TOMB/P, ", {key: (self.scores[key], self.counts[key]) for key in self.runs}, 16, targets)
+
+
+def _print_parts(prefix: str, rows: dict, width: int, targets: float) -> None:
+    """One line per ``(variant, label) -> (OSPA parts by step, estimates by step)``: the means."""
+    for (name, label), (parts, counts) in rows.items():
+        P = np.array(parts, dtype=OSPA_PARTS)
+        print(f"  {prefix}{name:31s} {label:{width}s} OSPA {P['ospa_m'].mean():.3f} m = localisation "
+              f"{P['localisation_m'].mean():.3f} + cardinality {P['cardinality_m'].mean():.3f}; estimates "
+              f"{np.mean(counts):.2f} for {targets:.2f} targets")
 
 
 def _clutter_per_scan(world, sensor, free_flat: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
