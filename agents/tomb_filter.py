@@ -130,7 +130,7 @@ class TombFilter(GridPhd):
             in_view = in_sorted(cells, views[j])
             extra = self._track_mass()[cells[in_view]] if len(self.tracks) else 0.0
             out[j] = h._replace(kept_weights_in_view=h.kept_weights_in_view + extra,
-                                payload=TombTracks.of(handed[j]))
+                                payload=TombTracks.of(handed[j]) if len(handed[j]) else None)  # (no bytes for none)
         return out
 
     def merge(self, updates: list, states: np.ndarray, owner_flat: np.ndarray, me: int) -> None:
