@@ -297,7 +297,7 @@ def cmd_experiment(args) -> int:
                             report=lambda line: print(line, flush=True))
     failed = [r for r in results if not r["ok"]]
     summarise(study, specs, out)
-    print(f"results: {out}/results.md, results.csv, fig4.png, explored.png")
+    print(f"results: {out}/results.md, results.csv, {study.name}.png, explored.png")
     if failed:
         for r in failed:
             print(f"scout experiment: FAILED {r['config']}/seed{r['seed']}: {r['error']}", file=sys.stderr)

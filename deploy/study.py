@@ -8,7 +8,7 @@ A study file (``deploy/studies/fig4.toml`` is the paper's Fig. 4) has
 - ``[configs.NAME]``: one per configuration, overrides of the base by
   table (``[configs.voronoi.robot] partition = "voronoi"``);
 - ``[[figure.panels]]``: ``title``, ``configs`` and their ``labels``, one
-  panel per comparison of ``fig4.png``.
+  panel per comparison of ``<study>.png`` (``fig4.png``).
 
 Each run (configuration x seed) is a :class:`RunSpec`: its resolved
 scenario and its folder ``OUT/<config>/seed<K>/``. A run whose folder holds

@@ -1,8 +1,8 @@
 """The report of a study (``scout experiment``): its results table, in CSV and markdown, and its figures.
 
 :func:`summarise` reads the series (:mod:`deploy.study_series`) of every
-complete run and writes ``results.csv``, ``results.md``, ``fig4.png``
-(panels of mean OSPA over the seeds, 20 s moving average, spread across
+complete run and writes ``results.csv``, ``results.md``, ``<study>.png``
+(``fig4.png`` for the paper's; panels of mean OSPA over the seeds, 20 s moving average, spread across
 seeds as a band, the oracle's floor dashed) and ``explored.png``.
 """
 
@@ -27,7 +27,7 @@ SMOOTHING_S = 20.0
 
 
 def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
-    """Write results.csv, results.md, fig4.png and explored.png for the complete runs of ``specs``."""
+    """Write results.csv, results.md, <study name>.png and explored.png for the complete runs of ``specs``."""
     runs: dict[str, dict[int, dict[str, np.ndarray]]] = {}
     oracle: dict[int, dict[str, np.ndarray]] = {}
     duration = 0.0
@@ -51,7 +51,7 @@ def summarise(study: Study, specs: list[RunSpec], out: Path) -> list[dict]:
     _write_csv(out / "results.csv", rows)
     (out / "results.md").write_text(_results_markdown(study, rows, duration, c_run, sorted(commits)))
     if runs:
-        _plot_ospa(study, runs, oracle, c_run, out / "fig4.png")
+        _plot_ospa(study, runs, oracle, c_run, out / f"{study.name}.png")
         _plot_explored(study, runs, out / "explored.png")
     return rows
 
