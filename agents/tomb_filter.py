@@ -34,7 +34,7 @@ import numpy as np
 
 from agents import tomb as tb
 from agents.holdings import GridPhd, in_sorted
-from protocol.errors import ConfigError, ProtocolError
+from protocol.errors import ProtocolError
 from protocol.grid import FREE, GridGeometry
 from protocol.messages import Arr, Payload, wire
 
@@ -74,10 +74,9 @@ class TombFilter(GridPhd):
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         super().__init__(config, geometry)
+        # One round of belief propagation: the corrector exchanges one share per measurement and sensor.
         self.tomb = tb.TombModel(lbp_rounds=1, track_survival=config.track_survival,
                                  recycle_sigma_m=config.track_recycle_sigma_m)
-        if self.tomb.lbp_rounds != 1:  # (the corrector exchanges one sum per measurement and sensor)
-            raise ConfigError("the distributed TOMB/P runs one round of belief propagation", "tomb.lbp_rounds")
         self.F, self.Q = tb.cv_matrices(self.model.dt_s, self.tomb.accel_psd_m2_s3)
         self.tracks = tb.Tracks.empty()
         self.step = -1  # the step being run (counted by predict)
@@ -100,7 +99,7 @@ class TombFilter(GridPhd):
         return tb.track_cells(tracks, self.geometry, self._free)
 
     def _track_mass(self) -> np.ndarray:
-        """Each cell's existence mass of the tracks whose mean is in it (flat)."""
+        """Each cell's existence mass of the tracks whose cell it is (flat)."""
         return np.bincount(self._track_cells(self.tracks), weights=self.tracks.r, minlength=self.geometry.size)
 
     def take_initial(self, owner_flat: np.ndarray, me: int) -> None:
@@ -118,8 +117,8 @@ class TombFilter(GridPhd):
         return w + add, held | (add > 0)
 
     def hand_offs(self, prediction, owner_flat: np.ndarray, me: int, views: dict[int, np.ndarray]) -> dict:
-        """``GridPhd``'s hand-offs of ``D_u``, and each track to the link that owns the cell of its mean (the
-        rest it keeps); the mass a link sees in its view counts the tracks kept there."""
+        """``GridPhd``'s hand-offs of ``D_u``, and each track to the link that owns its cell (the rest it
+        keeps); the mass a link sees in its view counts the tracks kept there."""
         self.me = me
         out = super().hand_offs(prediction, owner_flat, me, views)
         owner = owner_flat[self._track_cells(self.tracks)]
