@@ -152,7 +152,9 @@ class Hostile(threading.Thread):
                     guest.put(key, self._payload(frames))
                     sent += 1
                 for _ in range(3 if queried < 50 else 0):
-                    list(guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.5))
+                    # (No sensor answers robot 20: each query waits out its timeout, so a short one keeps the
+                    # 10^4 payloads inside the 14 s run on a busy machine; 0.5 s each took 25 s.)
+                    list(guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.1))
                     queried += 1
                 time.sleep(0.02)
             self.report["sent"], self.report["queried"] = sent, queried
