@@ -42,28 +42,41 @@ from protocol.messages import Arr, Payload, wire
 SHARE_COLUMNS = 1 + len(tb.MOMENTS)
 
 
+#: The upper triangle of a track's 4 x 4 covariance, row by row: the 10 numbers a symmetric P needs.
+_TRIU = np.triu_indices(4)
+
+
 @dataclass(frozen=True, eq=False)
 class TombTracks(Payload):
-    """Tracks on the wire: what a hand-off moves to a link, or what a robot holds (its Checkpoint)."""
+    """Tracks on the wire: what a hand-off moves to a link, or what a robot holds (its Checkpoint).
+
+    ``P_triu`` is each covariance's upper triangle (row by row, 10 numbers): the
+    filter keeps every ``P`` exactly symmetric, so the receiver rebuilds it
+    bit for bit. ``label`` as int32 (a step count and robot ids fit).
+    """
 
     KIND: ClassVar[str] = "tomb_tracks"
     r: np.ndarray = wire(Arr("<f8", (None,), finite=True, min=0.0, max=1.0))
     m: np.ndarray = wire(Arr("<f8", (None, 4), finite=True))
-    P: np.ndarray = wire(Arr("<f8", (None, 4, 4), finite=True))
-    label: np.ndarray = wire(Arr("<i8", (None, 3), min=0))
+    P_triu: np.ndarray = wire(Arr("<f8", (None, 10), finite=True))
+    label: np.ndarray = wire(Arr("<i4", (None, 3), min=0))
 
     def validate(self) -> None:
         n = len(self.r)
-        for name in ("m", "P", "label"):
+        for name in ("m", "P_triu", "label"):
             if len(getattr(self, name)) != n:
                 raise ProtocolError(f"has {len(getattr(self, name))} rows for {n} tracks", name)
 
     @staticmethod
     def of(t: tb.Tracks) -> TombTracks:
-        return TombTracks(r=t.r, m=t.m, P=t.P, label=t.label)
+        return TombTracks(r=t.r, m=t.m, P_triu=t.P[:, _TRIU[0], _TRIU[1]], label=t.label.astype(np.int32))
 
     def tracks(self) -> tb.Tracks:
-        return tb.Tracks(np.asarray(self.r), np.asarray(self.m), np.asarray(self.P), np.asarray(self.label))
+        n = len(self.r)
+        P = np.zeros((n, 4, 4))
+        P[:, _TRIU[0], _TRIU[1]] = np.asarray(self.P_triu)
+        P[:, _TRIU[1], _TRIU[0]] = np.asarray(self.P_triu)
+        return tb.Tracks(np.asarray(self.r, float), np.asarray(self.m, float), P, np.asarray(self.label, np.int64))
 
 
 class TombFilter(GridPhd):
@@ -207,7 +220,7 @@ class TombFilter(GridPhd):
 
     def checkpoint(self) -> tuple[np.ndarray, np.ndarray, object]:
         cells, weights, _ = super().checkpoint()
-        return cells, weights, TombTracks.of(self.tracks)
+        return cells, weights, TombTracks.of(self.tracks) if len(self.tracks) else None  # (no bytes for none)
 
     def adopt(self, dead: int, me: int, is_live) -> float | None:
         m = self.mirrors.get(dead)

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agents import phd as phdlib
 from agents import tomb as tb
 from agents.config import RobotConfig
+from agents.tomb_filter import TombTracks
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
+from protocol import codec
+from protocol.errors import ProtocolError
 from protocol.grid import FREE
 from world.sim import World, WorldConfig
 from world.targets import TargetModel
@@ -36,6 +40,7 @@ def _centralised(cores, grid):
 def _team_equals(cores, tracks: tb.Tracks, D: np.ndarray, k: int) -> None:
     team = tb.Tracks.concat([c.target_filter.tracks for c in cores.values()])
     np.testing.assert_array_equal(team.label, tracks.label, err_msg=f"step {k}")
+    assert (team.P == np.swapaxes(team.P, 1, 2)).all(), f"step {k}: a covariance is not exactly symmetric"
     for name in ("r", "m", "P"):
         np.testing.assert_allclose(getattr(team, name), getattr(tracks, name), rtol=0, atol=1e-9, err_msg=f"step {k}")
     undetected = sum(np.where(c.held, c.target_filter.weights, 0.0) for c in cores.values())
@@ -57,6 +62,23 @@ def _scans(readings) -> list:
     """Each robot's scan of the step: ``(robot, its free field of view, its measurements)``."""
     return [(i, np.sort(r.seen_cells[r.seen_states == FREE]).astype(np.int64), r.detections_m)
             for i, r in readings.items()]
+
+
+def test_tracks_cross_the_wire_bit_for_bit_with_each_covariance_as_its_upper_triangle():
+    """TombTracks sends 10 numbers of each (exactly symmetric) covariance; the receiver's tracks are the
+    sender's to the bit, and a payload with a row missing is refused by name."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 4, 4))
+    P = A @ np.swapaxes(A, 1, 2)
+    P = 0.5 * (P + np.swapaxes(P, 1, 2))
+    sent = tb.Tracks(rng.uniform(size=3), rng.normal(size=(3, 4)), P, np.array([[7, 2, 0], [7, 2, 1], [9, 0, 4]]))
+    packed = codec.pack_payloads({"filter": TombTracks.of(sent)})
+    got = codec.unpack_payload(packed, "filter", TombTracks).tracks()
+    for name in ("r", "m", "P", "label"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(sent, name))
+    assert got.label.dtype == np.int64
+    with pytest.raises(ProtocolError, match="P_triu"):
+        TombTracks(r=sent.r, m=sent.m, P_triu=np.zeros((2, 10)), label=sent.label.astype(np.int32)).validate()
 
 
 def test_moving_robots_on_real_links_hold_the_centralised_tomb_over_200_steps():
