@@ -313,7 +313,7 @@ class RobotCore:
         if bad:
             return self._reject(msg, bad)
         if isinstance(msg, PartialNormaliser):
-            bad = cur.corrector.take_partial(msg)
+            bad = cur.corrector.take_partial(msg, self._share_payload_of(msg))
         elif isinstance(msg, TotalNormaliser):
             bad = cur.corrector.take_total(msg)
         elif (type(msg), sender) in cur.got:
@@ -451,7 +451,7 @@ class RobotCore:
                 return f"{msg.kept_weights_in_view.size} kept weights for {in_view} kept cells in my view"
         if isinstance(msg, TotalNormaliser):
             s = self.cur.sensors.get(msg.sender)
-            if s is not None and msg.eta.size != len(s.Z):
+            if s is not None and msg.eta.size != len(s.Z) * self.k.filter.total_columns:
                 return "total normalisers do not match the sensor's measurements"
         return ""
 
@@ -599,6 +599,19 @@ class RobotCore:
         except ProtocolError as exc:
             self.record_rejection(f"robot {self.id}: refused robot {msg.sender}'s {role} payload: {exc}")
             return None
+
+    def _share_payload_of(self, msg: PartialNormaliser):
+        """The filter's payload of a link's share of this robot's sensor (None: none, or refused, the reason
+        recorded, as :meth:`_payload_of`), checked against this robot's measurements."""
+        flt = self.k.filter
+        payload = self._payload_of(msg, "filter", flt.share_payload_type)
+        if payload is None:
+            return None
+        why = flt.check_share(payload, self.cur.sensors[self.id].Z)
+        if why:
+            self.record_rejection(f"robot {self.id}: refused robot {msg.sender}'s share payload: {why}")
+            return None
+        return payload
 
     def _partition(self, links: list[int], sites: plugins.Sites, radii: np.ndarray) -> set:
         """The partition's diagram over self and links (Eq. 8 for the built-ins): owners, cell neighbours.

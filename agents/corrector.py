@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents import plugins
 from agents.step import Outgoing, Sensor
 from protocol.messages import PartialNormaliser, TotalNormaliser
 
@@ -45,16 +46,19 @@ class IteratedCorrector:
     cursor: int = 0  # order[cursor] is the next sensor to apply
     partials_sent: dict = field(default_factory=dict)  # links' sensors it sent its share of -> it touched them
     partials_in: dict[int, PartialNormaliser] = field(default_factory=dict)  # links' shares of its own
+    share_payloads: dict = field(default_factory=dict)  # link -> its share's filter payload (decoded), if any
     own_partial: np.ndarray | None = None  # its own share of its own sensor
     own_eta: np.ndarray | None = None  # its own sensor's total, once computed (and sent)
     totals_in: dict[int, TotalNormaliser] = field(default_factory=dict)  # links' totals
     held_cells: np.ndarray | None = None  # the known free cells it holds (fixed through the corrector)
 
-    def take_partial(self, msg: PartialNormaliser) -> str:
-        """Keep a link's share of this robot's sensor; why not (``""``: kept)."""
+    def take_partial(self, msg: PartialNormaliser, payload=None) -> str:
+        """Keep a link's share of this robot's sensor and its decoded filter payload; why not (``""``: kept)."""
         if msg.sensor != self.me or msg.sender in self.partials_in:
             return "duplicate or misaddressed partial normaliser"
         self.partials_in[msg.sender] = msg
+        if payload is not None:
+            self.share_payloads[msg.sender] = payload
         return ""
 
     def take_total(self, msg: TotalNormaliser) -> str:
@@ -84,9 +88,12 @@ class IteratedCorrector:
                     # Whether it touches F_s is decided once, with its share: what it holds changes as it
                     # applies sensors (a filter's tracks), and the sensing robot answers by the share's word.
                     touches = self.partials_sent[sid] = flt.touches(s.fov)
+                    share, payload = flt.partial(cells, s.fov, s.Z)
                     out.append((sid, PartialNormaliser(step=self.step, sender=self.me, sensor=sid,
-                                                       eta_partial=flt.partial(cells, s.fov, s.Z),
-                                                       holds_fov_cells=touches, attempt=self.attempt)))
+                                                       eta_partial=share, holds_fov_cells=touches,
+                                                       attempt=self.attempt,
+                                                       payload=plugins.packed("filter", flt, payload,
+                                                                              "share_payload_type"))))
                 touches = self.partials_sent[sid]
                 if not touches:
                     self.cursor += 1
@@ -96,7 +103,7 @@ class IteratedCorrector:
                 eta = np.asarray(self.totals_in[sid].eta)
             else:  # its own
                 if self.own_partial is None:
-                    self.own_partial = flt.partial(cells, s.fov, s.Z)
+                    self.own_partial, _ = flt.partial(cells, s.fov, s.Z)  # (its own payload stays with it)
                 if self.own_eta is None:
                     if not all(j in self.partials_in for j in links):
                         return out  # wait for every link's share
@@ -111,7 +118,8 @@ class IteratedCorrector:
         summed = self.own_partial.copy()
         for j in sorted(links):
             summed = summed + np.asarray(self.partials_in[j].eta_partial)
-        self.own_eta = flt.total(s.area_m2, s.Z, summed)
+        payloads = [self.share_payloads[j] for j in sorted(links) if j in self.share_payloads]
+        self.own_eta = flt.total(s.area_m2, s.Z, summed, payloads)
         total = TotalNormaliser(step=self.step, sender=self.me, eta=self.own_eta, attempt=self.attempt)
         return [(j, total) for j in sorted(links) if self.partials_in[j].holds_fov_cells]
 

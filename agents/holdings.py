@@ -71,8 +71,11 @@ class GridPhd:
     """
 
     payload_type = None
-    #: Numbers per measurement in its share of a sensor's normalisers (``partial``): one, Eq. (2)'s sum.
+    #: Numbers per measurement in its share of a sensor's normalisers (``partial``): one, Eq. (2)'s sum;
+    #: its share carries no payload; the total is one number per measurement.
     share_columns = 1
+    share_payload_type = None
+    total_columns = 1
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         self.model = config.phd_model(geometry)
@@ -191,10 +194,13 @@ class GridPhd:
         """The cells the corrector updates: the known free cells held (fixed through the corrector)."""
         return np.flatnonzero(self.held & (states.reshape(-1) == FREE))
 
-    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> np.ndarray:
-        return phdlib.partial_normalisers(self.model, cells, self.weights[cells], fov, Z)
+    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, None]:
+        return phdlib.partial_normalisers(self.model, cells, self.weights[cells], fov, Z), None
 
-    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray) -> np.ndarray:
+    def check_share(self, payload, Z: np.ndarray) -> str:
+        return "the grid PHD's shares carry no payload"
+
+    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray, payloads: list) -> np.ndarray:
         return phdlib.total_normalisers(self.model, area_m2, Z, summed)
 
     def apply(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray, eta: np.ndarray) -> None:

@@ -165,9 +165,14 @@ class TargetFilter(Protocol):
       (in link order; birth, if any, here);
     - CORRECTOR (:mod:`agents.corrector`, Eq. 2 sensor by sensor):
       ``corrector_cells(states)``, ``touches(fov)``, ``partial(cells, fov, Z)``
-      -> per-measurement shares (``share_columns`` numbers each, flat; the
-      sensing robot sums them over its links), ``total(area_m2, Z, summed)``
-      -> normalisers (one per measurement), ``apply(cells, fov, Z, eta)``;
+      -> ``(share, payload)``: per-measurement shares (``share_columns``
+      numbers each, flat; the sensing robot sums them over its links) and a
+      ``share_payload_type`` payload or None (what a sum cannot carry);
+      ``check_share(payload, Z)`` -> why a link's share payload does not fit
+      this robot's measurements ``Z`` (``""``: it fits); ``total(area_m2, Z,
+      summed, payloads)`` (the links' share payloads in id order, None
+      left out) -> normalisers (``total_columns`` per measurement, flat),
+      ``apply(cells, fov, Z, eta)``;
     - after it: ``view(fov)`` (its mass on its field of view, for NUSC),
       ``checkpoint()`` -> ``(cells, weights, payload)``;
     - ESTIMATES done: ``estimates(states, neighbours, min_mass)`` ->
@@ -188,6 +193,8 @@ class TargetFilter(Protocol):
 
     payload_type: ClassVar[type[Payload] | None]
     share_columns: ClassVar[int]  # numbers per measurement in ``partial``'s share (the grid PHD: 1)
+    share_payload_type: ClassVar[type[Payload] | None]  # the class of ``partial``'s payload (None: none)
+    total_columns: ClassVar[int]  # numbers per measurement in ``total``'s normalisers (the grid PHD: 1)
     held: np.ndarray
     weights: np.ndarray
     mirrors: dict
@@ -211,9 +218,11 @@ class TargetFilter(Protocol):
 
     def touches(self, fov: np.ndarray) -> bool: ...
 
-    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> np.ndarray: ...
+    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> tuple: ...
 
-    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray) -> np.ndarray: ...
+    def check_share(self, payload: Payload, Z: np.ndarray) -> str: ...
+
+    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray, payloads: list) -> np.ndarray: ...
 
     def apply(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray, eta: np.ndarray) -> None: ...
 
@@ -318,14 +327,15 @@ def check_plan(plan: object, planner: object, step: int) -> Plan:
     return plan
 
 
-def packed(role: str, plugin: object, payload: Payload | None) -> np.ndarray:
+def packed(role: str, plugin: object, payload: Payload | None, attr: str = "payload_type") -> np.ndarray:
     """The ``payload`` field carrying ``plugin``'s ``payload`` for ``role``, checked now (not when a peer
-    decodes it): a ValueError names the plug-in and what is wrong."""
+    decodes it) against the class the plug-in names in ``attr``: a ValueError names the plug-in and what is
+    wrong."""
     from protocol.codec import pack_payloads
 
     if payload is None:
         return pack_payloads({})
-    kind = getattr(plugin, "payload_type", None)
+    kind = getattr(plugin, attr, None)
     if kind is None or type(payload) is not kind:
         raise ValueError(f"{role} {type(plugin).__name__}: payload must be a {getattr(kind, '__name__', 'None')}, "
                          f"got {type(payload).__name__}")

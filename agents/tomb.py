@@ -24,9 +24,10 @@ the PHD's own normaliser term) or clutter (``kappa = clutter_rate /
 area(F)``). The marginals come from loopy belief propagation over that
 association graph (Williams & Lau 2014), which converges, is exact on a
 tree (one track, or one measurement), and needs only sums over tracks for
-each measurement and sums over measurements for each track: what the
-distributed corrector already exchanges, one round per iteration (the PHD's
-corrector is one such round). Each track becomes the mixture of its miss and
+each measurement and sums over measurements for each track: the robot that
+sensed the measurements runs the rounds over its links' tracks' rows, and
+each holder replays them with the sums it sends back
+(:func:`round_normalisers`, :func:`replayed_marginals`). Each track becomes the mixture of its miss and
 of its detections weighted by those marginals, moment-matched to one
 Gaussian; each measurement opens a new track whose existence is its
 probability of being a first detection (:func:`new_tracks`). A track is
@@ -93,10 +94,9 @@ class TombModel:
     is not its; ``prune_below``: tracks with a smaller existence are
     dropped; ``report_above``: tracks at least this likely are the
     estimates; ``lbp_rounds``: the rounds of belief propagation per scan
-    (always all of them, so a team that exchanges one sum per measurement
-    and round computes what one filter does; on the paper mission's scans
-    three rounds give the OSPA of rounds to convergence, one round 0.07 m
-    more).
+    (always all of them, so the team's rounds are the centralised filter's;
+    on the paper mission's scans three rounds give the OSPA of rounds to
+    convergence, one round 0.07 m more).
     """
 
     accel_psd_m2_s3: float = DEFAULT_ACCEL_PSD_M2_S3
@@ -329,6 +329,36 @@ def association_marginals(psi: np.ndarray, c: np.ndarray, iterations: int,
             if change <= tol:
                 break
     return marginals(psi, mu), c + nu.sum(axis=0), done
+
+
+def round_normalisers(psi: np.ndarray, c: np.ndarray, rounds: int) -> np.ndarray:
+    """``eta`` (rounds, M) of each of ``rounds`` rounds of :func:`association_marginals` from ``mu = 1``:
+    ``eta_j = c_j + sum_i nu_ij`` (Williams & Lau 2014, Eqs. 30-31).
+
+    ``psi`` holds the rows of every track that may have taken a measurement
+    (a row of zeros adds nothing): the sensing robot stacks its own and its
+    links' rows and runs the rounds; with these ``eta`` each holder replays
+    them for its own rows (:func:`replayed_marginals`) and gets the marginals
+    of ``association_marginals(psi, c, rounds, 0.0)``.
+    """
+    psi = np.asarray(psi, float)
+    c = np.maximum(np.asarray(c, float), 1e-300)  # (as association_marginals)
+    etas = np.empty((rounds, c.size))
+    mu = np.ones_like(psi)
+    for k in range(rounds):
+        nu = track_messages(psi, mu)
+        etas[k] = c + nu.sum(axis=0)
+        mu = measurement_messages(etas[k], nu)
+    return etas
+
+
+def replayed_marginals(psi: np.ndarray, etas: np.ndarray) -> np.ndarray:
+    """The marginals ``p`` (n, M + 1) of the tracks whose rows are ``psi`` (n, M), from the team's ``eta`` of
+    each round (:func:`round_normalisers`): the rounds of :func:`association_marginals` replayed row by row."""
+    mu = np.ones_like(psi)
+    for eta in np.asarray(etas, float):
+        mu = measurement_messages(eta, track_messages(psi, mu))
+    return marginals(psi, mu)
 
 
 def update_tracks(tracks: Tracks, pd: np.ndarray, Z: np.ndarray, p: np.ndarray, K: np.ndarray,

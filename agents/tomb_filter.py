@@ -11,15 +11,18 @@ the paper's distributed way (:class:`agents.plugins.TargetFilter`):
   is handed to that link in the LinkUpdate's payload when its mean crosses a
   cell border, kept in the Checkpoint's payload (so a dead robot's tracks
   are taken over with its mass), and reported by its holder alone;
-- a scan of sensor ``s`` is one round of the corrector's exchange: each
-  robot's share of each measurement is ``lambda_u`` of its cells plus the
-  track messages ``nu`` of its tracks (:func:`agents.tomb.track_messages`),
-  with the moments of its undetected intensity about the measurement; the
-  sensing robot sums them (``eta``, and the moments) and sends ``eta`` back;
-  each holder then updates its tracks and cells, and the sensing robot opens
-  the tracks of first detections (labels ``(step, s, j)``). One round of
-  belief propagation (:class:`agents.tomb.TombModel` ``lbp_rounds = 1``):
-  the corrector exchanges one sum per measurement per sensor.
+- a scan of sensor ``s`` is one exchange of the corrector: each robot's
+  share of each measurement is the moments of its undetected intensity
+  about the measurement (``lambda_u`` first), and its payload
+  (:class:`TombRows`) the association rows ``psi`` of its tracks that may
+  have taken one; the sensing robot sums the moments, runs
+  ``LBP_ROUNDS`` rounds of belief propagation over all the rows
+  (:func:`agents.tomb.round_normalisers`) and sends each round's ``eta``
+  back; each holder replays the rounds for its own tracks
+  (:func:`agents.tomb.replayed_marginals`) and updates them and its cells,
+  and the sensing robot opens the tracks of first detections (labels
+  ``(step, s, j)``). So the team computes the centralised filter's rounds
+  with one exchange per sensor.
 
 The per-cell density the planner and NUSC use is ``D_u`` plus each track's
 existence at the cell of its mean.
@@ -38,8 +41,10 @@ from protocol.errors import ProtocolError
 from protocol.grid import FREE, GridGeometry
 from protocol.messages import Arr, Payload, wire
 
-#: Columns of a robot's share of one measurement: ``lambda_u + sum nu``, then the moments of ``D_u``.
-SHARE_COLUMNS = 1 + len(tb.MOMENTS)
+#: Columns of a robot's share of one measurement: the moments of its ``D_u`` (``lambda_u`` first).
+SHARE_COLUMNS = len(tb.MOMENTS)
+#: Rounds of belief propagation per scan: the sensing robot runs them all and sends each round's ``eta``.
+LBP_ROUNDS = 3
 
 
 #: The upper triangle of a track's 4 x 4 covariance, row by row: the 10 numbers a symmetric P needs.
@@ -79,16 +84,27 @@ class TombTracks(Payload):
         return tb.Tracks(np.asarray(self.r, float), np.asarray(self.m, float), P, np.asarray(self.label, np.int64))
 
 
+@dataclass(frozen=True, eq=False)
+class TombRows(Payload):
+    """A share's association weights: ``psi`` (n, M), the row of each of the sender's tracks that may have
+    taken one of the sensor's M measurements (:func:`agents.tomb.association_weights`; rows of zeros are
+    not sent)."""
+
+    KIND: ClassVar[str] = "tomb_rows"
+    psi: np.ndarray = wire(Arr("<f8", (None, None), finite=True, min=0.0))
+
+
 class TombFilter(GridPhd):
     """The TOMB/P held by one robot: ``D_u`` as :class:`GridPhd`'s cells and weights, and its tracks."""
 
     payload_type = TombTracks
     share_columns = SHARE_COLUMNS
+    share_payload_type = TombRows
+    total_columns = LBP_ROUNDS
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         super().__init__(config, geometry)
-        # One round of belief propagation: the corrector exchanges one share per measurement and sensor.
-        self.tomb = tb.TombModel(lbp_rounds=1, track_survival=config.track_survival,
+        self.tomb = tb.TombModel(lbp_rounds=LBP_ROUNDS, track_survival=config.track_survival,
                                  recycle_sigma_m=config.track_recycle_sigma_m)
         self.F, self.Q = tb.cv_matrices(self.model.dt_s, self.tomb.accel_psd_m2_s3)
         self.tracks = tb.Tracks.empty()
@@ -151,7 +167,7 @@ class TombFilter(GridPhd):
         got = [payload.tracks() for _j, _h, payload in updates if payload is not None]
         self.tracks = tb.Tracks.concat([self.tracks, *got])
 
-    # -- the corrector: one round of the association's exchange per sensor
+    # -- the corrector: one exchange per sensor, every round of belief propagation at the sensing robot
     def touches(self, fov: np.ndarray) -> bool:
         return super().touches(fov) or bool(self._pd(fov).any())
 
@@ -163,32 +179,36 @@ class TombFilter(GridPhd):
     def _pd(self, fov: np.ndarray) -> np.ndarray:
         return tb.detection_probabilities(self.tracks, self.model.p_d, self.geometry, self._free, self._fov_mask(fov))
 
-    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> np.ndarray:
-        """This robot's share of each measurement (M, SHARE_COLUMNS), flat: ``lambda_u`` of its cells in view
-        plus its tracks' ``nu`` (one round from ``mu = 1``), then the moments of its ``D_u`` about
-        ``z - gate``."""
+    def partial(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, TombRows | None]:
+        """This robot's share of each measurement: the moments of its ``D_u`` in view about ``z - gate``
+        (M, SHARE_COLUMNS, flat), and the association rows of its tracks that may have taken one."""
         model = self.model
         Z = np.asarray(Z, float).reshape(-1, 2)
         pd = self._pd(fov)
         lik, _, K = tb.track_likelihoods(self.tracks, Z, model.noise_var_m2, self.tomb.gate_sigmas)
         psi = tb.association_weights(self.tracks, pd, lik)
-        nu = tb.track_messages(psi, np.ones_like(psi))
         own = cells[in_sorted(cells, fov)]
         about = Z - model.gate_radius_m
         moments = tb.undetected_moments(model, own, self.weights[own], Z, about=about)
-        self._scan = dict(Z=Z, pd=pd, K=K, psi=psi, nu=nu, about=about)
-        share = np.empty((len(Z), SHARE_COLUMNS))
-        share[:, 0] = moments[:, 0] + nu.sum(axis=0)
-        share[:, 1:] = moments
-        return share.reshape(-1)
+        rows = psi[psi.any(axis=1)]
+        self._scan = dict(Z=Z, pd=pd, K=K, psi=psi, rows=rows, about=about)
+        return moments.reshape(-1), TombRows(psi=rows) if len(rows) else None
 
-    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray) -> np.ndarray:
-        """``eta = kappa + sum of the first column`` (M,); the summed moments are kept for this robot's apply."""
+    def check_share(self, payload: TombRows, Z: np.ndarray) -> str:
+        M = len(np.asarray(Z).reshape(-1, 2))
+        psi = np.asarray(payload.psi)
+        return "" if psi.shape[1] == M else f"{psi.shape[1]} association columns for {M} measurements"
+
+    def total(self, area_m2: float, Z: np.ndarray, summed: np.ndarray, payloads: list) -> np.ndarray:
+        """Each round's ``eta`` (LBP_ROUNDS, M), flat (:func:`agents.tomb.round_normalisers`), from ``c =
+        kappa + lambda_u`` and every track's row (its own, then its links' in id order); the summed moments
+        are kept for this robot's apply."""
         M = len(np.asarray(Z).reshape(-1, 2))
         sums = np.asarray(summed, float).reshape(M, SHARE_COLUMNS)
         self._sums = sums
         kappa = self.model.clutter_rate / area_m2 if area_m2 > 0 else 0.0
-        return kappa + sums[:, 0]
+        rows = np.concatenate([self._scan["rows"], *(np.asarray(p.psi) for p in payloads)]).reshape(-1, M)
+        return tb.round_normalisers(rows, kappa + sums[:, 0], LBP_ROUNDS).reshape(-1)
 
     def apply(self, cells: np.ndarray, fov: np.ndarray, Z: np.ndarray, eta: np.ndarray) -> None:
         model = self.model
@@ -203,13 +223,12 @@ class TombFilter(GridPhd):
             updated = tb.update_tracks(self.tracks, pd, Z, p, np.zeros((len(self.tracks), 4, 2)), model.noise_var_m2)
             born = tb.Tracks.empty()
         else:
-            eta = np.asarray(eta, float)
-            mu = tb.measurement_messages(eta, scan["nu"])
-            updated = tb.update_tracks(self.tracks, scan["pd"], Z, tb.marginals(scan["psi"], mu), scan["K"],
-                                       model.noise_var_m2)
+            etas = np.asarray(eta, float).reshape(LBP_ROUNDS, len(Z))
+            p = tb.replayed_marginals(scan["psi"], etas)
+            updated = tb.update_tracks(self.tracks, scan["pd"], Z, p, scan["K"], model.noise_var_m2)
             born = tb.Tracks.empty()
             if sums is not None:  # its own sensor: it opens the first detections' tracks
-                born = tb.new_tracks(model, self.tomb, Z, sums[:, 1:], eta, self.step, self.me, about=scan["about"])
+                born = tb.new_tracks(model, self.tomb, Z, sums, etas[-1], self.step, self.me, about=scan["about"])
         t = tb.Tracks.concat([updated, born])
         self.tracks = t.select(t.r >= self.tomb.prune_below)
 

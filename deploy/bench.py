@@ -670,7 +670,7 @@ def bench_phd_floor(seed: int, steps: int, skip: int) -> None:
 
 class _FloorTombs:
     """The TOMB/P beside the PHD's floor, on each variant's very scans: with 3 rounds of belief propagation (its
-    default) and with 1 (as a team runs it, :mod:`agents.tomb_filter`)."""
+    default, as a team runs it, :mod:`agents.tomb_filter`) and with 1 (what the further rounds are worth)."""
 
     def __init__(self, model, free: np.ndarray, kernel, priors: dict) -> None:
         from agents import tomb as tomblib

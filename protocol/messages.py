@@ -520,7 +520,8 @@ class PartialNormaliser(MessageBase):
     numbers per measurement, row by row, which the sensing robot checks and
     sums the same way). ``holds_fov_cells``: whether the sender holds
     anything of the sensor's field of view; only then does it need the
-    TotalNormaliser back.
+    TotalNormaliser back. ``payload``: what the filter's share carries
+    besides sums (``share_payload_type``; none for the grid PHD).
     """
 
     KIND: ClassVar[str] = "partial_normaliser"
@@ -530,6 +531,7 @@ class PartialNormaliser(MessageBase):
     eta_partial: np.ndarray = wire(WEIGHTS)
     holds_fov_cells: bool = wire(Bool())
     attempt: int = wire(ATTEMPT, default=0)
+    payload: np.ndarray = wire(PAYLOADS, default_factory=no_payloads)  # the filter's (Payload)
 
 
 @register
@@ -539,7 +541,8 @@ class TotalNormaliser(MessageBase):
 
     With it each owner completes the PHD update of its cells. ``eta[j]``
     includes the clutter term, so it is normally ``> 0``; ``>= 0`` is
-    accepted.
+    accepted. A filter with ``total_columns = k`` (``agents.plugins``) sends
+    ``k`` numbers per measurement.
     """
 
     KIND: ClassVar[str] = "total_normaliser"

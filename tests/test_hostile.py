@@ -146,17 +146,21 @@ class Hostile(threading.Thread):
                    keys.wait_key(RUN, "robot", 20)]
             nbr = [keys.nbr_key(RUN, to, 20, kind) for to in range(ROBOTS) for kind in sorted(MESSAGE_TYPES)]
             sent = queried = 0
+            pending = []  # the queries' reply channels, drained after the payloads
             while sent < PAYLOADS:
                 for _ in range(500):
                     key = own[sent % len(own)] if sent % 5 == 0 else nbr[int(self.rng.integers(len(nbr)))]
                     guest.put(key, self._payload(frames))
                     sent += 1
                 for _ in range(3 if queried < 50 else 0):
-                    # (No sensor answers robot 20: each query waits out its timeout, so a short one keeps the
-                    # 10^4 payloads inside the 14 s run on a busy machine; 0.5 s each took 25 s.)
-                    list(guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.1))
+                    # (No sensor answers robot 20: each query waits out its timeout. They run side by side,
+                    # so the 10^4 payloads stay inside the 14 s run on a busy machine: one after another,
+                    # even at 0.1 s each, they outlasted it.)
+                    pending.append(guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.5))
                     queried += 1
                 time.sleep(0.02)
+            for replies in pending:
+                list(replies)
             self.report["sent"], self.report["queried"] = sent, queried
             self.report["ticks after the payloads"] = []
             n = len(ticks)

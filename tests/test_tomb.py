@@ -156,6 +156,26 @@ def test_belief_propagation_is_close_to_the_exact_marginals_with_loops(seed):
     assert np.max(np.abs(c / eta - free_ref)) < 0.08
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_each_rounds_eta_lets_a_holder_replay_its_tracks_marginals(seed):
+    """The sensing robot's rounds over all rows give association_marginals' eta, and any subset of the rows
+    replayed with those eta gets its rows of the marginals: a tree with 200 rounds reaches the exact ones."""
+    rng = np.random.default_rng(seed)
+    psi = rng.uniform(0.0, 3.0, (5, 4)) * (rng.random((5, 4)) < 0.7)
+    c = rng.uniform(0.1, 1.0, 4)
+    for rounds in (1, 3):
+        p, eta, _ = tb.association_marginals(psi, c, rounds, 0.0)
+        etas = tb.round_normalisers(psi, c, rounds)
+        np.testing.assert_allclose(etas[-1], eta, rtol=1e-14)
+        for rows in ([0, 3], [1, 2, 4]):
+            np.testing.assert_allclose(tb.replayed_marginals(psi[rows], etas), p[rows], rtol=0, atol=1e-14)
+    chain = np.array([[2.0, 0.0], [1.5, 0.7], [0.0, 3.0]])
+    c = np.array([0.4, 0.9])
+    p_ref, _ = _exact_marginals(chain, c)
+    np.testing.assert_allclose(tb.replayed_marginals(chain[1:2], tb.round_normalisers(chain, c, 200)), p_ref[1:2],
+                               atol=1e-12)
+
+
 def test_new_tracks_take_the_undetected_density_given_the_measurement():
     g = GridGeometry(shape=(12, 14), resolution_m=1.0, origin_m=(0.0, 0.0))
     model = phdlib.PhdModel(geometry=g, p_d=0.8, noise_var_m2=0.25, clutter_rate=2.0)
@@ -266,8 +286,10 @@ def test_impossible_settings_are_refused_by_name(field, value):
 @pytest.mark.parametrize("seed", range(4))
 def test_robots_holding_parts_of_the_tracks_and_cells_get_the_centralised_scan_by_exchanging_sums(seed):
     """The scan update split among robots: each holds some tracks and some cells of the undetected intensity,
-    and sends one number per measurement each round (lambda_u of its cells + sum of its tracks' nu); the
-    sensing robot sums them (eta) and the moments of the first detections. Equal to the centralised update."""
+    and sends the moments of its cells per measurement and the association rows of its tracks; the sensing
+    robot sums the moments, runs the rounds of belief propagation over the rows (each round's eta) and
+    opens the first detections' tracks; each robot replays the rounds for its own tracks with those eta.
+    Equal to the centralised update."""
     rng = np.random.default_rng(seed)
     g = GridGeometry(shape=(30, 30), resolution_m=1.0, origin_m=(0.0, 0.0))
     model = phdlib.PhdModel(geometry=g, p_d=0.8, noise_var_m2=0.25, clutter_rate=1.5)
@@ -298,14 +320,12 @@ def test_robots_holding_parts_of_the_tracks_and_cells_get_the_centralised_scan_b
         cells = fov[owner_cell[fov] == k]
         parts.append(dict(tracks=mine, pd=pd, K=K, psi=tb.association_weights(mine, pd, lik),
                           moments=tb.undetected_moments(model, cells, D[cells], Z)))
-    mu = [np.ones_like(p["psi"]) for p in parts]
-    for _ in range(rounds):
-        nu = [tb.track_messages(p["psi"], mu_k) for p, mu_k in zip(parts, mu)]
-        eta = kappa + sum(p["moments"][:, 0] + nu_k.sum(axis=0) for p, nu_k in zip(parts, nu))  # the exchange
-        mu = [tb.measurement_messages(eta, nu_k) for nu_k in nu]
-    updated = [tb.update_tracks(p["tracks"], p["pd"], Z, tb.marginals(p["psi"], mu_k), p["K"], model.noise_var_m2)
-               for p, mu_k in zip(parts, mu)]
-    born = tb.new_tracks(model, tomb, Z, sum(p["moments"] for p in parts), eta, step=4)  # by the sensing robot
+    rows = np.concatenate([p["psi"][p["psi"].any(axis=1)] for p in parts])  # the shares' rows
+    etas = tb.round_normalisers(rows, kappa + sum(p["moments"][:, 0] for p in parts), rounds)  # the sensing robot
+    assert etas.shape == (rounds, len(Z)) and len(rows) < n  # (a track far from every measurement sends no row)
+    updated = [tb.update_tracks(p["tracks"], p["pd"], Z, tb.replayed_marginals(p["psi"], etas), p["K"],
+                                model.noise_var_m2) for p in parts]
+    born = tb.new_tracks(model, tomb, Z, sum(p["moments"] for p in parts), etas[-1], step=4)  # the sensing robot
     team = tb.Tracks.concat([*updated, born])
     team = team.select(team.r >= tomb.prune_below)
     np.testing.assert_array_equal(team.label, central.label)
