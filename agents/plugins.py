@@ -26,7 +26,8 @@ kept cells and the Checkpoints in their fields (the framework's common
 currency: NUSC and the tracking goal are defined on a per-cell target
 density), the per-measurement normalisers of the iterated corrector, and
 anything else (tracks, labels) as its typed payload (``payload_type``) in
-LinkUpdate and Checkpoint.
+LinkUpdate and Checkpoint, and what its corrector shares cannot sum as
+their payload (``share_payload_type``).
 
 Every robot of a team runs the same plug-ins (the scenario's). The same
 core runs them in a robot process and in memory, so a plug-in that works in
