@@ -8,12 +8,13 @@ import pytest
 from agents import phd as phdlib
 from agents import tomb as tb
 from agents.config import RobotConfig
-from agents.tomb_filter import TombTracks
+from agents.tomb_filter import SHARE_COLUMNS, TombRows, TombTracks
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
 from protocol import codec
 from protocol.errors import ProtocolError
 from protocol.grid import FREE
+from protocol.messages import PartialNormaliser
 from world.sim import World, WorldConfig
 from world.targets import TargetModel
 
@@ -144,3 +145,31 @@ def test_the_filters_study_runs_the_paper_mission_with_each_filter():
         assert (sc.mission.duration_s, sc.mission.robots, sc.mission.targets, sc.mission.seed) == (4000.0, 20, 20, 2)
         filters[config] = from_dict({"robot": sc.robot}).robot_config().filter
     assert filters == {"phd": "phd", "tomb": "tomb"}
+
+
+def test_a_share_payload_that_does_not_fit_the_sensors_measurements_is_refused_by_name():
+    """A link's share of robot i's sensor arrives with association rows of the wrong width: robot i records
+    why it refused the payload, keeps the share without it, and the team still finishes the step."""
+    import dataclasses
+    from collections import deque
+
+    world, run, cores, _ = _team_of_eight()
+    for _ in range(5):
+        run.step()
+    readings = run.readings()
+    i = next(i for i in sorted(cores) if len(readings[i].detections_m) and cores[i].links)
+    j, M = min(cores[i].links), len(readings[i].detections_m)
+    bad = codec.pack_payloads({"filter": TombRows(psi=np.ones((1, M + 1)))})
+    outs = {r: cores[r].start_step(readings[r]) for r in sorted(cores)}
+    queue = deque((r, to, m) for r in sorted(outs) for to, m in outs[r])
+    spoilt = 0
+    while queue:
+        frm, to, msg = queue.popleft()
+        if isinstance(msg, PartialNormaliser) and (frm, to) == (j, i):
+            msg, spoilt = dataclasses.replace(msg, payload=bad), spoilt + 1
+        if to in cores:
+            queue.extend((to, t2, m2) for t2, m2 in run.router.inject(to, codec.encode(msg)))
+    assert spoilt == 1
+    assert any(f"refused robot {j}'s share payload: {M + 1} association columns for {M} measurements" in r
+               for r in cores[i].rejected)
+    assert all(c.result is not None and c.result.step == readings[i].step for c in cores.values())
