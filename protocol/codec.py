@@ -51,8 +51,9 @@ from protocol.messages import (
 )
 
 #: Version carried in every message as ``"v"``; bump on incompatible changes. Version 8: RobotState,
-#: LinkUpdate and Checkpoint carry the plug-ins' typed payloads (``payload``, :func:`pack_payloads`).
-PROTOCOL_VERSION = 8
+#: LinkUpdate and Checkpoint carry the plug-ins' typed payloads (``payload``, :func:`pack_payloads`);
+#: version 9: PartialNormaliser too, and a filter's totals may have several numbers a measurement.
+PROTOCOL_VERSION = 9
 
 #: msgpack ExtType code of a numpy array.
 EXT_NDARRAY = 1

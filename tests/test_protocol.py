@@ -274,6 +274,10 @@ def ext_raw(dtype, shape, data: bytes) -> msgpack.ExtType:
     return msgpack.ExtType(1, msgpack.packb([dtype, shape, data]))
 
 
+#: Every other protocol version up to the next one (each refused by name).
+OTHER_VERSIONS = tuple(v for v in range(PROTOCOL_VERSION + 2) if v != PROTOCOL_VERSION)
+
+
 def raw_payload(kind: str, fields: dict, v=PROTOCOL_VERSION) -> bytes:
     """Pack a wire map by hand (arrays given as numpy arrays become ext arrays)."""
     wire_fields = {k: ext_array(x) if isinstance(x, np.ndarray) else x for k, x in fields.items()}
@@ -508,7 +512,7 @@ def test_wire_format_is_as_documented():
     msg = good_robot_state(2)
     obj = unpack(encode(msg))
     assert set(obj) == {"v", "k", "f"}
-    assert obj["v"] == PROTOCOL_VERSION == 8
+    assert obj["v"] == PROTOCOL_VERSION == 9
     assert obj["k"] == "robot_state"
     assert set(obj["f"]) == {f.name for f in dataclasses.fields(RobotState)}
     ext = obj["f"]["neighbour_poses_m"]
@@ -600,7 +604,7 @@ def test_not_bytes_or_not_msgpack():
 
 def test_version_errors():
     obj = unpack(encode(ClockTick(1, 1.0)))
-    for bad in (0, 1, 2, 3, 4, 5, 6, 7, 9, -1, "8", 8.0, True, None):
+    for bad in (*OTHER_VERSIONS, -1, str(PROTOCOL_VERSION), float(PROTOCOL_VERSION), True, None):
         assert error_field(repack({**obj, "v": bad})) == "v"
     del obj["v"]
     assert error_field(repack(obj)) == "v"
@@ -964,7 +968,8 @@ def structured_mutations(draw):
     ops += ["array_nan"] if finite_arrays else []
     op = draw(st.sampled_from(ops))
     if op == "version":
-        obj["v"] = draw(st.sampled_from([0, 1, 2, 3, 4, 5, 6, 7, 9, 255, -1, "8", 8.5, True, None]))
+        obj["v"] = draw(st.sampled_from([*OTHER_VERSIONS, 255, -1, str(PROTOCOL_VERSION), PROTOCOL_VERSION + 0.5,
+                                         True, None]))
         return repack(obj), "v"
     if op == "drop":
         name = draw(st.sampled_from(names))
