@@ -9,7 +9,8 @@
    reads every key of the run sees none of it).
 3. With the valid credentials of an identity that is no robot of the run
    (robot 20 of a 20-robot run, so the rules let it speak only as robot 20)
-   it sends 10^4 random and mutated payloads, well-formed messages claiming
+   it sends up to 10^4 random and mutated payloads (at least 10^3: it stops
+   at step 9 of 14, so that the run goes on after them), well-formed messages claiming
    other senders among them, to every key it may use and to its sensor
    queryable: every process keeps running, and ``metrics.csv`` and
    ``targets.csv`` are byte-identical to the same run without it.
@@ -43,6 +44,8 @@ pytestmark = pytest.mark.process
 RUN = "hostile"
 ROBOTS, PER_PROCESS = 20, 4
 PAYLOADS = 10_000
+QUERIES = 50  # sensor queries of the identity of no robot
+FLOOD_UNTIL_STEP = 9  # of the run's 14: the payloads stop by then, so the run is seen going on after them
 
 
 def _scenario():
@@ -145,20 +148,19 @@ class Hostile(threading.Thread):
             own = [keys.cmd_key(RUN, 20), keys.status_key(RUN, 20), keys.est_key(RUN, 20),
                    keys.wait_key(RUN, "robot", 20)]
             nbr = [keys.nbr_key(RUN, to, 20, kind) for to in range(ROBOTS) for kind in sorted(MESSAGE_TYPES)]
-            sent = queried = 0
-            pending = []  # the queries' reply channels, drained after the payloads
-            while sent < PAYLOADS:
-                for _ in range(500):
+            # (No sensor answers robot 20: each query waits out its timeout, so the 50 run side by side.)
+            pending = [guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.5)
+                       for _ in range(QUERIES)]
+            queried = len(pending)
+            sent = 0
+            # Up to 10^4 payloads, in batches, until the run reaches step FLOOD_UNTIL_STEP: a busy machine
+            # sends fewer, but every one goes to a live run, which must go on after them.
+            while sent < PAYLOADS and max(t for t in ticks if t is not None) < FLOOD_UNTIL_STEP:
+                for _ in range(100):
                     key = own[sent % len(own)] if sent % 5 == 0 else nbr[int(self.rng.integers(len(nbr)))]
                     guest.put(key, self._payload(frames))
                     sent += 1
-                for _ in range(3 if queried < 50 else 0):
-                    # (No sensor answers robot 20: each query waits out its timeout. They run side by side,
-                    # so the 10^4 payloads stay inside the 14 s run on a busy machine: one after another,
-                    # even at 0.1 s each, they outlasted it.)
-                    pending.append(guest.get(keys.sensor_key(RUN, 20), payload=self._payload(frames), timeout=0.5))
-                    queried += 1
-                time.sleep(0.02)
+                time.sleep(0.005)
             for replies in pending:
                 list(replies)
             self.report["sent"], self.report["queried"] = sent, queried
@@ -208,7 +210,7 @@ def test_a_hostile_process_three_ways_changes_nothing_in_a_live_20_robot_run(tmp
     r = hostile.report
     assert r["no credentials"] == "refused"
     assert r["sensor of robot 7"] == 0 and r["snooped"] == []
-    assert r["sent"] == PAYLOADS and r["queried"] >= 50
+    assert r["sent"] >= 1000 and r["queried"] == QUERIES, (r["sent"], r["queried"])
     assert attacked["failed"] is None and attacked["stalled"] is None
     assert attacked["world_exit_code"] == 0 and set(attacked["robot_exit_codes"]) == {0}
     assert attacked["steps_evaluated"] == clean["steps_evaluated"] == 14
@@ -220,7 +222,7 @@ def test_a_hostile_process_three_ways_changes_nothing_in_a_live_20_robot_run(tmp
     assert r["exited tokens"] == [] and r["sensor queries routed to it"] == []
     assert r["ticks after the payloads"] and min(r["ticks after the payloads"]) < 13
     bad = attacked["faults"]["recovery"]["bad_messages"]
-    assert bad > PAYLOADS / 10  # the payloads reached the robots, which dropped them
+    assert bad > r["sent"] / 10  # the payloads reached the robots, which dropped them
     # Each bad message is dropped with a rate-limited line, not one line each.
     logs = "".join(p.read_text() for p in (tmp_path / "attacked").glob("robots-*.log"))
     assert "dropped bad message" in logs and len(logs.splitlines()) < bad / 10
