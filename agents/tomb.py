@@ -51,7 +51,7 @@ derivation of MHT, JIPDA, and association-based MeMBer", IEEE Trans.
 Aerospace and Electronic Systems 51(3), 2015 (the TOMB/P, its Section V);
 J. L. Williams and R. A. Lau, "Approximate evaluation of marginal
 association probabilities with belief propagation", IEEE TAES 50(4), 2014
-(the iteration of :func:`association_marginals`); Y. Bar-Shalom, X. R. Li,
+(the iteration of :func:`round_normalisers`); Y. Bar-Shalom, X. R. Li,
 T. Kirubarajan, "Estimation with Applications to Tracking and Navigation",
 2001, Sec. 6.3 (the constant-velocity model, the discretised continuous
 white-noise acceleration).
@@ -302,47 +302,20 @@ def marginals(psi: np.ndarray, mu: np.ndarray) -> np.ndarray:
     return np.concatenate([1.0 / denom, pm / denom], axis=1)
 
 
-def association_marginals(psi: np.ndarray, c: np.ndarray, iterations: int,
-                          tol: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Marginal association probabilities by loopy belief propagation (Williams & Lau 2014, Eqs. 30-31).
-
-    ``psi`` (n, M): :func:`association_weights`; ``c`` (M,): measurement
-    ``j``'s weight of being no track's (a first detection or clutter,
-    ``lambda_u(z_j) + kappa``). From ``mu = 1``, rounds of
-    :func:`track_messages` and :func:`measurement_messages` until no
-    message changes by more than ``tol`` or ``iterations`` rounds. Returns
-    ``p`` (n, M + 1) (:func:`marginals`); ``eta`` (M,), ``c_j + sum_i nu_ij``
-    of the last round (``c_j / eta_j`` is the probability that ``z_j`` is no
-    track's); and the rounds done.
-    """
-    n, M = psi.shape
-    c = np.maximum(np.asarray(c, float), 1e-300)  # (a measurement nothing else can explain: c = 0)
-    mu = np.ones((n, M))
-    nu = psi.copy()
-    done = 0
-    if n and M:
-        for done in range(1, iterations + 1):
-            nu_new = track_messages(psi, mu)
-            mu = measurement_messages(c + nu_new.sum(axis=0), nu_new)
-            change = float(np.max(np.abs(nu_new - nu)))
-            nu = nu_new
-            if change <= tol:
-                break
-    return marginals(psi, mu), c + nu.sum(axis=0), done
-
-
 def round_normalisers(psi: np.ndarray, c: np.ndarray, rounds: int) -> np.ndarray:
-    """``eta`` (rounds, M) of each of ``rounds`` rounds of :func:`association_marginals` from ``mu = 1``:
-    ``eta_j = c_j + sum_i nu_ij`` (Williams & Lau 2014, Eqs. 30-31).
+    """Loopy belief propagation over the association graph (Williams & Lau 2014, Eqs. 30-31): ``eta`` (rounds,
+    M) of each round from ``mu = 1``, ``eta_j = c_j + sum_i nu_ij``.
 
-    ``psi`` holds the rows of every track that may have taken a measurement
-    (a row of zeros adds nothing): the sensing robot stacks its own and its
-    links' rows and runs the rounds; with these ``eta`` each holder replays
-    them for its own rows (:func:`replayed_marginals`) and gets the marginals
-    of ``association_marginals(psi, c, rounds, 0.0)``.
+    ``psi`` (n, M): :func:`association_weights` of every track that may have
+    taken a measurement (a row of zeros adds nothing); ``c`` (M,):
+    measurement ``j``'s weight of being no track's (a first detection or
+    clutter, ``lambda_u(z_j) + kappa``). ``c_j / eta_j`` of the last round
+    is the probability that ``z_j`` is no track's. The sensing robot stacks
+    its own and its links' rows and runs the rounds; with these ``eta`` each
+    holder gets its tracks' marginals (:func:`replayed_marginals`).
     """
     psi = np.asarray(psi, float)
-    c = np.maximum(np.asarray(c, float), 1e-300)  # (as association_marginals)
+    c = np.maximum(np.asarray(c, float), 1e-300)  # (a measurement nothing else can explain: c = 0)
     etas = np.empty((rounds, c.size))
     mu = np.ones_like(psi)
     for k in range(rounds):
@@ -354,7 +327,7 @@ def round_normalisers(psi: np.ndarray, c: np.ndarray, rounds: int) -> np.ndarray
 
 def replayed_marginals(psi: np.ndarray, etas: np.ndarray) -> np.ndarray:
     """The marginals ``p`` (n, M + 1) of the tracks whose rows are ``psi`` (n, M), from the team's ``eta`` of
-    each round (:func:`round_normalisers`): the rounds of :func:`association_marginals` replayed row by row."""
+    each round (:func:`round_normalisers`): the rounds replayed row by row, then :func:`marginals`."""
     mu = np.ones_like(psi)
     for eta in np.asarray(etas, float):
         mu = measurement_messages(eta, track_messages(psi, mu))
@@ -481,8 +454,8 @@ def predict(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_
 
 def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetected_flat: np.ndarray,
                 free_flat_mask: np.ndarray, fov_cells: np.ndarray, Z: np.ndarray,
-                step: int, sensor: int = 0) -> tuple[Tracks, np.ndarray, int]:
-    """One sensor's scan, centralised: the tracks and the undetected intensity after it, and the LBP rounds.
+                step: int, sensor: int = 0) -> tuple[Tracks, np.ndarray]:
+    """One sensor's scan, centralised: the tracks and the undetected intensity after it.
 
     ``undetected_flat`` is ``D_u`` on the whole grid (flat); ``fov_cells``
     the scan's field of view (flat indices, any state: only the free ones
@@ -503,14 +476,14 @@ def scan_update(model: phdlib.PhdModel, tomb: TombModel, tracks: Tracks, undetec
     psi = association_weights(tracks, pd, lik)
     D = undetected_flat[fov]
     moments = undetected_moments(model, fov, D, Z)
-    p, eta, rounds = association_marginals(psi, moments[:, 0] + kappa, tomb.lbp_rounds, 0.0)
-    updated = update_tracks(tracks, pd, Z, p, K, model.noise_var_m2)
-    born = new_tracks(model, tomb, Z, moments, eta, step, sensor)
+    etas = round_normalisers(psi, moments[:, 0] + kappa, tomb.lbp_rounds)
+    updated = update_tracks(tracks, pd, Z, replayed_marginals(psi, etas), K, model.noise_var_m2)
+    born = new_tracks(model, tomb, Z, moments, etas[-1], step, sensor)
     out = Tracks.concat([updated, born])
     out = out.select(out.r >= tomb.prune_below)
     undetected = undetected_flat.copy()
     undetected[fov] = D * (1.0 - model.p_d)
-    return out, undetected, rounds
+    return out, undetected
 
 
 def estimates(tracks: Tracks, tomb: TombModel) -> np.ndarray:

@@ -266,7 +266,7 @@ def bench_shadow(seed: int, steps: int, skip: int) -> None:
         t1 = time.process_time()
         tracks, undetected = tomblib.predict(model, tomb, tracks, undetected, free, kernel, F, Q)
         for i, fov, z in sensors:
-            tracks, undetected, _ = tomblib.scan_update(model, tomb, tracks, undetected, free_flat, fov, z, k, i)
+            tracks, undetected = tomblib.scan_update(model, tomb, tracks, undetected, free_flat, fov, z, k, i)
         cpu_s["central PHD"] += t1 - t0
         cpu_s["central TOMB/P"] += time.process_time() - t1
         if k >= skip:
@@ -693,7 +693,7 @@ class _FloorTombs:
             t0 = time.process_time()
             tracks, undetected = self.state[(name, rounds)]
             tracks, undetected = tb.predict(model, tm, tracks, undetected, free, self.kernel, self.F, self.Q)
-            tracks, undetected, _ = tb.scan_update(model, tm, tracks, undetected, free.ravel(),
+            tracks, undetected = tb.scan_update(model, tm, tracks, undetected, free.ravel(),
                                                    np.flatnonzero(free.ravel()), z, k)
             self.state[(name, rounds)] = (tracks, undetected)
             if rounds == "3 rounds":

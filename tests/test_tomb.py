@@ -123,6 +123,12 @@ def test_likelihood_is_the_innovation_gaussian_and_zero_beyond_the_gate():
     assert g[0, 1] == 0.0  # 5 m away: far beyond 4 sigmas
 
 
+def _lbp(psi, c, rounds):
+    """Belief propagation as the team runs it: each round's eta, then the marginals of every row."""
+    etas = tb.round_normalisers(psi, c, rounds)
+    return tb.replayed_marginals(psi, etas), etas
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_belief_propagation_is_exact_on_a_tree(seed):
     rng = np.random.default_rng(seed)
@@ -130,17 +136,17 @@ def test_belief_propagation_is_exact_on_a_tree(seed):
     for n, M in ((1, 4), (4, 1)):
         psi = rng.uniform(0.01, 5.0, (n, M))
         c = rng.uniform(0.01, 2.0, M)
-        p, eta, _ = tb.association_marginals(psi, c, 200, 1e-14)
+        p, etas = _lbp(psi, c, 200)
         p_ref, free_ref = _exact_marginals(psi, c)
         np.testing.assert_allclose(p, p_ref, atol=1e-12)
-        np.testing.assert_allclose(c / eta, free_ref, atol=1e-12)
+        np.testing.assert_allclose(c / etas[-1], free_ref, atol=1e-12)
     # A chain: track 0 - z0 - track 1 - z1 - track 2 (no loop).
     psi = np.array([[2.0, 0.0], [1.5, 0.7], [0.0, 3.0]])
     c = np.array([0.4, 0.9])
-    p, eta, _ = tb.association_marginals(psi, c, 200, 1e-14)
+    p, etas = _lbp(psi, c, 200)
     p_ref, free_ref = _exact_marginals(psi, c)
     np.testing.assert_allclose(p, p_ref, atol=1e-12)
-    np.testing.assert_allclose(c / eta, free_ref, atol=1e-12)
+    np.testing.assert_allclose(c / etas[-1], free_ref, atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -148,27 +154,35 @@ def test_belief_propagation_is_close_to_the_exact_marginals_with_loops(seed):
     rng = np.random.default_rng(100 + seed)
     psi = rng.uniform(0.0, 3.0, (3, 3)) * (rng.random((3, 3)) < 0.8)
     c = rng.uniform(0.1, 1.0, 3)
-    p, eta, rounds = tb.association_marginals(psi, c, 500, 1e-13)
+    p, etas = _lbp(psi, c, 500)
     p_ref, free_ref = _exact_marginals(psi, c)
     np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
-    assert rounds < 500  # converged
+    assert np.max(np.abs(etas[-1] - etas[-2])) < 1e-13  # converged
     assert np.max(np.abs(p - p_ref)) < 0.08
-    assert np.max(np.abs(c / eta - free_ref)) < 0.08
+    assert np.max(np.abs(c / etas[-1] - free_ref)) < 0.08
 
 
 @pytest.mark.parametrize("seed", range(4))
 def test_each_rounds_eta_lets_a_holder_replay_its_tracks_marginals(seed):
-    """The sensing robot's rounds over all rows give association_marginals' eta, and any subset of the rows
-    replayed with those eta gets its rows of the marginals: a tree with 200 rounds reaches the exact ones."""
+    """The sensing robot's rounds over all rows give the eta of the textbook iteration (every message of
+    every track, written out here), and any subset of the rows replayed with those eta gets its rows of the
+    marginals: a tree with 200 rounds reaches the exact ones."""
     rng = np.random.default_rng(seed)
     psi = rng.uniform(0.0, 3.0, (5, 4)) * (rng.random((5, 4)) < 0.7)
     c = rng.uniform(0.1, 1.0, 4)
     for rounds in (1, 3):
-        p, eta, _ = tb.association_marginals(psi, c, rounds, 0.0)
+        mu = np.ones_like(psi)  # Williams & Lau 2014, Eqs. (30)-(31), message by message
+        for _ in range(rounds):
+            nu = np.array([[psi[i, j] / (1.0 + sum(psi[i, k] * mu[i, k] for k in range(4) if k != j))
+                            for j in range(4)] for i in range(5)])
+            mu = np.array([[1.0 / (c[j] + sum(nu[k, j] for k in range(5) if k != i)) for j in range(4)]
+                           for i in range(5)])
+        denom = 1.0 + (psi * mu).sum(axis=1, keepdims=True)
+        p = np.concatenate([1.0 / denom, psi * mu / denom], axis=1)
         etas = tb.round_normalisers(psi, c, rounds)
-        np.testing.assert_allclose(etas[-1], eta, rtol=1e-14)
+        np.testing.assert_allclose(etas[-1], c + nu.sum(axis=0), rtol=1e-13)
         for rows in ([0, 3], [1, 2, 4]):
-            np.testing.assert_allclose(tb.replayed_marginals(psi[rows], etas), p[rows], rtol=0, atol=1e-14)
+            np.testing.assert_allclose(tb.replayed_marginals(psi[rows], etas), p[rows], rtol=0, atol=1e-13)
     chain = np.array([[2.0, 0.0], [1.5, 0.7], [0.0, 3.0]])
     c = np.array([0.4, 0.9])
     p_ref, _ = _exact_marginals(chain, c)
@@ -263,7 +277,7 @@ def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_lear
         seen = k not in (24, 30, 31, 38, 45, 52)  # single misses, and two in a row at 30-31
         Z = (x + rng.normal(0, 0.5, 2))[None] if seen else np.zeros((0, 2))
         tracks, D = tb.predict(model, tomb, tracks, D, free, kernel, F, Q)
-        tracks, D, _ = tb.scan_update(model, tomb, tracks, D, free.ravel(), all_cells, Z, k)
+        tracks, D = tb.scan_update(model, tomb, tracks, D, free.ravel(), all_cells, Z, k)
         if k >= 20:
             best = int(np.argmax(tracks.r))
             lowest = min(lowest, tracks.r[best])
@@ -304,7 +318,7 @@ def test_robots_holding_parts_of_the_tracks_and_cells_get_the_centralised_scan_b
                        np.stack([np.zeros(n, np.int64), np.zeros(n, np.int64), np.arange(n)], axis=1))
     Z = np.concatenate([m[:5, :2] + rng.normal(0, 0.5, (5, 2)), rng.uniform(0, 20, (3, 2))])
     D = rng.uniform(0, 0.003, 900)
-    central, und_c, _ = tb.scan_update(model, tomb, tracks, D, free, fov, Z, step=4)
+    central, und_c = tb.scan_update(model, tomb, tracks, D, free, fov, Z, step=4)
 
     area = fov.size * model.cell_area_m2
     kappa = model.clutter_rate / area

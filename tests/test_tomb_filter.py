@@ -31,7 +31,7 @@ def _centralised(cores, grid):
     def step(k: int, sensors) -> tuple[tb.Tracks, np.ndarray]:
         tracks, D = tb.predict(model, tomb, state["tracks"], state["D"], free, kernel, F, Q)
         for i, fov, z in sorted(sensors, key=lambda s: s[0]):
-            tracks, D, _ = tb.scan_update(model, tomb, tracks, D, free.ravel(), fov, z, k, i)
+            tracks, D = tb.scan_update(model, tomb, tracks, D, free.ravel(), fov, z, k, i)
         state.update(tracks=tracks, D=D)
         return tracks, D
 
