@@ -87,7 +87,11 @@ class TombModel:
     covariance's larger axis) grows past this goes back into the undetected
     intensity (:func:`recycle`): out of view a track coasts and spreads, and
     its mean says no more than the PHD's diffuse mass would (2 m: the PHD
-    estimates' region radius);
+    estimates' region radius); ``recycle_below``: a track less likely than
+    this goes back too (Williams 2015, Sec. VI: a Bernoulli of low existence
+    is well approximated by Poisson intensity; most such tracks are a clutter
+    measurement's, ``r = lambda_u / (kappa + lambda_u)`` where little
+    undetected mass is left, and none is reported);
     ``new_speed_var_m2_s2``: the velocity variance per axis of a new track
     (speed uniform below ``v_max``: ``v_max^2 / 6``); ``gate_sigmas``: a
     measurement farther than this many sigmas (Mahalanobis) from a track
@@ -102,6 +106,7 @@ class TombModel:
     accel_psd_m2_s3: float = DEFAULT_ACCEL_PSD_M2_S3
     track_survival: float = 0.999
     recycle_sigma_m: float = 2.0
+    recycle_below: float = 0.1
     new_speed_var_m2_s2: float = 1.5**2 / 6.0
     gate_sigmas: float = 4.0
     prune_below: float = 1e-4
@@ -115,7 +120,7 @@ class TombModel:
                 raise ConfigError(f"must be a finite number > 0, got {v!r}", f"tomb.{name}")
         if not (isinstance(self.track_survival, (int, float)) and 0.0 < self.track_survival <= 1.0):
             raise ConfigError(f"must be in (0, 1], got {self.track_survival!r}", "tomb.track_survival")
-        for name in ("prune_below", "report_above"):
+        for name in ("prune_below", "report_above", "recycle_below"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
                 raise ConfigError(f"must be in [0, 1), got {v!r}", f"tomb.{name}")
@@ -181,11 +186,12 @@ def predict_tracks(tracks: Tracks, F: np.ndarray, Q: np.ndarray, p_s: float) -> 
 
 
 def recycle(tracks: Tracks, tomb: TombModel, geometry, free_flat_mask: np.ndarray) -> tuple[Tracks, np.ndarray]:
-    """Tracks too spread to locate a target, back into the undetected intensity (Williams 2015's recycling,
-    Sec. VI, by spread instead of existence): the tracks kept, and the mass to add per cell (flat).
+    """Tracks too spread to locate a target or too unlikely to be one, back into the undetected intensity
+    (Williams 2015's recycling, Sec. VI): the tracks kept, and the mass to add per cell (flat).
 
-    A track whose position covariance has an axis beyond ``recycle_sigma_m``
-    leaves its existence ``r`` on the free cells within 3 sigmas of its mean,
+    A track whose position covariance has an axis beyond ``recycle_sigma_m``,
+    or whose existence is below ``recycle_below``, leaves its existence ``r``
+    on the free cells within 3 sigmas of its mean,
     in proportion to its Gaussian at their centres (on its cell, if none).
     """
     add = np.zeros(geometry.size)
@@ -193,9 +199,9 @@ def recycle(tracks: Tracks, tomb: TombModel, geometry, free_flat_mask: np.ndarra
         return tracks, add
     S = tracks.P[:, :2, :2]
     sigma_max = np.sqrt(np.linalg.eigvalsh(S)[:, -1])
-    spread = np.flatnonzero(sigma_max > tomb.recycle_sigma_m)
+    back = np.flatnonzero((sigma_max > tomb.recycle_sigma_m) | (tracks.r < tomb.recycle_below))
     nx, ny = geometry.nx, geometry.ny
-    for i in spread.tolist():
+    for i in back.tolist():
         mu, half = tracks.m[i, :2], 3.0 * sigma_max[i]
         lo = np.maximum(geometry.world_to_cell((mu - half)[None])[0], 0)
         hi = np.minimum(geometry.world_to_cell((mu + half)[None])[0], [nx - 1, ny - 1])
@@ -210,7 +216,7 @@ def recycle(tracks: Tracks, tomb: TombModel, geometry, free_flat_mask: np.ndarra
         else:
             add[track_cells(tracks.select([i]), geometry, free_flat_mask)[0]] += tracks.r[i]
     keep = np.ones(len(tracks), bool)
-    keep[spread] = False
+    keep[back] = False
     return tracks.select(keep), add
 
 

@@ -260,6 +260,25 @@ def test_a_track_too_spread_goes_back_into_the_undetected_intensity():
     np.testing.assert_allclose(add, 0.8 * w / w.sum(), rtol=0, atol=1e-15)
 
 
+def test_a_track_less_likely_than_recycle_below_goes_back_onto_its_gaussian():
+    """A track of existence 0.05 (below 0.1) with a narrow covariance leaves 0.05 on the cells within 3
+    sigmas of its mean, weighted by its Gaussian at their centres; one of 0.1 stays a track."""
+    g = GridGeometry(shape=(20, 20), resolution_m=1.0, origin_m=(0.0, 0.0))
+    free = np.ones(400, bool)
+    P = np.diag([0.25, 0.25, 0.375, 0.375])  # a new track's: sigma 0.5 m
+    t = _tracks([0.05, 0.1], [[5.3, 6.6, 0, 0], [12.0, 12.0, 0, 0]], np.stack([P, P]))
+    kept, add = tb.recycle(t, tb.TombModel(recycle_below=0.1), g, free)
+    np.testing.assert_array_equal(kept.label, t.label[1:])
+    w = np.zeros(400)
+    for k in range(400):
+        iy, ix = divmod(k, 20)
+        if 3 <= ix <= 6 and 5 <= iy <= 8:  # floor(5.3 -+ 1.5), floor(6.6 -+ 1.5)
+            dx, dy = ix + 0.5 - 5.3, iy + 0.5 - 6.6
+            w[k] = math.exp(-0.5 * (dx * dx + dy * dy) / 0.25)
+    np.testing.assert_allclose(add, 0.05 * w / w.sum(), rtol=0, atol=1e-15)
+    assert tb.recycle(t, tb.TombModel(recycle_below=0.0), g, free)[0].label.tolist() == t.label.tolist()
+
+
 def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_learnt():
     g = GridGeometry(shape=(60, 60), resolution_m=1.0, origin_m=(0.0, 0.0))
     free = np.ones((60, 60), bool)
@@ -290,7 +309,7 @@ def test_a_constant_velocity_target_is_kept_through_misses_and_its_velocity_lear
 
 
 @pytest.mark.parametrize("field, value", [("accel_psd_m2_s3", 0.0), ("track_survival", 1.5), ("report_above", 1.0),
-                                          ("lbp_rounds", 0), ("gate_sigmas", float("nan"))])
+                                          ("recycle_below", -0.1), ("lbp_rounds", 0), ("gate_sigmas", float("nan"))])
 def test_impossible_settings_are_refused_by_name(field, value):
     with pytest.raises(ConfigError) as e:
         tb.TombModel(**{field: value})
