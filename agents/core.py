@@ -64,7 +64,7 @@ from agents import planner, plugins, step as protocol
 from agents.config import RobotConfig
 from agents.corrector import IteratedCorrector
 from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint
-from agents.holdings import ESTIMATE_HALO_M, Mirror, in_sorted, sorted_unique
+from agents.holdings import ESTIMATE_HALO_M, Mirror, in_sorted, mirror_holders, sorted_unique
 from agents.links import Links, Peer, introductions, update_links
 from agents.maprelay import KnownMap
 from agents.partition import adjacent_pairs, cell_owners
@@ -685,7 +685,11 @@ class RobotCore:
         cur.next_links = tuple(sorted(k.links.links))
         cp = Checkpoint(step=cur.step + 1, sender=self.id, link_ids=np.array(cur.next_links, dtype=np.int32),
                         cells=cells, weights=weights, attempt=cur.attempt, payload=payload)
-        return [(j, cp) for j in cur.next_links]
+        holders = mirror_holders(cur.next_links, getattr(k.filter, "mirror_copies", None))
+        if len(holders) == len(cur.next_links):
+            return [(j, cp) for j in cur.next_links]
+        bare = dataclasses.replace(cp, cells=np.zeros(0, np.int32), weights=np.zeros(0), payload=pack_payloads({}))
+        return [(j, cp if j in holders else bare) for j in cur.next_links]
 
     def _nusc(self) -> float:
         """U_i, Eqs. (5)-(7), over the whole field of view F_i of this step.

@@ -60,6 +60,23 @@ class HandOff(NamedTuple):
     payload: object = None  # the filter's own payload (None for the grid PHD)
 
 
+def mirror_holders(link_ids, copies: int | None) -> tuple[int, ...]:
+    """The links (sorted ids) that get a robot's whole Checkpoint when its filter keeps ``copies`` mirrors.
+
+    All of them for ``copies`` None or at least their number; else ``copies``
+    of them spread evenly over the sorted ids, the lowest and the highest
+    among them, so that robots started together (a process, a host: they
+    hold consecutive ids) are not all of the copies. The others get the
+    Checkpoint without cells, weights or payload (it still tells them the
+    step and the sender's links). Should the sender die, the lowest-id live
+    holder takes its mass over.
+    """
+    ids = tuple(sorted(int(j) for j in link_ids))
+    if copies is None or len(ids) <= copies:
+        return ids
+    return tuple(ids[i] for i in sorted(set(np.round(np.linspace(0, len(ids) - 1, copies)).astype(int).tolist())))
+
+
 class GridPhd:
     """The paper's target filter (``robot.filter = "phd"``): the grid PHD of the cells a robot holds.
 
@@ -76,6 +93,9 @@ class GridPhd:
     share_columns = 1
     share_payload_type = None
     total_columns = 1
+    #: How many links of the next step get its whole Checkpoint (:func:`mirror_holders`); None: all of them,
+    #: since its cell neighbours extract their estimates with it (:meth:`estimate_input`).
+    mirror_copies: int | None = None
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         self.model = config.phd_model(geometry)
@@ -221,12 +241,13 @@ class GridPhd:
         return held.astype(np.int32), self.weights[held], None
 
     def adopt(self, dead: int, me: int, is_live) -> float | None:
-        """Robot ``dead`` died: if this robot is the lowest-id live robot of its links, take over the mass
-        ``dead`` began the step with (its mirror). Returns that mass, or None if it is not this robot's."""
+        """Robot ``dead`` died: if this robot is the lowest-id live robot of its links that hold its whole
+        Checkpoint (:func:`mirror_holders`), take over the mass ``dead`` began the step with (its mirror).
+        Returns that mass, or None if it is not this robot's."""
         m = self.mirrors.pop(dead, None)
         if m is None:
             return None
-        live = sorted(j for j in m.links if j != dead and is_live(j))
+        live = sorted(j for j in mirror_holders(m.links, self.mirror_copies) if j != dead and is_live(j))
         if not live or live[0] != me:
             return None
         cells = np.asarray(m.cells, dtype=np.int64)

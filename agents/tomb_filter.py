@@ -11,6 +11,10 @@ the paper's distributed way (:class:`agents.plugins.TargetFilter`):
   is handed to that link in the LinkUpdate's payload when its mean crosses a
   cell border, kept in the Checkpoint's payload (so a dead robot's tracks
   are taken over with its mass), and reported by its holder alone;
+- the whole **Checkpoint** (``D_u`` and the tracks) goes to
+  ``MIRROR_COPIES`` of the robot's links, the others get it bare: no link
+  extracts estimates from a mirror, as the grid PHD's cell neighbours do,
+  so a mirror only keeps the mass of a robot that dies;
 - a scan of sensor ``s`` is one exchange of the corrector: each robot's
   share of each measurement is the moments of its undetected intensity
   about the measurement (``lambda_u`` first), and its payload
@@ -45,6 +49,10 @@ from protocol.messages import Arr, Payload, wire
 SHARE_COLUMNS = len(tb.MOMENTS)
 #: Rounds of belief propagation per scan: the sensing robot runs them all and sends each round's ``eta``.
 LBP_ROUNDS = 3
+#: Links of the next step that get a robot's whole Checkpoint (:func:`agents.holdings.mirror_holders`): its
+#: estimates are its own tracks, so a mirror serves only to take a dead robot's mass over, and three copies
+#: keep it unless the robot and all three holders die in the same step.
+MIRROR_COPIES = 3
 
 
 #: The upper triangle of a track's 4 x 4 covariance, row by row: the 10 numbers a symmetric P needs.
@@ -101,6 +109,7 @@ class TombFilter(GridPhd):
     share_columns = SHARE_COLUMNS
     share_payload_type = TombRows
     total_columns = LBP_ROUNDS
+    mirror_copies = MIRROR_COPIES
 
     def __init__(self, config, geometry: GridGeometry) -> None:
         super().__init__(config, geometry)

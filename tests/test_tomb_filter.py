@@ -8,7 +8,8 @@ import pytest
 from agents import phd as phdlib
 from agents import tomb as tb
 from agents.config import RobotConfig
-from agents.tomb_filter import SHARE_COLUMNS, TombRows, TombTracks
+from agents.holdings import mirror_holders
+from agents.tomb_filter import MIRROR_COPIES, SHARE_COLUMNS, TombRows, TombTracks
 from deploy.inmemory import InMemoryRun
 from deploy.maps import fleet_starts, load_map
 from protocol import codec
@@ -103,16 +104,33 @@ def test_moving_robots_on_real_links_hold_the_centralised_tomb_over_200_steps():
     assert handed > 5 and reported > 300, (handed, reported)
 
 
-def test_a_dead_robots_tracks_are_taken_over_and_the_team_still_equals_the_centralised_tomb():
-    """As above, and robot 3 dies after step 50 holding tracks: the lowest-id live robot of its links takes
-    over its Checkpoint (undetected mass and tracks); the team equals the centralised TOMB/P fed by the live
-    robots' scans, and no track is lost."""
+def test_a_checkpoint_goes_whole_to_three_links_spread_over_their_ids():
+    """mirror_holders: every link for the grid PHD (None) or a robot with at most three links; else the
+    lowest, the middle and the highest of the sorted ids."""
+    assert mirror_holders((5, 1, 9, 2), None) == (1, 2, 5, 9)
+    assert mirror_holders((4, 2), MIRROR_COPIES) == (2, 4)
+    assert mirror_holders((1, 2, 3, 12, 14, 15, 20), 3) == (1, 12, 20)
+    assert mirror_holders((8, 3, 5, 1), 3) == (1, 5, 8)  # ids 1, 3, 5, 8 at positions 0, 1.5 -> 2, 3
+
+
+@pytest.mark.parametrize("with_holder", [False, True], ids=["alone", "with-its-lowest-holder"])
+def test_a_dead_robots_tracks_are_taken_over_and_the_team_still_equals_the_centralised_tomb(with_holder):
+    """As above, and robot 3 dies after step 50 holding tracks (alone, or with the lowest-id link that
+    holds its whole Checkpoint): the lowest-id live holder of its mirror takes over its undetected mass and
+    tracks; the team equals the centralised TOMB/P fed by the live robots' scans, and no track is lost.
+    Robot 3 has more links than copies of its Checkpoint, and the links without a copy hold it bare."""
     world, run, cores, central = _team_of_eight()
     victim, held_at_death = 3, 0
     for k in range(90):
         if k == 51:
+            links = cores[victim].cur.next_links
+            holders = mirror_holders(links, MIRROR_COPIES)
+            assert len(links) > MIRROR_COPIES == len(holders), links
+            for j in links:
+                assert (len(cores[j].mirrors[victim].cells) > 0) == (j in holders), (j, holders)
             held_at_death = len(cores[victim].target_filter.tracks)
-            run.router.kill(victim)
+            for dead in (victim, holders[0]) if with_holder else (victim,):
+                run.router.kill(dead)
         readings = run.readings()
         sensors = _scans(readings)
         results = run.router.run_step(readings)
