@@ -175,7 +175,10 @@ class TargetFilter(Protocol):
       left out) -> normalisers (``total_columns`` per measurement, flat),
       ``apply(cells, fov, Z, eta)``;
     - after it: ``view(fov)`` (its mass on its field of view, for NUSC),
-      ``checkpoint()`` -> ``(cells, weights, payload)``;
+      ``checkpoint()`` -> ``(cells, weights, payload)``, which goes whole
+      to the links :func:`agents.holdings.mirror_holders` picks by the
+      filter's optional ``mirror_copies`` (absent or None: every link of
+      the next step) and bare (no cells, weights or payload) to the others;
     - ESTIMATES done: ``estimates(states, neighbours, min_mass)`` ->
       ``(positions (K, 2) [m], weights (K,))``, the targets it reports (once
       across the team);
