@@ -162,10 +162,11 @@ class TombFilter(GridPhd):
         owner = owner_flat[self._track_cells(self.tracks)]
         handed = {j: self.tracks.select(owner == j) for j in views}
         self.tracks = self.tracks.select(~np.isin(owner, np.fromiter(views, dtype=np.int64, count=len(views))))
+        kept_mass = self._track_mass() if len(self.tracks) else None  # (the same for every link)
         for j, h in out.items():
             cells = np.asarray(h.kept_cells, dtype=np.int64)
             in_view = in_sorted(cells, views[j])
-            extra = self._track_mass()[cells[in_view]] if len(self.tracks) else 0.0
+            extra = kept_mass[cells[in_view]] if kept_mass is not None else 0.0
             out[j] = h._replace(kept_weights_in_view=h.kept_weights_in_view + extra,
                                 payload=TombTracks.of(handed[j]) if len(handed[j]) else None)  # (no bytes for none)
         return out
