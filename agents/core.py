@@ -63,7 +63,7 @@ import numpy as np
 from agents import planner, plugins, step as protocol
 from agents.config import RobotConfig
 from agents.corrector import IteratedCorrector
-from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint
+from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint, widened, window_holds
 from agents.holdings import ESTIMATE_HALO_M, Mirror, in_sorted, mirror_holders, sorted_unique
 from agents.links import Links, Peer, introductions, update_links
 from agents.maprelay import KnownMap
@@ -457,8 +457,10 @@ class RobotCore:
 
     # ----------------------------------------------------------------- map
     def _integrate(self, cells: np.ndarray, states: np.ndarray) -> None:
-        """Grow-only union into the known map; a change drops the free-space graph (rebuilt when needed)."""
-        if self.k.map.integrate(cells, states):
+        """Grow-only union into the known map; a change inside the free-space graph's window drops the graph
+        (rebuilt when needed)."""
+        changed = self.k.map.integrate(cells, states)
+        if changed.size and self.k.graph is not None and self.k.graph.touches(changed):
             self.k.graph = None
 
     # ------------------------------------------------- the step's phases
@@ -620,8 +622,11 @@ class RobotCore:
         At step 0 the robot's initial holdings are its cell (agents.holdings).
         """
         cur, cfg, k = self.cur, self.config, self.k
-        graph = k.graph or self.graphs.graph(k.map.states, self.geometry)
-        k.graph = graph
+        window = self.partition.window(k.map.states, self.geometry, sites, radii) \
+            if hasattr(self.partition, "window") else None  # (None: the whole known map)
+        if k.graph is None or not window_holds(k.graph.window, window, self.geometry):
+            k.graph = self.graphs.graph(k.map.states, self.geometry, widened(window, self.geometry))
+        graph = k.graph
         # A link's own field, computed on the same known free space, is the one this robot would compute.
         link_nodes = graph.snap(sites.poses_m[1:]).tolist() if cfg.fields_shared and links else []  # one call
         for j, node in zip(links, link_nodes):

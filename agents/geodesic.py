@@ -52,13 +52,27 @@ NO_PREDECESSOR = 8
 
 
 class FreeSpaceGraph:
-    """The 8-neighbour, no-corner-cutting graph over the known free cells.
+    """The 8-neighbour, no-corner-cutting graph over the known free cells (of a window of the grid).
+
+    With a ``window`` only the free cells inside it are nodes: the graph is
+    the one over the whole grid restricted to the window. Where a search
+    from a node stops within a distance ``L`` (:meth:`limited_fields`,
+    :meth:`limited_tree`) and the window holds every cell whose centre is
+    within ``L`` of the node's, the search is the same as on the whole grid,
+    step for step: a path is no shorter than the straight line, Dijkstra
+    puts no node past its limit on its heap, and the nodes keep their order,
+    so distances and predecessors come out bit-identical. This is what lets a
+    robot with a cell horizon build its graph over its neighbourhood, not
+    over the building (:func:`window_around`).
 
     Attributes:
         geometry: the grid.
-        free: ``(ny, nx)`` bool, which cells are nodes (``states == FREE``).
+        window: ``(y0, y1, x0, x1)``, the cells ``[y0, y1) x [x0, x1)`` the
+            nodes are taken from (the whole grid without a window).
+        free: ``(ny, nx)`` bool, which cells are nodes (``states == FREE``
+            inside the window).
         node_of_flat: ``(ny * nx,)`` int64, node index of each flat cell index,
-            ``-1`` for cells that are not free.
+            ``-1`` for cells that are not nodes.
         flat_of_node: ``(n_nodes,)`` int64, flat cell index of each node
             (increasing).
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
@@ -68,7 +82,7 @@ class FreeSpaceGraph:
             compact tree's codes are read (:meth:`adopt_tree`).
     """
 
-    __slots__ = ("geometry", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees", "_limited",
+    __slots__ = ("geometry", "window", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees", "_limited",
                  "_digest", "_users", "__weakref__")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
@@ -79,15 +93,20 @@ class FreeSpaceGraph:
     #: :attr:`digest`, so change it with any change to ``__init__`` that changes distances.
     GRAPH_FORMAT = 1
 
-    def __init__(self, states: np.ndarray, geometry: GridGeometry) -> None:
+    def __init__(self, states: np.ndarray, geometry: GridGeometry, window: Window | None = None) -> None:
         states = np.asarray(states)
         if states.shape != geometry.shape:
             raise ConfigError(f"have shape {states.shape}, geometry says {geometry.shape}", "states")
         ny, nx = geometry.shape
-        free = states == FREE
+        y0, y1, x0, x1 = self.window = _checked_window(window, geometry)
+        inside = states[y0:y1, x0:x1] == FREE
+        wy, wx = inside.shape
+        free = np.zeros(geometry.shape, dtype=bool)
+        free[y0:y1, x0:x1] = inside
         self.geometry = geometry
         self.free = free
-        flat_of_node = np.flatnonzero(free)
+        local = np.flatnonzero(inside)  # flat in the window; increasing in the grid's flat order too
+        flat_of_node = local if (wy, wx) == (ny, nx) else (local // wx + y0) * nx + local % wx + x0
         n = flat_of_node.size
         node_of_flat = np.full(ny * nx, -1, dtype=np.int64)
         node_of_flat[flat_of_node] = np.arange(n, dtype=np.int64)
@@ -96,12 +115,12 @@ class FreeSpaceGraph:
         self.flat_of_node = flat_of_node
         self.node_of_flat = node_of_flat
 
-        # Node ids on a grid padded by one non-free ring, so shifts never wrap.
-        padded = np.full((ny + 2, nx + 2), -1, dtype=np.int32)
-        padded[1:-1, 1:-1] = node_of_flat.reshape(ny, nx)
+        # Node ids on the window padded by one non-free ring, so shifts never wrap (nor leave the window).
+        padded = np.full((wy + 2, wx + 2), -1, dtype=np.int32)
+        padded[1:-1, 1:-1][inside] = np.arange(n, dtype=np.int32)  # (row-major: the order of local)
 
         def shifted(dy: int, dx: int) -> np.ndarray:
-            return padded[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx]
+            return padded[1 + dy : 1 + dy + wy, 1 + dx : 1 + dx + wx]
 
         # neighbour[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge.
         neighbour = np.empty((n, 8), dtype=np.int32)
@@ -109,7 +128,7 @@ class FreeSpaceGraph:
             nb = shifted(dy, dx)
             if dy and dx:  # diagonal: both cut-past axial cells must be free
                 nb = np.where((shifted(dy, 0) >= 0) & (shifted(0, dx) >= 0), nb, -1)
-            neighbour[:, d] = nb.reshape(-1)[flat_of_node]
+            neighbour[:, d] = nb.reshape(-1)[local]
         valid = neighbour >= 0
         # Row-major selection keeps rows grouped and columns increasing.
         indptr = np.zeros(n + 1, dtype=np.int32)
@@ -124,6 +143,12 @@ class FreeSpaceGraph:
         self._limited: OrderedDict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._digest: int | None = None
         self._users = 1  # the robots that took it from a GraphCache
+
+    def touches(self, flat_cells: np.ndarray) -> bool:
+        """Does any of these flat cell indices lie in the window (where a change of state can change the graph)?"""
+        iy, ix = np.divmod(np.asarray(flat_cells, dtype=np.int64), self.geometry.nx)
+        y0, y1, x0, x1 = self.window
+        return bool(np.any((iy >= y0) & (iy < y1) & (ix >= x0) & (ix < x1)))
 
     @property
     def n_nodes(self) -> int:
@@ -379,6 +404,60 @@ class FreeSpaceGraph:
         return out.reshape(*lead, *self.geometry.shape)
 
 
+#: ``(y0, y1, x0, x1)``: the cells ``[y0, y1) x [x0, x1)`` of a grid (rows, then columns; half-open).
+Window = tuple[int, int, int, int]
+
+#: A window is widened by this many cells on each side and its edges put on multiples of WINDOW_BLOCK
+#: cells (:func:`window_around`), so that a robot moving inside it keeps its graph for a while.
+WINDOW_SLACK = 8
+WINDOW_BLOCK = 16
+
+
+def _checked_window(window: Window | None, geometry: GridGeometry) -> Window:
+    ny, nx = geometry.shape
+    if window is None:
+        return (0, ny, 0, nx)
+    y0, y1, x0, x1 = (int(v) for v in window)
+    if not (0 <= y0 < y1 <= ny and 0 <= x0 < x1 <= nx):
+        raise ConfigError(f"must be 0 <= y0 < y1 <= {ny} and 0 <= x0 < x1 <= {nx}, got {window!r}", "window")
+    return (y0, y1, x0, x1)
+
+
+def window_holds(outer: Window, inner: Window | None, geometry: GridGeometry) -> bool:
+    """Does window ``outer`` hold ``inner`` (None: the whole grid)?"""
+    y0, y1, x0, x1 = _checked_window(inner, geometry)
+    return outer[0] <= y0 and y1 <= outer[1] and outer[2] <= x0 and x1 <= outer[3]
+
+
+def window_around(centres_m: np.ndarray, reach_m: np.ndarray, geometry: GridGeometry) -> Window:
+    """The least window that holds every cell whose centre is within ``reach_m[i]`` ``(k,)`` [m] of
+    ``centres_m[i]`` ``(k, 2)`` [m] (a centre within ``r`` of a point is at most ``ceil(r / res)`` cells
+    from the point's cell on each axis), within the grid."""
+    pts = np.asarray(centres_m, dtype=float).reshape(-1, 2)
+    reach = np.asarray(reach_m, dtype=float).reshape(-1)
+    if pts.shape[0] == 0 or reach.shape != (pts.shape[0],) or not np.all(np.isfinite(reach) & (reach >= 0)):
+        raise ConfigError(f"must be one finite reach >= 0 per centre, got {reach_m!r}", "reach_m")
+    if not np.all(np.isfinite(pts)):
+        raise ConfigError(f"must be finite, got {centres_m!r}", "centres_m")
+    ixy = geometry.world_to_cell(pts)
+    span = np.ceil(reach / geometry.resolution_m).astype(np.int64)[:, None]
+    (x0, y0), (x1, y1) = np.min(ixy - span, axis=0), np.max(ixy + span, axis=0) + 1
+    y0, x0 = min(max(int(y0), 0), geometry.ny - 1), min(max(int(x0), 0), geometry.nx - 1)
+    return (y0, max(min(int(y1), geometry.ny), y0 + 1), x0, max(min(int(x1), geometry.nx), x0 + 1))
+
+
+def widened(window: Window | None, geometry: GridGeometry) -> Window | None:
+    """``window`` widened by :data:`WINDOW_SLACK` cells on each side, its edges rounded out to multiples of
+    :data:`WINDOW_BLOCK` cells, within the grid (None stays None): the window a graph is built over, so
+    that a robot moving inside it keeps its graph for a while."""
+    if window is None:
+        return None
+    y0, y1, x0, x1 = _checked_window(window, geometry)
+    b, m = WINDOW_BLOCK, WINDOW_SLACK
+    return (max((y0 - m) // b * b, 0), min(-(-(y1 + m) // b) * b, geometry.ny),
+            max((x0 - m) // b * b, 0), min(-(-(x1 + m) // b) * b, geometry.nx))
+
+
 def _graph_digest(free: np.ndarray, resolution_m: float) -> int:
     """:attr:`FreeSpaceGraph.digest` of the graph over the free mask ``free`` ``(ny, nx)``."""
     h = hashlib.blake2b(digest_size=8)
@@ -408,18 +487,21 @@ class GraphCache:
     def __reduce__(self):
         return GraphCache, ()  # a memo: a copy (pickled, deep-copied) starts empty
 
-    def graph(self, states: np.ndarray, geometry: GridGeometry) -> FreeSpaceGraph:
-        """The graph over ``states == FREE``: the one another robot uses if its free cells are the same."""
+    def graph(self, states: np.ndarray, geometry: GridGeometry, window: Window | None = None) -> FreeSpaceGraph:
+        """The graph over ``states == FREE`` (inside ``window``): the one another robot uses if its nodes are
+        the same."""
         states = np.asarray(states)
         if states.shape != geometry.shape:
             raise ConfigError(f"have shape {states.shape}, geometry says {geometry.shape}", "states")
-        free = states == FREE
+        y0, y1, x0, x1 = _checked_window(window, geometry)
+        free = np.zeros(geometry.shape, dtype=bool)
+        free[y0:y1, x0:x1] = states[y0:y1, x0:x1] == FREE
         key = _graph_digest(free, geometry.resolution_m)
         graph = self._graphs.get(key)
         if graph is not None and graph.geometry == geometry and np.array_equal(graph.free, free):
             graph._users += 1
             return graph
-        graph = FreeSpaceGraph(states, geometry)
+        graph = FreeSpaceGraph(states, geometry, window)
         graph._digest = key
         self._graphs[key] = graph
         return graph

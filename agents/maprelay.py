@@ -36,20 +36,20 @@ class KnownMap:
     def copy(self) -> KnownMap:
         return KnownMap(self.states.copy(), self.learned_seq.copy(), self.seq, dict(self.sent_seq))
 
-    def integrate(self, cells: np.ndarray, states: np.ndarray) -> bool:
-        """Grow-only union with cells ``cells`` (flat) in ``states``: whether the map changed."""
+    def integrate(self, cells: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Grow-only union with cells ``cells`` (flat) in ``states``: the flat cells that changed (none: empty)."""
         if cells.size == 0:
-            return False
+            return _NO_CELLS
         flat = self.states.reshape(-1)
         old = flat[cells]
         new = np.where(old == UNKNOWN, states, np.maximum(old, states))
         changed = new != old
         if not changed.any():
-            return False
+            return _NO_CELLS
         flat[cells[changed]] = new[changed]
         self.seq += 1
         self.learned_seq[cells[changed]] = self.seq
-        return True
+        return cells[changed]
 
     def send_to(self, link: int) -> tuple[int, int]:
         """``(mark, before)``: the delta for ``link`` is every cell learned after ``mark`` (``mark == seq``:

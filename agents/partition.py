@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.geodesic import FreeSpaceGraph
+from agents.geodesic import FreeSpaceGraph, Window, window_around
 from protocol.errors import ConfigError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 
@@ -245,6 +245,49 @@ def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, 
                         own_limit_m=float(limits_m[0]))
 
 
+def horizon_window(states: np.ndarray, geometry: GridGeometry, points_m: np.ndarray, radii_m: np.ndarray,
+                   horizon_m: float, tie_tol_m2: float = DEFAULT_TIE_TOL_M2) -> Window | None:
+    """The part of the grid :func:`power_diagram` with horizon ``H`` searches, as a graph window.
+
+    Generator ``j`` at ``points_m[j]`` snaps to the known free cell nearest
+    to it, at most ``s_j`` away (the cell it is in, or one found in a box
+    around it), and its field is searched to
+    ``L_j = sqrt(H^2 + r_j^2 + 2 tie_tol)``; every node a path of that
+    length reaches is within ``L_j`` of the node in a straight line. So a
+    graph whose window holds every cell within ``s_j + L_j`` of each point
+    (:func:`agents.geodesic.window_around`) gives the diagram of the whole
+    known map, bit for bit (see :class:`agents.geodesic.FreeSpaceGraph`).
+    None: no horizon, or no known free cell (the whole grid).
+    """
+    pts = np.asarray(points_m, dtype=float).reshape(-1, 2)
+    radii, _ = _check_radii_ids(pts.shape[0], radii_m, None)
+    _check_tol(tie_tol_m2)
+    if math.isinf(horizon_m):
+        return None
+    snap_m = np.array([_nearest_free_within_m(states, geometry, q) for q in pts])
+    if not np.all(np.isfinite(snap_m)):
+        return None
+    return window_around(pts, snap_m + np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2), geometry)
+
+
+def _nearest_free_within_m(states: np.ndarray, geometry: GridGeometry, point_m: np.ndarray) -> float:
+    """A bound [m] on the distance from ``point_m`` to the centre of the known free cell nearest to it
+    (inf: none is known): half a cell's diagonal in a free cell, else that of the least box of cells
+    around its cell, of half-width 1, 2, 4, ..., that holds a free cell."""
+    g = geometry
+    ix, iy = (int(v) for v in g.world_to_cell(point_m))
+    if 0 <= ix < g.nx and 0 <= iy < g.ny and states[iy, ix] == FREE:
+        return g.resolution_m * math.sqrt(0.5)
+    r = 1
+    while True:
+        box = states[max(iy - r, 0) : max(iy + r + 1, 0), max(ix - r, 0) : max(ix + r + 1, 0)]
+        if (box == FREE).any():  # a free cell within r cells on each axis: its centre within (r + 1/2) cells
+            return g.resolution_m * (r + 0.5) * math.sqrt(2.0)
+        if r > max(g.nx, g.ny) + abs(ix) + abs(iy):
+            return math.inf
+        r *= 2
+
+
 _EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by euclidean_power_owner (8 MB)
 
 
@@ -318,6 +361,10 @@ class PowerPartition:
 
     def diagram(self, graph: FreeSpaceGraph, sites, radii_m: np.ndarray) -> PowerDiagram:
         return power_diagram(graph, sites.poses_m, radii_m, sites.ids, horizon_m=self.config.cell_horizon_m)
+
+    def window(self, states: np.ndarray, geometry: GridGeometry, sites, radii_m: np.ndarray) -> Window | None:
+        """The graph window ``diagram`` needs (:func:`horizon_window`; None: the whole known map)."""
+        return horizon_window(states, geometry, sites.poses_m, radii_m, self.config.cell_horizon_m)
 
 
 class NuscPowerPartition(PowerPartition):

@@ -69,16 +69,42 @@ def frontier_density(frontier_in_cell: np.ndarray, geometry: GridGeometry, bandw
                                    truncate=4.0)
 
 
+def cell_box(own: np.ndarray, margin: int) -> tuple[slice, slice] | None:
+    """The rows and columns of the cells of ``own`` ``(ny, nx)``, widened by ``margin`` cells within the
+    grid (None: no cell)."""
+    rows, cols = np.flatnonzero(own.any(axis=1)), np.flatnonzero(own.any(axis=0))
+    if rows.size == 0:
+        return None
+    return (slice(max(int(rows[0]) - margin, 0), int(rows[-1]) + margin + 1),
+            slice(max(int(cols[0]) - margin, 0), int(cols[-1]) + margin + 1))
+
+
+def cell_frontier(states: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """``frontier_mask(states) & own``, worked out on the cells around ``own`` only (the same cells)."""
+    out = np.zeros(own.shape, dtype=bool)
+    box = cell_box(own, 1)  # (a cell's 4-neighbours are inside)
+    if box is not None:
+        out[box] = frontier_mask(states[box]) & own[box]
+    return out
+
+
 def frontier_goal(own: np.ndarray, frontier_in_cell: np.ndarray, geometry: GridGeometry,
                   bandwidth_m: float, on_frontier: bool = False) -> np.ndarray:
     """Eq. (9): the cell centre [m] of P_i where the frontier density is highest (lowest flat index on ties).
 
     ``on_frontier``: the maximum over the frontier points of P_i only (``RobotConfig.explore_goal``).
+    The density is worked out on the cells within the kernel's reach of P_i
+    (``frontier_in_cell`` lies in P_i, so the rest adds zeros): the same
+    values as over the whole grid, and the same argmax, in the same order.
     """
-    rho = frontier_density(frontier_in_cell, geometry, bandwidth_m)
-    rho = np.where(own & frontier_in_cell if on_frontier else own, rho, -np.inf)
-    flat = int(np.argmax(rho))
-    return geometry.cell_to_world(geometry.unflat(flat))
+    reach = int(4.0 * bandwidth_m / geometry.resolution_m + 0.5) + 1  # past gaussian_filter's truncate=4 radius
+    box = cell_box(own, reach)
+    if box is None:  # (no cell: as np.argmax of all -inf)
+        return geometry.cell_to_world(geometry.unflat(0))
+    rho = frontier_density(frontier_in_cell[box], geometry, bandwidth_m)
+    rho = np.where(own[box] & frontier_in_cell[box] if on_frontier else own[box], rho, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(rho)), rho.shape)  # row-major in the box: the grid's flat order
+    return geometry.cell_to_world(np.array([ix + box[1].start, iy + box[0].start]))
 
 
 def _cell_subgraph(graph: FreeSpaceGraph, own: np.ndarray):
@@ -215,7 +241,7 @@ class PaperPlanner:
 
     def plan(self, view: PlanInput) -> Plan:
         cfg, g, own = self.config, view.geometry, view.cell
-        frontier_in_cell = frontier_mask(view.states) & own
+        frontier_in_cell = cell_frontier(view.states, own)
         has_frontier = bool(frontier_in_cell.any())
         if has_frontier:
             beta_m = frontier_distance(view.distance_m, frontier_in_cell)

@@ -15,12 +15,14 @@ that is meant to change results, a named bug fix, and say so in its commit);
 
 from __future__ import annotations
 
-import hashlib
-import json
-import sys
-from pathlib import Path
+import protocol  # noqa: F401  (first: it holds numpy's SIMD dispatch below AVX-512, as every scout process does)
 
-import numpy as np
+import hashlib  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 from agents.core import RobotCore
 from agents.geodesic import GraphCache
@@ -32,15 +34,20 @@ from world.sim import World
 
 FILE = Path(__file__).parent / "data" / "fingerprints.json"
 
-#: name -> (mission overrides, robot overrides[, kills]). The paper mission while it explores, a small
-#: building explored early, whose late steps share distance fields (the steady state), and one whose
-#: robots die inside their steps (kills as ``--fault kill:ROBOT@STEP`` does them in memory: steps tried
-#: again, mirrors taken over).
+#: name -> (mission overrides, robot overrides[, kills[, world overrides]]). The paper mission while it
+#: explores, a small building explored early, whose late steps share distance fields (the steady state),
+#: one whose robots die inside their steps (kills as ``--fault kill:ROBOT@STEP`` does them in memory:
+#: steps tried again, mirrors taken over), and a spread fleet with a cell horizon whose graphs cover
+#: their robots' neighbourhoods (``scout bench scale``'s fleet, small).
 MISSIONS = {
     "paper-20-robots": (dict(map="paper", robots=20, targets=20, duration_s=30.0, seed=0), {}),
     "procedural-6-robots": (dict(map="procedural:3", robots=6, targets=6, duration_s=130.0, seed=2), {}),
     "procedural-6-robots-two-killed": (dict(map="procedural:3", robots=6, targets=6, duration_s=60.0, seed=5), {},
                                        [(2, 17), (4, 31)]),
+    "spread-20-robots-horizon": (dict(map="procedural:1:120x120", robots=20, targets=20, duration_s=40.0, seed=4,
+                                      deployment="spread"),
+                                 dict(link_discovery="radio", cell_horizon_m=12.0, link_range_m=16.0), [],
+                                 dict(radio_range_m=16.0, start_radio_range_m=32.0)),
 }
 
 
@@ -51,7 +58,8 @@ def _update(h, *arrays) -> None:
         h.update(a.tobytes())
 
 
-def mission_fingerprint(mission: dict, robot: dict | None = None, kills: list = (), shared: bool = False) -> list[str]:
+def mission_fingerprint(mission: dict, robot: dict | None = None, kills: list = (), world: dict | None = None,
+                        shared: bool = False) -> list[str]:
     """The per-step digests (hex) of the in-memory mission with these scenario overrides.
 
     ``kills``: ``(robot, step)`` pairs, each killed at a moment inside its step
@@ -59,7 +67,7 @@ def mission_fingerprint(mission: dict, robot: dict | None = None, kills: list = 
     :class:`~agents.geodesic.GraphCache` (as the in-memory engine's do); else
     each has its own, as a robot alone in its process.
     """
-    sc = scen.with_overrides(scen.Scenario(), mission=mission, robot=robot or {})
+    sc = scen.with_overrides(scen.Scenario(), mission=mission, robot=robot or {}, world=world or {})
     sc, _ = scen.resolve_map(sc)
     m = sc.mission
     grid = load_map(m.map, m.resolution_m, m.start_m)

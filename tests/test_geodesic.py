@@ -593,3 +593,39 @@ def test_a_limited_search_is_exact_to_its_limit_and_its_paths_are_the_whole_sear
         np.testing.assert_array_equal(path, full)
     else:
         assert path is None
+
+
+def test_a_windowed_graph_is_the_whole_graph_restricted_to_the_window():
+    from agents.geodesic import widened, window_around, window_holds
+
+    rng = np.random.default_rng(7)
+    states = np.where(rng.random((30, 40)) < 0.25, OCCUPIED, FREE).astype(np.int8)
+    g = GridGeometry(0.5, (-3.0, 2.0), states.shape)
+    whole = FreeSpaceGraph(states, g)
+    part = FreeSpaceGraph(states, g, (5, 21, 9, 33))
+    assert part.window == (5, 21, 9, 33)
+    inside = np.zeros(states.shape, bool)
+    inside[5:21, 9:33] = True
+    np.testing.assert_array_equal(part.free, (states == FREE) & inside)
+    np.testing.assert_array_equal(part.flat_of_node, np.flatnonzero(part.free))
+    # the edges among the window's nodes, and no others
+    keep = whole.node_of_flat[part.flat_of_node]
+    sub = whole.csr[keep][:, keep]
+    assert (sub != part.csr).nnz == 0
+    assert part.digest == FreeSpaceGraph(np.where(inside, states, OCCUPIED), g).digest
+    assert part.touches(np.array([5 * 40 + 9])) and not part.touches(np.array([4 * 40 + 9, 21 * 40 + 20, 6 * 40 + 8]))
+    for bad in ((0, 0, 0, 5), (-1, 4, 0, 5), (0, 31, 0, 5), (3, 2, 0, 5)):
+        with pytest.raises(ConfigError, match="window"):
+            FreeSpaceGraph(states, g, bad)
+    # window_around: every cell whose centre is within reach; widened keeps it and rounds to blocks
+    centres, reach = np.array([[2.2, 9.9], [8.0, 4.1]]), np.array([2.4, 1.0])
+    w = window_around(centres, reach, g)
+    cell_centres = g.centres_m().reshape(-1, 2)
+    within = np.zeros(states.size, bool)
+    for c, r in zip(centres, reach):
+        within |= np.hypot(*(cell_centres - c).T) <= r
+    iy, ix = np.divmod(np.flatnonzero(within), g.nx)
+    assert w[0] <= iy.min() and iy.max() < w[1] and w[2] <= ix.min() and ix.max() < w[3]
+    wide = widened(w, g)
+    assert window_holds(wide, w, g) and not window_holds(w, None, g) and window_holds((0, 30, 0, 40), None, g)
+    assert all(v % 16 == 0 or v in (30, 40) for v in wide)

@@ -332,3 +332,60 @@ def test_with_a_horizon_only_unknown_cells_near_the_robot_get_a_euclidean_owner(
     assert (near[~box & unknown] == -1).all()
     # Known free cells: the diagram's (its ball), never the Euclidean rule.
     np.testing.assert_array_equal(near[states == FREE], diagram.owner[states == FREE])
+
+
+big_maps = st.builds(random_map, seed=st.integers(0, 2**32 - 1), ny=st.integers(1, 40), nx=st.integers(1, 40),
+                     density=st.floats(0.0, 0.45), door_wall=st.booleans())
+
+
+@settings(max_examples=80, deadline=None)
+@given(states=big_maps, seed=st.integers(0, 2**32 - 1), horizon_m=st.floats(0.5, 8.0), off_free=st.booleans())
+def test_a_graph_over_the_horizon_window_gives_the_same_diagram_and_paths_bit_for_bit(
+        states, seed, horizon_m, off_free):
+    """A robot with a horizon builds its graph over horizon_window's cells only: its diagram, its own field
+    and its path tree are those of the whole known map's graph, to the bit. Generators may stand in cells
+    that are not known free (a link's cell this robot has not seen): they snap to the nearest free cell."""
+    from agents.geodesic import window_holds
+    from agents.partition import horizon_window
+
+    if not np.any(states == FREE):
+        return
+    graph, pts, radii, ids = _setup(states, seed, k_max=6)
+    g = graph.geometry
+    if off_free:  # move the links anywhere on the grid
+        rng = np.random.default_rng(seed + 1)
+        pts[1:] = np.asarray(g.origin_m) + rng.uniform(0.0, 1.0, (len(pts) - 1, 2)) * np.array([g.nx, g.ny])
+    window = horizon_window(states, g, pts, radii, horizon_m)
+    local = FreeSpaceGraph(states, g, window)
+    assert window_holds(local.window, window, g)
+    whole = power_diagram(graph, pts, radii, ids, horizon_m=horizon_m)
+    near = power_diagram(local, pts, radii, ids, horizon_m=horizon_m)
+    np.testing.assert_array_equal(near.owner, whole.owner)
+    np.testing.assert_array_equal(near.own_field_m, whole.own_field_m)
+    assert near.own_limit_m == whole.own_limit_m
+    np.testing.assert_array_equal(graph.flat_of_node[graph.snap(pts)], local.flat_of_node[local.snap(pts)])
+    # the path tree the robot follows, as flat cells
+    node_w, node_l = graph.snap(pts[:1])[0], local.snap(pts[:1])[0]
+    d_w, p_w = graph.limited_tree(node_w, whole.own_limit_m)
+    d_l, p_l = local.limited_tree(node_l, near.own_limit_m)
+    reached = np.flatnonzero(np.isfinite(d_w))
+    np.testing.assert_array_equal(graph.flat_of_node[reached], local.flat_of_node[np.flatnonzero(np.isfinite(d_l))])
+    has = p_w[reached] >= 0
+    np.testing.assert_array_equal(graph.flat_of_node[p_w[reached][has]],
+                                  local.flat_of_node[p_l[np.isfinite(d_l)][has]])
+
+
+def test_the_horizon_window_is_the_neighbourhood_not_the_building():
+    from agents.partition import horizon_window
+
+    states = np.full((200, 300), FREE, dtype=np.int8)
+    g = GridGeometry(0.5, (0.0, 0.0), states.shape)
+    pts, radii = np.array([[60.2, 50.1], [66.0, 50.0], [55.0, 58.0]]), np.array([1.0, 3.0, 0.0])
+    y0, y1, x0, x1 = horizon_window(states, g, pts, radii, 8.0)
+    # every generator's ball: x from 55 - 8 to 66 + sqrt(64 + 9), y from 50 - sqrt(64 + 9) to 58 + 8 [m]
+    assert x0 * 0.5 <= 55.0 - 8.0 and x1 * 0.5 >= 66.0 + math.sqrt(73.0)
+    assert y0 * 0.5 <= 50.0 - math.sqrt(73.0) and y1 * 0.5 >= 58.0 + 8.0
+    assert (x1 - x0) * (y1 - y0) < 0.06 * states.size  # (58 x 52 of 300 x 200 cells)
+    assert horizon_window(states, g, pts, radii, math.inf) is None
+    assert horizon_window(np.full((4, 4), UNKNOWN, np.int8), GridGeometry(1.0, (0.0, 0.0), (4, 4)),
+                          pts[:1] / 20, radii[:1], 8.0) is None
