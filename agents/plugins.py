@@ -84,7 +84,8 @@ class PlanInput:
     geometry: GridGeometry
     states: np.ndarray  # the explored map: protocol.grid UNKNOWN / FREE / OCCUPIED (int8)
     cell: np.ndarray  # P_i: the known free cells of its power cell (bool)
-    graph: FreeSpaceGraph  # the known free space (8-connected, geodesic distances)
+    graph: FreeSpaceGraph  # the known free space (8-connected, geodesic distances); inside its window only
+    # when the partition names one (Partition.window: a cell horizon), which holds P_i and its searches
     distance_m: np.ndarray  # geodesic distance from q_i to every cell [m] (inf: not reachable)
     neighbours: tuple[NeighbourPlan, ...]  # N_i, in id order
     config: RobotConfig
@@ -138,6 +139,12 @@ class Partition(Protocol):
     ``owner`` holds ``sites.ids`` (or -1) on the grid, and its
     ``own_field_m`` is the geodesic distance from site 0 (the robot) on
     ``graph``, which the planner and the path to the goal use.
+
+    A partition may also define ``window(states, geometry, sites, radii_m)``:
+    the cells (``(y0, y1, x0, x1)``, :class:`agents.geodesic.FreeSpaceGraph`)
+    its diagram searches, or None for the whole known map; the core then
+    builds the graph over that window only. Without it the graph covers the
+    whole known map.
     """
 
     def radii_m(self, sites: Sites) -> np.ndarray: ...
