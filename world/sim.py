@@ -123,8 +123,9 @@ class World:
         q = self.poses_m[robot]
         start = self.config.start_radio_range_m
         r2 = (self.config.radio_range_m if self.step > 0 or start is None else start) ** 2
-        return np.array([j for j in self.robots if j != robot and np.sum((self.poses_m[j] - q) ** 2) <= r2],
-                        dtype=np.int32)
+        ids = np.array(self.robots, dtype=np.int32)
+        d2 = np.sum((np.array([self.poses_m[j] for j in ids.tolist()]) - q) ** 2, axis=1)  # (one call, not one a robot)
+        return ids[(d2 <= r2) & (ids != robot)]
 
     def reading(self, robot: int) -> SensorReading:
         """The sensor reading robot ``robot`` gets at the current step."""
