@@ -457,10 +457,10 @@ class RobotCore:
 
     # ----------------------------------------------------------------- map
     def _integrate(self, cells: np.ndarray, states: np.ndarray) -> None:
-        """Grow-only union into the known map; a change inside the free-space graph's window drops the graph
-        (rebuilt when needed)."""
-        changed = self.k.map.integrate(cells, states)
-        if changed.size and self.k.graph is not None and self.k.graph.touches(changed):
+        """Grow-only union into the known map; a cell that became (or stopped being) free inside the free-space
+        graph's window drops the graph (rebuilt when needed)."""
+        freed = self.k.map.integrate(cells, states)
+        if freed.size and self.k.graph is not None and self.k.graph.touches(freed):
             self.k.graph = None
 
     # ------------------------------------------------- the step's phases
@@ -643,7 +643,8 @@ class RobotCore:
         k.dist_self, k.dist_self_limit_m = diagram.own_field_m, diagram.own_limit_m
         k.owner = cell_owners(diagram, k.map.states, k.filter.held, self.geometry, sites.ids, sites.poses_m, radii,
                               cfg.cell_horizon_m)
-        pairs = adjacent_pairs(diagram.owner)  # (a, b): cells of a and b share an edge
+        y0, y1, x0, x1 = graph.window  # (the diagram owns no cell outside its graph's window)
+        pairs = adjacent_pairs(diagram.owner[y0:y1, x0:x1])  # (a, b): cells of a and b share an edge
         k.links.neighbours = {b for a, b in pairs if a == self.id} & k.links.links
         if cur.step == 0 and not k.filter.held.any():
             k.filter.take_initial(k.owner, self.id)

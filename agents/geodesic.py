@@ -115,27 +115,27 @@ class FreeSpaceGraph:
         self.flat_of_node = flat_of_node
         self.node_of_flat = node_of_flat
 
-        # Node ids on the window padded by one non-free ring, so shifts never wrap (nor leave the window).
+        # Node ids on the window padded by one non-free ring, so neighbours never wrap (nor leave the window).
         padded = np.full((wy + 2, wx + 2), -1, dtype=np.int32)
         padded[1:-1, 1:-1][inside] = np.arange(n, dtype=np.int32)  # (row-major: the order of local)
-
-        def shifted(dy: int, dx: int) -> np.ndarray:
-            return padded[1 + dy : 1 + dy + wy, 1 + dx : 1 + dx + wx]
-
-        # neighbour[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge.
-        neighbour = np.empty((n, 8), dtype=np.int32)
+        flat_padded, pw = padded.reshape(-1), wx + 2
+        at = (local // wx + 1) * pw + local % wx + 1  # each node's place in the padded window
+        # toward[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge (and for d = 8).
+        toward = np.full((n, 9), -1, dtype=np.int32)
         for d, (dy, dx) in enumerate(_OFFSETS):
-            nb = shifted(dy, dx)
+            if not (dy and dx):
+                toward[:, d] = flat_padded[at + (dy * pw + dx)]
+        for d, (dy, dx) in enumerate(_OFFSETS):
             if dy and dx:  # diagonal: both cut-past axial cells must be free
-                nb = np.where((shifted(dy, 0) >= 0) & (shifted(0, dx) >= 0), nb, -1)
-            neighbour[:, d] = nb.reshape(-1)[local]
-        valid = neighbour >= 0
+                cut_past = (toward[:, _OFFSETS.index((dy, 0))] >= 0) & (toward[:, _OFFSETS.index((0, dx))] >= 0)
+                toward[:, d] = np.where(cut_past, flat_padded[at + (dy * pw + dx)], -1)
         # Row-major selection keeps rows grouped and columns increasing.
+        edge = np.flatnonzero(toward.reshape(-1) >= 0)
         indptr = np.zeros(n + 1, dtype=np.int32)
-        np.cumsum(np.bitwise_count(valid.view(np.uint64).reshape(-1)), out=indptr[1:])
-        data = np.broadcast_to(_code_lengths_m(geometry.resolution_m)[:8], (n, 8))[valid]
-        self.csr = csr_array((data, neighbour[valid], indptr), shape=(n, n))
-        self.node_toward = np.concatenate([neighbour, np.full((n, 1), -1, dtype=np.int32)], axis=1)
+        np.cumsum(np.count_nonzero(toward >= 0, axis=1), out=indptr[1:])
+        data = _code_lengths_m(geometry.resolution_m)[edge % 9]
+        self.csr = csr_array((data, toward.reshape(-1)[edge], indptr), shape=(n, n))
+        self.node_toward = toward
         self.node_toward.flags.writeable = False
         self._centres_m: np.ndarray | None = None
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).

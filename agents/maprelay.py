@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.grid import UNKNOWN, GridGeometry
+from protocol.grid import FREE, UNKNOWN, GridGeometry
 
 _NO_CELLS = np.zeros(0, dtype=np.int64)
 _NO_CELLS.flags.writeable = False
@@ -37,7 +37,8 @@ class KnownMap:
         return KnownMap(self.states.copy(), self.learned_seq.copy(), self.seq, dict(self.sent_seq))
 
     def integrate(self, cells: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """Grow-only union with cells ``cells`` (flat) in ``states``: the flat cells that changed (none: empty)."""
+        """Grow-only union with cells ``cells`` (flat) in ``states``. Returns the flat cells that became free or
+        stopped being free (what a free-space graph depends on; an unknown cell found occupied is not one)."""
         if cells.size == 0:
             return _NO_CELLS
         flat = self.states.reshape(-1)
@@ -49,7 +50,7 @@ class KnownMap:
         flat[cells[changed]] = new[changed]
         self.seq += 1
         self.learned_seq[cells[changed]] = self.seq
-        return cells[changed]
+        return cells[changed & ((new == FREE) | (old == FREE))]
 
     def send_to(self, link: int) -> tuple[int, int]:
         """``(mark, before)``: the delta for ``link`` is every cell learned after ``mark`` (``mark == seq``:

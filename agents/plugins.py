@@ -142,9 +142,9 @@ class Partition(Protocol):
 
     A partition may also define ``window(states, geometry, sites, radii_m)``:
     the cells (``(y0, y1, x0, x1)``, :class:`agents.geodesic.FreeSpaceGraph`)
-    its diagram searches, or None for the whole known map; the core then
-    builds the graph over that window only. Without it the graph covers the
-    whole known map.
+    its diagram searches and owns, or None for the whole known map; the core
+    then builds the graph over that window only (and looks for cell
+    neighbours inside it). Without it the graph covers the whole known map.
     """
 
     def radii_m(self, sites: Sites) -> np.ndarray: ...
