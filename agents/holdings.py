@@ -183,7 +183,10 @@ class GridPhd:
             cells = np.asarray(h.handoff_cells, dtype=np.int64)
             np.add.at(self.weights, cells, np.asarray(h.handoff_weights))
             self.held[cells] = True
-        occupied = states.reshape(-1) == OCCUPIED
+        # Occupied cells drop their mass: looked for among the cells with mass or held (elsewhere there is
+        # nothing to drop), not over the map, whose walls are a fifth of its cells.
+        carry = np.flatnonzero(self.held | (self.weights != 0.0))
+        occupied = carry[states.reshape(-1)[carry] == OCCUPIED]
         self.weights[occupied] = 0.0
         self.held[occupied] = False
         born = self.birth_cells(states, owner_flat, me, {j: h.kept_cells for j, h, _ in updates}, self._kept)
