@@ -63,7 +63,7 @@ import numpy as np
 from agents import planner, plugins, step as protocol
 from agents.config import RobotConfig
 from agents.corrector import IteratedCorrector
-from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint, widened, window_holds
+from agents.geodesic import FreeSpaceGraph, GraphCache, next_waypoint, snap_window, widened, window_holds
 from agents.holdings import ESTIMATE_HALO_M, Mirror, in_sorted, mirror_holders, sorted_unique
 from agents.links import Links, Peer, introductions, update_links
 from agents.maprelay import KnownMap
@@ -543,8 +543,8 @@ class RobotCore:
         power diagram, this robot's node, and by ``field_format`` its
         shortest-path tree, compact (``FreeSpaceGraph.tree_code``, as uint8)
         or its field (the other one empty); or ``(0, -1, empty, empty)`` when
-        this step's reading changed the map (the graph is rebuilt later;
-        while exploring, maps change every step). The field is the one the
+        this step's reading made or unmade a free cell (the graph is rebuilt
+        later; while exploring, that happens every step). The field is the one the
         power diagram of this step uses for this robot, so computing it here
         costs nothing extra unless a link's map delta changes the map again.
         """
@@ -739,7 +739,10 @@ class RobotCore:
         k.planner_wire = plugins.packed("planner", self.planner, plan.payload)
         k.beta_m, k.strategy, k.planner_payload = plan.beta_m, int(plan.strategy), plan.payload
         k.goal_m = np.asarray(plan.goal_m, dtype=float)
-        return next_waypoint(k.graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self,
+        graph = k.graph
+        if not window_holds(graph.window, snap_window(k.map.states, self.geometry, k.goal_m), self.geometry):
+            graph = self.graphs.graph(k.map.states, self.geometry)  # (a plug-in's goal far from its cell)
+        return next_waypoint(graph, k.pose_m, k.goal_m, cfg.max_speed_mps * cfg.dt_s, k.dist_self,
                              k.dist_self_limit_m)
 
     # --------------------------------------------------- ESTIMATES: then

@@ -446,6 +446,31 @@ def window_around(centres_m: np.ndarray, reach_m: np.ndarray, geometry: GridGeom
     return (y0, max(min(int(y1), geometry.ny), y0 + 1), x0, max(min(int(x1), geometry.nx), x0 + 1))
 
 
+def nearest_free_within_m(states: np.ndarray, geometry: GridGeometry, point_m: np.ndarray) -> float:
+    """A bound [m] on the distance from ``point_m`` to the centre of the known free cell nearest to it
+    (inf: none is known): half a cell's diagonal in a free cell, else that of the least box of cells
+    around its cell, of half-width 1, 2, 4, ..., that holds a free cell."""
+    g = geometry
+    ix, iy = (int(v) for v in g.world_to_cell(point_m))
+    if 0 <= ix < g.nx and 0 <= iy < g.ny and states[iy, ix] == FREE:
+        return g.resolution_m * math.sqrt(0.5)
+    r = 1
+    while True:
+        box = states[max(iy - r, 0) : max(iy + r + 1, 0), max(ix - r, 0) : max(ix + r + 1, 0)]
+        if (box == FREE).any():  # a free cell within r cells on each axis: its centre within (r + 1/2) cells
+            return g.resolution_m * (r + 0.5) * math.sqrt(2.0)
+        if r > max(g.nx, g.ny) + abs(ix) + abs(iy):
+            return math.inf
+        r *= 2
+
+
+def snap_window(states: np.ndarray, geometry: GridGeometry, point_m: np.ndarray) -> Window | None:
+    """The least window that holds every known free cell the finite point ``point_m`` [m] can snap to
+    (:meth:`FreeSpaceGraph.snap`); None (the whole grid) when no cell is known free."""
+    s = nearest_free_within_m(states, geometry, point_m)
+    return None if math.isinf(s) else window_around(np.reshape(point_m, (1, 2)), np.array([s]), geometry)
+
+
 def widened(window: Window | None, geometry: GridGeometry) -> Window | None:
     """``window`` widened by :data:`WINDOW_SLACK` cells on each side, its edges rounded out to multiples of
     :data:`WINDOW_BLOCK` cells, within the grid (None stays None): the window a graph is built over, so

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.geodesic import FreeSpaceGraph, Window, window_around
+from agents.geodesic import FreeSpaceGraph, Window, nearest_free_within_m, window_around
 from protocol.errors import ConfigError
 from protocol.grid import FREE, OCCUPIED, UNKNOWN, GridGeometry
 
@@ -264,28 +264,10 @@ def horizon_window(states: np.ndarray, geometry: GridGeometry, points_m: np.ndar
     _check_tol(tie_tol_m2)
     if math.isinf(horizon_m):
         return None
-    snap_m = np.array([_nearest_free_within_m(states, geometry, q) for q in pts])
+    snap_m = np.array([nearest_free_within_m(states, geometry, q) for q in pts])
     if not np.all(np.isfinite(snap_m)):
         return None
     return window_around(pts, snap_m + np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2), geometry)
-
-
-def _nearest_free_within_m(states: np.ndarray, geometry: GridGeometry, point_m: np.ndarray) -> float:
-    """A bound [m] on the distance from ``point_m`` to the centre of the known free cell nearest to it
-    (inf: none is known): half a cell's diagonal in a free cell, else that of the least box of cells
-    around its cell, of half-width 1, 2, 4, ..., that holds a free cell."""
-    g = geometry
-    ix, iy = (int(v) for v in g.world_to_cell(point_m))
-    if 0 <= ix < g.nx and 0 <= iy < g.ny and states[iy, ix] == FREE:
-        return g.resolution_m * math.sqrt(0.5)
-    r = 1
-    while True:
-        box = states[max(iy - r, 0) : max(iy + r + 1, 0), max(ix - r, 0) : max(ix + r + 1, 0)]
-        if (box == FREE).any():  # a free cell within r cells on each axis: its centre within (r + 1/2) cells
-            return g.resolution_m * (r + 0.5) * math.sqrt(2.0)
-        if r > max(g.nx, g.ny) + abs(ix) + abs(iy):
-            return math.inf
-        r *= 2
 
 
 _EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by euclidean_power_owner (8 MB)

@@ -103,6 +103,8 @@ def frontier_goal(own: np.ndarray, frontier_in_cell: np.ndarray, geometry: GridG
         return geometry.cell_to_world(geometry.unflat(0))
     rho = frontier_density(frontier_in_cell[box], geometry, bandwidth_m)
     rho = np.where(own[box] & frontier_in_cell[box] if on_frontier else own[box], rho, -np.inf)
+    if not np.any(rho > -np.inf):  # (no frontier point in the cell: as np.argmax of all -inf)
+        return geometry.cell_to_world(geometry.unflat(0))
     iy, ix = np.unravel_index(int(np.argmax(rho)), rho.shape)  # row-major in the box: the grid's flat order
     return geometry.cell_to_world(np.array([ix + box[1].start, iy + box[0].start]))
 

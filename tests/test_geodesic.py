@@ -629,3 +629,23 @@ def test_a_windowed_graph_is_the_whole_graph_restricted_to_the_window():
     wide = widened(w, g)
     assert window_holds(wide, w, g) and not window_holds(w, None, g) and window_holds((0, 30, 0, 40), None, g)
     assert all(v % 16 == 0 or v in (30, 40) for v in wide)
+
+
+def test_a_goal_whose_nearest_free_cell_is_outside_the_window_is_not_snapped_inside_it():
+    # A plug-in planner may give a goal far from the robot's cell: its nearest known free cell (where the
+    # whole map's graph snaps it) can lie outside a horizon window, and the core then paths on the whole map.
+    from agents.geodesic import snap_window, window_holds
+    from agents.partition import horizon_window
+
+    states = np.full((10, 100), UNKNOWN, dtype=np.int8)
+    states[:, :8] = FREE
+    states[:, 60:] = FREE
+    g = GridGeometry(1.0, (0.0, 0.0), states.shape)
+    pose, goal = np.array([5.5, 5.5]), np.array([70.5, 5.5])
+    part = FreeSpaceGraph(states, g, horizon_window(states, g, pose[None], np.zeros(1), 4.0))
+    whole = FreeSpaceGraph(states, g)
+    assert not window_holds(part.window, snap_window(states, g, goal), g)
+    assert window_holds(part.window, snap_window(states, g, np.array([6.2, 3.0])), g)
+    field = whole.to_field(whole.limited_tree(int(whole.snap(pose[None])[0]), 4.0)[0])
+    np.testing.assert_array_equal(next_waypoint(whole, pose, goal, 1.0, field, 4.0), pose)  # unreachable: stay
+    assert snap_window(np.full((3, 3), UNKNOWN, np.int8), GridGeometry(1.0, (0.0, 0.0), (3, 3)), goal) is None

@@ -599,3 +599,11 @@ def test_power_radius_of_the_built_in_partitions():
     cfg = RobotConfig(nusc_radius_scale_m=10.0)
     assert NuscPowerPartition(cfg).radii_m(sites) == pytest.approx([4.0, 3.0, 0.0])  # r_i = |U_i| * scale
     assert VoronoiPartition(cfg).radii_m(sites).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_frontier_goal_on_frontier_without_a_frontier_point_in_the_cell_is_cell_zero_as_argmax_gives():
+    g = GridGeometry(1.0, (0.0, 0.0), (30, 30))
+    own, fr = np.zeros((30, 30), bool), np.zeros((30, 30), bool)
+    own[20, 20], fr[22, 20] = True, True  # (a frontier point outside the cell: not P_i's)
+    np.testing.assert_array_equal(frontier_goal(own, fr, g, 1.0, on_frontier=True), [0.5, 0.5])
+    np.testing.assert_array_equal(frontier_goal(own, fr, g, 1.0), [20.5, 20.5])
