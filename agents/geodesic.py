@@ -408,7 +408,7 @@ class FreeSpaceGraph:
 Window = tuple[int, int, int, int]
 
 #: A window is widened by this many cells on each side and its edges put on multiples of WINDOW_BLOCK
-#: cells (:func:`window_around`), so that a robot moving inside it keeps its graph for a while.
+#: cells (:func:`widened`), so that a robot moving inside it keeps its graph for a while.
 WINDOW_SLACK = 8
 WINDOW_BLOCK = 16
 

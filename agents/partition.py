@@ -205,6 +205,11 @@ def power_diagram(
     return _horizon_diagram(graph, pts, radii, id_arr, tie_tol_m2, horizon_m, owner)
 
 
+def _search_limits_m(radii: np.ndarray, horizon_m: float, tie_tol_m2: float) -> np.ndarray:
+    """How far each generator's field is searched with horizon ``H``: ``sqrt(H^2 + r_j^2 + 2 tie_tol)`` [m]."""
+    return np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2)
+
+
 def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, id_arr: np.ndarray,
                      tie_tol_m2: float, horizon_m: float, owner: np.ndarray) -> PowerDiagram:
     """:func:`power_diagram` with a horizon ``H``, one generator at a time (no ``(k, n_nodes)`` array).
@@ -216,7 +221,7 @@ def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, 
     are exact: the least rounded power, the lowest id among equal ones.
     """
     _check_tol(tie_tol_m2)
-    limits_m = np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2)
+    limits_m = _search_limits_m(radii, horizon_m, tie_tol_m2)
     nodes = graph.snap(pts)
     centres = graph.node_centres_m[nodes]
     apart_m = np.hypot(*(centres - centres[0]).T)  # a lower bound of every path between their nodes
@@ -267,7 +272,7 @@ def horizon_window(states: np.ndarray, geometry: GridGeometry, points_m: np.ndar
     snap_m = np.array([nearest_free_within_m(states, geometry, q) for q in pts])
     if not np.all(np.isfinite(snap_m)):
         return None
-    return window_around(pts, snap_m + np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2), geometry)
+    return window_around(pts, snap_m + _search_limits_m(radii, horizon_m, tie_tol_m2), geometry)
 
 
 _EUCLIDEAN_BLOCK = 1 << 20  # powers [m^2] computed at once by euclidean_power_owner (8 MB)
