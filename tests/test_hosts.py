@@ -140,7 +140,9 @@ set -u
 trap 'kill $(jobs -p) 2>/dev/null; wait' EXIT
 ip link set lo up || exit 77
 unshare -n sleep 600 & B=$!
-sleep 0.3
+# host B exists once its process has left A's network namespace (a busy machine can take a while)
+for _ in $(seq 300); do [ "$(readlink /proc/$B/ns/net)" != "$(readlink /proc/self/ns/net)" ] && break; sleep 0.1; done
+[ "$(readlink /proc/$B/ns/net)" != "$(readlink /proc/self/ns/net)" ] || exit 77
 ip link add va type veth peer name vb netns $B || exit 77
 ip addr add 10.77.0.1/24 dev va && ip link set va up || exit 77
 nsenter -t $B -n sh -c 'ip link set lo up && ip addr add 10.77.0.2/24 dev vb && ip link set vb up' || exit 77
@@ -166,17 +168,23 @@ def test_two_hosts_in_network_namespaces_give_the_same_results_as_one(tmp_path):
     probe = subprocess.run(["unshare", "-rn", "true"], capture_output=True)
     if probe.returncode != 0:
         pytest.skip(f"this machine does not allow unprivileged network namespaces: {probe.stderr.decode()[:200]}")
-    sc = _scenario()
+    # A robot that never comes is a stall the run reports (stall timeout + start-up allowance), well
+    # before the test gives up on the script.
+    sc = _scenario(stall_timeout_s=60.0)
     (tmp_path / "scenario.toml").write_text(sc.to_toml())
     local = run_mission(sc, tmp_path / "one-host", run_id="netns")
     env = {**os.environ, "PY": sys.executable, "D": str(tmp_path), "PYTHONPATH": str(Path(__file__).parents[1])}
-    done = subprocess.run(["unshare", "-rn", "bash", "-c", NETNS_SCRIPT], env=env, capture_output=True, timeout=300,
-                          cwd=Path(__file__).parents[1])
+    def logs() -> dict[str, str]:
+        return {f: (tmp_path / f).read_text()[-1500:] for f in ("run.log", "robots-2.log", "router-a.log",
+                                                                "router-b.log") if (tmp_path / f).exists()}
+    try:
+        done = subprocess.run(["unshare", "-rn", "bash", "-c", NETNS_SCRIPT], env=env, capture_output=True,
+                              timeout=300, cwd=Path(__file__).parents[1])
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the two-host run did not end in 300 s: {logs()}")
     if done.returncode == 77:
         pytest.skip(f"this machine does not allow a veth pair between network namespaces: {done.stderr.decode()[:300]}")
-    logs = {f: (tmp_path / f).read_text()[-1500:] for f in ("run.log", "robots-2.log", "router-b.log")
-            if (tmp_path / f).exists()}
-    assert done.returncode == 0, (done.stderr.decode()[-2000:], logs)
+    assert done.returncode == 0, (done.stderr.decode()[-2000:], logs())
     two = json.loads((tmp_path / "two-hosts" / "summary.json").read_text())
     assert two["failed"] is None and two["stalled"] is None and two["steps_evaluated"] == local["steps_evaluated"]
     assert _digest(tmp_path / "two-hosts") == _digest(tmp_path / "one-host")

@@ -24,6 +24,7 @@ import asyncio
 import json
 import logging
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -179,13 +180,16 @@ def settings_from_args(args) -> ZenohSettings:
 
 
 @contextmanager
-def open_session(settings: ZenohSettings, connect_timeout_s: float = 15.0) -> Iterator[zenoh.Session]:
+def open_session(settings: ZenohSettings, connect_timeout_s: float = 60.0) -> Iterator[zenoh.Session]:
     """Open a Zenoh session that is always closed, whatever happens.
 
     A client whose router is not listening yet retries for up to
-    ``connect_timeout_s`` (processes of a run start in any order).
+    ``connect_timeout_s`` (processes of a run start in any order, on
+    several hosts by hand, and a busy host can take many seconds to start
+    a router), saying on stderr that it waits.
     """
     deadline = time.monotonic() + connect_timeout_s
+    said = False
     while True:
         try:
             session = zenoh.open(settings.to_config())
@@ -193,6 +197,10 @@ def open_session(settings: ZenohSettings, connect_timeout_s: float = 15.0) -> It
         except zenoh.ZError as e:
             if settings.mode != "client" or time.monotonic() >= deadline:
                 raise ConfigError(f"cannot open a Zenoh session ({e})", "zenoh.connect") from None
+            if not said:
+                print(f"waiting up to {connect_timeout_s:.0f} s for a router at {', '.join(settings.connect)}",
+                      file=sys.stderr, flush=True)
+                said = True
             time.sleep(0.1)
     try:
         yield session
