@@ -67,7 +67,9 @@ def main(argv: list[str]) -> int:
     if cmd == "test":
         # The tests run in parallel, one worker per core (pytest-xdist): each test's processes talk on
         # sockets and folders of its own. `-n 0` (or any -n) given here wins.
-        parallel = [] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest) else ["-n", "auto"]
+        # Work stealing: a worker that runs out takes queued tests from the other.
+        parallel = ([] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest)
+                    else ["-n", "auto", "--dist", "worksteal"])
         args = [str(py), "-m", "pytest", *parallel, *rest]
     elif cmd == "run":
         args = [str(py), "-m", "deploy.cli", "run", *rest]

@@ -43,3 +43,10 @@ def procs(tmp_path):
     p = Procs(tmp_path)
     yield p
     stop(p.started, grace_s=2.0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that start real processes (the slowest, 5-50 s each) go first: with the workers of
+    pytest-xdist they are spread while the quick ones are still to come, and the quick ones fill the
+    end of the suite, so no worker is left with a long test while the other idles."""
+    items.sort(key=lambda item: item.get_closest_marker("process") is None)
