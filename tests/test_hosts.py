@@ -137,7 +137,9 @@ NETNS_SCRIPT = r"""
 set -u
 # Inside a new user and network namespace (host A); host B is a second network namespace, joined to A by a
 # veth pair with addresses of these two test hosts only. Exit 77: the machine does not allow the set-up.
-trap 'kill $(jobs -p) 2>/dev/null; wait' EXIT
+# At the end every job is asked to stop, and killed if it has not within 10 s (a hung one must not hang the test).
+trap 'kill $(jobs -p) 2>/dev/null; for _ in $(seq 100); do [ -z "$(jobs -pr)" ] && break; sleep 0.1; done
+      kill -9 $(jobs -p) 2>/dev/null; wait' EXIT
 ip link set lo up || exit 77
 unshare -n sleep 600 & B=$!
 # host B exists once its process has left A's network namespace (a busy machine can take a while)
