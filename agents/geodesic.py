@@ -215,12 +215,17 @@ class FreeSpaceGraph:
     def limited_fields(self, sources: np.ndarray, limits_m: np.ndarray) -> np.ndarray:
         """Distances ``(k, n_nodes)`` [m] from each node of ``sources`` ``(k,)``, searched only to ``limits_m``
         ``(k,)``: exact at every node at most its limit away, ``inf`` beyond (Dijkstra stops there, so the
-        cost follows the ball, not the graph). Not kept: limits change with the robots' radii."""
+        cost follows the ball, not the graph). Not kept: limits change with the robots' radii.
+
+        One search for all sources, to the largest limit, then ``inf`` past each source's own: the same
+        distances (a node at most ``L`` away is reached by a path whose every node is at most ``L`` away,
+        so a longer search adds only nodes past ``L``), without scipy's set-up once per source."""
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         limits = np.asarray(limits_m, dtype=float).reshape(-1)
-        out = np.empty((src.size, self.n_nodes))
-        for row, (node, limit) in enumerate(zip(src.tolist(), limits.tolist())):
-            out[row] = dijkstra(self.csr, directed=True, indices=node, limit=limit)
+        if src.size == 0:
+            return np.empty((0, self.n_nodes))
+        out = dijkstra(self.csr, directed=True, indices=src, limit=float(limits.max())).reshape(src.size, -1)
+        out[out > limits[:, None]] = np.inf
         return out
 
     def limited_tree(self, node: int, limit_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -32,6 +32,7 @@ Distances are exact: searched over the whole known map, or with a cell horizon
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -210,9 +211,13 @@ def _search_limits_m(radii: np.ndarray, horizon_m: float, tie_tol_m2: float) -> 
     return np.sqrt(horizon_m**2 + radii**2 + 2.0 * tie_tol_m2)
 
 
+#: Generators whose limited fields are searched together (one scipy call; ``(k, n_nodes)`` at most).
+_FIELDS_AT_ONCE = 8
+
+
 def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, id_arr: np.ndarray,
                      tie_tol_m2: float, horizon_m: float, owner: np.ndarray) -> PowerDiagram:
-    """:func:`power_diagram` with a horizon ``H``, one generator at a time (no ``(k, n_nodes)`` array).
+    """:func:`power_diagram` with a horizon ``H``, a few generators at a time (:data:`_FIELDS_AT_ONCE`).
 
     ``S0``: the generators whose power ball can meet the robot's (straight
     line between their nodes within both limits); the region is the union
@@ -230,12 +235,11 @@ def _horizon_diagram(graph: FreeSpaceGraph, pts: np.ndarray, radii: np.ndarray, 
     best_q = np.full(graph.n_nodes, np.inf)
     best_id = np.full(graph.n_nodes, -1, dtype=np.int64)
     region = np.zeros(graph.n_nodes, dtype=bool)
-    own_field = None
-    for j in np.flatnonzero(apart_m <= limits_m + reach_m):
-        if j == 0:
-            own_field = d = graph.limited_tree(int(nodes[0]), float(limits_m[0]))[0]
-        else:
-            d = graph.limited_fields(nodes[j : j + 1], limits_m[j : j + 1])[0]
+    own_field = graph.limited_tree(int(nodes[0]), float(limits_m[0]))[0]
+    others = np.flatnonzero(apart_m <= limits_m + reach_m)[1:]  # (the robot itself, 0, is always searched)
+    chunks = [others[k : k + _FIELDS_AT_ONCE] for k in range(0, others.size, _FIELDS_AT_ONCE)]
+    for j, d in itertools.chain([(0, own_field)], *(
+            zip(part.tolist(), graph.limited_fields(nodes[part], limits_m[part])) for part in chunks)):
         reached = np.flatnonzero(np.isfinite(d))
         dj = d[reached]
         if in_s0[j]:
