@@ -106,6 +106,11 @@ Decoder = Callable[[Any], Any]
 Encoder = Callable[[Any], Any]
 
 
+def _ext(code: int, data: bytes) -> msgpack.ExtType:
+    """``msgpack.ExtType(code, data)`` without its Python ``__new__``'s checks (the callers' values pass them)."""
+    return tuple.__new__(msgpack.ExtType, (code, data))
+
+
 class _Ext:
     """A msgpack ext value as :func:`decode` unpacks it (msgpack's own ExtType costs a Python ``__new__``)."""
 
@@ -304,9 +309,26 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
             return None
         return tuple(dims), data[p:]
 
-    def check_shape(shape: tuple[int, ...]) -> None:
-        if len(shape) != ndim or any(w is not None and d != w for d, w in zip(shape, want_shape)):
-            raise ProtocolError(f"must have shape {shape_text}, got {tuple(shape)}", name)
+    fixed = [(i, w) for i, w in enumerate(want_shape) if w is not None]  # the dimensions the spec fixes
+
+    def bad_shape(shape: tuple[int, ...]) -> ProtocolError:
+        return ProtocolError(f"must have shape {shape_text}, got {tuple(shape)}", name)
+
+    # The same test in each form (specialised: every array on the wire is checked, most are small).
+    if not fixed:
+        def check_shape(shape: tuple[int, ...]) -> None:
+            if len(shape) != ndim:
+                raise bad_shape(shape)
+    elif len(fixed) == 1:
+        (fixed_at, fixed_len), = fixed
+
+        def check_shape(shape: tuple[int, ...]) -> None:
+            if len(shape) != ndim or shape[fixed_at] != fixed_len:
+                raise bad_shape(shape)
+    else:
+        def check_shape(shape: tuple[int, ...]) -> None:
+            if len(shape) != ndim or any(shape[i] != w for i, w in fixed):
+                raise bad_shape(shape)
 
     def check_values_numpy(arr: np.ndarray) -> np.ndarray:
         if finite and not np.isfinite(arr).all():
@@ -485,8 +507,16 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
             if len(packed) < arr.nbytes:
                 return msgpack.ExtType(EXT_PACKED, msgpack.packb([dt_str, list(arr.shape), packed],
                                                                  use_bin_type=True))
-        payload = msgpack.packb([dt_str, list(arr.shape), arr.tobytes(order="C")], use_bin_type=True)
-        return msgpack.ExtType(EXT_NDARRAY, payload)
+        raw = arr.tobytes(order="C")
+        shape = arr.shape
+        if max(shape, default=0) < 0x80:  # msgpack's own bytes of [dtype, shape, raw] (the form parse_canonical reads)
+            n = len(raw)
+            bin_head = (b"\xc4" + n.to_bytes(1, "big") if n < 0x100 else
+                        b"\xc5" + n.to_bytes(2, "big") if n < 0x10000 else b"\xc6" + n.to_bytes(4, "big"))
+            payload = b"".join((dt_prefix, bytes((0x90 | ndim, *shape)), bin_head, raw))
+        else:
+            payload = msgpack.packb([dt_str, list(shape), raw], use_bin_type=True)
+        return _ext(EXT_NDARRAY, payload)
 
     return dec, enc, to_wire
 

@@ -881,6 +881,36 @@ def test_array_fast_path_decodes_like_the_general_path(data):
         assert not fast[4]  # read-only, as the general path gives
 
 
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_an_array_is_written_as_msgpack_writes_it_and_its_shape_is_checked_as_the_spec_says(data):
+    """The array encoder writes ``[dtype, shape, raw]`` by hand: byte for byte msgpack's own packing (bin8,
+    bin16 and bin32 lengths, dimensions up to and past 127), and a shape is refused exactly when a
+    dimension count or a fixed dimension differs from the spec."""
+    _, spec = data.draw(st.sampled_from(_ARRAY_SPECS))
+    _, enc, to_wire = codec._array_codec(spec, "x")
+    dt = np.dtype(spec.dtype)
+    n = data.draw(st.sampled_from([0, 1, 2, 31, 32, 127, 128, 129, 255, 256, 8191, 8192, 9000]))
+    shape = [(n if i == 0 else 3) if w is None else w for i, w in enumerate(spec.shape)]
+    arr = np.zeros(shape, dtype=dt)
+    if arr.size:
+        arr.reshape(-1)[data.draw(st.integers(0, arr.size - 1))] = 1
+    wire = to_wire(enc(arr))
+    if wire.code == codec.EXT_NDARRAY:
+        assert wire.data == msgpack.packb([dt.str, list(arr.shape), arr.tobytes()], use_bin_type=True)
+    else:  # a packed integer array: msgpack packs it
+        assert wire.code == codec.EXT_PACKED and arr.nbytes >= codec.PACK_MIN_BYTES
+    assert type(wire) is msgpack.ExtType and msgpack.unpackb(msgpack.packb(wire)) == wire
+    bad = list(shape) + [1] if data.draw(st.booleans()) else [d + 1 if i == 0 or w is not None else d
+                                                             for i, (d, w) in enumerate(zip(shape, spec.shape))]
+    wrong = any(w is not None and b != w for b, w in zip(bad, spec.shape)) or len(bad) != len(spec.shape)
+    if wrong:
+        with pytest.raises(ProtocolError, match="must have shape"):
+            enc(np.zeros(bad, dtype=dt))
+    else:
+        enc(np.zeros(bad, dtype=dt))
+
+
 def test_array_fast_path_rejects_what_the_general_path_rejects():
     dec, _, _ = codec._array_codec(Arr("<f8", (None, 2), finite=True), "p")
     cases = [
