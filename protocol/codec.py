@@ -273,12 +273,14 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
     dt_prefix = msgpack.packb([dt_str], use_bin_type=True)
     dt_prefix = bytes([0x93]) + dt_prefix[1:]  # fixarray of 3, then the dtype string
     n_prefix = len(dt_prefix)
-    # A zero-length array has one encoding per fixed shape; decode it to one shared read-only array.
-    empty_wire, empty_arr = None, None
+    # A zero-length array has one encoding per fixed shape: it decodes to one shared read-only array and
+    # encodes to one shared ext value (most messages carry a few empty arrays).
+    empty_wire, empty_arr, empty_shape, empty_ext = None, None, None, None
     if ndim and want_shape[0] is None and all(w is not None for w in want_shape[1:]):
         empty_shape = (0, *want_shape[1:])
         empty_wire = msgpack.packb([dt_str, list(empty_shape), b""], use_bin_type=True)
         empty_arr = np.frombuffer(b"", dtype=dt).reshape(empty_shape)
+        empty_ext = _ext(EXT_NDARRAY, empty_wire)
 
     def parse_canonical(data: bytes) -> tuple[tuple[int, ...], bytes] | None:
         """``(shape, raw)`` if ``data`` is exactly [dtype, [dims < 128], bin] as to_wire writes it, else None.
@@ -502,6 +504,8 @@ def _array_codec(spec: Arr, name: str) -> tuple[Decoder, Encoder, Callable[[np.n
         return check_values(arr)
 
     def to_wire(arr: np.ndarray) -> msgpack.ExtType:
+        if arr.shape == empty_shape:
+            return empty_ext
         if packable and arr.nbytes >= PACK_MIN_BYTES:
             packed = pack(arr)
             if len(packed) < arr.nbytes:
