@@ -9,6 +9,7 @@ import zlib
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from scipy.sparse.csgraph import dijkstra
 
 from agents.geodesic import (
     _OFFSETS,
@@ -586,6 +587,13 @@ def test_a_limited_search_is_exact_to_its_limit_and_its_paths_are_the_whole_sear
     assert np.isinf(near[~within]).all() and (pred[~within] < 0).all()
     np.testing.assert_array_equal(graph.limited_fields(np.array([s, s]), np.array([limit_m, limit_m])),
                                   np.stack([near, near]))
+    # Several sources with limits of their own (searched together to the largest): each row is its own
+    # source's search to its own limit, bit for bit.
+    sources = np.array([int(graph.snap(_random_free_point(rng, states, g))[0]) for _ in range(4)])
+    limits = rng.uniform(0.0, 15.0, 4)
+    together = graph.limited_fields(sources, limits)
+    for row, (src, lim) in enumerate(zip(sources.tolist(), limits.tolist())):
+        np.testing.assert_array_equal(together[row], dijkstra(graph.csr, directed=True, indices=src, limit=lim))
     path = shortest_path_m(graph, a, b, limit_m=limit_m)
     t = int(graph.snap(b)[0])
     if whole[t] <= limit_m:
