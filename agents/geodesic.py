@@ -70,9 +70,11 @@ class FreeSpaceGraph:
         window: ``(y0, y1, x0, x1)``, the cells ``[y0, y1) x [x0, x1)`` the
             nodes are taken from (the whole grid without a window).
         free: ``(ny, nx)`` bool, which cells are nodes (``states == FREE``
-            inside the window).
+            inside the window); made when first asked for.
         node_of_flat: ``(ny * nx,)`` int64, node index of each flat cell index,
-            ``-1`` for cells that are not nodes.
+            ``-1`` for cells that are not nodes; made when first asked for
+            (:meth:`nodes_at` and :meth:`nodes_of_flat` look nodes up in
+            the window's own table).
         flat_of_node: ``(n_nodes,)`` int64, flat cell index of each node
             (increasing).
         csr: ``(n_nodes, n_nodes)`` symmetric sparse matrix of edge lengths [m].
@@ -82,8 +84,8 @@ class FreeSpaceGraph:
             compact tree's codes are read (:meth:`adopt_tree`).
     """
 
-    __slots__ = ("geometry", "window", "free", "node_of_flat", "flat_of_node", "csr", "node_toward", "_centres_m", "_trees", "_limited",
-                 "_digest", "_users", "__weakref__")
+    __slots__ = ("geometry", "window", "flat_of_node", "csr", "node_toward", "_padded", "_free", "_node_of_flat",
+                 "_centres_m", "_trees", "_limited", "_digest", "_users", "__weakref__")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
     #: that robots share (:class:`GraphCache`) keeps up to two per robot, if that is more.
@@ -101,48 +103,92 @@ class FreeSpaceGraph:
         y0, y1, x0, x1 = self.window = _checked_window(window, geometry)
         inside = states[y0:y1, x0:x1] == FREE
         wy, wx = inside.shape
-        free = np.zeros(geometry.shape, dtype=bool)
-        free[y0:y1, x0:x1] = inside
         self.geometry = geometry
-        self.free = free
         local = np.flatnonzero(inside)  # flat in the window; increasing in the grid's flat order too
         flat_of_node = local if (wy, wx) == (ny, nx) else (local // wx + y0) * nx + local % wx + x0
         n = flat_of_node.size
-        node_of_flat = np.full(ny * nx, -1, dtype=np.int64)
-        node_of_flat[flat_of_node] = np.arange(n, dtype=np.int64)
-        for arr in (free, flat_of_node, node_of_flat):
-            arr.flags.writeable = False
+        flat_of_node.flags.writeable = False
         self.flat_of_node = flat_of_node
-        self.node_of_flat = node_of_flat
 
-        # Node ids on the window padded by one non-free ring, so neighbours never wrap (nor leave the window).
+        # Node ids on the window padded by one non-free ring, so neighbours never wrap (nor leave the window);
+        # everything here is the window's size, not the grid's.
         padded = np.full((wy + 2, wx + 2), -1, dtype=np.int32)
         padded[1:-1, 1:-1][inside] = np.arange(n, dtype=np.int32)  # (row-major: the order of local)
-        flat_padded, pw = padded.reshape(-1), wx + 2
-        at = (local // wx + 1) * pw + local % wx + 1  # each node's place in the padded window
-        # toward[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge (and for d = 8).
+        # toward[node, d]: node id of the neighbour towards _OFFSETS[d], -1 if no edge (and for d = 8);
+        # each direction's neighbours are the padded window shifted by (dy, dx), read at the nodes.
         toward = np.full((n, 9), -1, dtype=np.int32)
         for d, (dy, dx) in enumerate(_OFFSETS):
             if not (dy and dx):
-                toward[:, d] = flat_padded[at + (dy * pw + dx)]
+                toward[:, d] = padded[1 + dy : 1 + dy + wy, 1 + dx : 1 + dx + wx][inside]
         for d, (dy, dx) in enumerate(_OFFSETS):
             if dy and dx:  # diagonal: both cut-past axial cells must be free
                 cut_past = (toward[:, _OFFSETS.index((dy, 0))] >= 0) & (toward[:, _OFFSETS.index((0, dx))] >= 0)
-                toward[:, d] = np.where(cut_past, flat_padded[at + (dy * pw + dx)], -1)
-        # Row-major selection keeps rows grouped and columns increasing.
-        edge = np.flatnonzero(toward.reshape(-1) >= 0)
+                toward[:, d] = np.where(cut_past, padded[1 + dy : 1 + dy + wy, 1 + dx : 1 + dx + wx][inside], -1)
+        # Row-major selection keeps rows grouped and columns increasing (np.compress: a fraction of the
+        # time of a boolean index).
+        edge = (toward >= 0).reshape(-1)
         indptr = np.zeros(n + 1, dtype=np.int32)
-        np.cumsum(np.count_nonzero(toward >= 0, axis=1), out=indptr[1:])
-        data = _code_lengths_m(geometry.resolution_m)[edge % 9]
-        self.csr = csr_array((data, toward.reshape(-1)[edge], indptr), shape=(n, n))
+        np.cumsum(edge.view(np.uint8).reshape(n, 9) @ np.ones(9, dtype=np.uint8), out=indptr[1:])
+        data = np.compress(edge, np.tile(_code_lengths_m(geometry.resolution_m), n))
+        self.csr = csr_array((data, np.compress(edge, toward.reshape(-1)), indptr), shape=(n, n))
+        for arr in (toward, padded):
+            arr.flags.writeable = False
         self.node_toward = toward
-        self.node_toward.flags.writeable = False
+        self._padded = padded
+        self._free: np.ndarray | None = None  # the whole grid's masks, made when first asked for
+        self._node_of_flat: np.ndarray | None = None
         self._centres_m: np.ndarray | None = None
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
         self._limited: OrderedDict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._digest: int | None = None
         self._users = 1  # the robots that took it from a GraphCache
+
+    @property
+    def free(self) -> np.ndarray:
+        """``(ny, nx)`` bool, read-only: which cells of the grid are nodes (``states == FREE`` inside the window)."""
+        if self._free is None:
+            y0, y1, x0, x1 = self.window
+            free = np.zeros(self.geometry.shape, dtype=bool)
+            free[y0:y1, x0:x1] = self._padded[1:-1, 1:-1] >= 0
+            free.flags.writeable = False
+            self._free = free
+        return self._free
+
+    @property
+    def node_of_flat(self) -> np.ndarray:
+        """``(ny * nx,)`` int64, read-only: the node index of each flat cell index, ``-1`` for cells that are not
+        nodes."""
+        if self._node_of_flat is None:
+            node_of_flat = np.full(self.geometry.size, -1, dtype=np.int64)
+            node_of_flat[self.flat_of_node] = np.arange(self.n_nodes, dtype=np.int64)
+            node_of_flat.flags.writeable = False
+            self._node_of_flat = node_of_flat
+        return self._node_of_flat
+
+    def nodes_at(self, ixy: np.ndarray) -> np.ndarray:
+        """``(k,)`` int64: the node of each cell ``[ix, iy]`` of ``ixy`` ``(k, 2)``, ``-1`` where the cell is no node
+        (not free, outside the window or off the grid)."""
+        ixy = np.asarray(ixy, dtype=np.int64).reshape(-1, 2)
+        y0, y1, x0, x1 = self.window
+        ix, iy = ixy[:, 0], ixy[:, 1]
+        ok = (iy >= y0) & (iy < y1) & (ix >= x0) & (ix < x1)
+        out = np.full(ixy.shape[0], -1, dtype=np.int64)
+        out[ok] = self._padded[iy[ok] - y0 + 1, ix[ok] - x0 + 1]
+        return out
+
+    def nodes_of_flat(self, flat_cells: np.ndarray) -> np.ndarray:
+        """``(k,)`` int64: the node of each flat cell index (valid ones, ``0 <= f < ny * nx``), ``-1`` where the
+        cell is no node."""
+        iy, ix = np.divmod(np.asarray(flat_cells, dtype=np.int64).reshape(-1), self.geometry.nx)
+        return self.nodes_at(np.stack([ix, iy], axis=1))
+
+    def box_free(self, iy0: int, iy1: int, ix0: int, ix1: int) -> bool:
+        """Are all cells ``[iy0, iy1) x [ix0, ix1)`` (a non-empty box on the grid) nodes?"""
+        y0, y1, x0, x1 = self.window
+        if not (y0 <= iy0 and iy1 <= y1 and x0 <= ix0 and ix1 <= x1):
+            return False
+        return bool((self._padded[iy0 - y0 + 1 : iy1 - y0 + 1, ix0 - x0 + 1 : ix1 - x0 + 1] >= 0).all())
 
     def touches(self, flat_cells: np.ndarray) -> bool:
         """Does any of these flat cell indices lie in the window (where a change of state can change the graph)?"""
@@ -383,9 +429,7 @@ class FreeSpaceGraph:
         if self.n_nodes == 0:
             return out
         g = self.geometry
-        ixy = g.world_to_cell(pts)
-        inside = g.inside(ixy)
-        out[inside] = self.node_of_flat[g.flat(ixy[inside])]
+        out = self.nodes_at(g.world_to_cell(pts))  # (the cell of each point, where it is a node)
         for i in np.flatnonzero(out < 0):
             d2 = np.sum((self.node_centres_m - pts[i]) ** 2, axis=1)
             out[i] = int(np.argmin(d2))  # first minimum = lowest flat index
@@ -393,12 +437,7 @@ class FreeSpaceGraph:
 
     def in_free(self, points_m: np.ndarray) -> np.ndarray:
         """``(k,)`` bool: does each point ``(k, 2)`` [m] lie in a known free cell (on the grid)?"""
-        g = self.geometry
-        ixy = g.world_to_cell(np.asarray(points_m, dtype=float).reshape(-1, 2))
-        inside = g.inside(ixy)
-        out = np.zeros(ixy.shape[0], dtype=bool)
-        out[inside] = self.free.reshape(-1)[g.flat(ixy[inside])]
-        return out
+        return self.nodes_at(self.geometry.world_to_cell(np.asarray(points_m, dtype=float).reshape(-1, 2))) >= 0
 
     def to_field(self, node_values: np.ndarray, fill: float = np.inf) -> np.ndarray:
         """Scatter ``(..., n_nodes)`` per-node values into ``(..., ny, nx)`` grids."""
@@ -532,7 +571,8 @@ class GraphCache:
             graph._users += 1
             return graph
         graph = FreeSpaceGraph(states, geometry, window)
-        graph._digest = key
+        free.flags.writeable = False
+        graph._free, graph._digest = free, key
         self._graphs[key] = graph
         return graph
 
@@ -674,7 +714,7 @@ def segment_box_free(graph: FreeSpaceGraph, a_m: np.ndarray, b_m: np.ndarray) ->
     hi = g.world_to_cell(np.maximum(a_m, b_m))
     if not (g.inside(lo) and g.inside(hi)):
         return False
-    return bool(graph.free[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1].all())
+    return graph.box_free(int(lo[1]), int(hi[1]) + 1, int(lo[0]), int(hi[0]) + 1)
 
 
 def next_waypoint(

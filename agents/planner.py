@@ -110,7 +110,7 @@ def frontier_goal(own: np.ndarray, frontier_in_cell: np.ndarray, geometry: GridG
 
 
 def _cell_subgraph(graph: FreeSpaceGraph, own: np.ndarray):
-    nodes = graph.node_of_flat[np.flatnonzero(own.ravel())]
+    nodes = graph.nodes_of_flat(np.flatnonzero(own.ravel()))
     nodes = nodes[nodes >= 0]
     return nodes, graph.csr[nodes][:, nodes]
 

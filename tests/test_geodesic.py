@@ -108,6 +108,54 @@ def test_open_3x3_graph_has_all_8_neighbour_edges_and_is_symmetric():
     assert graph.node_of_flat[graph.flat_of_node].tolist() == list(range(9))
 
 
+@settings(max_examples=80, deadline=None)
+@given(states=maps, res=resolutions, corners=st.tuples(*[st.floats(0.0, 1.0)] * 4))
+def test_a_graph_has_exactly_the_edges_a_cell_by_cell_construction_gives_and_finds_its_nodes(states, res, corners):
+    """CSR rows, columns, lengths and ``node_toward`` against a loop over the window's cells; the node,
+    free-cell and box lookups against the whole grid's masks."""
+    ny, nx = states.shape
+    a, b, c, d = corners
+    y0 = min(int(a * ny), ny - 1)
+    x0 = min(int(c * nx), nx - 1)
+    window = (y0, y0 + 1 + int(b * (ny - 1 - y0)), x0, x0 + 1 + int(d * (nx - 1 - x0)))
+    g = _geom(states, res)
+    graph = FreeSpaceGraph(states, g, window)
+    wy0, wy1, wx0, wx1 = window
+
+    def node(iy: int, ix: int) -> bool:
+        return wy0 <= iy < wy1 and wx0 <= ix < wx1 and states[iy, ix] == FREE
+
+    cells = [(iy, ix) for iy in range(ny) for ix in range(nx) if node(iy, ix)]
+    index = {cell: i for i, cell in enumerate(cells)}
+    offsets = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+    rows, cols, lengths, toward = [], [], [], np.full((len(cells), 9), -1)
+    for i, (iy, ix) in enumerate(cells):
+        for k, (dy, dx) in enumerate(offsets):
+            if node(iy + dy, ix + dx) and not (dy and dx and not (node(iy + dy, ix) and node(iy, ix + dx))):
+                rows.append(i)
+                cols.append(index[(iy + dy, ix + dx)])
+                lengths.append(res * SQ2 if dy and dx else res)
+                toward[i, k] = index[(iy + dy, ix + dx)]
+    assert graph.flat_of_node.tolist() == [iy * nx + ix for iy, ix in cells]
+    np.testing.assert_array_equal(graph.node_toward, toward)
+    coo = graph.csr.tocoo()
+    assert coo.row.tolist() == rows and coo.col.tolist() == cols
+    np.testing.assert_array_equal(coo.data, np.array(lengths, dtype=float))
+    mask = np.array([[node(iy, ix) for ix in range(nx)] for iy in range(ny)], dtype=bool).reshape(ny, nx)
+    np.testing.assert_array_equal(graph.free, mask)
+    expect = np.full(ny * nx, -1)
+    expect[graph.flat_of_node] = np.arange(graph.n_nodes)
+    np.testing.assert_array_equal(graph.node_of_flat, expect)
+    np.testing.assert_array_equal(graph.nodes_of_flat(np.arange(ny * nx)), expect)
+    ixy = np.array([[ix, iy] for iy in range(-1, ny + 1) for ix in range(-1, nx + 1)])
+    on = (ixy[:, 0] >= 0) & (ixy[:, 0] < nx) & (ixy[:, 1] >= 0) & (ixy[:, 1] < ny)
+    np.testing.assert_array_equal(graph.nodes_at(ixy), np.where(on, expect[np.where(on, ixy[:, 1] * nx + ixy[:, 0], 0)], -1))
+    for iy0 in range(ny):
+        for ix0 in range(nx):
+            for iy1, ix1 in ((iy0 + 1, ix0 + 1), (ny, nx), (iy0 + 1, nx), (min(iy0 + 2, ny), min(ix0 + 3, nx))):
+                assert graph.box_free(iy0, iy1, ix0, ix1) == bool(mask[iy0:iy1, ix0:ix1].all())
+
+
 def test_diagonal_is_not_allowed_past_a_blocked_corner():
     g = GridGeometry(1.0, (0.0, 0.0), (2, 2))
     for blocker in (OCCUPIED, UNKNOWN):
