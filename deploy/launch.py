@@ -35,8 +35,26 @@ def spawn(args: Sequence[str], log_path: str | None = None, env: dict | None = N
             out.close()
 
 
+def group_alive(pgid: int) -> bool:
+    """Whether any live (non-zombie) process is in process group ``pgid`` (read from ``/proc``)."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path("/proc", d, "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # state ppid pgrp ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
 def stop(procs: Sequence[subprocess.Popen], grace_s: float = 3.0) -> None:
-    """SIGINT, then SIGTERM, then SIGKILL each child's process group until all are gone (frozen ones resumed)."""
+    """SIGINT, then SIGTERM, then SIGKILL each child's process group until all are gone (frozen ones resumed).
+
+    A group is gone when its leader has exited and no other process of it is left (a wrapper's own child, such
+    as the Rerun binary under its Python launcher, can outlive the wrapper by a moment)."""
     for p in procs:
         if p.poll() is None:
             try:
@@ -44,7 +62,7 @@ def stop(procs: Sequence[subprocess.Popen], grace_s: float = 3.0) -> None:
             except ProcessLookupError:
                 pass
     for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
-        live = [p for p in procs if p.poll() is None]
+        live = [p for p in procs if p.poll() is None or group_alive(p.pid)]
         if not live:
             return
         for p in live:
@@ -58,6 +76,8 @@ def stop(procs: Sequence[subprocess.Popen], grace_s: float = 3.0) -> None:
                 p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
+        while any(group_alive(p.pid) for p in live) and time.monotonic() < deadline:
+            time.sleep(0.05)
 
 
 def wait_all(procs: Sequence[subprocess.Popen], timeout_s: float) -> list[int | None]:

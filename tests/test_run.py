@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from deploy import scenario as scen
-from deploy.launch import scout_command, spawn, stop, wait_for_endpoint
+from deploy.launch import group_alive, scout_command, spawn, stop, wait_for_endpoint
 from deploy.run import run_mission
 from helpers import assert_nothing_left, pids_of_role, processes_mentioning, start_cli_run, stop_all, wait_for_steps
 from protocol.errors import ConfigError
@@ -187,21 +187,6 @@ def _wait_file_settled(path: Path, timeout_s: float = 10.0) -> None:
         time.sleep(0.1)
 
 
-def _group_alive(pgid: int) -> bool:
-    """Whether any live (non-zombie) process is in process group ``pgid``."""
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path("/proc", d, "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()  # state ppid pgrp ...
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            return True
-    return False
-
-
 def test_connect_streams_every_process_to_a_running_viewer_and_still_saves(tmp_path, rerun_env):
     """`scout run --connect URL` with a headless collector in the viewer's place."""
     port = _free_port()
@@ -216,7 +201,7 @@ def test_connect_streams_every_process_to_a_running_viewer_and_still_saves(tmp_p
         _wait_file_settled(live)
     finally:
         stop([collector])  # SIGINT, SIGTERM, SIGKILL to its process group (a Python wrapper and the binary)
-    assert not _group_alive(collector.pid)
+    assert not group_alive(collector.pid)
     assert s["world_exit_code"] == 0 and all(c == 0 for c in s["robot_exit_codes"])
     entities, ids = _read_rrd(live)  # what the viewer got: every process, one recording
     _assert_every_process(entities, 3)
@@ -253,7 +238,7 @@ def test_viewer_option_starts_the_viewer_command_and_streams_to_it(tmp_path, rer
         started = run.VIEWERS[before:]
         stop(started)
         del run.VIEWERS[before:]
-    assert len(started) == 1 and not _group_alive(started[0].pid)
+    assert len(started) == 1 and not group_alive(started[0].pid)
     assert s["recording_streamed_to"] == f"rerun+http://127.0.0.1:{port}/proxy"
     entities, ids = _read_rrd(live)
     _assert_every_process(entities, 2)
@@ -286,7 +271,7 @@ def test_the_viewer_listens_on_loopback_unless_another_address_is_asked_for(tmp_
         finally:
             stop([viewer])  # its process group: the Python wrapper and the binary
             run.VIEWERS.remove(viewer)
-        assert not _group_alive(viewer.pid)
+        assert not group_alive(viewer.pid)
     assert viewer_url("192.0.2.7", 9876) == "rerun+http://192.0.2.7:9876/proxy"
     assert viewer_url("fd00::2", 9876) == "rerun+http://[fd00::2]:9876/proxy"
     with pytest.raises(ConfigError, match="--viewer-bind"):
