@@ -548,8 +548,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--skip", type=int, default=0, help="tracking, estimators, phd-floor, shadow: steps run before the figures are taken")
     p.add_argument("--sizes", default="10,20,50,100,200", help="scale: fleet sizes (comma-separated)")
     p.add_argument("--engines", default="inmemory,processes", help="scale: inmemory, processes or both")
-    p.add_argument("--explored", type=float, default=0.95,
-                   help="scale: the window starts at the first step with this explored fraction (or on a plateau)")
+    p.add_argument("--explored", type=float, default=0.99,
+                   help="scale: the window starts at the first step with this explored fraction (or on a plateau): "
+                        "the end of the exploration phase")
     p.add_argument("--window", type=int, default=30, help="scale: steps measured after exploration")
     p.add_argument("--max-steps", type=int, default=1000, help="scale: give up on a size after this many steps")
     p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")

@@ -16,8 +16,10 @@ by radio and bounds each robot's power cell by a horizon (``--horizon``,
 diagram over the whole explored map, a cost that grows with the building.
 ``--fleet entrance`` runs the paper mission's fleet. For each size and engine
 it takes the figures over a window of steps after the exploration phase
-(from the first step at which the explored fraction reaches ``--explored``
-or stops growing, by :func:`exploration_over`, for ``--window`` steps), and
+(from the first step at which the explored fraction reaches ``--explored``,
+99 % by default, or stops growing, by :func:`exploration_over`, for
+``--window`` steps; before that the team is still exploring, and each new
+free cell in a robot's graph window makes it rebuild its graph), and
 reports medians over the window:
 
 - CPU per robot-step [ms] (the in-memory engine: this process's CPU for
