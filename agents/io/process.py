@@ -26,8 +26,10 @@ Nothing here is decided by a clock. A step lasts until the core has
 everything it needs; a linked robot is given up only when the world
 retires it (its liveliness token vanished). Lost or corrupted neighbour messages are recovered: every
 neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
-robot that makes no progress for ``resend_after_s`` (doubling, up to 8x,
-while nothing comes) sends a :class:`Resend` to each robot it waits for,
+robot that makes no progress for a while sends a :class:`Resend` to each
+robot it waits for (the while is :func:`resend_wait_s`: ``resend_after_s``,
+or longer where its recent steps took longer without any loss, so that a
+slow machine is not taken for a lossy one; doubling while nothing comes),
 which sends again what it sent it in that step's try (duplicates are
 ignored by the core; a robot that does not count the asker as a link
 answers Unlink). Robots learn of deaths from the world only (the
@@ -43,8 +45,10 @@ and the same Zenoh keys, so placement does not change what is computed.
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
+import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +73,26 @@ class Retired(Exception):
     """The world has moved on without this robot (it was frozen or too long gone): it must not rejoin."""
 
 
+#: Steps without a resend whose wall durations set the wait before asking again (:func:`resend_wait_s`).
+CLEAN_STEPS_KEPT = 16
+
+
+def resend_wait_s(clean_steps_s, resend_after_s: float) -> float:
+    """How long [s] a robot waits without progress before it asks its awaited links again.
+
+    ``clean_steps_s``: the wall durations [s] of its recent steps that ended
+    without a resend (all messages came by themselves). Twice their median,
+    within ``[resend_after_s, 8 * resend_after_s]``: on a machine where a
+    step takes seconds (200 robots on 2 cores) a link's message is seconds
+    away without being lost, and asking for it again every half second
+    would only add messages. Steps that needed a resend are left out, so
+    lost messages do not stretch the wait that recovers them.
+    """
+    if not clean_steps_s:
+        return resend_after_s
+    return min(max(2.0 * statistics.median(clean_steps_s), resend_after_s), 8.0 * resend_after_s)
+
+
 @dataclass
 class RobotTask:
     core: RobotCore
@@ -87,6 +111,7 @@ class RobotTask:
     sent_by_kind: dict = field(default_factory=dict)  # message kind -> [frames, bytes] it put on neighbour keys
 
     def __post_init__(self) -> None:
+        self.clean_steps_s: collections.deque = collections.deque(maxlen=CLEAN_STEPS_KEPT)
         # CPU time [s] of the main thread by part: core, decode, encode, put, publish, rerun.
         self.cpu_s: dict[str, float] = dict.fromkeys(("core", "decode", "encode", "put", "publish", "rerun"), 0.0)
         self.done = asyncio.Event()
@@ -279,8 +304,10 @@ class RobotTask:
         again while nothing comes; False if the world is gone, None if it begins the step again."""
         waited_s = 0.0
         report_s = 5.0
-        quiet_s = self.resend_after_s  # doubles while nothing comes (up to 8x), back after any progress
-        since = time.monotonic()  # the last progress [s]: a message taken in, the clock, the step's start
+        first_s = resend_wait_s(self.clean_steps_s, self.resend_after_s)
+        quiet_s = first_s  # doubles while nothing comes (up to 8x), back after any progress
+        began = since = time.monotonic()  # the last progress [s]: a message taken in, the clock, the step's start
+        asked = False
         while not self.done.is_set():
             if clock.latest[0] > tick.step:
                 raise Retired(f"robot {self.id}: the world is at step {clock.latest[0]} while it is in step "
@@ -300,15 +327,16 @@ class RobotTask:
             for w in pending:
                 w.cancel()
             if done:
-                since, quiet_s = time.monotonic(), self.resend_after_s
+                since, quiet_s = time.monotonic(), first_s
             elif self.taken_in_at > since:
-                since, quiet_s = self.taken_in_at, self.resend_after_s
+                since, quiet_s = self.taken_in_at, first_s
             if done or time.monotonic() - since < quiet_s:
                 continue
             # No progress for quiet_s: ask again (recovery, never a decision).
             since = time.monotonic()
             waited_s += quiet_s
-            quiet_s = min(2 * quiet_s, 8 * self.resend_after_s)
+            quiet_s = min(2 * quiet_s, 8 * first_s)
+            asked = True
             what = self._ask_again(tick.step, reading.attempt)
             if waited_s >= report_s:
                 report_s *= 2
@@ -316,6 +344,8 @@ class RobotTask:
                 self.bus.put(keys.wait_key(self.run_id, "robot", self.id), codec.encode(
                     WaitReport(step=tick.step, role="robot", id=self.id,
                                waiting_for=f"{what[:3900]} (waited {waited_s:.0f} s)")))
+        if not asked:
+            self.clean_steps_s.append(time.monotonic() - began)
         return True
 
     def _publish(self, r, attempt: int) -> None:
