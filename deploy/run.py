@@ -555,6 +555,9 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     code = code_version()  # before anything starts: a checkout changed during the run does not count
     run_id = run_id or f"run{sc.mission.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
+    old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    asked = Outcome()  # Ctrl-C or SIGTERM while the world starts: noted, and acted on once the mission exists
+    _on_interrupt(lambda: setattr(asked, "interrupted", True))
     try:  # the run's credentials never outlive it, whatever fails before the run starts
         net = RunNetwork.make(run_id, sock_dir, sc.mission, router_endpoint, access_rules, credentials, zenoh_config)
         viewer_proc = None
@@ -563,16 +566,19 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
             connect_url = viewer_url(viewer_bind, viewer_port)
         mission = _start_world(sc, out, run_id, net, connect_url)
     except BaseException:
+        signal.signal(signal.SIGINT, old_handlers[0])
+        signal.signal(signal.SIGTERM, old_handlers[1])
         shutil.rmtree(sock_dir, ignore_errors=True)
         raise
-    old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
 
-    def interrupt(*_):  # until the supervision has its own handlers: stop what was started, keep what was recorded
-        mission.outcome.interrupted = True
+    def interrupt():  # until the supervision has its own handlers: stop what was started, keep what was recorded
+        mission.outcome.interrupted = True  # (first: the flag holds even if the exception is lost, see _run_fleet)
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, interrupt)
+    _on_interrupt(interrupt)
     try:
+        if asked.interrupted:
+            interrupt()
         _run_fleet(mission, router_endpoint, remote_robots)
     except KeyboardInterrupt:  # Ctrl-C before the supervision has its own handlers (the processes still starting)
         mission.outcome.interrupted = True
@@ -582,6 +588,12 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
         signal.signal(signal.SIGTERM, old_handlers[1])
         summary = _wind_up(mission, sock_dir, code, mission_map, viewer_proc)
     return summary
+
+
+def _on_interrupt(act) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM call ``act()`` from now on."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: act())
 
 
 @dataclass
@@ -653,11 +665,13 @@ def _run_fleet(mission: _Mission, router_endpoint: str | None, remote_robots: fr
     world_up = not (outcome.stalled or outcome.failed)
     ids = list(range(m.robots)) if world_up else []
     for g in [ids[k:k + m.agents_per_process] for k in range(0, len(ids), m.agents_per_process)]:
-        if not set(g) <= remote_robots:  # else started by hand, elsewhere (another host's router)
-            _spawn_robots(mission, g)
+        if not set(g) <= remote_robots and not outcome.interrupted:  # else started elsewhere (another host's
+            _spawn_robots(mission, g)                                 # router), or the run was interrupted
     mission.injector = FaultInjector(sc.faults.process_faults(m.robots, sc.steps, sc.faults_seed), fleet.robots,
                                      m.agents_per_process, sc.faults_seed)
-    if world_up:
+    # An interrupt is a flag before it is an exception: one raised where Python drops exceptions (a finaliser)
+    # still stops the run here.
+    if world_up and not outcome.interrupted:
         _run_supervision(mission.run_id, mission.net.client, mission.mon, fleet, sc, mission.injector, outcome)
     if not outcome.interrupted and outcome.stalled is None and not outcome.failed:
         for p in fleet.processes:
@@ -794,6 +808,8 @@ def _run_supervision(run_id: str, client: ZenohSettings, mon: Monitor, fleet: Fl
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if outcome.interrupted:  # (an interrupt whose exception was lost on the way here)
+        stop_event.set()
     try:
         loop.run_until_complete(_supervise(run_id, client, mon, fleet, sc, stop_event, injector, outcome))
     finally:
