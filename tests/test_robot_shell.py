@@ -216,13 +216,13 @@ def test_a_rate_limited_log_says_how_many_lines_it_held_back(monkeypatch, caplog
 
 
 def test_the_wait_before_asking_again_follows_the_steps_that_needed_no_resend():
-    """resend_wait_s: the base on a machine with no clean step yet; twice the median of the clean steps' wall
-    durations; never below the base, never above eight times it."""
+    """resend_wait_s: the base on a machine with no clean step yet; the median of the clean steps' wall
+    durations; never below the base, never above four times it."""
     from agents.io.process import resend_wait_s
 
     assert resend_wait_s([], 0.5) == 0.5
     assert resend_wait_s([0.01, 0.02, 0.05], 0.5) == 0.5  # a fast machine: the base
-    assert resend_wait_s([1.0, 3.0, 1.2, 0.9], 0.5) == pytest.approx(2 * (1.0 + 1.2) / 2)  # even count: mid-mean
-    assert resend_wait_s([1.5, 9.0, 1.0], 0.5) == pytest.approx(3.0)  # one slow step does not set it
-    assert resend_wait_s([30.0, 40.0, 50.0], 0.5) == 4.0  # at most 8x the base
-    assert resend_wait_s([2.0, 2.0], 0.25) == 2.0  # (8 x 0.25 = 2.0 caps 4.0)
+    assert resend_wait_s([1.0, 3.0, 1.2, 0.9], 0.5) == pytest.approx((1.0 + 1.2) / 2)  # even count: mid-mean
+    assert resend_wait_s([1.5, 9.0, 1.0], 0.5) == pytest.approx(1.5)  # one slow step does not set it
+    assert resend_wait_s([30.0, 40.0, 50.0], 0.5) == 2.0  # at most 4x the base
+    assert resend_wait_s([2.0, 2.0], 0.25) == 1.0  # (4 x 0.25 caps 2.0)

@@ -28,8 +28,9 @@ retires it (its liveliness token vanished). Lost or corrupted neighbour messages
 neighbour message travels sealed with a CRC-32 (``codec.seal``), and a
 robot that makes no progress for a while sends a :class:`Resend` to each
 robot it waits for (the while is :func:`resend_wait_s`: ``resend_after_s``,
-or longer where its recent steps took longer without any loss, so that a
-slow machine is not taken for a lossy one; doubling while nothing comes),
+or up to 4x longer where its recent steps took longer without any loss, so
+that a slow machine is not taken for a lossy one; doubling while nothing
+comes),
 which sends again what it sent it in that step's try (duplicates are
 ignored by the core; a robot that does not count the asker as a link
 answers Unlink). Robots learn of deaths from the world only (the
@@ -81,16 +82,17 @@ def resend_wait_s(clean_steps_s, resend_after_s: float) -> float:
     """How long [s] a robot waits without progress before it asks its awaited links again.
 
     ``clean_steps_s``: the wall durations [s] of its recent steps that ended
-    without a resend (all messages came by themselves). Twice their median,
-    within ``[resend_after_s, 8 * resend_after_s]``: on a machine where a
+    without a resend (all messages came by themselves). Their median,
+    within ``[resend_after_s, 4 * resend_after_s]``: on a machine where a
     step takes seconds (200 robots on 2 cores) a link's message is seconds
     away without being lost, and asking for it again every half second
-    would only add messages. Steps that needed a resend are left out, so
-    lost messages do not stretch the wait that recovers them.
+    would only add messages; the bound keeps a lost message's recovery
+    within a few seconds. Steps that needed a resend are left out, so lost
+    messages do not stretch the wait that recovers them.
     """
     if not clean_steps_s:
         return resend_after_s
-    return min(max(2.0 * statistics.median(clean_steps_s), resend_after_s), 8.0 * resend_after_s)
+    return min(max(statistics.median(clean_steps_s), resend_after_s), 4.0 * resend_after_s)
 
 
 @dataclass
