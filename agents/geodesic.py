@@ -70,9 +70,7 @@ class FreeSpaceGraph:
         window: ``(y0, y1, x0, x1)``, the cells ``[y0, y1) x [x0, x1)`` the
             nodes are taken from (the whole grid without a window).
         free: ``(ny, nx)`` bool, which cells are nodes (``states == FREE``
-            inside the window); made when first asked for.
-        node_of_flat: ``(ny * nx,)`` int64, node index of each flat cell index,
-            ``-1`` for cells that are not nodes; made when first asked for
+            inside the window); made when first asked for
             (:meth:`nodes_at` and :meth:`nodes_of_flat` look nodes up in
             the window's own table).
         flat_of_node: ``(n_nodes,)`` int64, flat cell index of each node
@@ -84,7 +82,7 @@ class FreeSpaceGraph:
             compact tree's codes are read (:meth:`adopt_tree`).
     """
 
-    __slots__ = ("geometry", "window", "flat_of_node", "csr", "node_toward", "_padded", "_free", "_node_of_flat",
+    __slots__ = ("geometry", "window", "flat_of_node", "csr", "node_toward", "_padded", "_free",
                  "_centres_m", "_trees", "_limited", "_digest", "_users", "__weakref__")
 
     #: Most shortest-path trees kept per graph (see :meth:`trees`); ~85 KB each on 100 x 100. A graph
@@ -135,8 +133,7 @@ class FreeSpaceGraph:
             arr.flags.writeable = False
         self.node_toward = toward
         self._padded = padded
-        self._free: np.ndarray | None = None  # the whole grid's masks, made when first asked for
-        self._node_of_flat: np.ndarray | None = None
+        self._free: np.ndarray | None = None  # the whole grid's mask, made when first asked for
         self._centres_m: np.ndarray | None = None
         # source node -> (dist_m, pred); pred is None for a field adopted from a peer (see adopt_tree).
         self._trees: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
@@ -154,17 +151,6 @@ class FreeSpaceGraph:
             free.flags.writeable = False
             self._free = free
         return self._free
-
-    @property
-    def node_of_flat(self) -> np.ndarray:
-        """``(ny * nx,)`` int64, read-only: the node index of each flat cell index, ``-1`` for cells that are not
-        nodes."""
-        if self._node_of_flat is None:
-            node_of_flat = np.full(self.geometry.size, -1, dtype=np.int64)
-            node_of_flat[self.flat_of_node] = np.arange(self.n_nodes, dtype=np.int64)
-            node_of_flat.flags.writeable = False
-            self._node_of_flat = node_of_flat
-        return self._node_of_flat
 
     def nodes_at(self, ixy: np.ndarray) -> np.ndarray:
         """``(k,)`` int64: the node of each cell ``[ix, iy]`` of ``ixy`` ``(k, 2)``, ``-1`` where the cell is no node

@@ -556,8 +556,8 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
     run_id = run_id or f"run{sc.mission.seed}x{int(time.time()) % 100000}"
     sock_dir = tempfile.mkdtemp(prefix=f"scout-{_safe_name(run_id)}-")  # named by the run: who left it
     old_handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    asked = Outcome()  # Ctrl-C or SIGTERM while the world starts: noted, and acted on once the mission exists
-    _on_interrupt(lambda: setattr(asked, "interrupted", True))
+    asked: list[bool] = []  # Ctrl-C or SIGTERM while the world starts: noted, and acted on once the mission exists
+    _on_interrupt(lambda: asked.append(True))
     try:  # the run's credentials never outlive it, whatever fails before the run starts
         net = RunNetwork.make(run_id, sock_dir, sc.mission, router_endpoint, access_rules, credentials, zenoh_config)
         viewer_proc = None
@@ -577,7 +577,7 @@ def run_mission(sc: scen.Scenario, out: Path, viewer: bool = False, connect_url:
 
     _on_interrupt(interrupt)
     try:
-        if asked.interrupted:
+        if asked:
             interrupt()
         _run_fleet(mission, router_endpoint, remote_robots)
     except KeyboardInterrupt:  # Ctrl-C before the supervision has its own handlers (the processes still starting)

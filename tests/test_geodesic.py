@@ -105,7 +105,7 @@ def test_open_3x3_graph_has_all_8_neighbour_edges_and_is_symmetric():
     dense = graph.csr.toarray()
     np.testing.assert_array_equal(dense, dense.T)
     assert set(np.unique(graph.csr.data)) == {1.0, SQ2}
-    assert graph.node_of_flat[graph.flat_of_node].tolist() == list(range(9))
+    assert graph.nodes_of_flat(graph.flat_of_node).tolist() == list(range(9))
 
 
 @settings(max_examples=80, deadline=None)
@@ -145,7 +145,6 @@ def test_a_graph_has_exactly_the_edges_a_cell_by_cell_construction_gives_and_fin
     np.testing.assert_array_equal(graph.free, mask)
     expect = np.full(ny * nx, -1)
     expect[graph.flat_of_node] = np.arange(graph.n_nodes)
-    np.testing.assert_array_equal(graph.node_of_flat, expect)
     np.testing.assert_array_equal(graph.nodes_of_flat(np.arange(ny * nx)), expect)
     ixy = np.array([[ix, iy] for iy in range(-1, ny + 1) for ix in range(-1, nx + 1)])
     on = (ixy[:, 0] >= 0) & (ixy[:, 0] < nx) & (ixy[:, 1] >= 0) & (ixy[:, 1] < ny)
@@ -488,18 +487,18 @@ def test_adopt_tree_rejects_what_cannot_be_a_tree_of_this_graph():
 
     def with_code(node_flat: int, code: int) -> bytes:
         c = good.copy()
-        c[graph.node_of_flat[node_flat]] = code
+        c[graph.nodes_of_flat(node_flat)] = code
         return zlib.compress(c.tobytes())
 
     left, right, down_right = 3, 4, 7  # indices in geodesic._OFFSETS: (0,-1), (0,1), (1,1)
     cycle = good.copy()
-    a, b = graph.node_of_flat[2 * 5 + 0], graph.node_of_flat[2 * 5 + 1]  # (iy 2, ix 0) and (iy 2, ix 1)
+    a, b = graph.nodes_of_flat([2 * 5 + 0, 2 * 5 + 1])  # (iy 2, ix 0) and (iy 2, ix 1)
     cycle[a], cycle[b] = right, left  # each the other's predecessor
     # A node that is some node's predecessor loses its own: that branch ends at a root that is not 3.
     orphan = good.copy()
     v = int(np.argmax(ref.fields(np.array([3]))[0]))  # the farthest node, whose predecessor is not 3
     dy, dx = _OFFSETS[good[v]]
-    orphan[graph.node_of_flat[graph.flat_of_node[v] + dy * 5 + dx]] = 8
+    orphan[graph.nodes_of_flat(graph.flat_of_node[v] + dy * 5 + dx)] = 8
     bad = {
         "node out of range": (n, zlib.compress(good.tobytes())),
         "negative node": (-1, zlib.compress(good.tobytes())),
@@ -665,7 +664,7 @@ def test_a_windowed_graph_is_the_whole_graph_restricted_to_the_window():
     np.testing.assert_array_equal(part.free, (states == FREE) & inside)
     np.testing.assert_array_equal(part.flat_of_node, np.flatnonzero(part.free))
     # the edges among the window's nodes, and no others
-    keep = whole.node_of_flat[part.flat_of_node]
+    keep = whole.nodes_of_flat(part.flat_of_node)
     sub = whole.csr[keep][:, keep]
     assert (sub != part.csr).nnz == 0
     assert part.digest == FreeSpaceGraph(np.where(inside, states, OCCUPIED), g).digest
