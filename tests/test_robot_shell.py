@@ -226,3 +226,43 @@ def test_the_wait_before_asking_again_follows_the_steps_that_needed_no_resend():
     assert resend_wait_s([1.5, 9.0, 1.0], 0.5) == pytest.approx(1.5)  # one slow step does not set it
     assert resend_wait_s([30.0, 40.0, 50.0], 0.5) == 2.0  # at most 4x the base
     assert resend_wait_s([2.0, 2.0], 0.25) == 1.0  # (4 x 0.25 caps 2.0)
+
+
+def test_a_robot_that_commanded_a_try_takes_the_next_try_while_a_robot_of_its_process_is_still_in_the_step():
+    """Robots A and B run in one process. A commands try 0 of step 3; B, still in it, learns that the world
+    begins the step again (a robot of another process died) and in the new try waits for A's messages.
+    A must take the new try without waiting for the process's next tick (the process takes that only
+    once all its robots are done): otherwise B waits for ever (a stall seen at 200 robots)."""
+    from agents.io.process import step_together
+
+    began: dict = {}  # try -> the robots that began it
+    progress = asyncio.Event()
+
+    class Robot:
+        def __init__(self, name: str) -> None:
+            self.name, self.finished = name, (-1, 0)
+
+        async def step(self, tick, clock) -> bool:
+            while True:
+                at = clock.latest
+                began.setdefault(at, set()).add(self.name)
+                progress.set()
+                if self.name == "B" and at == (3, 0):  # the world begins step 3 again while B is in it
+                    clock.latest = (3, 1)
+                    clock.changed.set()
+                    await asyncio.sleep(0)
+                    continue
+                while self.name == "B" and "A" not in began[at]:  # B needs A's messages of its try
+                    progress.clear()
+                    await progress.wait()
+                self.finished = at
+                return True
+
+    async def run():
+        clock = SimpleNamespace(latest=(3, 0), world_alive=True, changed=asyncio.Event())
+        a, b = Robot("A"), Robot("B")
+        done = await asyncio.wait_for(step_together([a, b], ClockTick(step=3, time_s=3.0), clock), 5.0)
+        return done, a.finished, b.finished
+
+    assert asyncio.run(run()) == (True, (3, 1), (3, 1))
+    assert began == {(3, 0): {"A", "B"}, (3, 1): {"A", "B"}}

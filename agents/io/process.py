@@ -362,6 +362,42 @@ class RobotTask:
             self._last_step_done = r.step
 
 
+async def step_together(tasks: list[RobotTask], tick: ClockTick, clock: lockstep.Clock) -> bool:
+    """Run step ``tick.step`` in every robot task of one process; False if the world is gone.
+
+    A robot that has commanded a try of the step stays with the step until
+    every robot of the process has commanded that try (or a later one): if
+    the world begins the step again meanwhile (a robot of another process
+    died before its command), it takes the new try at once. A robot of the
+    process still in the step may be linked to it and wait for its messages
+    of the new try, while the process takes its next tick only once all its
+    robots are done.
+    """
+    commanded = asyncio.Event()  # set whenever a robot of the process commands a try
+
+    async def one(task: RobotTask) -> bool:
+        while True:
+            if not await task.step(tick, clock):
+                return False
+            commanded.set()
+            while True:
+                latest = clock.latest
+                if latest[0] == tick.step and latest > task.finished:
+                    break  # the world began the step again: take the new try
+                if not clock.world_alive:
+                    return False
+                if latest[0] > tick.step or all(t.finished >= task.finished for t in tasks):
+                    return True
+                clock.changed.clear()
+                commanded.clear()
+                waits = [asyncio.ensure_future(e.wait()) for e in (clock.changed, commanded)]
+                _done, pending = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+                for w in pending:
+                    w.cancel()
+
+    return all(await asyncio.gather(*(one(t) for t in tasks)))
+
+
 async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config: RobotConfig,
                      zenoh_settings: ZenohSettings, rrd_path: str | None = None,
                      connect_url: str | None = None, recording_id: str | None = None, log_every: int = 10,
@@ -394,8 +430,7 @@ async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config
                 bus.declare_token(keys.alive_key(run_id, "robot", i))
             try:
                 async for tick in clock:
-                    done = await asyncio.gather(*(t.step(tick, clock) for t in tasks.values()))
-                    if not all(done):
+                    if not await step_together(list(tasks.values()), tick, clock):
                         break
                     clock.finish(*min(t.finished for t in tasks.values()))
             except Retired as e:
