@@ -793,8 +793,10 @@ def main(args) -> int:
                               "bench.scale")
         if not args.horizon > 0:
             raise ConfigError(f"must be > 0, got {args.horizon!r}", "bench.scale --horizon")
+        if args.processes is not None and args.processes < 1:
+            raise ConfigError(f"must be >= 1, got {args.processes!r}", "bench.scale --processes")
         return scale.main(sizes, engines, args.seed, args.explored, args.window, args.max_steps, Path(args.out),
-                          args.agents_per_process, args.map, args.fleet, args.horizon)
+                          args.agents_per_process, args.map, args.fleet, args.horizon, args.processes)
     else:
         bench_world(args.robots, args.steps)
     return 0

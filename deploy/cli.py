@@ -554,6 +554,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--window", type=int, default=30, help="scale: steps measured after exploration")
     p.add_argument("--max-steps", type=int, default=1000, help="scale: give up on a size after this many steps")
     p.add_argument("--agents-per-process", type=int, default=10, help="scale: robots per process (processes)")
+    p.add_argument("--processes", type=int, default=None,
+                   help="scale: this many robot processes at every size (robots per process: the size over it, "
+                        "rounded up), instead of --agents-per-process")
     p.add_argument("--out", default="runs/scale", help="scale: folder for scale.csv, scale.png and the runs")
     p.add_argument("--map", default=None, help="scale: run every size on this map instead of a grown building")
     p.add_argument("--fleet", choices=["spread", "entrance"], default="spread",

@@ -332,9 +332,16 @@ def _plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def robots_per_process(robots: int, agents_per_process: int, processes: int | None) -> int:
+    """Robots in each process of a fleet of ``robots``: ``agents_per_process``, or as many as spread the fleet
+    over ``processes`` processes (the same number of processes at every size, so that what grows with the team
+    is told apart from what grows with the processes sharing the host's cores)."""
+    return agents_per_process if processes is None else math.ceil(robots / processes)
+
+
 def main(sizes: list[int], engines: list[str], seed: int, explored: float, window: int, max_steps: int,
          out: Path, agents_per_process: int, map_spec: str | None = None, fleet: str = "spread",
-         horizon_m: float = SPREAD_HORIZON_M) -> int:
+         horizon_m: float = SPREAD_HORIZON_M, processes: int | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for n in sizes:
@@ -343,8 +350,8 @@ def main(sizes: list[int], engines: list[str], seed: int, explored: float, windo
             if engine == "inmemory":
                 r = run_inmemory(n, seed, explored, window, max_steps, map_spec, fleet, horizon_m)
             else:
-                r = run_processes(n, seed, explored, window, max_steps, out, agents_per_process, map_spec, fleet,
-                                  horizon_m)
+                r = run_processes(n, seed, explored, window, max_steps, out,
+                                  robots_per_process(n, agents_per_process, processes), map_spec, fleet, horizon_m)
             r["bench_wall_s"] = time.perf_counter() - t
             r["fleet"] = fleet if fleet == "entrance" else f"spread, horizon {horizon_m:g} m"
             rows.append(r)

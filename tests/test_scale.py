@@ -125,3 +125,8 @@ def test_a_spread_fleet_linked_widely_at_step_0_shares_the_prior_out_once():
             assert max(linked0.values()) < m.robots - 1  # not the whole team: the spacing's neighbourhood
             assert all(len(world.radio_neighbours(i)) < linked0[i] for i in world.robots)  # link range after
     assert held_sum[scale.SPREAD_START_RADIO_M] < 1.01 and held_sum[None] > 1.2, held_sum
+
+
+def test_a_fixed_number_of_processes_spreads_each_size_over_it():
+    assert [scale.robots_per_process(n, 10, 20) for n in (20, 50, 100, 200, 1)] == [1, 3, 5, 10, 1]
+    assert scale.robots_per_process(200, 10, None) == 10
