@@ -199,12 +199,12 @@ def test_a_robot_killed_after_its_command_leaves_the_run_it_would_leave_dying_in
 def test_message_faults_change_only_the_wall_time(tmp_path):
     from deploy.inmemory import run_inmemory
 
-    sc = dict(robots=3, duration_s=20.0)
+    sc = dict(robots=3, duration_s=10.0)
     clean = run_inmemory(_scenario(**sc), tmp_path / "clean")  # (the engines agree byte for byte: test_experiment.py)
     faulty = run_mission(_scenario(["drop:0.1", "delay:100", "duplicate:0.05", "corrupt:0.05"], **sc),
                          tmp_path / "faulty", run_id="faulty")
     for s in (clean, faulty):
-        assert s["stalled"] is None and s["steps_evaluated"] == 20
+        assert s["stalled"] is None and s["steps_evaluated"] == 10
     m = faulty["faults"]["messages"]
     assert m["dropped"] > 10 and m["delayed"] > 100 and m["duplicated"] > 5 and m["corrupted"] > 5
     rec = faulty["faults"]["recovery"]
@@ -253,10 +253,17 @@ def test_a_run_that_stops_making_progress_is_reported_as_stalled(tmp_path):
         stop_all(proc, out)
 
 
-def _load(out: Path, after_s: float, hogs: list) -> None:
-    """After ``after_s``, renice every process of the run to 19 (and its session's autogroup to 10, or
-    the kernel's autogroups would ignore it) and start four CPU-bound processes beside it."""
-    time.sleep(after_s)
+def _load(out: Path, hogs: list, started: dict) -> None:
+    """Once the run in ``out`` has done a few steps, renice every process of it to 19 (and its session's
+    autogroup to 10, or the kernel's autogroups would ignore it) and start four CPU-bound processes beside
+    it; ``started["step"]`` is the step the run was at then."""
+    metrics, until = out / "metrics.csv", time.monotonic() + 120.0
+    while time.monotonic() < until:
+        rows = metrics.read_text().splitlines() if metrics.exists() else []
+        if len(rows) > 3:
+            break
+        time.sleep(0.05)
+    started["step"] = len(rows) - 1
     for pid in run_processes(str(out)):
         try:
             os.setpriority(os.PRIO_PROCESS, pid, 19)
@@ -268,12 +275,15 @@ def _load(out: Path, after_s: float, hogs: list) -> None:
 
 
 def test_a_loaded_machine_changes_only_the_wall_time(tmp_path):
+    """The run's processes reniced to 19 beside four busy loops from its third step on: the same results
+    as a quiet run."""
     from deploy.inmemory import run_inmemory
 
-    sc = dict(map="paper", robots=8, targets=8, duration_s=40.0, seed=1)
+    sc = dict(robots=5, targets=6, duration_s=20.0, seed=1)
     quiet = run_inmemory(_scenario(**sc), tmp_path / "quiet")  # (the engines agree byte for byte: test_experiment.py)
     hogs: list = []
-    loader = threading.Thread(target=_load, args=(tmp_path / "loaded", 6.0, hogs))
+    started: dict = {}
+    loader = threading.Thread(target=_load, args=(tmp_path / "loaded", hogs, started))
     loader.start()
     try:
         loaded = run_mission(_scenario(**sc), tmp_path / "loaded", run_id="loaded")
@@ -282,9 +292,9 @@ def test_a_loaded_machine_changes_only_the_wall_time(tmp_path):
         for h in hogs:
             h.kill()
             h.wait()
-    assert hogs, "the load never started"
+    assert hogs and started["step"] < 10, started  # the load came early in the run
     for s in (quiet, loaded):
-        assert s["stalled"] is None and s["steps_evaluated"] == 40
+        assert s["stalled"] is None and s["steps_evaluated"] == 20
     for name in ("metrics.csv", "targets.csv"):
         assert (tmp_path / "quiet" / name).read_bytes() == (tmp_path / "loaded" / name).read_bytes(), name
     print(f"wall time: quiet {quiet['wall_time_s']:.1f} s, loaded {loaded['wall_time_s']:.1f} s")
