@@ -228,41 +228,94 @@ def test_the_wait_before_asking_again_follows_the_steps_that_needed_no_resend():
     assert resend_wait_s([2.0, 2.0], 0.25) == 1.0  # (4 x 0.25 caps 2.0)
 
 
+class _Clock:
+    """The robot side's view of the world's clock (``lockstep.Clock``) without Zenoh: ``announce`` a try."""
+
+    def __init__(self, latest) -> None:
+        self.latest, self.world_alive, self.changed = latest, True, asyncio.Event()
+        self._waiters: list = []
+
+    def next_change(self):
+        f = asyncio.get_running_loop().create_future()
+        self._waiters.append(f)
+        return f
+
+    def announce(self, at) -> None:
+        self.latest = at
+        self.changed.set()
+        for f in self._waiters:
+            f.done() or f.set_result(None)
+        self._waiters = []
+
+
+class _Robot:
+    """A robot task of one process in step 3 (``RobotTask.step``): it reads the world's newest try, may
+    need another robot's messages of that try, and commands it."""
+
+    def __init__(self, name: str, world: dict, began: dict, progress: asyncio.Event, needs: str = "",
+                 on_first_try=None) -> None:
+        self.name, self.world, self.began, self.progress = name, world, began, progress
+        self.needs, self.on_first_try, self.finished = needs, on_first_try, (-1, 0)
+
+    async def step(self, tick, clock) -> bool:
+        while True:
+            at = self.world["try"]  # its reading: the world's try now (its tick may not have come yet)
+            self.began.setdefault(at, set()).add(self.name)
+            self.progress.set()
+            if self.on_first_try is not None and at == (3, 0):
+                self.on_first_try(clock)
+                clock.changed.clear()  # (as a robot waiting in its step does)
+                await asyncio.sleep(0)
+                continue
+            while self.needs and self.needs not in self.began[at]:  # it waits for that robot's messages
+                self.progress.clear()
+                await self.progress.wait()
+            self.finished = at
+            return True
+
+
+def _step_3(*robots_of, clock_at=(3, 0)):
+    """Step 3 of one process's robots (made by ``robots_of(world, began, progress)``) through
+    ``step_together``; what each commanded last and who began each try."""
+    from agents.io.process import step_together
+
+    async def run():
+        world, began, progress = {"try": clock_at}, {}, asyncio.Event()
+        clock = _Clock(clock_at)
+        robots = [make(world, began, progress) for make in robots_of]
+        done = await asyncio.wait_for(step_together(robots, ClockTick(step=3, time_s=3.0), clock), 5.0)
+        return done, {r.name: r.finished for r in robots}, began
+
+    return asyncio.run(run())
+
+
 def test_a_robot_that_commanded_a_try_takes_the_next_try_while_a_robot_of_its_process_is_still_in_the_step():
     """Robots A and B run in one process. A commands try 0 of step 3; B, still in it, learns that the world
     begins the step again (a robot of another process died) and in the new try waits for A's messages.
     A must take the new try without waiting for the process's next tick (the process takes that only
     once all its robots are done): otherwise B waits for ever (a stall seen at 200 robots)."""
-    from agents.io.process import step_together
+    def begin_again(world):
+        def on_first_try(clock):
+            world["try"] = (3, 1)
+            clock.announce((3, 1))
+        return on_first_try
 
-    began: dict = {}  # try -> the robots that began it
-    progress = asyncio.Event()
+    done, finished, began = _step_3(lambda w, b, p: _Robot("A", w, b, p),
+                                    lambda w, b, p: _Robot("B", w, b, p, needs="A", on_first_try=begin_again(w)))
+    assert (done, finished) == (True, {"A": (3, 1), "B": (3, 1)})
+    assert began == {(3, 0): {"A", "B"}, (3, 1): {"A", "B"}}
 
-    class Robot:
-        def __init__(self, name: str) -> None:
-            self.name, self.finished = name, (-1, 0)
 
-        async def step(self, tick, clock) -> bool:
-            while True:
-                at = clock.latest
-                began.setdefault(at, set()).add(self.name)
-                progress.set()
-                if self.name == "B" and at == (3, 0):  # the world begins step 3 again while B is in it
-                    clock.latest = (3, 1)
-                    clock.changed.set()
-                    await asyncio.sleep(0)
-                    continue
-                while self.name == "B" and "A" not in began[at]:  # B needs A's messages of its try
-                    progress.clear()
-                    await progress.wait()
-                self.finished = at
-                return True
+def test_a_robot_that_commanded_an_older_try_takes_the_one_another_robot_of_its_process_read_early():
+    """B commands try 0 of step 3 (it needs nobody); A, in try 0, finds the world at try 1 (a death
+    elsewhere) and commands it before try 1's tick reaches the process. B must take try 1 too, though the
+    clock still says try 0: the world waits for B's command of try 1."""
+    def begin_again_quietly(world):
+        def on_first_try(clock):
+            world["try"] = (3, 1)  # no tick yet
+        return on_first_try
 
-    async def run():
-        clock = SimpleNamespace(latest=(3, 0), world_alive=True, changed=asyncio.Event())
-        a, b = Robot("A"), Robot("B")
-        done = await asyncio.wait_for(step_together([a, b], ClockTick(step=3, time_s=3.0), clock), 5.0)
-        return done, a.finished, b.finished
-
-    assert asyncio.run(run()) == (True, (3, 1), (3, 1))
+    done, finished, began = _step_3(lambda w, b, p: _Robot("B", w, b, p),
+                                    lambda w, b, p: _Robot("A", w, b, p, on_first_try=begin_again_quietly(w)))
+    assert (done, finished) == (True, {"A": (3, 1), "B": (3, 1)})
     assert began == {(3, 0): {"A", "B"}, (3, 1): {"A", "B"}}

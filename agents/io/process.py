@@ -363,39 +363,43 @@ class RobotTask:
 
 
 async def step_together(tasks: list[RobotTask], tick: ClockTick, clock: lockstep.Clock) -> bool:
-    """Run step ``tick.step`` in every robot task of one process; False if the world is gone.
+    """Run step ``tick.step`` in every robot task of one process until all have commanded its newest try;
+    False if the world is gone.
 
-    A robot that has commanded a try of the step stays with the step until
-    every robot of the process has commanded that try (or a later one): if
-    the world begins the step again meanwhile (a robot of another process
-    died before its command), it takes the new try at once. A robot of the
-    process still in the step may be linked to it and wait for its messages
-    of the new try, while the process takes its next tick only once all its
-    robots are done.
+    The newest try is the latest the clock has announced of the step, or
+    one a robot of the process has commanded already (a robot that asks
+    for its reading after the world began the step again reads the new
+    try before its tick arrives). A robot that has commanded an older try
+    takes the newest at once: a robot of the process still in the step may
+    be linked to it and wait for its messages of that try, while the
+    process takes its next tick only once all its robots are done. The
+    decision is taken here, for all of them at once, each time a robot
+    ends a try or the clock changes. A robot that raises (``Retired``) stops
+    the others.
     """
-    commanded = asyncio.Event()  # set whenever a robot of the process commands a try
-
-    async def one(task: RobotTask) -> bool:
+    running: dict[asyncio.Future, RobotTask] = {}
+    try:
         while True:
-            if not await task.step(tick, clock):
-                return False
-            commanded.set()
-            while True:
-                latest = clock.latest
-                if latest[0] == tick.step and latest > task.finished:
-                    break  # the world began the step again: take the new try
-                if not clock.world_alive:
+            tries = [(tick.step, tick.attempt)] + [t.finished for t in tasks if t.finished[0] == tick.step]
+            if clock.latest[0] == tick.step:
+                tries.append(clock.latest)
+            newest = max(tries)
+            busy = {id(t) for t in running.values()}
+            for t in tasks:
+                if t.finished < newest and id(t) not in busy:
+                    running[asyncio.ensure_future(t.step(tick, clock))] = t
+            if not running:
+                return True
+            change = clock.next_change()
+            done, _ = await asyncio.wait([*running, change], return_when=asyncio.FIRST_COMPLETED)
+            change.cancel()
+            for fut in [f for f in done if f in running]:
+                del running[fut]
+                if not fut.result():  # (a robot that raised raises here)
                     return False
-                if latest[0] > tick.step or all(t.finished >= task.finished for t in tasks):
-                    return True
-                clock.changed.clear()
-                commanded.clear()
-                waits = [asyncio.ensure_future(e.wait()) for e in (clock.changed, commanded)]
-                _done, pending = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
-                for w in pending:
-                    w.cancel()
-
-    return all(await asyncio.gather(*(one(t) for t in tasks)))
+    finally:
+        for fut in running:
+            fut.cancel()
 
 
 async def run_robots(run_id: str, ids: list[int], geometry: GridGeometry, config: RobotConfig,

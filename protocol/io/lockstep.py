@@ -49,6 +49,7 @@ class Clock:
         self.world_alive = True
         self.final_seen = False  # the world's last tick arrived (else it vanished, or we were cut off)
         self.changed = asyncio.Event()  # set at every new tick and at the world's death
+        self._change_waiters: list[asyncio.Future] = []  # next_change() futures still to complete
         self._ticks: asyncio.Queue = asyncio.Queue()
         self._raw = bus.subscribe(keys.clock_key(run_id))
         self._world = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
@@ -64,7 +65,7 @@ class Clock:
                 continue
             self.latest = max(self.latest, (tick.step, tick.attempt))
             self._ticks.put_nowait(tick)
-            self.changed.set()
+            self._changed()
 
     async def _watch_world(self) -> None:
         while True:
@@ -72,8 +73,26 @@ class Clock:
             if kind == "delete":
                 self.world_alive = False
                 self._ticks.put_nowait(None)
-                self.changed.set()
+                self._changed()
                 return
+
+    def _changed(self) -> None:
+        self.changed.set()
+        waiters, self._change_waiters = self._change_waiters, []
+        for f in waiters:
+            if not f.done():
+                f.set_result(None)
+
+    def next_change(self) -> asyncio.Future:
+        """A future that completes at the next tick or at the world's death.
+
+        Made at once (unlike a task waiting on :attr:`changed`, which looks at
+        the event only when it first runs, after others may have cleared it),
+        so a change that comes after the call is never missed.
+        """
+        f = asyncio.get_running_loop().create_future()
+        self._change_waiters.append(f)
+        return f
 
     def finish(self, step: int, attempt: int) -> None:
         """Every robot of this process has commanded try ``attempt`` of ``step``: skip its tick if it comes.
