@@ -232,7 +232,7 @@ class _Clock:
     """The robot side's view of the world's clock (``lockstep.Clock``) without Zenoh: ``announce`` a try."""
 
     def __init__(self, latest) -> None:
-        self.latest, self.world_alive, self.changed = latest, True, asyncio.Event()
+        self.latest, self.world_alive = latest, True
         self._waiters: list = []
 
     def next_change(self):
@@ -242,7 +242,6 @@ class _Clock:
 
     def announce(self, at) -> None:
         self.latest = at
-        self.changed.set()
         for f in self._waiters:
             f.done() or f.set_result(None)
         self._waiters = []
@@ -264,7 +263,6 @@ class _Robot:
             self.progress.set()
             if self.on_first_try is not None and at == (3, 0):
                 self.on_first_try(clock)
-                clock.changed.clear()  # (as a robot waiting in its step does)
                 await asyncio.sleep(0)
                 continue
             while self.needs and self.needs not in self.began[at]:  # it waits for that robot's messages

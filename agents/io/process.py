@@ -322,8 +322,7 @@ class RobotTask:
             # messages that do not end the step are taken in by the inbox's callback without waking this
             # loop. It asks again once quiet_s has passed since the last progress, as if every message had
             # woken it (to within the scheduler's delay).
-            clock.changed.clear()
-            waits = [asyncio.ensure_future(e.wait()) for e in (self.done, clock.changed)]
+            waits = [asyncio.ensure_future(self.done.wait()), clock.next_change()]
             timeout_s = min(self.resend_after_s, max(0.0, since + quiet_s - time.monotonic()))
             done, pending = await asyncio.wait(waits, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
             for w in pending:

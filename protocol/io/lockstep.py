@@ -48,8 +48,7 @@ class Clock:
         self.finished = (-1, 0)  # the newest (step, attempt) every robot of this process has commanded
         self.world_alive = True
         self.final_seen = False  # the world's last tick arrived (else it vanished, or we were cut off)
-        self.changed = asyncio.Event()  # set at every new tick and at the world's death
-        self._change_waiters: list[asyncio.Future] = []  # next_change() futures still to complete
+        self._change_waiters: list[asyncio.Future] = []  # next_change() futures: done at the next tick or death
         self._ticks: asyncio.Queue = asyncio.Queue()
         self._raw = bus.subscribe(keys.clock_key(run_id))
         self._world = bus.watch_liveliness(keys.alive_key(run_id, "world", 0))
@@ -77,7 +76,6 @@ class Clock:
                 return
 
     def _changed(self) -> None:
-        self.changed.set()
         waiters, self._change_waiters = self._change_waiters, []
         for f in waiters:
             if not f.done():
@@ -86,10 +84,13 @@ class Clock:
     def next_change(self) -> asyncio.Future:
         """A future that completes at the next tick or at the world's death.
 
-        Made at once (unlike a task waiting on :attr:`changed`, which looks at
-        the event only when it first runs, after others may have cleared it),
-        so a change that comes after the call is never missed.
+        Made at once (unlike a task waiting on an event, which looks at the
+        event only when it first runs, after another waiter may have cleared
+        it), so a change that comes after the call is never missed. Cancel
+        it to stop waiting.
         """
+        if len(self._change_waiters) >= 64:  # (waits given up since the last tick)
+            self._change_waiters = [f for f in self._change_waiters if not f.done()]
         f = asyncio.get_running_loop().create_future()
         self._change_waiters.append(f)
         return f
